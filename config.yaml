@@ -1,0 +1,29 @@
+# lsfcorpus configuration: the built-in demo. Copy this file, point it at your captures
+# and rig, and run: snakemake --cores 2 --configfile my.yaml
+# Every key, its meaning and its default: workflow/schemas/config.schema.yaml
+captures: demo/captures
+rig: demo/rig
+rig_neutral: neutral.obj
+rig_units: cm
+marker_map: demo/marker_map.csv
+emotions: [joy, surprise, anger, fear, sadness, disgust]
+annotation_tier: emotion
+seed: 2016
+
+stabilise:
+  max_gap_s: 0.1
+  lowpass_hz: 0
+
+solve:
+  mode: both
+
+segment:
+  n_states: 3
+  n_mix: 20
+
+train:
+  n_states: 5
+  n_mix: 20
+
+composite:
+  prob_out: 0.01

@@ -1,0 +1,512 @@
+"""Evaluation of frame labels against the manual annotation (issue 4, section 6).
+
+Conventions, the same in every metric:
+
+* frames whose **true** label is None (unannotated) are excluded from scoring; their number
+  is reported;
+* frames whose **predicted** label is None (invalid frames, not labelled) are scored as
+  wrong; their number is reported;
+* labels are compared as strings; neutral classes of the composite model already read
+  ``"neutral"`` (:func:`lsfcorpus.annotation.composite.class_label`).
+
+Metrics: frame accuracy, macro-F1 (mean F1 over the labels that occur in the truth),
+per-class precision / recall / F1 / support, confusion matrices (counts and row-normalised),
+segmental F1 at IoU >= 0.5 (Lea et al. 2017: a predicted segment is a true positive when its
+IoU with a not-yet-matched true segment of the same label reaches the threshold), and the
+median boundary error in ms (for every true boundary, the distance to the nearest predicted
+boundary of the same take).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from lsfcorpus.io.atomic import atomic_path, atomic_write_text
+
+NONE_COLUMN = "(none)"
+OTHER_COLUMN = "(other)"
+
+
+def _as_labels(a: Any) -> np.ndarray:
+    arr = np.asarray(a, dtype=object)
+    if arr.ndim != 1:
+        raise ValueError(f"labels must be a 1-D sequence per frame, got shape {arr.shape}")
+    return arr
+
+
+def known(labels: Any) -> np.ndarray:
+    """True where a per-frame label is set (not None / NaN), shape (n_frames,)."""
+    return ~pd.isna(pd.Series(_as_labels(labels), dtype=object)).to_numpy()
+
+
+def _codes(a: np.ndarray, labels: Sequence[str]) -> np.ndarray:
+    """Index of each frame's label in ``labels``; -1 for None, -2 for any other value."""
+    index = pd.Index(list(labels), dtype=object)
+    if not index.is_unique:
+        raise ValueError(f"labels must be unique, got {list(labels)}")
+    codes = np.asarray(index.get_indexer(pd.Index(a, dtype=object)), dtype=np.int64)
+    codes[(codes < 0) & known(a)] = -2
+    return codes
+
+
+def default_labels(true: Iterable[Any], neutral: str = "neutral") -> list[str]:
+    """Labels found in ``true``: ``neutral`` first, then the others sorted."""
+    a = _as_labels(list(true) if not isinstance(true, np.ndarray) else true)
+    found = {str(t) for t in pd.unique(a[known(a)])}
+    rest = sorted(t for t in found if t != neutral)
+    return ([neutral] if neutral in found else []) + rest
+
+
+def _check_pair(true: Any, pred: Any) -> tuple[np.ndarray, np.ndarray]:
+    t, p = _as_labels(true), _as_labels(pred)
+    if t.shape != p.shape:
+        raise ValueError(f"true and predicted labels differ in length ({t.size} and {p.size})")
+    return t, p
+
+
+def _check_labels(t_codes: np.ndarray, t: np.ndarray, labels: Sequence[str]) -> None:
+    if (t_codes == -2).any():
+        unknown = sorted({str(x) for x in t[t_codes == -2]})
+        raise ValueError(f"true labels {unknown} are not in labels {list(labels)}; "
+                         "pass every label that occurs in the manual annotation")
+
+
+def frame_scores(true: Any, pred: Any, labels: Sequence[str] | None = None) -> dict[str, Any]:
+    """Frame accuracy, macro-F1 and per-class precision / recall / F1 / support.
+
+    Parameters
+    ----------
+    true, pred : (n_frames,) sequence of str or None
+    labels : sequence of str, optional
+        Classes to report (default :func:`default_labels` of ``true``). Every true label must
+        be among them.
+
+    Returns
+    -------
+    dict
+        ``accuracy``, ``macro_f1`` (mean over labels with support > 0), ``n_frames``
+        (scored), ``n_unannotated`` (true None, excluded), ``n_pred_none`` (scored as wrong),
+        ``per_class``: ``{label: {precision, recall, f1, support, n_pred}}`` (precision 0
+        when a label is never predicted, recall and F1 NaN when it has no support).
+
+    Examples
+    --------
+    >>> s = frame_scores(["a", "a", "b", None], ["a", "b", "b", "a"])
+    >>> s["accuracy"], s["n_frames"], s["per_class"]["b"]["precision"]
+    (0.6666666666666666, 3, 0.5)
+    """
+    t, p = _check_pair(true, pred)
+    labels = default_labels(t) if labels is None else list(labels)
+    tc, pc = _codes(t, labels), _codes(p, labels)
+    _check_labels(tc, t, labels)
+    scored = tc >= 0
+    n = int(scored.sum())
+    k = len(labels)
+    ts, ps = tc[scored], pc[scored]
+    correct = ts == ps
+    support = np.bincount(ts, minlength=k).astype(float)
+    n_pred = np.bincount(ps[ps >= 0], minlength=k).astype(float)
+    tp = np.bincount(ts[correct], minlength=k).astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(n_pred > 0, tp / np.where(n_pred > 0, n_pred, 1), 0.0)
+        recall = np.where(support > 0, tp / np.where(support > 0, support, 1), np.nan)
+        denom = precision + recall
+        f1 = np.where(denom > 0, 2 * precision * recall / np.where(denom > 0, denom, 1), 0.0)
+    f1 = np.where(support > 0, f1, np.nan)
+    present = support > 0
+    return {
+        "accuracy": float(correct.mean()) if n else float("nan"),
+        "macro_f1": float(np.mean(f1[present])) if present.any() else float("nan"),
+        "n_frames": n,
+        "n_unannotated": int((tc == -1).sum()),
+        "n_pred_none": int((ps == -1).sum()),
+        "per_class": {
+            lab: {"precision": float(precision[i]), "recall": float(recall[i]),
+                  "f1": float(f1[i]), "support": int(support[i]), "n_pred": int(n_pred[i])}
+            for i, lab in enumerate(labels)
+        },
+    }
+
+
+def confusion(
+    true: Any, pred: Any, labels: Sequence[str] | None = None
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Confusion matrices on the scored frames (true label not None).
+
+    Rows are true labels, columns predicted labels; a ``"(none)"`` column counts frames
+    predicted None and an ``"(other)"`` column frames predicted with a label outside
+    ``labels``, each only when non-zero.
+
+    Parameters
+    ----------
+    true, pred : (n_frames,) sequence of str or None
+    labels : sequence of str, optional
+
+    Returns
+    -------
+    counts : DataFrame of int
+    normalised : DataFrame of float
+        Each row divided by its sum (NaN for a row without frames).
+    """
+    t, p = _check_pair(true, pred)
+    labels = default_labels(t) if labels is None else list(labels)
+    tc, pc = _codes(t, labels), _codes(p, labels)
+    _check_labels(tc, t, labels)
+    scored = tc >= 0
+    k = len(labels)
+    col = np.where(pc[scored] >= 0, pc[scored], np.where(pc[scored] == -1, k, k + 1))
+    mat = np.bincount(tc[scored] * (k + 2) + col, minlength=k * (k + 2)).reshape(k, k + 2)
+    cols = [*labels, NONE_COLUMN, OTHER_COLUMN]
+    keep = list(range(k)) + [j for j in (k, k + 1) if mat[:, j].any()]
+    counts = pd.DataFrame(mat[:, keep], index=pd.Index(labels, name="true"),
+                          columns=pd.Index([cols[j] for j in keep], name="predicted"))
+    rows = counts.sum(axis=1).to_numpy(dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        norm = counts.to_numpy(dtype=float) / np.where(rows > 0, rows, np.nan)[:, None]
+    normalised = pd.DataFrame(norm, index=counts.index, columns=counts.columns)
+    return counts, normalised
+
+
+def label_runs(labels: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Runs of identical, non-None labels.
+
+    Parameters
+    ----------
+    labels : (n_frames,) sequence of str or None
+
+    Returns
+    -------
+    starts, stops : (n_runs,) int
+        Half-open frame ranges.
+    values : (n_runs,) object
+        The label of each run.
+
+    Examples
+    --------
+    >>> s, e, v = label_runs(["a", "a", None, "b", "b", "a"])
+    >>> s.tolist(), e.tolist(), v.tolist()
+    ([0, 3, 5], [2, 5, 6], ['a', 'b', 'a'])
+    """
+    a = _as_labels(labels)
+    if a.size == 0:
+        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, object)
+    codes, uniques = pd.factorize(pd.Series(a, dtype=object), use_na_sentinel=True)
+    change = np.flatnonzero(np.diff(codes) != 0) + 1
+    starts = np.concatenate([[0], change])
+    stops = np.concatenate([change, [a.size]])
+    keep = codes[starts] >= 0
+    starts, stops = starts[keep], stops[keep]
+    return starts, stops, np.asarray(uniques, dtype=object)[codes[starts]]
+
+
+def _segment_counts(t: np.ndarray, p: np.ndarray, iou: float) -> dict[str, int]:
+    """TP / FP / FN segment counts of one take (prediction masked where truth is None)."""
+    p = p.copy()
+    p[~known(t)] = None
+    ts, te, tv = label_runs(t)
+    ps, pe, pv = label_runs(p)
+    matched = np.zeros(ts.size, dtype=bool)
+    tp = 0
+    for j in range(ps.size):  # loop over predicted segments, not frames
+        same = np.flatnonzero(tv == pv[j])
+        if same.size == 0:
+            continue
+        inter = np.maximum(0, np.minimum(te[same], pe[j]) - np.maximum(ts[same], ps[j]))
+        union = (te[same] - ts[same]) + (pe[j] - ps[j]) - inter
+        ious = inter / union
+        best = int(np.argmax(ious))
+        if ious[best] >= iou and not matched[same[best]]:
+            matched[same[best]] = True
+            tp += 1
+    return {"tp": tp, "fp": int(ps.size - tp), "fn": int(ts.size - matched.sum()),
+            "n_true": int(ts.size), "n_pred": int(ps.size)}
+
+
+def _f1_from_counts(c: Mapping[str, int]) -> dict[str, Any]:
+    tp, fp, fn = c["tp"], c["fp"], c["fn"]
+    precision = tp / (tp + fp) if tp + fp else 0.0
+    recall = tp / (tp + fn) if tp + fn else float("nan")
+    if math.isnan(recall):
+        f1 = float("nan")
+    else:
+        f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    return {"f1": f1, "precision": precision, "recall": recall, **dict(c)}
+
+
+def segmental_f1(true: Any, pred: Any, rate: float, iou: float = 0.5) -> dict[str, Any]:
+    """Segmental F1 at an IoU threshold (one take).
+
+    Segments are runs of identical labels; predicted labels on frames whose true label is
+    None are ignored. A predicted segment is a true positive if its best IoU with a true
+    segment of the same label is at least ``iou`` and that true segment is not yet matched
+    (predicted segments taken in time order).
+
+    Parameters
+    ----------
+    true, pred : (n_frames,) sequence of str or None
+    rate : float
+        Frame rate in Hz (IoU is rate-free; kept for a uniform signature and checked > 0).
+    iou : float
+        Threshold in (0, 1].
+
+    Returns
+    -------
+    dict with ``f1, precision, recall, tp, fp, fn, n_true, n_pred``
+    """
+    if not rate > 0:
+        raise ValueError(f"rate must be positive, got {rate!r}")
+    if not 0 < iou <= 1:
+        raise ValueError(f"iou must be in (0, 1], got {iou!r}")
+    t, p = _check_pair(true, pred)
+    return _f1_from_counts(_segment_counts(t, p, iou))
+
+
+def _boundaries(a: np.ndarray) -> np.ndarray:
+    """Boundary positions ``i`` (between frames i-1 and i) where two known labels differ."""
+    k = known(a)
+    codes = pd.factorize(pd.Series(a, dtype=object))[0]
+    change = (codes[1:] != codes[:-1]) & k[1:] & k[:-1]
+    return np.flatnonzero(change) + 1
+
+
+def boundary_errors_ms(
+    true: Any, pred: Any, rate: float, *, return_all: bool = False
+) -> float | np.ndarray:
+    """Distance from each true boundary to the nearest predicted boundary, in ms.
+
+    A boundary is a change between two known (not None) labels at consecutive frames.
+    Predicted labels on frames whose true label is None are ignored.
+
+    Parameters
+    ----------
+    true, pred : (n_frames,) sequence of str or None
+        One take.
+    rate : float
+        Frame rate in Hz.
+    return_all : bool
+        Return every error (one per true boundary; NaN when the take has no predicted
+        boundary) instead of the median.
+
+    Returns
+    -------
+    float
+        Median over true boundaries (NaN without any), or the array of errors.
+    """
+    if not rate > 0:
+        raise ValueError(f"rate must be positive, got {rate!r}")
+    t, p = _check_pair(true, pred)
+    p = p.copy()
+    p[~known(t)] = None
+    tb, pb = _boundaries(t), _boundaries(p)
+    if pb.size == 0:
+        errors = np.full(tb.size, np.nan)
+    else:
+        idx = np.searchsorted(pb, tb)
+        left = pb[np.clip(idx - 1, 0, pb.size - 1)]
+        right = pb[np.clip(idx, 0, pb.size - 1)]
+        d = np.minimum(np.abs(tb - left), np.abs(right - tb))
+        errors = d.astype(float) * 1000.0 / float(rate)
+    if return_all:
+        return errors
+    return float(np.nanmedian(errors)) if np.isfinite(errors).any() else float("nan")
+
+
+RECORD_KEYS = ("protocol", "annotator", "actor", "take", "true", "pred", "rate")
+
+
+def evaluate(
+    records: Iterable[Mapping[str, Any]] | pd.DataFrame,
+    *,
+    labels: Sequence[str] | None = None,
+    iou: float = 0.5,
+) -> dict[str, Any]:
+    """Every metric, per protocol x annotator, pooled over takes.
+
+    Parameters
+    ----------
+    records : iterable of mappings, or DataFrame
+        One row per take and (protocol, annotator): ``protocol`` (e.g. ``"pooled"``,
+        ``"leave-one-actor-out"``), ``annotator`` (e.g. ``"hmm"``, ``"discriminative"``),
+        ``actor``, ``take``, ``true`` and ``pred`` (per-frame labels), ``rate`` (Hz).
+    labels : sequence of str, optional
+        Classes (default: every true label, ``neutral`` first).
+    iou : float
+        Segmental F1 threshold.
+
+    Returns
+    -------
+    dict
+        ``labels`` and ``results[protocol][annotator]`` with ``frame`` (:func:`frame_scores`
+        on all frames pooled), ``segmental`` (counts summed over takes), ``boundary``
+        (``median_ms``, ``n_boundaries``, ``n_without_prediction``), ``per_actor``
+        (accuracy, macro-F1, frames), ``n_takes``, and ``confusion`` (``counts`` and
+        ``normalised`` DataFrames).
+    """
+    rows = records.to_dict("records") if isinstance(records, pd.DataFrame) else list(records)
+    for i, r in enumerate(rows):
+        missing = [k for k in RECORD_KEYS if k not in r]
+        if missing:
+            raise ValueError(f"evaluation record {i} lacks {missing}; each record needs "
+                             f"{list(RECORD_KEYS)}")
+    if labels is None:
+        found: set[str] = set()
+        for r in rows:
+            found.update(default_labels(r["true"]))
+        labels = (["neutral"] if "neutral" in found else []) + sorted(found - {"neutral"})
+    labels = list(labels)
+    groups: dict[str, dict[str, list[Mapping[str, Any]]]] = {}
+    for r in rows:
+        groups.setdefault(str(r["protocol"]), {}).setdefault(str(r["annotator"]), []).append(r)
+    results: dict[str, dict[str, Any]] = {}
+    for protocol, by_ann in groups.items():
+        results[protocol] = {}
+        for annotator, recs in by_ann.items():
+            true = np.concatenate([_as_labels(r["true"]) for r in recs])
+            pred = np.concatenate([_as_labels(r["pred"]) for r in recs])
+            seg = {"tp": 0, "fp": 0, "fn": 0, "n_true": 0, "n_pred": 0}
+            errors = []
+            per_actor: dict[str, dict[str, list[np.ndarray]]] = {}
+            for r in recs:
+                t, p = _check_pair(r["true"], r["pred"])
+                for k, v in _segment_counts(t, p, iou).items():
+                    seg[k] += v
+                errors.append(boundary_errors_ms(t, p, float(r["rate"]), return_all=True))
+                pa = per_actor.setdefault(str(r["actor"]), {"true": [], "pred": []})
+                pa["true"].append(t)
+                pa["pred"].append(p)
+            err = np.concatenate(errors) if errors else np.empty(0)
+            counts, normalised = confusion(true, pred, labels)
+            actor_scores = {}
+            for actor, d in sorted(per_actor.items()):
+                s = frame_scores(np.concatenate(d["true"]), np.concatenate(d["pred"]), labels)
+                actor_scores[actor] = {"accuracy": s["accuracy"], "macro_f1": s["macro_f1"],
+                                       "n_frames": s["n_frames"]}
+            finite = np.isfinite(err)
+            results[protocol][annotator] = {
+                "frame": frame_scores(true, pred, labels),
+                "segmental": {**_f1_from_counts(seg), "iou": iou},
+                "boundary": {
+                    "median_ms": float(np.median(err[finite])) if finite.any() else float("nan"),
+                    "n_boundaries": int(err.size),
+                    "n_without_prediction": int((~finite).sum()),
+                },
+                "per_actor": actor_scores,
+                "n_takes": len(recs),
+                "confusion": {"counts": counts, "normalised": normalised},
+            }
+    return {"labels": labels, "results": results}
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, pd.DataFrame):
+        return {"index": [str(i) for i in x.index], "columns": [str(c) for c in x.columns],
+                "data": _jsonable(x.to_numpy().tolist())}
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, float | np.floating):
+        return None if not math.isfinite(float(x)) else float(x)
+    return x
+
+
+def summary_table(result: Mapping[str, Any]) -> pd.DataFrame:
+    """One row per protocol x annotator with the headline metrics."""
+    rows = []
+    for protocol, by_ann in result["results"].items():
+        for annotator, r in by_ann.items():
+            rows.append({
+                "protocol": protocol,
+                "annotator": annotator,
+                "accuracy": r["frame"]["accuracy"],
+                "macro_f1": r["frame"]["macro_f1"],
+                "segmental_f1": r["segmental"]["f1"],
+                "median_boundary_error_ms": r["boundary"]["median_ms"],
+                "n_frames": r["frame"]["n_frames"],
+                "n_pred_none": r["frame"]["n_pred_none"],
+                "n_takes": r["n_takes"],
+            })
+    return pd.DataFrame(rows)
+
+
+def per_class_table(r: Mapping[str, Any]) -> pd.DataFrame:
+    """Per-class precision / recall / F1 / support of one protocol x annotator result."""
+    pc = r["frame"]["per_class"]
+    df = pd.DataFrame.from_dict(pc, orient="index")
+    df.index.name = "label"
+    return df[["precision", "recall", "f1", "support", "n_pred"]]
+
+
+def _write_csv(df: pd.DataFrame, path: Path, index: bool = True) -> Path:
+    with atomic_path(path) as tmp:
+        df.to_csv(tmp, index=index, float_format="%.6g")
+    return path
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def write_evaluation(
+    result: Mapping[str, Any], out_dir: str | Path, metrics_json: str | Path
+) -> list[Path]:
+    """Write the evaluation: CSV tables, PNG figures and the metrics JSON (all atomic).
+
+    Layout::
+
+        out_dir/summary.csv
+        out_dir/<protocol>/<annotator>/confusion_counts.csv
+        out_dir/<protocol>/<annotator>/confusion_normalised.csv
+        out_dir/<protocol>/<annotator>/confusion.png
+        out_dir/<protocol>/<annotator>/per_class.csv
+        out_dir/<protocol>/<annotator>/per_class_f1.png
+        out_dir/<protocol>/<annotator>/per_actor.csv
+        metrics_json   (everything in ``result``; NaN written as null)
+
+    Parameters
+    ----------
+    result : dict
+        From :func:`evaluate`.
+    out_dir : path
+    metrics_json : path
+
+    Returns
+    -------
+    list of Path
+        Files written.
+    """
+    from lsfcorpus.report.confusion import plot_confusion, plot_per_class_f1
+
+    out_dir = Path(out_dir)
+    written = [_write_csv(summary_table(result), out_dir / "summary.csv", index=False)]
+    for protocol, by_ann in result["results"].items():
+        for annotator, r in by_ann.items():
+            d = out_dir / _safe(protocol) / _safe(annotator)
+            counts = r["confusion"]["counts"]
+            norm = r["confusion"]["normalised"]
+            written.append(_write_csv(counts, d / "confusion_counts.csv"))
+            written.append(_write_csv(norm, d / "confusion_normalised.csv"))
+            table = per_class_table(r)
+            written.append(_write_csv(table, d / "per_class.csv"))
+            pa = pd.DataFrame.from_dict(r["per_actor"], orient="index")
+            pa.index.name = "actor"
+            written.append(_write_csv(pa, d / "per_actor.csv"))
+            title = f"{protocol} / {annotator}"
+            written.append(plot_confusion(counts, norm, d / "confusion.png", title=title))
+            written.append(plot_per_class_f1(table, d / "per_class_f1.png", title=title))
+    metrics_json = Path(metrics_json)
+    atomic_write_text(metrics_json, json.dumps(_jsonable(result), indent=2, sort_keys=False)
+                      + "\n")
+    written.append(metrics_json)
+    return written

@@ -1,0 +1,257 @@
+"""Per-frame features for the annotation models: blendshape coefficients, optionally scaled.
+
+Coefficients arrive as ``(n_frames, n_shapes)`` float arrays, mostly in [0, 1], with many
+shapes sitting at exactly 0 for long spans and NaN rows where the solver flagged a frame
+invalid. Two numerical hazards follow for Gaussian models, handled here and in ``train``:
+
+* a shape that never moves on the training frames has zero variance: :class:`FeatureScaler`
+  drops every dimension whose standard deviation over the training frames is below
+  ``min_std`` (in coefficient units), so no model sees it;
+* a shape that moves globally but not inside one class or one state still gives a zero
+  variance inside that state: that is handled by the covariance floor of the models
+  (:func:`lsfcorpus.annotation.train.default_covar_floor`), because hmmlearn ignores
+  ``min_covar`` during fit (its issue #365).
+
+The module also holds the small helpers every stage shares: which frames are valid, runs of
+valid frames, and frame decimation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+def valid_frames(X: np.ndarray) -> np.ndarray:
+    """Frames whose every coefficient is finite.
+
+    Parameters
+    ----------
+    X : (n_frames, n_shapes) float
+
+    Returns
+    -------
+    (n_frames,) bool
+    """
+    X = np.asarray(X, dtype=float)
+    if X.ndim != 2:
+        raise ValueError(f"coefficients must be (n_frames, n_shapes), got shape {X.shape}")
+    return np.isfinite(X).all(axis=1)
+
+
+def runs(mask: np.ndarray, lengths: Sequence[int] | None = None) -> list[tuple[int, int]]:
+    """Half-open ``(start, stop)`` index ranges of the runs of True in ``mask``.
+
+    Parameters
+    ----------
+    mask : (n_frames,) bool
+    lengths : sequence of int, optional
+        Sequence lengths (as hmmlearn's ``lengths``): runs never cross a sequence boundary.
+
+    Returns
+    -------
+    list of (int, int)
+
+    Examples
+    --------
+    >>> runs(np.array([True, True, False, True]))
+    [(0, 2), (3, 4)]
+    >>> runs(np.array([True, True, True, True]), lengths=[3, 1])
+    [(0, 3), (3, 4)]
+    """
+    mask = np.asarray(mask, dtype=bool)
+    n = mask.size
+    new_seq = np.zeros(n, dtype=bool)  # frame i starts a new sequence
+    if lengths is not None:
+        lengths = np.asarray(lengths, dtype=np.int64)
+        if lengths.sum() != n or (lengths < 0).any():
+            raise ValueError(f"lengths {lengths.tolist()} must be non-negative and sum to "
+                             f"the {n} frames")
+        bounds = np.cumsum(lengths)[:-1]
+        new_seq[bounds[bounds < n]] = True
+    prev = np.concatenate([[False], mask[:-1]]) & ~new_seq
+    nxt = np.concatenate([mask[1:], [False]]) & ~np.concatenate([new_seq[1:], [False]])
+    starts = np.flatnonzero(mask & ~prev)
+    stops = np.flatnonzero(mask & ~nxt) + 1
+    return list(zip(starts.tolist(), stops.tolist(), strict=True))
+
+
+def split_runs(X: np.ndarray, mask: np.ndarray, min_length: int = 1) -> list[np.ndarray]:
+    """The sub-sequences of ``X`` where ``mask`` is True (and every value finite).
+
+    Parameters
+    ----------
+    X : (n_frames, n_features) float
+    mask : (n_frames,) bool
+    min_length : int
+        Shorter runs are dropped.
+
+    Returns
+    -------
+    list of (n_i, n_features) float arrays (copies)
+    """
+    X = np.asarray(X, dtype=float)
+    mask = np.asarray(mask, dtype=bool) & valid_frames(X)
+    return [X[a:b].copy() for a, b in runs(mask) if b - a >= min_length]
+
+
+def decimate(X: np.ndarray, frame_step: int) -> np.ndarray:
+    """Every ``frame_step``-th frame, starting with the first (a view)."""
+    if int(frame_step) < 1:
+        raise ValueError(f"frame_step must be a positive integer, got {frame_step!r}")
+    return X[:: int(frame_step)]
+
+
+def undecimate(values: np.ndarray, n_frames: int, frame_step: int) -> np.ndarray:
+    """Hold each decimated value over the ``frame_step`` frames it stands for.
+
+    Parameters
+    ----------
+    values : (ceil(n_frames / frame_step), ...) array
+    n_frames : int
+    frame_step : int
+
+    Returns
+    -------
+    (n_frames, ...) array
+    """
+    return values[np.arange(n_frames) // int(frame_step)]
+
+
+@dataclass
+class FeatureScaler:
+    """Column selection and optional standardisation fitted on training frames.
+
+    ``transform(X) = (X[:, keep] - mean[keep]) / scale[keep]`` if ``standardise`` else
+    ``X[:, keep]``.
+
+    Attributes
+    ----------
+    mean : (n_shapes,) float
+        Mean of each coefficient over the training frames.
+    scale : (n_shapes,) float
+        Standard deviation over the training frames (1 where the dimension is dropped).
+    keep : (n_shapes,) bool
+        Dimensions kept: standard deviation at least ``min_std``.
+    standardise : bool
+    min_std : float
+        Threshold for a constant dimension, in coefficient units.
+    names : list of str or None
+        Optional shape names, for reports.
+    """
+
+    mean: np.ndarray
+    scale: np.ndarray
+    keep: np.ndarray
+    standardise: bool = True
+    min_std: float = 1e-3
+    names: list[str] | None = None
+
+    @property
+    def n_features_in(self) -> int:
+        """Number of coefficients expected by :meth:`transform`."""
+        return int(self.mean.shape[0])
+
+    @property
+    def n_features_out(self) -> int:
+        """Number of features produced by :meth:`transform`."""
+        return int(self.keep.sum())
+
+    def transform(self, X: np.ndarray) -> np.ndarray:
+        """Select and scale columns; NaN rows stay NaN.
+
+        Parameters
+        ----------
+        X : (n_frames, n_shapes) float
+
+        Returns
+        -------
+        (n_frames, n_features_out) float
+        """
+        X = np.asarray(X, dtype=float)
+        if X.ndim != 2 or X.shape[1] != self.n_features_in:
+            raise ValueError(f"coefficients must be (n_frames, {self.n_features_in}), "
+                             f"got shape {X.shape}")
+        out = X[:, self.keep]
+        if self.standardise:
+            out = (out - self.mean[self.keep]) / self.scale[self.keep]
+        return np.array(out, dtype=float)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable parameters (floats round-trip exactly)."""
+        return {
+            "mean": self.mean.tolist(),
+            "scale": self.scale.tolist(),
+            "keep": self.keep.astype(bool).tolist(),
+            "standardise": bool(self.standardise),
+            "min_std": float(self.min_std),
+            "names": None if self.names is None else list(self.names),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FeatureScaler:
+        """Inverse of :meth:`to_dict`."""
+        return cls(
+            mean=np.asarray(d["mean"], dtype=float),
+            scale=np.asarray(d["scale"], dtype=float),
+            keep=np.asarray(d["keep"], dtype=bool),
+            standardise=bool(d["standardise"]),
+            min_std=float(d["min_std"]),
+            names=None if d.get("names") is None else list(d["names"]),
+        )
+
+
+def fit_feature_scaler(
+    X_list: Sequence[np.ndarray],
+    standardise: bool = True,
+    *,
+    min_std: float = 1e-3,
+    names: Sequence[str] | None = None,
+) -> FeatureScaler:
+    """Fit a :class:`FeatureScaler` on the valid frames of the training takes.
+
+    Parameters
+    ----------
+    X_list : sequence of (n_frames_i, n_shapes) float
+        Training coefficients; NaN rows are ignored.
+    standardise : bool
+        Subtract the mean and divide by the standard deviation of each kept dimension.
+    min_std : float
+        Dimensions whose standard deviation over the training frames is below this (in
+        coefficient units) are dropped.
+    names : sequence of str, optional
+        Shape names.
+
+    Returns
+    -------
+    FeatureScaler
+
+    Raises
+    ------
+    ValueError
+        No valid frame, inconsistent widths, or every dimension constant.
+    """
+    arrays = [np.asarray(x, dtype=float) for x in X_list]
+    if not arrays:
+        raise ValueError("fit_feature_scaler needs at least one take")
+    widths = {a.shape[1] if a.ndim == 2 else -1 for a in arrays}
+    if len(widths) != 1 or -1 in widths:
+        raise ValueError(f"all takes must be (n_frames, n_shapes) with the same n_shapes, "
+                         f"got shapes {[a.shape for a in arrays]}")
+    data = np.concatenate([a[valid_frames(a)] for a in arrays])
+    if data.shape[0] < 2:
+        raise ValueError(f"fit_feature_scaler needs at least 2 valid frames, got {data.shape[0]}")
+    mean = data.mean(axis=0)
+    std = data.std(axis=0)
+    keep = std >= min_std
+    if not keep.any():
+        raise ValueError(f"every one of the {data.shape[1]} coefficients is constant (std < "
+                         f"{min_std:g}) on the training frames: nothing to model")
+    scale = np.where(keep, std, 1.0)
+    if names is not None and len(names) != data.shape[1]:
+        raise ValueError(f"{len(names)} names for {data.shape[1]} coefficients")
+    return FeatureScaler(mean=mean, scale=scale, keep=keep, standardise=bool(standardise),
+                         min_std=float(min_std), names=None if names is None else list(names))

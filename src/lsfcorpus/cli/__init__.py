@@ -1,0 +1,69 @@
+"""``lsfcorpus <stage>``: one sub-command per pipeline stage.
+
+Each command parses its arguments, reads its inputs, calls one library function and
+writes its output atomically. Bad input exits 2 with one line naming the file, the
+field and the fix; a training failure exits 3. Heavy modules are imported inside the
+commands so that ``lsfcorpus --help`` and short stages start fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from lsfcorpus import __version__
+from lsfcorpus.errors import InputError
+
+Command = Callable[[argparse.Namespace], None]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser, with every stage registered by its wing."""
+    from lsfcorpus.cli import annotation, corpus, synthesis
+
+    parser = argparse.ArgumentParser(
+        prog="lsfcorpus",
+        description="Annotated corpora of facial animation from marker captures.",
+    )
+    parser.add_argument("--version", action="version", version=f"lsfcorpus {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="<stage>")
+    for wing in (synthesis, annotation, corpus):
+        wing.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``lsfcorpus`` command."""
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except InputError as exc:
+        print(f"lsfcorpus {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        from lsfcorpus.annotation.train import TrainingError
+
+        if isinstance(exc, TrainingError):
+            print(f"lsfcorpus {args.command}: training failed: {exc}", file=sys.stderr)
+            return 3
+        raise
+    return 0
+
+
+def progress(
+    stage: str, what: str, n_frames: int | None = None, seconds: float | None = None
+) -> None:
+    """One concise progress line on stderr: stage, item, frames and frames/s."""
+    parts = [f"[{stage}] {what}"]
+    if n_frames is not None:
+        parts.append(f"{n_frames:,} frames")
+    if seconds is not None:
+        parts.append(f"{seconds:.2f} s")
+        if n_frames and seconds > 0:
+            parts.append(f"{n_frames / seconds:,.0f} frames/s")
+    print(", ".join(parts), file=sys.stderr, flush=True)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,240 @@
+"""Corpus stages: corpus, manifest, verify, diff, report, check-config."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from lsfcorpus.cli import progress
+from lsfcorpus.errors import InputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the corpus sub-commands."""
+    p = sub.add_parser("corpus", help="write the frame and segment corpora (Parquet)")
+    p.add_argument("--coefficients", nargs="+", required=True, help="solve tables, one per take")
+    p.add_argument("--annotations", nargs="+", required=True, help="annotate tables, same order")
+    p.add_argument("--specs", nargs="+", required=True, help="actor:take:type:emotion, same order")
+    p.add_argument("--rig", required=True)
+    p.add_argument("--rig-neutral", default="neutral.obj")
+    p.add_argument("--rig-units", default="cm")
+    p.add_argument("--frames", required=True, help="output folder of the frame dataset")
+    p.add_argument("--segments", required=True, help="output segments Parquet file")
+    p.set_defaults(func=cmd_corpus)
+
+    p = sub.add_parser("manifest", help="hash every input and output into MANIFEST.json")
+    p.add_argument("--corpus", required=True)
+    p.add_argument("--inputs", nargs="*", default=[])
+    p.add_argument("--outputs", nargs="*", default=[], help="other outputs to list")
+    p.add_argument("--config-json", default="{}")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_manifest)
+
+    p = sub.add_parser("verify", help="recompute a corpus' hashes and report any drift")
+    p.add_argument("corpus")
+    p.add_argument("--root", default=".", help="folder the manifest's input paths are relative to")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("diff", help="what changed between two corpus versions")
+    p.add_argument("a")
+    p.add_argument("b")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_diff)
+
+    p = sub.add_parser("report", help="write the self-contained HTML evaluation report")
+    p.add_argument("--results", default="results")
+    p.add_argument("--metrics", default="reports/metrics.json")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("elan", help="write a take's ELAN file for review and correction")
+    p.add_argument("annotations", help="annotate table (pooled models) of the take")
+    p.add_argument("--segments", default=None, help="IE segmentation table, if any")
+    p.add_argument("--capture", default=None, help="capture to link as media")
+    p.add_argument("--tier", default="emotion", help="manual tier name")
+    p.add_argument("--labels", nargs="+", required=True)
+    p.add_argument("--review-below", type=float, default=0.6)
+    p.add_argument("--participant", default=None)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_elan)
+
+    p = sub.add_parser("export", help="a take's animation as glTF (.glb) and ARKit-style CSV")
+    p.add_argument("coefficients", help="solve table of the take")
+    p.add_argument("--rig", required=True)
+    p.add_argument("--rig-neutral", default="neutral.obj")
+    p.add_argument("--rig-units", default="cm")
+    p.add_argument("--cache-dir", default="results/cache/rig")
+    p.add_argument("--glb", required=True)
+    p.add_argument("--csv", required=True)
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("check-config", help="validate a config file against the schema")
+    p.add_argument("config")
+    p.set_defaults(func=cmd_check_config)
+
+
+def cmd_corpus(args: argparse.Namespace) -> None:
+    """Gather every take's coefficients and labels into the corpus."""
+    from lsfcorpus.corpus.dataset import TakeFrames, corpus_metadata, write_corpus
+    from lsfcorpus.io.tables import read_table
+
+    if not len(args.coefficients) == len(args.annotations) == len(args.specs):
+        raise InputError(
+            None,
+            "--coefficients/--annotations/--specs",
+            "lists of different lengths",
+            "give one of each per take",
+        )
+    t0 = time.perf_counter()
+    takes, shapes, rates = [], None, {}
+    for coef, ann, spec in zip(args.coefficients, args.annotations, args.specs, strict=True):
+        actor, take, take_type, emotion = spec.split(":")
+        c, meta = read_table(coef)
+        a, _ = read_table(ann)
+        shapes = shapes or meta["shapes"]
+        if meta["shapes"] != shapes:
+            raise InputError(
+                coef,
+                "shapes",
+                "takes were solved with different rigs",
+                "rebuild every take with one rig",
+            )
+        rates[f"{actor}/{take}"] = meta["rate"]
+        takes.append(TakeFrames(actor, take, take_type, emotion or None, c, a, meta["rate"]))
+    meta = corpus_metadata(
+        shapes,
+        rig=str(args.rig),
+        rates=rates,
+        rig_units=args.rig_units,
+        rig_neutral=args.rig_neutral,
+    )
+    counts = write_corpus(args.frames, args.segments, takes, shapes, meta)
+    n = sum(counts.values())
+    progress("corpus", f"{len(takes)} takes of {len(counts)} actors", n, time.perf_counter() - t0)
+
+
+def cmd_manifest(args: argparse.Namespace) -> None:
+    """Write MANIFEST.json for a corpus folder."""
+    from lsfcorpus.corpus.manifest import build_manifest, write_manifest
+
+    config = json.loads(args.config_json)
+    man = build_manifest(args.corpus, args.inputs, config, extra_outputs=args.outputs)
+    path = write_manifest(args.corpus, man)
+    if Path(args.out).resolve() != path.resolve():
+        raise InputError(
+            args.out, "--out", "the manifest lives in the corpus folder", f"use --out {path}"
+        )
+    progress(
+        "manifest",
+        f"corpus version {man['corpus_version']}: {len(man['inputs'])} inputs, "
+        f"{len(man['outputs'])} outputs",
+    )
+
+
+def cmd_verify(args: argparse.Namespace) -> None:
+    """Exit 1 and list the drift when any hash differs from the manifest."""
+    from lsfcorpus.corpus.manifest import read_manifest, verify
+
+    problems = verify(args.corpus, root=args.root)
+    version = read_manifest(args.corpus)["corpus_version"]
+    if problems:
+        print(f"corpus {version}: {len(problems)} problem(s)", file=sys.stderr)
+        for line in problems:
+            print(f"  {line}", file=sys.stderr)
+        raise SystemExit(1)
+    print(f"corpus {version}: every hash matches the manifest")
+
+
+def cmd_diff(args: argparse.Namespace) -> None:
+    """Print what changed between two corpus folders."""
+    from lsfcorpus.corpus.manifest import diff, format_diff
+
+    d = diff(args.a, args.b)
+    print(json.dumps(d, indent=1) if args.json else format_diff(d))
+
+
+def cmd_report(args: argparse.Namespace) -> None:
+    """Render reports/evaluation.html from what the stages wrote."""
+    from lsfcorpus.report.html import write_report
+
+    t0 = time.perf_counter()
+    write_report(args.results, args.metrics, args.out)
+    progress("report", str(args.out), seconds=time.perf_counter() - t0)
+
+
+def cmd_elan(args: argparse.Namespace) -> None:
+    """ELAN tiers: automatic labels, confidence, review spans, IE segmentation, manual labels."""
+    from lsfcorpus.corpus.elan import write_take_eaf
+    from lsfcorpus.io.tables import read_table
+
+    df, meta = read_table(args.annotations)
+    phase = None
+    if args.segments:
+        seg, _ = read_table(args.segments)
+        phase = seg["phase"].to_numpy(object)
+    manual = df["label_manual"].to_numpy(object)
+    tiers = write_take_eaf(
+        args.out,
+        meta["rate"],
+        len(df),
+        df["label_hmm"].to_numpy(object),
+        df["confidence_hmm"].to_numpy(float),
+        phase=phase,
+        label_manual=manual if any(m is not None for m in manual) else None,
+        manual_tier=args.tier,
+        media=args.capture,
+        review_below=args.review_below,
+        labels=args.labels,
+        participant=args.participant,
+    )
+    progress("elan", f"{args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in tiers.items()))
+
+
+def cmd_export(args: argparse.Namespace) -> None:
+    """glTF 2.0 binary with morph targets and a weights animation, and a Live Link Face CSV."""
+    from lsfcorpus.corpus.gltf import write_arkit_csv, write_glb
+    from lsfcorpus.io.rig import load_rig
+    from lsfcorpus.io.tables import read_table
+
+    t0 = time.perf_counter()
+    df, meta = read_table(args.coefficients)
+    rig = load_rig(
+        args.rig, neutral=args.rig_neutral, units=args.rig_units, cache_dir=args.cache_dir
+    )
+    if list(rig.shape_names) != meta["shapes"]:
+        raise InputError(
+            args.coefficients,
+            "shapes",
+            "solved with another rig than --rig",
+            "rerun 'solve' with this rig",
+        )
+    weights = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(float)
+    info = write_glb(
+        args.glb,
+        rig.neutral,
+        rig.faces,
+        rig.deltas,
+        rig.shape_names,
+        weights,
+        meta["rate"],
+        name=Path(args.coefficients).stem,
+    )
+    write_arkit_csv(args.csv, df["time_s"].to_numpy(), weights, rig.shape_names, meta["rate"])
+    progress(
+        "export",
+        f"{args.glb}: {info['bytes'] / 1e6:.1f} MB, {info['held_frames']} invalid frames held",
+        len(df),
+        time.perf_counter() - t0,
+    )
+
+
+def cmd_check_config(args: argparse.Namespace) -> None:
+    """Validate a config and print it with defaults filled in."""
+    import yaml
+
+    from lsfcorpus.config import load_config
+
+    print(yaml.safe_dump(load_config(args.config), sort_keys=False), end="")

@@ -1,0 +1,572 @@
+"""Synthesis stages: demo, stabilise, neutral, thinshell, retarget, solve, quality, map-markers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lsfcorpus.cli import progress
+from lsfcorpus.errors import InputError
+from lsfcorpus.io.atomic import atomic_path, atomic_write_text
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the synthesis sub-commands."""
+    p = sub.add_parser("demo", help="write the built-in demo rig, captures and marker map")
+    p.add_argument(
+        "--config", default=None, help="config whose seed, emotions and demo block to use"
+    )
+    p.add_argument("--out", default=None, help="folder to write (default: the config's demo.out)")
+    p.add_argument("--force", action="store_true", help="rewrite even when the folder exists")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("stabilise", help="read a take, remove rigid head motion, fill short gaps")
+    p.add_argument("capture", help="marker file (.c3d, .trc or .csv)")
+    p.add_argument("--marker-map", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--max-gap-s", type=float, default=0.1)
+    p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
+    p.add_argument("--filter-order", type=int, default=4)
+    p.add_argument("--n-rigid", type=int, default=4)
+    p.add_argument("--csv-units", default="mm")
+    p.set_defaults(func=cmd_stabilise)
+
+    p = sub.add_parser("neutral", help="choose an actor's neutral reference pose")
+    p.add_argument("takes", nargs="+", help="stabilised take tables of one actor")
+    p.add_argument("--specs", nargs="+", required=True, help="take:type:annotation per table")
+    p.add_argument("--neutral-take", default="neutral")
+    p.add_argument("--quiet-fraction", type=float, default=0.25)
+    p.add_argument("--tier", default="emotion")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_neutral)
+
+    p = sub.add_parser("thinshell", help="precompute the thin-shell Gram matrix G (eq. 5)")
+    _rig_args(p)
+    p.add_argument("--marker-map", required=True)
+    p.add_argument("--k-s", type=float, default=1.0)
+    p.add_argument("--k-b", type=float, default=1.0)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_thinshell)
+
+    p = sub.add_parser("retarget", help="map stabilised markers onto the avatar (eq. 1)")
+    p.add_argument("stabilised")
+    p.add_argument("--neutral", required=True)
+    _rig_args(p)
+    p.add_argument("--marker-map", required=True)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_retarget)
+
+    p = sub.add_parser("solve", help="solve per-frame blendshape coefficients (eqs. 2-6)")
+    p.add_argument("retargeted")
+    p.add_argument("--gram", required=True)
+    _rig_args(p)
+    p.add_argument("--marker-map", required=True)
+    p.add_argument("--mode", default="both", choices=["both", "bounds", "thinshell", "box", "none"])
+    _solve_args(p)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("quality", help="solve one take in every mode and measure each")
+    p.add_argument("retargeted")
+    p.add_argument("--gram", required=True)
+    _rig_args(p)
+    p.add_argument("--marker-map", required=True)
+    p.add_argument("--truth", default=None, help="ground-truth table (demo takes)")
+    _solve_args(p)
+    p.add_argument("--out", required=True)
+    p.add_argument("--peak-out", required=True)
+    p.set_defaults(func=cmd_quality)
+
+    p = sub.add_parser("quality-table", help="gather per-take quality and render the mode figure")
+    p.add_argument("tables", nargs="+")
+    p.add_argument("--peaks", nargs="+", required=True)
+    _rig_args(p)
+    p.add_argument("--out", required=True)
+    p.add_argument("--figure", required=True)
+    p.set_defaults(func=cmd_quality_table)
+
+    p = sub.add_parser("map-markers", help="propose a marker map for a capture and a rig")
+    p.add_argument("capture")
+    _rig_args(p)
+    p.add_argument("--frame", type=int, default=None, help="neutral frame (default: quietest)")
+    p.add_argument("--correspondence", nargs="*", default=[], metavar="MARKER=VERTEX")
+    p.add_argument("--head", nargs="*", default=None, help="labels of head markers")
+    p.add_argument("--csv-units", default="mm")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_map_markers)
+
+
+def _rig_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rig", required=True, help="rig folder")
+    p.add_argument("--rig-neutral", default="neutral.obj")
+    p.add_argument("--rig-units", default="cm")
+    p.add_argument("--cache-dir", default="results/cache/rig")
+
+
+def _solve_args(p: argparse.ArgumentParser) -> None:
+    from lsfcorpus.synthesis.solve import SolveParams
+
+    d = SolveParams()
+    p.add_argument("--l-inf", type=float, default=d.l_inf)
+    p.add_argument("--l-sup", type=float, default=d.l_sup)
+    p.add_argument("--s", type=float, default=d.s)
+    p.add_argument("--alpha-bounds", type=float, default=d.alpha_bounds)
+    p.add_argument("--alpha-thinshell", type=float, default=d.alpha_thinshell)
+    p.add_argument("--min-visible", type=float, default=d.min_visible)
+
+
+def _solve_params(args: argparse.Namespace, mode: str):
+    from lsfcorpus.synthesis.solve import SolveParams
+
+    return SolveParams(
+        mode=mode,
+        l_inf=args.l_inf,
+        l_sup=args.l_sup,
+        s=args.s,
+        alpha_bounds=args.alpha_bounds,
+        alpha_thinshell=args.alpha_thinshell,
+        min_visible=args.min_visible,
+    )
+
+
+def _load_rig(args: argparse.Namespace):
+    from lsfcorpus.io.rig import load_rig
+
+    return load_rig(
+        args.rig, neutral=args.rig_neutral, units=args.rig_units, cache_dir=args.cache_dir
+    )
+
+
+def _face_map(path: str, rig=None, labels=None):
+    """Read and check a marker map; the vertex range is checked only once the rig is known."""
+    from lsfcorpus.io.markermap import check_marker_map, read_marker_map
+
+    mm = read_marker_map(path)
+    if labels is None:
+        labels = mm.markers
+    n_vertices = len(rig.neutral) if rig is not None else int(mm.vertices.max()) + 1
+    check_marker_map(mm, labels, n_vertices, path)
+    return mm
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    """Write the demo corpus unless it already exists."""
+    from lsfcorpus.config import load_config, validate_config
+    from lsfcorpus.demo.captures import generate_demo
+
+    cfg = load_config(args.config) if args.config else validate_config({})
+    demo = cfg["demo"]
+    out = Path(args.out or demo["out"])
+    if (out / "captures").is_dir() and not args.force:
+        progress("demo", f"{out} exists, kept (use --force to rewrite)")
+        return
+    t0 = time.perf_counter()
+    generate_demo(
+        out,
+        seed=cfg["seed"],
+        n_actors=demo["n_actors"],
+        rate=demo["rate_hz"],
+        noise_mm=demo["noise_mm"],
+        duration_scale=demo["duration_scale"],
+        emotions=tuple(cfg["emotions"]),
+    )
+    progress("demo", f"written to {out}", seconds=time.perf_counter() - t0)
+
+
+def cmd_stabilise(args: argparse.Namespace) -> None:
+    """Read a take, keep the mapped markers, stabilise, fill short gaps, filter."""
+    from lsfcorpus.io.markers import read_markers
+    from lsfcorpus.io.tables import markers_to_frame, write_table
+    from lsfcorpus.synthesis.stabilise import (
+        choose_rigid_markers,
+        fill_gaps,
+        lowpass,
+        stabilise,
+    )
+
+    t0 = time.perf_counter()
+    take = read_markers(args.capture, csv_units=args.csv_units)
+    mm = _face_map(args.marker_map, labels=take.labels)
+    take = take.select(mm.markers)
+    pos = take.positions
+    head = np.flatnonzero(np.asarray(mm.roles) == "head")
+    if len(head) >= 3:
+        rigid, how = head, "head markers"
+    else:
+        face = np.flatnonzero(np.asarray(mm.roles) == "face")
+        rigid = face[choose_rigid_markers(pos[:, face], n=args.n_rigid)]
+        how = "least-moving face markers"
+    st = stabilise(pos, rigid)
+    out = fill_gaps(st.positions, take.rate, args.max_gap_s)
+    if args.lowpass_hz > 0:
+        out = lowpass(out, take.rate, args.lowpass_hz, order=args.filter_order)
+    df = markers_to_frame(out, take.labels, take.rate)
+    df.insert(2, "rigid_residual_mm", st.residual_mm)
+    missing_before = float(np.isnan(pos[..., 0]).mean())
+    missing_after = float(np.isnan(out[..., 0]).mean())
+    meta = {
+        "stage": "stabilise",
+        "source": str(args.capture),
+        "rate": take.rate,
+        "labels": list(take.labels),
+        "roles": list(mm.roles),
+        "units": "mm",
+        "rigid_markers": [take.labels[i] for i in rigid],
+        "rigid_from": how,
+        "max_gap_s": args.max_gap_s,
+        "lowpass_hz": args.lowpass_hz,
+        "missing_fraction_raw": missing_before,
+        "missing_fraction_filled": missing_after,
+        "rigid_residual_mm_median": _nanmedian(st.residual_mm),
+    }
+    write_table(args.out, df, meta)
+    progress(
+        "stabilise",
+        f"{args.capture}: rigid residual median "
+        f"{meta['rigid_residual_mm_median']:.2f} mm ({how}), missing "
+        f"{100 * missing_before:.1f}% -> {100 * missing_after:.1f}%",
+        take.n_frames,
+        time.perf_counter() - t0,
+    )
+
+
+def _nanmedian(x: np.ndarray) -> float:
+    x = np.asarray(x, dtype=float)
+    return float(np.nanmedian(x)) if np.isfinite(x).any() else float("nan")
+
+
+def cmd_neutral(args: argparse.Namespace) -> None:
+    """Pick the actor's neutral pose from a neutral take, neutral annotations or quiet frames."""
+    from lsfcorpus.cli.annotation import manual_annotation
+    from lsfcorpus.io.annotations import read_annotations, segments_to_frames
+    from lsfcorpus.io.tables import frame_to_markers, read_table
+    from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
+
+    if len(args.specs) != len(args.takes):
+        raise InputError(
+            None,
+            "--specs",
+            f"{len(args.specs)} specs for {len(args.takes)} takes",
+            "give one take:type:annotation per table",
+        )
+    takes, labels = [], None
+    for path, spec in zip(args.takes, args.specs, strict=True):
+        name, take_type, ann = spec.split(":", 2)
+        df, meta = read_table(path)
+        labels = labels or meta["labels"]
+        if meta["labels"] != labels:
+            raise InputError(
+                path,
+                "labels",
+                "takes of one actor carry different marker sets",
+                "use one marker map per actor",
+            )
+        pos = frame_to_markers(df, labels)
+        mask = None
+        if manual_annotation(ann or None, args.tier):
+            seg = read_annotations(ann, tier=args.tier)
+            frames = segments_to_frames(seg, len(df), meta["rate"])
+            mask = np.array([lab == "neutral" for lab in frames])
+        if name == args.neutral_take:
+            take_type = "neutral"
+        takes.append(NeutralTake(name=name, take_type=take_type, positions=pos, neutral_mask=mask))
+    ref = neutral_reference(takes, keep_fraction=args.quiet_fraction)
+    if len(ref.missing):
+        raise InputError(
+            args.out,
+            "neutral pose",
+            f"markers {[labels[i] for i in ref.missing]} are missing in every neutral frame",
+            "check these markers in the captures, or remove them from the marker map",
+        )
+
+    doc = {
+        "labels": labels,
+        "pose_mm": np.asarray(ref.pose).tolist(),
+        "method": ref.method,
+        "n_frames": int(ref.n_frames),
+        "sources": [list(src) for src in ref.sources],
+    }
+    atomic_write_text(args.out, json.dumps(doc, indent=1, allow_nan=True))
+    progress("neutral", f"{args.out}: {ref.method}", ref.n_frames)
+
+
+def cmd_thinshell(args: argparse.Namespace) -> None:
+    """Build G = ABuᵀABu for the rig and the face markers of the map (eq. 5)."""
+    from lsfcorpus.synthesis.thinshell import thinshell_gram_cached
+
+    t0 = time.perf_counter()
+    rig = _load_rig(args)
+    mm = _face_map(args.marker_map, rig=rig).face()
+    G = thinshell_gram_cached(
+        rig.neutral,
+        rig.faces,
+        rig.deltas,
+        mm.vertices,
+        args.k_s,
+        args.k_b,
+        cache_dir=args.cache_dir,
+    )
+    with atomic_path(args.out) as tmp:
+        np.savez(
+            tmp,
+            G=G,
+            marker_vertices=mm.vertices,
+            shape_names=np.array(rig.shape_names),
+            k_s=args.k_s,
+            k_b=args.k_b,
+        )
+    progress(
+        "thinshell",
+        f"{rig.neutral.shape[0]:,} vertices, {len(rig.shape_names)} shapes, "
+        f"{len(mm.markers)} face markers",
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def cmd_retarget(args: argparse.Namespace) -> None:
+    """RBF from the actor's neutral markers to their avatar vertices, applied to every frame."""
+    from lsfcorpus.io.tables import frame_to_markers, markers_to_frame, read_table, write_table
+    from lsfcorpus.synthesis.retarget import fit_retarget
+
+    t0 = time.perf_counter()
+    df, meta = read_table(args.stabilised)
+    neutral = json.loads(Path(args.neutral).read_text())
+    rig = _load_rig(args)
+    mm = _face_map(args.marker_map, rig=rig, labels=meta["labels"]).face()
+    face_labels = list(mm.markers)
+    idx = [neutral["labels"].index(lab) for lab in face_labels]
+    source = np.asarray(neutral["pose_mm"], dtype=float)[idx]
+    bad = [lab for lab, row in zip(face_labels, source, strict=True) if not np.isfinite(row).all()]
+    if bad:
+        raise InputError(
+            args.neutral,
+            "pose_mm",
+            f"no neutral position for markers {bad}",
+            "these markers are missing in every neutral frame; drop them from the "
+            "marker map or record a neutral take",
+        )
+    target = rig.neutral[mm.vertices]
+    _check_scale(source, target, args)
+    rbf = fit_retarget(source, target)
+    pos = frame_to_markers(df, face_labels)
+    out = rbf(pos)
+    table = markers_to_frame(out, face_labels, meta["rate"])
+    meta = {
+        **meta,
+        "stage": "retarget",
+        "labels": face_labels,
+        "space": "avatar",
+        "roles": ["face"] * len(face_labels),
+        "neutral": neutral["method"],
+    }
+    write_table(args.out, table, meta)
+    progress("retarget", str(args.stabilised), len(df), time.perf_counter() - t0)
+
+
+def _check_scale(source: np.ndarray, target: np.ndarray, args: argparse.Namespace) -> None:
+    """Refuse a face 10x too large or too small for the rig: almost always a units mistake."""
+
+    def spread(x: np.ndarray) -> float:
+        return float(np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean()))
+
+    ratio = spread(source) / max(spread(target), 1e-12)
+    if not 0.2 < ratio < 5.0:
+        raise InputError(
+            args.rig,
+            "rig_units",
+            f"the actor's face is {ratio:.3g}x the size of the rig's marker vertices "
+            f"(rig read as '{args.rig_units}')",
+            "check rig_units in the config (ICT-FaceKit is cm) and the capture's units "
+            "(C3D POINT:UNITS, TRC Units, markers.csv_units for CSV)",
+        )
+
+
+def _rig_basis(rig, mm) -> tuple[np.ndarray, np.ndarray]:
+    return rig.neutral[mm.vertices], rig.deltas[:, mm.vertices, :]
+
+
+def cmd_solve(args: argparse.Namespace) -> None:
+    """Per-frame coefficients for one retargeted take."""
+    import pandas as pd
+
+    from lsfcorpus.io.tables import frame_to_markers, read_table, write_table
+    from lsfcorpus.synthesis.solve import solve_frames
+
+    t0 = time.perf_counter()
+    df, meta = read_table(args.retargeted)
+    rig = _load_rig(args)
+    mm = _face_map(args.marker_map, rig=rig).face()
+    G = np.load(args.gram)["G"]
+    targets = frame_to_markers(df, list(mm.markers))
+    rest, basis = _rig_basis(rig, mm)
+    params = _solve_params(args, args.mode)
+    res = solve_frames(targets, rest, basis, G, params)
+    cols = {"frame": df["frame"].to_numpy(), "time_s": df["time_s"].to_numpy()}
+    for j, name in enumerate(rig.shape_names):
+        cols[f"bs_{name}"] = res.X[:, j].astype(np.float32)
+    cols["marker_rmse_mm"] = res.residual_mm
+    cols["n_visible"] = res.n_visible.astype(np.int32)
+    cols["valid"] = res.valid
+    out_meta = {
+        "stage": "solve",
+        "rate": meta["rate"],
+        "source": meta.get("source"),
+        "shapes": list(rig.shape_names),
+        "units": "mm",
+        "params": {k: getattr(params, k) for k in params.__dataclass_fields__},
+        "n_markers": len(mm.markers),
+    }
+    write_table(args.out, pd.DataFrame(cols), out_meta)
+    n_invalid = int((~res.valid).sum())
+    progress(
+        "solve",
+        f"{args.retargeted}: mode {args.mode}, median residual "
+        f"{_nanmedian(res.residual_mm):.2f} mm, {n_invalid} frames flagged invalid",
+        len(df),
+        time.perf_counter() - t0,
+    )
+
+
+def cmd_quality(args: argparse.Namespace) -> None:
+    """Solve one take in every mode and measure each against the truth when known."""
+    from lsfcorpus.io.tables import frame_to_markers, read_table
+    from lsfcorpus.synthesis.quality import compare_modes, peak_frame, solve_quality
+
+    t0 = time.perf_counter()
+    df, _ = read_table(args.retargeted)
+    rig = _load_rig(args)
+    mm = _face_map(args.marker_map, rig=rig).face()
+    G = np.load(args.gram)["G"]
+    targets = frame_to_markers(df, list(mm.markers))
+    rest, basis = _rig_basis(rig, mm)
+    truth = None
+    if args.truth:
+        tdf, _ = read_table(args.truth)
+        names = [f"bs_{n}" for n in rig.shape_names]
+        if all(n in tdf.columns for n in names) and len(tdf) == len(df):
+            truth = tdf[names].to_numpy(dtype=float)
+    actor, take = Path(args.retargeted).parent.name, Path(args.retargeted).stem
+    base = _solve_params(args, "both")
+    table, results = compare_modes(
+        take, targets, rest, basis, G, base, X_true=truth, return_results=True
+    )
+    table.insert(0, "actor", actor)
+    with atomic_path(args.out) as tmp:
+        table.to_csv(tmp, index=False, float_format="%.6g")
+    # The fig.-2 frame: the most expressive one (ground truth when known, else the 'both' solve).
+    ref = truth if truth is not None else results["both"].X
+    frame = peak_frame(ref)
+    coeffs, captions = {}, {}
+    for mode, res in results.items():
+        x = res.X[frame : frame + 1]
+        q = solve_quality(
+            x,
+            None if truth is None else truth[frame : frame + 1],
+            targets[frame : frame + 1],
+            rest,
+            basis,
+            G,
+            replace_mode(base, mode),
+        )
+        coeffs[mode] = res.X[frame].tolist()
+        captions[mode] = _caption(q)
+    peak = {
+        "actor": actor,
+        "take": take,
+        "frame": int(frame),
+        "activation": float(np.abs(ref[frame]).sum()),
+        "coefficients": coeffs,
+        "captions": captions,
+    }
+    atomic_write_text(args.peak_out, json.dumps(peak))
+    progress(
+        "quality",
+        f"{args.retargeted}: {len(results)} modes",
+        len(df) * len(results),
+        time.perf_counter() - t0,
+    )
+
+
+def replace_mode(params, mode: str):
+    """The same solve parameters in another mode."""
+    from dataclasses import replace
+
+    return replace(params, mode=mode)
+
+
+def _caption(q: dict) -> str:
+    parts = [q["mode"]]
+    if np.isfinite(q["coef_rmse"]):
+        parts.append(f"coef. RMSE {q['coef_rmse']:.3f}")
+    parts.append(f"residual {q['marker_residual_mm']:.2f} mm")
+    parts.append(f"outside [l_inf, l_sup] {100 * q['fraction_outside']:.0f}%")
+    if np.isfinite(q["thinshell_energy"]):
+        parts.append(f"thin-shell {q['thinshell_energy']:.3g}")
+    return "\n".join(parts)
+
+
+def cmd_quality_table(args: argparse.Namespace) -> None:
+    """Concatenate per-take quality tables; render the regularisation-mode figure."""
+    import pandas as pd
+
+    from lsfcorpus.report.meshrender import render_modes
+
+    table = pd.concat([pd.read_csv(p) for p in args.tables], ignore_index=True)
+    with atomic_path(args.out) as tmp:
+        table.to_csv(tmp, index=False, float_format="%.6g")
+    peaks = [json.loads(Path(p).read_text()) for p in args.peaks]
+    # The figure shows the IE take whose peak is the most expressive: a fixed, data-driven choice.
+    best = max(peaks, key=lambda p: (p["take"].startswith("IE_"), p["activation"]))
+    rig = _load_rig(args)
+    coeffs = {mode: np.asarray(c) for mode, c in best["coefficients"].items()}
+    captions = {mode: best["captions"][mode] for mode in coeffs}
+    with atomic_path(args.figure) as tmp:
+        render_modes(
+            rig.neutral,
+            rig.faces,
+            rig.deltas,
+            coeffs,
+            captions,
+            tmp,
+            title=f"{best['actor']} {best['take']} frame {best['frame']}",
+        )
+    progress("quality-table", f"{len(table)} rows; figure of {best['actor']}/{best['take']}")
+
+
+def cmd_map_markers(args: argparse.Namespace) -> None:
+    """Propose a marker map by similarity alignment and nearest surface vertex."""
+    from lsfcorpus.io.markers import read_markers
+    from lsfcorpus.synthesis.mapping import propose_marker_map
+    from lsfcorpus.synthesis.neutral import quietest_frames
+
+    take = read_markers(args.capture, csv_units=args.csv_units)
+    rig = _load_rig(args)
+    frame = args.frame
+    if frame is None:  # the stillest frame among the quietest ones
+        frame = int(np.flatnonzero(quietest_frames([take.positions])[0])[0])
+    corr = {}
+    for item in args.correspondence:
+        label, _, vertex = item.partition("=")
+        if not vertex.isdigit():
+            raise InputError(
+                None,
+                "--correspondence",
+                f"'{item}' is not MARKER=VERTEX",
+                "write e.g. --correspondence nose_tip=8123",
+            )
+        corr[label] = int(vertex)
+    rows, report = propose_marker_map(
+        take.positions[frame],
+        list(take.labels),
+        rig.neutral,
+        rig.faces,
+        correspondences=corr or None,
+        head_labels=args.head,
+    )
+    with atomic_path(args.out) as tmp:
+        rows.to_csv(tmp, index=False, float_format="%.3f")
+    progress("map-markers", f"{args.out}: {len(rows)} markers from frame {frame}; {report}")

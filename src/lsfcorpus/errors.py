@@ -1,0 +1,22 @@
+"""Errors shared by every wing: one class for bad user input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class InputError(ValueError):
+    """Bad user input. The message names the file, the field and the fix.
+
+    The CLI turns it into one line on stderr and exit code 2.
+    """
+
+    def __init__(self, path: str | Path | None, field: str | None, problem: str, fix: str):
+        self.path = None if path is None else str(path)
+        self.field = field
+        self.problem = problem
+        self.fix = fix
+        where = self.path or "<input>"
+        if field:
+            where = f"{where}: {field}"
+        super().__init__(f"{where}: {problem}. Fix: {fix}")

@@ -1,0 +1,476 @@
+"""Annotations: ELAN (.eaf) and CSV segments, and frame <-> segment conversion.
+
+Segments are a DataFrame with columns ``start_s`` (float64, s), ``end_s``
+(float64, s) and ``label`` (str), sorted by start and non-overlapping. ELAN
+stores milliseconds; the conversion happens here, on entry and exit.
+"""
+
+from __future__ import annotations
+
+import mimetypes
+import os
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from lsfcorpus.errors import InputError
+from lsfcorpus.io.atomic import atomic_path, atomic_write_text
+from lsfcorpus.io.xmlsafe import parse_xml_safely
+
+__all__ = [
+    "SEGMENT_COLUMNS",
+    "check_annotations",
+    "empty_segments",
+    "frames_to_segments",
+    "read_annotations",
+    "segments_to_frames",
+    "validate_segments",
+    "write_annotation_csv",
+    "write_eaf",
+]
+
+SEGMENT_COLUMNS = ("start_s", "end_s", "label")
+
+_EAF_VERSION = "3.0"
+_EAF_XSD = "http://www.mpi.nl/tools/elan/EAFv3.0.xsd"
+
+
+def empty_segments() -> pd.DataFrame:
+    """An empty segments DataFrame with the right columns and dtypes."""
+    return pd.DataFrame({
+        "start_s": pd.Series([], dtype=np.float64),
+        "end_s": pd.Series([], dtype=np.float64),
+        "label": pd.Series([], dtype=object),
+    })
+
+
+def _make_segments(start: np.ndarray, end: np.ndarray, labels: Sequence[str]) -> pd.DataFrame:
+    df = pd.DataFrame({
+        "start_s": np.asarray(start, dtype=np.float64),
+        "end_s": np.asarray(end, dtype=np.float64),
+        "label": pd.Series([str(x) for x in labels], dtype=object),
+    })
+    return df.sort_values(["start_s", "end_s"], kind="stable").reset_index(drop=True)
+
+
+def _fmt(t: float) -> str:
+    return f"{t:.3f} s"
+
+
+def validate_segments(
+    segments: pd.DataFrame,
+    path: str | Path | None,
+    tier: str | None = None,
+    labels: Iterable[str] | None = None,
+) -> pd.DataFrame:
+    """Check segments and return them sorted, with canonical dtypes.
+
+    Parameters
+    ----------
+    segments : DataFrame
+        Columns ``start_s``, ``end_s`` (s) and ``label``.
+    path, tier : for messages.
+    labels : iterable of str, optional
+        Allowed labels.
+
+    Raises
+    ------
+    InputError
+        Missing columns, non-finite or negative times, ``end_s <= start_s``, empty
+        labels, labels outside ``labels``, overlapping annotations.
+    """
+    field = f"tier {tier!r}" if tier else "annotations"
+    missing = [c for c in SEGMENT_COLUMNS if c not in segments.columns]
+    if missing:
+        raise InputError(path, field, f"missing columns {missing}",
+                         "give start_s, end_s and label columns")
+    try:
+        start = pd.to_numeric(segments["start_s"], errors="raise").to_numpy(dtype=np.float64)
+        end = pd.to_numeric(segments["end_s"], errors="raise").to_numpy(dtype=np.float64)
+    except (ValueError, TypeError) as exc:
+        raise InputError(path, field, f"non-numeric time ({exc})",
+                         "write times in seconds") from None
+    raw_labels = segments["label"].tolist()
+    lab = ["" if (x is None or (isinstance(x, float) and np.isnan(x))) else str(x).strip()
+           for x in raw_labels]
+
+    def where(i: int) -> str:
+        return f"annotation {lab[i]!r} at {_fmt(start[i])}–{_fmt(end[i])}"
+
+    bad = np.nonzero(~(np.isfinite(start) & np.isfinite(end)))[0]
+    if bad.size:
+        raise InputError(path, field, f"{where(int(bad[0]))} has a missing or non-finite time",
+                         "give every annotation a start and an end time")
+    bad = np.nonzero(start < 0)[0]
+    if bad.size:
+        raise InputError(path, field, f"{where(int(bad[0]))} starts before 0 s",
+                         "move the annotation to start at or after 0 s")
+    bad = np.nonzero(end <= start)[0]
+    if bad.size:
+        raise InputError(path, field,
+                         f"{where(int(bad[0]))} ends at or before its start",
+                         "make every annotation end after it starts")
+    bad = [i for i, x in enumerate(lab) if not x]
+    if bad:
+        raise InputError(path, field, f"{where(bad[0])} has no label",
+                         "give every annotation a label, or delete it")
+    if labels is not None:
+        allowed = [str(x) for x in labels]
+        aset = set(allowed)
+        bad = [i for i, x in enumerate(lab) if x not in aset]
+        if bad:
+            unknown = sorted({lab[i] for i in bad})
+            raise InputError(path, field,
+                             f"{where(bad[0])}: unknown labels {unknown}",
+                             f"use one of {allowed}")
+    df = _make_segments(start, end, lab)
+    s = df["start_s"].to_numpy()
+    e = df["end_s"].to_numpy()
+    over = np.nonzero(s[1:] < e[:-1])[0]
+    if over.size:
+        i = int(over[0])
+        a, b = df.iloc[i], df.iloc[i + 1]
+        raise InputError(
+            path, field,
+            f"annotations overlap: {a['label']!r} {_fmt(a['start_s'])}–{_fmt(a['end_s'])} and "
+            f"{b['label']!r} {_fmt(b['start_s'])}–{_fmt(b['end_s'])}",
+            "move the boundary so one annotation ends where the next starts")
+    return df
+
+
+def check_annotations(segments: pd.DataFrame, duration_s: float,
+                      path: str | Path | None = None, *, tol_s: float = 1e-6) -> None:
+    """Flag annotations that run past the end of the take.
+
+    Parameters
+    ----------
+    segments : DataFrame
+        Segments (``start_s``, ``end_s``, ``label``), in s.
+    duration_s : float
+        Duration of the take in s (``n_frames / rate``).
+    path : str or Path or None
+        The annotation file, for the message.
+    tol_s : float
+        Tolerance in s.
+
+    Raises
+    ------
+    InputError
+        Listing every annotation whose end lies after ``duration_s + tol_s``.
+    """
+    end = segments["end_s"].to_numpy(dtype=np.float64)
+    bad = np.nonzero(end > float(duration_s) + tol_s)[0]
+    if bad.size:
+        items = [f"{segments['label'].iloc[i]!r} {_fmt(segments['start_s'].iloc[i])}–"
+                 f"{_fmt(end[i])}" for i in bad[:10]]
+        more = f" and {bad.size - 10} more" if bad.size > 10 else ""
+        raise InputError(path, "annotations",
+                         f"{bad.size} annotation(s) run past the end of the take "
+                         f"({_fmt(float(duration_s))}): {', '.join(items)}{more}",
+                         "trim them to the take's duration, or check the annotation file "
+                         "belongs to this take")
+
+
+# --------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------
+
+def _read_eaf(path: Path, tier: str) -> pd.DataFrame:
+    import pympi
+
+    parse_xml_safely(path)  # refuses DTDs/entities; malformed XML -> InputError with line
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            eaf = pympi.Elan.Eaf(str(path))
+    except InputError:
+        raise
+    except KeyError as exc:
+        raise InputError(path, "EAF", f"not a readable ELAN file: attribute or element {exc} "
+                         "missing", "open and save the file in ELAN, or re-export it") from None
+    except Exception as exc:  # pympi raises IndexError, ValueError, bare Exception
+        raise InputError(path, "EAF", f"not a readable ELAN file ({type(exc).__name__}: {exc})",
+                         "open and save the file in ELAN, or re-export it") from None
+    tiers = list(eaf.get_tier_names())
+    if tier not in tiers:
+        raise InputError(path, f"tier {tier!r}", f"no such tier (tiers present: {tiers})",
+                         f"name the annotation tier {tier!r} or choose one of {tiers}")
+    align, refs = eaf.tiers[tier][0], eaf.tiers[tier][1]
+    rows = []
+    if refs and not align:
+        raise InputError(path, f"tier {tier!r}", "a reference tier without its own times",
+                         "annotate on a time-aligned (top-level) tier")
+    for aid, (ts1, ts2, value, _svg) in align.items():
+        t1 = eaf.timeslots.get(ts1)
+        t2 = eaf.timeslots.get(ts2)
+        if t1 is None or t2 is None:
+            raise InputError(path, f"tier {tier!r}",
+                             f"annotation {aid} ({value!r}) has an unaligned time slot",
+                             "align the annotation's boundaries in ELAN")
+        rows.append((t1 / 1000.0, t2 / 1000.0, value))
+    if not rows:
+        return empty_segments()
+    start, end, values = zip(*rows, strict=True)
+    return pd.DataFrame({"start_s": start, "end_s": end, "label": values})
+
+
+def _read_csv(path: Path, tier: str) -> pd.DataFrame:
+    try:
+        df = pd.read_csv(path, dtype={"label": str, "tier": str}, keep_default_na=False)
+    except FileNotFoundError:
+        raise InputError(path, None, "no such file", "check the annotation path") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as exc:
+        raise InputError(path, None, f"not a readable CSV ({exc})",
+                         "write a CSV with header start_s,end_s,label") from None
+    df.columns = [str(c).strip() for c in df.columns]
+    missing = [c for c in SEGMENT_COLUMNS if c not in df.columns]
+    if missing:
+        raise InputError(path, "columns", f"missing columns {missing} (has {list(df.columns)})",
+                         "write a CSV with header start_s,end_s,label")
+    if "tier" in df.columns:
+        tiers = sorted(set(df["tier"]))
+        if tier not in tiers:
+            raise InputError(path, f"tier {tier!r}", f"no such tier (tiers present: {tiers})",
+                             f"use tier {tier!r} in the tier column or choose one of {tiers}")
+        df = df[df["tier"] == tier]
+    return df[list(SEGMENT_COLUMNS)]  # empty times become NaN in validate_segments
+
+
+def read_annotations(
+    path: str | Path,
+    tier: str = "emotion",
+    labels: Iterable[str] | None = None,
+) -> pd.DataFrame:
+    """Read one tier of annotations from an ELAN ``.eaf`` or a ``.csv`` file.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.eaf`` (times in ms) or ``.csv`` with ``start_s,end_s,label`` (s) and an
+        optional ``tier`` column.
+    tier : str
+        Tier to read.
+    labels : iterable of str, optional
+        Allowed labels; others raise.
+
+    Returns
+    -------
+    DataFrame
+        ``start_s`` float64, ``end_s`` float64 (s), ``label`` str, sorted.
+
+    Raises
+    ------
+    InputError
+        Unsafe or malformed XML, missing tier (tiers present listed), unknown
+        labels (allowed listed), overlapping annotations, ``end <= start``.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".eaf":
+        df = _read_eaf(path, tier)
+    elif suffix == ".csv":
+        df = _read_csv(path, tier)
+    else:
+        raise InputError(path, None, f"unknown annotation file type {path.suffix!r}",
+                         "give an ELAN .eaf or a .csv file")
+    return validate_segments(df, path, tier, labels)
+
+
+# --------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------
+
+def _to_ms(seconds: np.ndarray) -> np.ndarray:
+    return np.rint(np.asarray(seconds, dtype=np.float64) * 1000.0).astype(np.int64)
+
+
+def write_eaf(
+    path: str | Path,
+    tiers: Mapping[str, pd.DataFrame],
+    media: str | None = None,
+    vocabularies: Mapping[str, Sequence[str]] | None = None,
+) -> None:
+    """Write an ELAN 3.0 annotation file, one tier per entry of ``tiers``.
+
+    Parameters
+    ----------
+    path : str or Path
+        Target ``.eaf`` (written atomically).
+    tiers : mapping str -> DataFrame
+        Tier name -> segments (``start_s``, ``end_s``, ``label``, s); times are
+        rounded to whole milliseconds.
+    media : str, optional
+        Media file to link (MEDIA_DESCRIPTOR); a relative URL is written too.
+    vocabularies : mapping str -> list of str, optional
+        Tier name -> allowed labels; each becomes a controlled vocabulary linked
+        to the tier through its own linguistic type. Labels outside the
+        vocabulary raise.
+
+    Raises
+    ------
+    InputError
+        Invalid segments (see :func:`validate_segments`), or segments that
+        collapse to zero length at millisecond resolution.
+    """
+    import pympi
+
+    path = Path(path)
+    vocabularies = dict(vocabularies or {})
+    unknown = [t for t in vocabularies if t not in tiers]
+    if unknown:
+        raise InputError(path, "vocabularies", f"vocabularies for tiers {unknown} not written",
+                         f"give vocabularies only for the tiers {list(tiers)}")
+    eaf = pympi.Elan.Eaf(author="lsfcorpus")
+    eaf.adocument.update({"VERSION": _EAF_VERSION, "FORMAT": _EAF_VERSION,
+                          "xsi:noNamespaceSchemaLocation": _EAF_XSD})
+    eaf.header.update({"MEDIA_FILE": "", "TIME_UNITS": "milliseconds"})
+    if "default" not in tiers:
+        eaf.remove_tier("default")
+    if vocabularies:
+        eaf.add_language("und", "http://cdb.iso.org/lg/CDB-00130975-001", "undetermined (und)")
+    n_annotations = 0
+    for name, segs in tiers.items():
+        allowed = vocabularies.get(name)
+        df = validate_segments(segs, path, name, allowed)
+        start, end = _to_ms(df["start_s"]), _to_ms(df["end_s"])
+        bad = np.nonzero(end <= start)[0]
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(path, f"tier {name!r}",
+                             f"annotation {df['label'].iloc[i]!r} at {df['start_s'].iloc[i]} s "
+                             "is shorter than 1 ms", "drop or lengthen the annotation")
+        ling = "default-lt"
+        if allowed is not None:
+            cv_id = f"{name}-cv"
+            ling = f"{name}-lt" if name != "default" else "default-cv-lt"
+            eaf.add_controlled_vocabulary(cv_id)
+            eaf.add_cv_description(cv_id, "und", f"labels of tier {name}")
+            for k, value in enumerate(dict.fromkeys(str(v) for v in allowed)):
+                eaf.add_cv_entry(cv_id, f"{cv_id}-{k}", [(value, "und", None)])
+            eaf.add_linguistic_type(ling, param_dict={
+                "LINGUISTIC_TYPE_ID": ling, "TIME_ALIGNABLE": "true",
+                "GRAPHIC_REFERENCES": "false", "CONTROLLED_VOCABULARY_REF": cv_id})
+        if name not in eaf.tiers:
+            eaf.add_tier(name, ling=ling)
+        else:
+            eaf.tiers[name][2]["LINGUISTIC_TYPE_REF"] = ling
+        for s, e, lab in zip(start.tolist(), end.tolist(), df["label"].tolist(), strict=True):
+            eaf.add_annotation(name, int(s), int(e), str(lab))
+            n_annotations += 1
+    if all(t[2].get("LINGUISTIC_TYPE_REF") != "default-lt" for t in eaf.tiers.values()):
+        del eaf.linguistic_types["default-lt"]
+    eaf.properties = [("lastUsedAnnotation", n_annotations)]
+    if media is not None:
+        eaf.add_linked_file(*_media_urls(str(media), path))
+    with atomic_path(path) as tmp:
+        pympi.Elan.to_eaf(str(tmp), eaf)
+
+
+def _media_urls(media: str, eaf_path: Path) -> tuple[str, str | None, str]:
+    """(MEDIA_URL, RELATIVE_MEDIA_URL, MIME_TYPE) for a media file linked from ``eaf_path``."""
+    mime = mimetypes.guess_type(media)[0] or "application/octet-stream"
+    if "://" in media or media.startswith("file:"):
+        return media, None, mime
+    target = Path(media)
+    if not target.is_absolute():
+        target = (eaf_path.parent / target)
+    target = Path(os.path.abspath(target))
+    rel = os.path.relpath(target, os.path.abspath(eaf_path.parent))
+    return target.as_uri(), "./" + Path(rel).as_posix(), mime
+
+
+def write_annotation_csv(path: str | Path, segments: pd.DataFrame) -> None:
+    """Write segments as a ``start_s,end_s,label`` CSV (s), atomically."""
+    df = validate_segments(segments, path)
+    atomic_write_text(path, df.to_csv(index=False, float_format="%.17g"))
+
+
+# --------------------------------------------------------------------------------------
+# Frames <-> segments
+# --------------------------------------------------------------------------------------
+
+def segments_to_frames(segments: pd.DataFrame, n_frames: int, rate: float) -> np.ndarray:
+    """Label of every frame: frame i (time ``t = i / rate``) lies in a segment when
+    ``start_s <= t < end_s``.
+
+    Parameters
+    ----------
+    segments : DataFrame
+        Sorted, non-overlapping segments (``start_s``, ``end_s`` in s, ``label``).
+    n_frames : int
+    rate : float
+        Frame rate in Hz.
+
+    Returns
+    -------
+    ndarray of object, shape (n_frames,)
+        Label per frame, None where no segment covers the frame.
+
+    Examples
+    --------
+    >>> seg = pd.DataFrame({"start_s": [0.1], "end_s": [0.3], "label": ["joy"]})
+    >>> segments_to_frames(seg, 4, 10.0).tolist()
+    [None, 'joy', 'joy', None]
+    """
+    t = np.arange(int(n_frames)) / float(rate)
+    out = np.full(t.shape, None, dtype=object)
+    if len(segments) == 0 or t.size == 0:
+        return out
+    order = np.argsort(segments["start_s"].to_numpy(dtype=np.float64), kind="stable")
+    start = segments["start_s"].to_numpy(dtype=np.float64)[order]
+    end = segments["end_s"].to_numpy(dtype=np.float64)[order]
+    labels = np.asarray(segments["label"].to_numpy(dtype=object)[order], dtype=object)
+    k = np.searchsorted(start, t, side="right") - 1
+    ok = k >= 0
+    ok[ok] = t[ok] < end[k[ok]]
+    out[ok] = labels[k[ok]]
+    return out
+
+
+def frames_to_segments(labels: Sequence[object] | np.ndarray, rate: float) -> pd.DataFrame:
+    """Run-length encode per-frame labels into segments.
+
+    Parameters
+    ----------
+    labels : sequence, shape (n_frames,)
+        Label per frame; None (or NaN) where unlabelled.
+    rate : float
+        Frame rate in Hz.
+
+    Returns
+    -------
+    DataFrame
+        One row per run of equal non-None labels: ``start_s`` = first frame's
+        time, ``end_s`` = last frame's time + 1/rate (computed as
+        ``(last + 1) / rate`` so it equals the next frame's time exactly).
+
+    Examples
+    --------
+    >>> frames_to_segments([None, "a", "a", "b"], 10.0)
+       start_s  end_s label
+    0      0.1    0.3     a
+    1      0.3    0.4     b
+    """
+    lab = np.asarray(list(labels) if not isinstance(labels, np.ndarray) else labels,
+                     dtype=object)
+    if lab.ndim != 1:
+        raise ValueError(f"labels must be 1-D (n_frames,), got {lab.shape}")
+    if lab.size == 0:
+        return empty_segments()
+    missing = pd.isna(lab)
+    key = np.where(missing, None, lab).astype(object)
+    change = np.ones(lab.size, dtype=bool)
+    change[1:] = key[1:] != key[:-1]
+    starts = np.nonzero(change)[0]
+    ends = np.append(starts[1:], lab.size)  # exclusive
+    keep = ~missing[starts]
+    starts, ends = starts[keep], ends[keep]
+    rate = float(rate)
+    return pd.DataFrame({
+        "start_s": starts / rate,
+        "end_s": ends / rate,
+        "label": pd.Series([str(x) for x in key[starts]], dtype=object),
+    })

@@ -1,0 +1,614 @@
+"""Marker takes: C3D, TRC and CSV readers and writers, all returning :class:`Markers`.
+
+Units inside the package are millimetres and seconds. Readers convert on entry
+(C3D ``POINT:UNITS``, TRC ``Units``, the ``units`` argument for CSV); writers
+write millimetres. Positions are frames first, ``(n_frames, n_markers, 3)``
+float64, with NaN where a marker is occluded.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from lsfcorpus.errors import InputError
+from lsfcorpus.io.atomic import atomic_path, atomic_write_text
+
+__all__ = [
+    "UNIT_TO_MM",
+    "Markers",
+    "read_c3d",
+    "read_marker_csv",
+    "read_markers",
+    "read_trc",
+    "unit_factor",
+    "write_c3d",
+    "write_marker_csv",
+    "write_trc",
+]
+
+#: Length units accepted on entry and their factor to millimetres.
+UNIT_TO_MM: dict[str, float] = {
+    "mm": 1.0,
+    "millimeter": 1.0,
+    "millimeters": 1.0,
+    "millimetre": 1.0,
+    "millimetres": 1.0,
+    "cm": 10.0,
+    "centimeter": 10.0,
+    "centimeters": 10.0,
+    "centimetre": 10.0,
+    "centimetres": 10.0,
+    "m": 1000.0,
+    "meter": 1000.0,
+    "meters": 1000.0,
+    "metre": 1000.0,
+    "metres": 1000.0,
+}
+
+
+def unit_factor(units: str, path: str | Path | None, field: str) -> float:
+    """Return the factor that converts ``units`` to millimetres.
+
+    Parameters
+    ----------
+    units : str
+        A length unit such as ``"mm"``, ``"cm"`` or ``"m"`` (case and surrounding
+        blanks ignored).
+    path, field : str or Path or None, str
+        Where the unit came from, for the error message.
+
+    Returns
+    -------
+    float
+        Millimetres per unit.
+
+    Raises
+    ------
+    InputError
+        If the unit is not a known length unit.
+
+    Examples
+    --------
+    >>> unit_factor(" CM ", None, "units")
+    10.0
+    """
+    key = str(units).strip().lower()
+    if key not in UNIT_TO_MM:
+        raise InputError(
+            path,
+            field,
+            f"unknown length unit {units!r}",
+            "use one of 'mm', 'cm' or 'm'",
+        )
+    return UNIT_TO_MM[key]
+
+
+@dataclass(frozen=True, eq=False)
+class Markers:
+    """A marker take.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (n_frames, n_markers, 3)
+        Marker positions in millimetres, NaN where a marker is occluded.
+        Stored as a read-only float64 view.
+    labels : tuple of str, length n_markers
+        Unique marker labels, in column order.
+    rate : float
+        Frame rate in Hz.
+    path : str or None
+        The file the take was read from, if any.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> m = Markers(np.zeros((4, 2, 3)), ("a", "b"), rate=100.0)
+    >>> m.n_frames, m.n_markers, float(m.time_s[-1])
+    (4, 2, 0.03)
+    >>> m.select(["b"]).labels
+    ('b',)
+    """
+
+    positions: np.ndarray
+    labels: tuple[str, ...]
+    rate: float
+    path: str | None = None
+
+    def __post_init__(self) -> None:
+        pos = np.asarray(self.positions, dtype=np.float64)
+        labels = tuple(str(lab) for lab in self.labels)
+        path = None if self.path is None else str(self.path)
+        if pos.ndim != 3 or pos.shape[2] != 3:
+            raise InputError(
+                path,
+                "positions",
+                f"markers must be (n_frames, n_markers, 3), got {pos.shape}",
+                "pass an array with one row per frame and x, y, z per marker",
+            )
+        if len(labels) != pos.shape[1]:
+            raise InputError(
+                path,
+                "labels",
+                f"{len(labels)} labels for {pos.shape[1]} markers",
+                "give exactly one label per marker",
+            )
+        seen: set[str] = set()
+        dupes = sorted({lab for lab in labels if lab in seen or seen.add(lab)})
+        if dupes:
+            raise InputError(
+                path,
+                "labels",
+                f"duplicate marker labels {dupes}",
+                "give every marker a unique label (rename them in the capture software)",
+            )
+        rate = float(self.rate)
+        if not math.isfinite(rate) or rate <= 0:
+            raise InputError(path, "rate", f"frame rate must be > 0 Hz, got {self.rate!r}",
+                             "set the capture's frame rate in Hz")
+        view = pos.view()
+        view.flags.writeable = False
+        object.__setattr__(self, "positions", view)
+        object.__setattr__(self, "labels", labels)
+        object.__setattr__(self, "rate", rate)
+        object.__setattr__(self, "path", path)
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames."""
+        return int(self.positions.shape[0])
+
+    @property
+    def n_markers(self) -> int:
+        """Number of markers."""
+        return int(self.positions.shape[1])
+
+    @property
+    def time_s(self) -> np.ndarray:
+        """Frame times in seconds, ``arange(n_frames) / rate``, shape (n_frames,)."""
+        return np.arange(self.n_frames) / self.rate
+
+    def select(self, labels: Iterable[str]) -> Markers:
+        """Return the markers named in ``labels``, in that order.
+
+        Raises
+        ------
+        InputError
+            Listing every requested label the take does not have.
+        """
+        wanted = [str(lab) for lab in labels]
+        index = {lab: i for i, lab in enumerate(self.labels)}
+        missing = [lab for lab in wanted if lab not in index]
+        if missing:
+            raise InputError(
+                self.path,
+                "labels",
+                f"markers {missing} are not in the take (it has {list(self.labels)})",
+                "fix the marker names in the marker map or the capture",
+            )
+        idx = np.array([index[lab] for lab in wanted], dtype=np.int64)
+        return Markers(self.positions[:, idx, :], tuple(wanted), self.rate, self.path)
+
+
+def _finish(positions: np.ndarray, labels: Sequence[str], rate: float, path: Path,
+            field: str = "data") -> Markers:
+    """Common checks of every reader: non-empty, some finite data; Inf becomes NaN."""
+    positions = np.asarray(positions, dtype=np.float64)
+    if positions.ndim != 3 or positions.shape[0] == 0:
+        raise InputError(path, field, "the file holds no frames", "export the take with its frames")
+    if positions.shape[1] == 0:
+        raise InputError(path, field, "the file holds no markers",
+                         "export the take with its marker trajectories")
+    finite = np.isfinite(positions)
+    if not finite.all():
+        positions = np.where(finite, positions, np.nan)
+    # A sample is usable only with all three coordinates.
+    whole = finite.all(axis=2)
+    positions[~whole] = np.nan
+    if not whole.any():
+        raise InputError(path, field, "every marker sample is missing (NaN or Inf)",
+                         "check that the export contains the labelled trajectories")
+    return Markers(positions, tuple(labels), rate, str(path))
+
+
+# --------------------------------------------------------------------------------------
+# C3D
+# --------------------------------------------------------------------------------------
+
+def _c3d_param(params: dict, group: str, name: str):
+    try:
+        return params[group][name]["value"]
+    except (KeyError, TypeError):
+        return None
+
+
+def _read_c3d_ezc3d(path: Path) -> Markers:
+    import ezc3d
+
+    c = ezc3d.c3d(str(path), extract_forceplat_data=False)
+    params = c["parameters"]
+    pts = np.asarray(c["data"]["points"], dtype=np.float64)
+    if pts.ndim != 3 or pts.shape[0] < 3:
+        raise InputError(path, "POINT", f"unexpected point array of shape {pts.shape}",
+                         "re-export the C3D with 3D point data")
+    n_points = pts.shape[1]
+    labels = list(_c3d_param(params, "POINT", "LABELS") or [])
+    k = 2
+    while len(labels) < n_points and _c3d_param(params, "POINT", f"LABELS{k}") is not None:
+        labels.extend(_c3d_param(params, "POINT", f"LABELS{k}"))
+        k += 1
+    labels = [str(lab).strip() for lab in labels[:n_points]]
+    labels += [f"POINT{i + 1}" for i in range(len(labels), n_points)]
+    labels = [lab if lab else f"POINT{i + 1}" for i, lab in enumerate(labels)]
+    rate_v = _c3d_param(params, "POINT", "RATE")
+    rate = float(np.asarray(rate_v).ravel()[0]) if rate_v is not None and len(rate_v) else 0.0
+    if not rate > 0:
+        rate = float(c["header"]["points"]["frame_rate"])
+    units_v = _c3d_param(params, "POINT", "UNITS")
+    units = str(units_v[0]).strip() if units_v else "mm"
+    factor = unit_factor(units or "mm", path, "POINT:UNITS")
+    positions = pts[:3].transpose(2, 1, 0) * factor
+    resid = np.asarray(c["data"]["meta_points"]["residuals"], dtype=np.float64)
+    if resid.shape == (1, n_points, pts.shape[2]):
+        invalid = (resid[0] < 0).T  # (n_frames, n_points)
+        positions[invalid] = np.nan
+    return _finish(positions, labels, rate, path)
+
+
+def read_c3d(path: str | Path) -> Markers:
+    """Read a C3D take.
+
+    The tolerant pure-numpy reader of :mod:`lsfcorpus.io.c3dfallback` first
+    decodes the header and parameters and checks that every announced frame is
+    in the file. A file whose parameters are regular and agree with the header
+    is then read by ezc3d; the others, and those ezc3d refuses (vendor files
+    with minor format errors), are decoded by the tolerant reader. (ezc3d 1.7
+    loops, crashes or exhausts memory on some truncated or corrupt files, so it
+    never sees them.)
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.c3d`` file.
+
+    Returns
+    -------
+    Markers
+        Positions in mm (converted from ``POINT:UNITS``), NaN where a sample's
+        residual flags it invalid, labels from ``POINT:LABELS`` (+ ``LABELS2`` …),
+        rate from ``POINT:RATE``.
+
+    Raises
+    ------
+    InputError
+        If neither reader can read the file, or it holds no usable points.
+    """
+    from lsfcorpus.io.c3dfallback import c3d_layout, decode_points
+
+    path = Path(path)
+    try:
+        buf = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, None, "no such file", "check the capture path") from None
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read the file ({exc.strerror})",
+                         "check the path and permissions") from None
+    # Check the structure first: ezc3d loops forever or crashes on some truncated or
+    # corrupt files, so only files whose parameters are regular and agree with the
+    # header go to ezc3d; the others (and those ezc3d refuses) to the tolerant reader.
+    layout = c3d_layout(buf, path)
+    if layout.strict_ok:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return _read_c3d_ezc3d(path)
+        except Exception:  # ezc3d raises OSError, RuntimeError, ...; InputError: unusable
+            pass
+    return _finish(decode_points(buf, layout), layout.labels, layout.rate, path)
+
+
+def write_c3d(path: str | Path, markers: Markers) -> None:
+    """Write ``markers`` to a C3D file with ezc3d (float data, ``POINT:UNITS`` = ``"mm"``).
+
+    Occluded samples (NaN) are written as invalid (residual −1) and read back as NaN.
+    The file is written atomically.
+    """
+    import ezc3d
+
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [float(markers.rate)]
+    c["parameters"]["POINT"]["LABELS"]["value"] = list(markers.labels)
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    pts = np.ones((4, markers.n_markers, markers.n_frames), dtype=np.float64)
+    pts[:3] = markers.positions.transpose(2, 1, 0)
+    missing = np.isnan(pts[:3]).any(axis=0)
+    pts[:, missing] = np.nan
+    c["data"]["points"] = pts
+    resid = np.zeros((1, markers.n_markers, markers.n_frames))
+    resid[0, missing] = -1.0
+    c["data"]["meta_points"]["residuals"] = resid
+    with atomic_path(path, suffix=".c3d") as tmp:
+        c.write(str(tmp))
+
+
+# --------------------------------------------------------------------------------------
+# TRC
+# --------------------------------------------------------------------------------------
+
+def _split_header(line: str) -> list[str]:
+    return [f.strip() for f in line.rstrip("\r\n").split("\t")]
+
+
+def read_trc(path: str | Path) -> Markers:
+    """Read a TRC (OpenSim / Motion Analysis) marker file.
+
+    Layout: ``PathFileType`` line, a line of header keys (``DataRate``,
+    ``CameraRate``, ``NumFrames``, ``NumMarkers``, ``Units`` …) and their values,
+    the marker-name row, the ``X1 Y1 Z1`` row, then tab-separated data rows
+    ``Frame# Time x y z …``; empty fields are missing samples (NaN).
+
+    Returns
+    -------
+    Markers
+        Positions in mm (converted from ``Units``), rate from ``DataRate``.
+
+    Raises
+    ------
+    InputError
+        Missing header keys, unknown units, ragged rows, non-numeric values, or a
+        frame count that disagrees with ``NumFrames``.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read the file ({exc.strerror})",
+                         "check the path and permissions") from None
+    lines = text.splitlines()
+    if len(lines) < 5:
+        raise InputError(path, "header", f"only {len(lines)} lines; a TRC has 5 header lines",
+                         "export a complete TRC file")
+    keys = _split_header(lines[1])
+    values = _split_header(lines[2])
+    header = dict(zip(keys, values, strict=False))
+    for key in ("DataRate", "NumMarkers", "Units"):
+        if key not in header or not header[key]:
+            raise InputError(path, key, "missing from the TRC header (line 2-3)",
+                             "write the DataRate, NumFrames, NumMarkers and Units header")
+    try:
+        rate = float(header["DataRate"])
+        n_markers = int(float(header["NumMarkers"]))
+        n_frames_hdr = int(float(header["NumFrames"])) if header.get("NumFrames") else None
+    except ValueError:
+        raise InputError(path, "header", f"non-numeric header values {values}",
+                         "DataRate, NumFrames and NumMarkers must be numbers") from None
+    if not (math.isfinite(rate) and rate > 0):
+        raise InputError(path, "DataRate", f"must be > 0 Hz, got {header['DataRate']!r}",
+                         "write the capture rate in Hz")
+    factor = unit_factor(header["Units"], path, "Units")
+    names = _split_header(lines[3])[2:]
+    labels = [n for n in names if n]
+    if len(labels) != n_markers:
+        raise InputError(path, "NumMarkers",
+                         f"header says {n_markers} markers but the name row has {len(labels)}",
+                         "make NumMarkers match the marker name row (line 4)")
+    width = 2 + 3 * n_markers
+    line_no = [i + 1 for i in range(5, len(lines)) if lines[i].strip()]  # 1-based
+    data_lines = [lines[i - 1] for i in line_no]
+    if not data_lines:
+        raise InputError(path, "data", "no data rows", "export the take with its frames")
+    arr = np.array(data_lines, dtype=object).astype(str)
+    n_fields = np.char.count(np.char.rstrip(arr, "\t \r"), "\t") + 1
+    total_fields = np.char.count(arr, "\t") + 1
+    # A row may carry trailing empty fields (trailing tabs) but not fewer or more values.
+    bad = np.nonzero((n_fields > width) | (total_fields < width))[0]
+    if bad.size:
+        row = int(bad[0])
+        raise InputError(
+            path,
+            f"line {line_no[row]}",
+            f"ragged row: {int(total_fields[row])} fields where {width} are expected "
+            f"(Frame#, Time, x y z for {n_markers} markers); {bad.size} such rows",
+            "give every data row Frame#, Time and three (possibly empty) fields per marker",
+        )
+    try:
+        df = pd.read_csv(
+            io.StringIO("\n".join(data_lines)),
+            sep="\t",
+            header=None,
+            usecols=range(width),
+            names=range(width),
+            dtype=np.float64,
+            skip_blank_lines=False,
+            engine="c",
+        )
+    except (ValueError, pd.errors.ParserError) as exc:
+        raise InputError(path, "data", f"non-numeric value in the data rows ({exc})",
+                         "data fields must be numbers or empty") from None
+    values_arr = df.to_numpy(dtype=np.float64)
+    if n_frames_hdr is not None and n_frames_hdr != values_arr.shape[0]:
+        raise InputError(path, "NumFrames",
+                         f"header says {n_frames_hdr} frames but the file has "
+                         f"{values_arr.shape[0]} data rows",
+                         "re-export the file (it may be truncated) or fix NumFrames")
+    positions = values_arr[:, 2:].reshape(-1, n_markers, 3) * factor
+    return _finish(positions, labels, rate, path)
+
+
+def _fmt_matrix(values: np.ndarray, fmt: str) -> list[str]:
+    """Format a 2-D float array as tab-joined rows, NaN as empty fields."""
+    strs = np.char.mod(fmt, np.nan_to_num(values))
+    strs = np.where(np.isnan(values), "", strs)
+    return ["\t".join(row) for row in strs.tolist()]
+
+
+def write_trc(path: str | Path, markers: Markers) -> None:
+    """Write ``markers`` as a tab-separated TRC file in millimetres (atomically).
+
+    Values are written with 6 decimals (1 nm); missing samples are empty fields.
+    """
+    path = Path(path)
+    n, m = markers.n_frames, markers.n_markers
+    rate = f"{markers.rate:.10g}"
+    head = [
+        f"PathFileType\t4\t(X/Y/Z)\t{path.name}",
+        "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate"
+        "\tOrigDataStartFrame\tOrigNumFrames",
+        f"{rate}\t{rate}\t{n}\t{m}\tmm\t{rate}\t1\t{n}",
+        "Frame#\tTime\t" + "\t".join(f"{lab}\t\t" for lab in markers.labels),
+        "\t\t" + "\t".join(f"X{i}\tY{i}\tZ{i}" for i in range(1, m + 1)),
+        "",
+    ]
+    frame = np.arange(1, n + 1)
+    time = np.char.mod("%.10g", markers.time_s)
+    body = _fmt_matrix(markers.positions.reshape(n, 3 * m), "%.6f")
+    rows = [f"{f}\t{t}\t{b}" for f, t, b in zip(frame.tolist(), time.tolist(), body, strict=True)]
+    atomic_write_text(path, "\n".join(head + rows) + "\n")
+
+
+# --------------------------------------------------------------------------------------
+# CSV
+# --------------------------------------------------------------------------------------
+
+def read_marker_csv(path: str | Path, units: str = "mm") -> Markers:
+    """Read a marker CSV: ``time_s`` then ``<label>_x, <label>_y, <label>_z`` per marker.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file.
+    units : str
+        Length unit of the coordinates (``"mm"``, ``"cm"`` or ``"m"``).
+
+    Returns
+    -------
+    Markers
+        Positions in mm; rate from the median step of ``time_s``.
+
+    Raises
+    ------
+    InputError
+        Missing ``time_s`` or coordinate columns, non-numeric values, fewer than two
+        frames, or a non-uniform time column.
+    """
+    path = Path(path)
+    factor = unit_factor(units, path, "units")
+    try:
+        df = pd.read_csv(path)
+    except FileNotFoundError:
+        raise InputError(path, None, "no such file", "check the capture path") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as exc:
+        raise InputError(path, None, f"not a readable CSV ({exc})",
+                         "write a comma-separated file with a header row") from None
+    cols = [str(c).strip() for c in df.columns]
+    df.columns = cols
+    if "time_s" not in cols:
+        raise InputError(path, "time_s", f"no time_s column (columns: {cols[:8]}...)",
+                         "put the frame times in seconds in a column named time_s")
+    labels: list[str] = []
+    for c in cols:
+        if c == "time_s":
+            continue
+        if len(c) < 3 or c[-2:] not in ("_x", "_y", "_z"):
+            raise InputError(path, c, "column is neither time_s nor <label>_x/_y/_z",
+                             "name coordinate columns <label>_x, <label>_y, <label>_z")
+        if c[:-2] not in labels:
+            labels.append(c[:-2])
+    missing = [f"{lab}{ax}" for lab in labels for ax in ("_x", "_y", "_z")
+               if f"{lab}{ax}" not in cols]
+    if missing:
+        raise InputError(path, "columns", f"missing coordinate columns {missing}",
+                         "give every marker its _x, _y and _z columns")
+    if not labels:
+        raise InputError(path, "columns", "no marker columns",
+                         "add <label>_x, <label>_y, <label>_z columns")
+    order = [f"{lab}{ax}" for lab in labels for ax in ("_x", "_y", "_z")]
+    try:
+        coords = df[order].apply(pd.to_numeric, errors="raise").to_numpy(dtype=np.float64)
+        time = pd.to_numeric(df["time_s"], errors="raise").to_numpy(dtype=np.float64)
+    except (ValueError, TypeError) as exc:
+        raise InputError(path, "data", f"non-numeric value ({exc})",
+                         "coordinates and time_s must be numbers (empty = missing)") from None
+    rate = _rate_from_time(time, path)
+    positions = coords.reshape(len(df), len(labels), 3) * factor
+    return _finish(positions, labels, rate, path)
+
+
+def _rate_from_time(time: np.ndarray, path: Path) -> float:
+    """Frame rate (Hz) from a uniform time column (s), shape (n_frames,)."""
+    if time.size < 2:
+        raise InputError(path, "time_s", f"{time.size} frame(s): cannot infer a frame rate",
+                         "give at least two frames")
+    if not np.isfinite(time).all():
+        raise InputError(path, "time_s", "empty or non-finite times",
+                         "give every frame its time in seconds")
+    step = np.diff(time)
+    dt = float(np.median(step))
+    if not dt > 0:
+        raise InputError(path, "time_s", "times do not increase",
+                         "sort the rows by time; times must increase")
+    worst = int(np.argmax(np.abs(step - dt)))
+    if abs(step[worst] - dt) > 1e-3 * dt + 1e-9:
+        raise InputError(
+            path,
+            "time_s",
+            f"non-uniform time step: row {worst + 2} to {worst + 3} steps {step[worst]:.6g} s "
+            f"where the median step is {dt:.6g} s",
+            "resample to a constant frame rate or fill missing frames with empty values",
+        )
+    # The mean step over the whole span is the most precise estimate; times written
+    # as decimals carry ~1e-12 relative error, so round to 10 significant digits.
+    rate = (time.size - 1) / float(time[-1] - time[0])
+    return float(f"{rate:.10g}")
+
+
+def write_marker_csv(path: str | Path, markers: Markers) -> None:
+    """Write ``markers`` as CSV (``time_s`` then ``<label>_x,_y,_z`` in mm), atomically.
+
+    Missing samples are empty fields; floats are written at full precision.
+    """
+    n, m = markers.n_frames, markers.n_markers
+    cols = {"time_s": markers.time_s}
+    flat = markers.positions.reshape(n, 3 * m)
+    names = [f"{lab}{ax}" for lab in markers.labels for ax in ("_x", "_y", "_z")]
+    df = pd.DataFrame(flat, columns=names)
+    df.insert(0, "time_s", cols["time_s"])
+    atomic_write_text(path, df.to_csv(index=False, float_format="%.17g"))
+
+
+# --------------------------------------------------------------------------------------
+# Dispatch
+# --------------------------------------------------------------------------------------
+
+def read_markers(path: str | Path, *, csv_units: str = "mm") -> Markers:
+    """Read a marker take, choosing the reader from the suffix.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.c3d``, ``.trc`` or ``.csv`` (case-insensitive).
+    csv_units : str
+        Length unit of CSV coordinates (C3D and TRC carry their own).
+
+    Raises
+    ------
+    InputError
+        Unknown suffix, or whatever the reader raises.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".c3d":
+        return read_c3d(path)
+    if suffix == ".trc":
+        return read_trc(path)
+    if suffix == ".csv":
+        return read_marker_csv(path, units=csv_units)
+    raise InputError(path, None, f"unknown marker file type {path.suffix!r}",
+                     "give a .c3d, .trc or .csv file")

@@ -1,0 +1,121 @@
+"""Figures of the evaluation: confusion matrix and per-class F1 bars (PNG, written atomically).
+
+Uses matplotlib's object API (``Figure`` + Agg canvas), not ``pyplot``: no global state, no
+display backend needed, safe in parallel workflow jobs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from lsfcorpus.io.atomic import atomic_path
+
+
+def _save(fig: Figure, path: str | Path, dpi: int) -> Path:
+    path = Path(path)
+    FigureCanvasAgg(fig)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=dpi)
+    return path
+
+
+def plot_confusion(
+    counts: pd.DataFrame,
+    normalised: pd.DataFrame,
+    path: str | Path,
+    *,
+    title: str | None = None,
+    dpi: int = 120,
+) -> Path:
+    """Heat map of the row-normalised confusion matrix, each cell annotated with its count.
+
+    Parameters
+    ----------
+    counts : DataFrame (true labels x predicted labels) of int
+    normalised : DataFrame, same shape
+        Row-normalised values in [0, 1] (NaN rows drawn blank).
+    path : path
+        PNG to write.
+    title : str, optional
+    dpi : int
+
+    Returns
+    -------
+    Path
+    """
+    if counts.shape != normalised.shape:
+        raise ValueError(f"counts {counts.shape} and normalised {normalised.shape} differ")
+    n_rows, n_cols = counts.shape
+    size = max(4.0, 0.6 * max(n_rows, n_cols) + 2.0)
+    fig = Figure(figsize=(size + 1.0, size), layout="constrained")
+    ax = fig.add_subplot()
+    values = np.ma.masked_invalid(normalised.to_numpy(dtype=float))
+    im = ax.imshow(values, cmap="Blues", vmin=0.0, vmax=1.0, aspect="auto")
+    fig.colorbar(im, ax=ax, label="fraction of the true class")
+    ax.set_xticks(range(n_cols), [str(c) for c in counts.columns], rotation=45, ha="right")
+    ax.set_yticks(range(n_rows), [str(i) for i in counts.index])
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true (manual)")
+    c = counts.to_numpy()
+    for i in range(n_rows):  # cell labels: a loop over the (small) matrix
+        for j in range(n_cols):
+            v = values[i, j]
+            dark = bool(v is not np.ma.masked and v > 0.6)
+            ax.text(j, i, f"{int(c[i, j])}", ha="center", va="center", fontsize=8,
+                    color="white" if dark else "black")
+    if title:
+        ax.set_title(title)
+    return _save(fig, path, dpi)
+
+
+def plot_per_class_f1(
+    per_class: pd.DataFrame,
+    path: str | Path,
+    *,
+    title: str | None = None,
+    dpi: int = 120,
+) -> Path:
+    """Grouped bars of precision, recall and F1 per class.
+
+    Parameters
+    ----------
+    per_class : DataFrame indexed by label with columns ``precision``, ``recall``, ``f1``
+        (and optionally ``support``, shown under the labels).
+    path : path
+        PNG to write.
+    title : str, optional
+    dpi : int
+
+    Returns
+    -------
+    Path
+    """
+    missing = [c for c in ("precision", "recall", "f1") if c not in per_class.columns]
+    if missing:
+        raise ValueError(f"per_class lacks columns {missing}")
+    labels = [str(i) for i in per_class.index]
+    if "support" in per_class.columns:
+        labels = [f"{lab}\n(n={int(s)})" for lab, s in zip(labels, per_class["support"],
+                                                           strict=True)]
+    x = np.arange(len(labels))
+    fig = Figure(figsize=(max(5.0, 0.9 * len(labels) + 2.0), 4.0), layout="constrained")
+    ax = fig.add_subplot()
+    width = 0.27
+    for k, (col, colour) in enumerate((("precision", "#9ecae1"), ("recall", "#4292c6"),
+                                       ("f1", "#08306b"))):
+        vals = np.nan_to_num(per_class[col].to_numpy(dtype=float), nan=0.0)
+        ax.bar(x + (k - 1) * width, vals, width, label=col, color=colour)
+    ax.set_xticks(x, labels, fontsize=8)
+    ax.set_ylim(0.0, 1.18)
+    ax.set_yticks(np.linspace(0.0, 1.0, 6))
+    ax.set_ylabel("score")
+    ax.legend(loc="upper center", ncols=3, fontsize=8, frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    if title:
+        ax.set_title(title)
+    return _save(fig, path, dpi)

@@ -1,0 +1,287 @@
+"""``reports/evaluation.html``: one self-contained page (images embedded) built from what the
+stages wrote: the corpus summary, synthesis quality and the regularisation-mode comparison,
+an IE segmentation (paper fig. 4), annotation timelines (paper fig. 3), and the evaluation
+of both annotators under both protocols."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from lsfcorpus.io.atomic import atomic_write_text
+
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2em auto;
+max-width:1100px;color:#222;line-height:1.4;padding:0 1em}
+h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:2px solid #ddd;padding-bottom:.2em;
+margin-top:2em} h3{margin-top:1.4em}
+table{border-collapse:collapse;margin:.6em 0;font-size:.86em}
+th,td{border:1px solid #ccc;padding:.25em .55em;text-align:right}
+th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
+img{max-width:100%;border:1px solid #eee;margin:.4em 0}
+.note{color:#555;font-size:.9em} .grid{display:flex;flex-wrap:wrap;gap:1em}
+.grid figure{margin:0;flex:1 1 480px} figcaption{font-size:.85em;color:#555}
+nav a{margin-right:1em}
+"""
+SECTIONS = [
+    ("summary", "Corpus"),
+    ("synthesis", "Synthesis quality"),
+    ("segmentation", "IE segmentation"),
+    ("timelines", "Annotation timelines"),
+    ("evaluation", "Evaluation"),
+]
+
+
+def _img(path: Path, alt: str) -> str:
+    data = base64.b64encode(path.read_bytes()).decode()
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def _table(df: pd.DataFrame, floatfmt: str = "{:.3g}") -> str:
+    def cell(v: Any) -> str:
+        if isinstance(v, float | np.floating):
+            return "–" if not np.isfinite(v) else floatfmt.format(v)
+        return html.escape(str(v))
+
+    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
+    rows = "".join(
+        "<tr>" + "".join(f"<td>{cell(v)}</td>" for v in row) + "</tr>"
+        for row in df.itertuples(index=False)
+    )
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>"
+
+
+def _summary(results: Path) -> tuple[str, dict]:
+    from lsfcorpus.corpus.dataset import read_corpus_meta, read_frames
+
+    frames = read_frames(
+        results / "corpus" / "frames",
+        columns=["actor", "take", "take_type", "time_s", "valid", "label_auto"],
+    )
+    meta = read_corpus_meta(results / "corpus" / "frames")
+    man_path = results / "corpus" / "MANIFEST.json"
+    version = json.loads(man_path.read_text())["corpus_version"] if man_path.is_file() else "?"
+    rates = meta.get("frame_rate_hz", {})
+    per_take = (
+        frames.groupby(["actor", "take", "take_type"], observed=True)
+        .agg(frames=("time_s", "size"), valid=("valid", "mean"))
+        .reset_index()
+    )
+    per_take["duration_s"] = [
+        n / rates.get(f"{a}/{t}", np.nan)
+        for a, t, n in zip(per_take["actor"], per_take["take"], per_take["frames"], strict=True)
+    ]
+    per_actor = (
+        per_take.groupby("actor")
+        .agg(takes=("take", "size"), frames=("frames", "sum"), duration_s=("duration_s", "sum"))
+        .reset_index()
+    )
+    facts = {
+        "version": version,
+        "actors": int(per_take["actor"].nunique()),
+        "takes": len(per_take),
+        "frames": int(per_take.frames.sum()),
+        "duration_s": float(per_take.duration_s.sum()),
+        "shapes": len(meta.get("shapes", [])),
+        "valid": float(frames.valid.mean()),
+    }
+    body = (
+        f"<p>Corpus version <b>{html.escape(version)}</b> (schema "
+        f"{html.escape(str(meta.get('schema_version')))}); rig "
+        f"<code>{html.escape(str(meta.get('rig')))}</code> with {facts['shapes']} blendshapes. "
+        f"{facts['actors']} actors, {facts['takes']} takes, {facts['frames']:,} frames, "
+        f"{facts['duration_s'] / 60:.1f} min; "
+        f"{100 * facts['valid']:.2f}% of frames solved (the rest are flagged invalid).</p>"
+        + _table(per_actor, "{:.1f}")
+    )
+    return body, facts
+
+
+def _synthesis(results: Path) -> str:
+    q = results / "quality" / "synthesis_quality.csv"
+    if not q.is_file():
+        return "<p>No synthesis quality table.</p>"
+    df = pd.read_csv(q)
+    metrics = [c for c in df.columns if c not in ("actor", "take", "mode")]
+    mean = df.groupby("mode", sort=False)[metrics].mean(numeric_only=True).reset_index()
+    out = [
+        "<p>Every take solved in each regularisation mode, measured against the ground "
+        "truth where it is known (demo takes). Means over takes:</p>",
+        _table(mean),
+    ]
+    fig = results / "quality" / "modes.png"
+    if fig.is_file():
+        out.append(
+            "<figure>" + _img(fig, "mesh in each mode") + "<figcaption>The avatar at "
+            "the same peak frame solved in each mode (cf. the paper's fig. 2), with the "
+            "frame's numbers under each.</figcaption></figure>"
+        )
+    out.append("<details><summary>Per take</summary>" + _table(df) + "</details>")
+    return "\n".join(out)
+
+
+def _segmentation(results: Path, tmp: Path) -> str:
+    from lsfcorpus.io.tables import read_table
+    from lsfcorpus.report.figures import segmentation_figure
+
+    files = sorted((results / "segment").glob("*/*.parquet"))
+    if not files:
+        return "<p>No IE take was segmented.</p>"
+    rows, out = [], []
+    for f in files:
+        score = read_table(f)[1].get("score") or {}
+        rows.append(
+            {
+                "actor": f.parent.name,
+                "take": f.stem,
+                **{k: v for k, v in score.items() if isinstance(v, int | float)},
+            }
+        )
+    out.append(
+        "<p>Each IE take segmented by its own 3-state GMM-HMM, scored against the "
+        "manual annotation (neutral vs peak frame accuracy; boundary error).</p>"
+    )
+    out.append(_table(pd.DataFrame(rows)))
+    df, _ = read_table(files[0])
+    png = tmp / "segmentation.png"
+    segmentation_figure(
+        df["time_s"].to_numpy(),
+        df["phase"].to_numpy(object),
+        df["label_manual"].to_numpy(object),
+        png,
+        title=f"{files[0].parent.name} {files[0].stem}",
+    )
+    out.append(
+        "<figure>" + _img(png, "IE segmentation") + "<figcaption>Blue neutral, cyan "
+        "transition, green peak; manual labels as text (cf. the paper's fig. 4)."
+        "</figcaption></figure>"
+    )
+    return "\n".join(out)
+
+
+def _timelines(results: Path, tmp: Path, labels: list[str]) -> str:
+    from lsfcorpus.corpus.dataset import read_frames
+    from lsfcorpus.report.figures import timeline_figure
+
+    frames = read_frames(
+        results / "corpus" / "frames",
+        columns=["actor", "take", "take_type", "time_s", "label_auto", "label_manual"],
+    )
+    se = frames[frames["take_type"] == "SE"]
+    out = []
+    for actor, sub in se.groupby("actor", sort=True):
+        take = sorted(sub["take"].unique())[0]
+        t = sub[sub["take"] == take]
+        png = tmp / f"timeline-{actor}.png"
+        timeline_figure(
+            t.time_s.to_numpy(),
+            t.label_auto.to_numpy(object),
+            t.label_manual.to_numpy(object),
+            labels,
+            png,
+            title=f"{actor} {take}",
+        )
+        out.append(
+            f"<figure>{_img(png, f'timeline {actor}')}<figcaption>{html.escape(actor)} "
+            f"{html.escape(take)}: composite-HMM labels (pooled models) against the "
+            "manual annotation (cf. the paper's fig. 3).</figcaption></figure>"
+        )
+    return "\n".join(out) or "<p>No SE take in the corpus.</p>"
+
+
+PROTOCOL_NAMES = {"pooled": "pooled", "leave_one_actor_out": "leave-one-actor-out"}
+
+
+def _evaluation(results: Path, metrics: dict) -> str:
+    res = metrics.get("results", {})
+    if not res:
+        return "<p>No evaluation.</p>"
+    rows, f1 = [], {}
+    for protocol, by_annotator in res.items():
+        for annotator, r in by_annotator.items():
+            key = f"{PROTOCOL_NAMES.get(protocol, protocol)} / {annotator}"
+            rows.append(
+                {
+                    "protocol / annotator": key,
+                    "frame accuracy": r["frame"]["accuracy"],
+                    "macro-F1": r["frame"]["macro_f1"],
+                    "segmental F1 (IoU 0.5)": r["segmental"]["f1"],
+                    "median boundary error (ms)": r["boundary"]["median_ms"],
+                    "SE takes": r["n_takes"],
+                    "frames": r["frame"]["n_frames"],
+                }
+            )
+            f1[key] = {lab: v["f1"] for lab, v in r["frame"]["per_class"].items()}
+    out = [
+        "<p>Scored on the SE takes against their manual annotation. <b>pooled</b>: models "
+        "trained on every actor's IE takes; <b>leave-one-actor-out</b>: models trained on the "
+        "other actors' IE takes, scored on the held-out actor (tests the paper's claim that the "
+        "coefficients do not depend on the actor's morphology). <b>hmm</b> is the paper's "
+        "composite GMM-HMM (eqs. 7–9); <b>discriminative</b> the second annotator "
+        "(LDA on the coefficients smoothed by the same transition structure).</p>",
+        _table(pd.DataFrame(rows)),
+        "<h3>Per-class F1</h3>",
+        _table(pd.DataFrame(f1).reset_index(names="label")),
+    ]
+    for protocol, by_annotator in res.items():
+        out.append(
+            f'<h3>{html.escape(PROTOCOL_NAMES.get(protocol, protocol))}</h3><div class="grid">'
+        )
+        for annotator in by_annotator:
+            folder = results / "evaluation" / protocol / annotator
+            for name, what in (
+                ("confusion.png", "confusion matrix (row-normalised, counts)"),
+                ("per_class_f1.png", "per-class F1"),
+            ):
+                if (folder / name).is_file():
+                    out.append(
+                        f"<figure>{_img(folder / name, f'{protocol} {annotator} {what}')}"
+                        f"<figcaption>{html.escape(annotator)}: {what}</figcaption>"
+                        "</figure>"
+                    )
+        out.append("</div>")
+    return "\n".join(out)
+
+
+def write_report(results: str | Path, metrics_path: str | Path, out: str | Path) -> None:
+    """Render the report from a results folder and the metrics JSON, atomically."""
+    results = Path(results)
+    metrics = json.loads(Path(metrics_path).read_text()) if Path(metrics_path).is_file() else {}
+    labels = metrics.get("labels") or [
+        "joy",
+        "surprise",
+        "anger",
+        "fear",
+        "sadness",
+        "disgust",
+        "neutral",
+    ]
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        summary, facts = _summary(results)
+        parts = {
+            "summary": summary,
+            "synthesis": _synthesis(results),
+            "segmentation": _segmentation(results, tmp),
+            "timelines": _timelines(results, tmp, labels),
+            "evaluation": _evaluation(results, metrics),
+        }
+    nav = "".join(f'<a href="#{k}">{t}</a>' for k, t in SECTIONS)
+    body = "".join(f'<section id="{k}"><h2>{t}</h2>\n{parts[k]}\n</section>' for k, t in SECTIONS)
+    page = (
+        "<!doctype html><html lang=en><head><meta charset=utf-8>"
+        f"<title>lsfcorpus evaluation — corpus {html.escape(facts['version'])}</title>"
+        f"<style>{CSS}</style></head><body>"
+        f"<h1>lsfcorpus evaluation report</h1><p class=note>Facial-animation corpus built "
+        f"with the method of Reverdy, Gibet, Larboulette &amp; Marteau (AFIG 2016). "
+        f"Corpus version {html.escape(facts['version'])}.</p><nav>{nav}</nav>{body}"
+        "</body></html>\n"
+    )
+    atomic_write_text(out, page)

@@ -1,0 +1,132 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: >
+  lsfcorpus configuration. Relative paths are read from the working directory
+  (snakemake --directory). Every key has a default; a misspelt key is an error.
+type: object
+additionalProperties: false
+properties:
+  captures:
+    type: string
+    description: Folder with one sub-folder per actor holding <IE|SE>_<emotion>.<c3d|trc|csv> takes.
+    default: demo/captures
+  rig:
+    type: string
+    description: Folder with the avatar's neutral OBJ and one OBJ per blendshape (stem = shape name).
+    default: demo/rig
+  rig_neutral:
+    type: string
+    description: File name of the neutral mesh inside the rig folder.
+    default: neutral.obj
+  rig_units:
+    type: string
+    enum: [mm, cm, m]
+    description: Length unit of the rig's OBJ files (ICT-FaceKit is cm).
+    default: cm
+  marker_map:
+    type: string
+    description: CSV marker,vertex,role mapping capture labels to rig vertices (role face or head). An actor folder may hold its own marker_map.csv.
+    default: demo/marker_map.csv
+  emotions:
+    type: array
+    items: {type: string, pattern: "^[a-z][a-z0-9_]*$"}
+    minItems: 2
+    uniqueItems: true
+    description: Emotion names; take stems are <IE|SE>_<emotion>. Labels are these plus 'neutral'.
+    default: [joy, surprise, anger, fear, sadness, disgust]
+  annotation_tier:
+    type: string
+    description: ELAN tier holding the manual emotion labels.
+    default: emotion
+  seed:
+    type: integer
+    minimum: 0
+    description: Seed for every random choice (demo generation, HMM initialisation); recorded in outputs.
+    default: 2016
+  demo:
+    type: object
+    additionalProperties: false
+    description: Built-in demo corpus (written by 'lsfcorpus demo' when the captures folder is absent).
+    default: {}
+    properties:
+      out:
+        type: string
+        description: Folder the demo is written to (rig/, captures/, marker_map.csv).
+        default: demo
+      n_actors: {type: integer, minimum: 2, maximum: 20, default: 2, description: Number of demo actors.}
+      rate_hz: {type: number, minimum: 10, default: 200.0, description: Capture frame rate in Hz.}
+      noise_mm: {type: number, minimum: 0, default: 0.5, description: Marker noise standard deviation.}
+      duration_scale: {type: number, minimum: 0.1, maximum: 10, default: 1.0, description: Scales every phase duration (small demos for tests).}
+  markers:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: Reading marker files.
+    properties:
+      csv_units: {type: string, enum: [mm, cm, m], default: mm, description: Units of plain CSV marker files (C3D and TRC carry their own).}
+  stabilise:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: Head stabilisation, gap filling and filtering.
+    properties:
+      max_gap_s: {type: number, minimum: 0, default: 0.1, description: Longest occlusion gap filled by interpolation; longer gaps stay missing.}
+      lowpass_hz: {type: number, minimum: 0, default: 0, description: Zero-phase low-pass cutoff in Hz; 0 switches the filter off.}
+      filter_order: {type: integer, minimum: 1, maximum: 8, default: 4, description: Butterworth order of the low-pass filter.}
+      n_rigid: {type: integer, minimum: 3, default: 4, description: Face markers used for stabilisation when the marker map has no head markers.}
+  neutral:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: Choice of each actor's neutral reference pose.
+    properties:
+      take: {type: string, default: neutral, description: Stem of a take recorded as neutral; used when the actor has it.}
+      quiet_fraction: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.25, description: Fraction of the stillest IE frames kept (those closest to their common pose) whose median is the neutral pose when no neutral take or neutral annotation exists.}
+  solve:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: Blendshape solve (eqs. 2-6).
+    properties:
+      mode: {type: string, enum: [both, bounds, thinshell, box, none], default: both, description: Regularisation energies used.}
+      l_inf: {type: number, default: 0.0, description: Lower coefficient bound of eq. 4.}
+      l_sup: {type: number, default: 1.0, description: Upper coefficient bound of eq. 4.}
+      s: {type: number, exclusiveMinimum: 0, default: 0.05, description: Softness of the bounds energy (eq. 4).}
+      alpha_bounds: {type: number, minimum: 0, default: 1.0, description: Weight of the bounds energy.}
+      alpha_thinshell: {type: number, minimum: 0, default: 0.05, description: Weight of the thin-shell energy (dimensionless; G is normalised).}
+      k_s: {type: number, minimum: 0, default: 1.0, description: Stretching stiffness in A = -k_s L + k_b L^2.}
+      k_b: {type: number, minimum: 0, default: 1.0, description: Bending stiffness in A = -k_s L + k_b L^2.}
+      min_visible: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.5, description: Fraction of face markers that must be visible for a frame to be solved.}
+  segment:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: Segmentation of IE takes (3-state GMM-HMM per take).
+    properties:
+      n_states: {type: integer, minimum: 3, default: 3, description: Hidden states per take.}
+      n_mix: {type: integer, minimum: 1, default: 20, description: Mixture components per state.}
+      n_iter: {type: integer, minimum: 1, default: 30, description: EM iterations.}
+  train:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: Per-class GMM-HMMs.
+    properties:
+      n_states: {type: integer, minimum: 1, default: 5, description: Hidden states per class model.}
+      n_mix: {type: integer, minimum: 1, default: 20, description: Mixture components per state.}
+      n_seeds: {type: integer, minimum: 1, default: 3, description: Random restarts; the best likelihood is kept.}
+      n_iter: {type: integer, minimum: 1, default: 30, description: EM iterations per restart.}
+      frame_step: {type: integer, minimum: 1, default: 4, description: Train on every n-th frame (200 Hz captures are highly redundant).}
+  composite:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: Composite HMM (eqs. 7-9).
+    properties:
+      prob_out: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.01, description: Probability per frame of leaving a class.}
+  annotate:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: Frame labelling.
+    properties:
+      review_confidence: {type: number, minimum: 0, maximum: 1, default: 0.6, description: Spans whose confidence falls below this are marked for review in ELAN.}

@@ -1,0 +1,431 @@
+"""Propose a marker map: which rig vertex each capture marker sits on (issue 3 §8).
+
+Given a capture's neutral marker positions and the rig's neutral mesh (both in mm), the
+markers are brought onto the rig by a similarity transform and each marker gets its
+nearest candidate vertex. The user checks the resulting CSV.
+
+- **With named correspondences** (at least 3 ``label -> vertex``): Umeyama similarity
+  (rotation, translation, uniform scale) from those markers to their vertices, then a few
+  ICP refinements of all face markers to the surface with the correspondences kept as
+  fixed pairs.
+- **Without**: an automatic coarse alignment. The marker patch's normal is its
+  least-spread principal axis. At ``n_seeds`` points spread over the candidate surface,
+  the patch is placed with that normal along the surface normal (both signs) and spun
+  about it in 30° steps; each candidate gets a short rigid trimmed ICP (scale fixed to
+  ``scale``, default 1: units are reconciled upstream); the best ``n_refine`` are
+  refined fully and the lowest cost wins. The cost is the trimmed
+  RMS marker-to-vertex distance plus the RMS of how far markers sit *inside* the surface
+  (along the vertex normals), which tells the face's front from the inside of the mask;
+  distances are counted from ``marker_offset_mm`` outside the skin.
+  The report gives the runner-up's cost so an ambiguous fit is visible.
+
+Head markers (``head_labels``, or labels matching ``root`` / ``head`` but not
+``forehead``) are left out of the fit and get the role ``head``.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from lsfcorpus.errors import InputError
+
+__all__ = [
+    "HEAD_PATTERN",
+    "largest_component",
+    "propose_marker_map",
+    "umeyama",
+    "vertex_normals",
+]
+
+#: Labels matching this are head (rigid) markers unless ``head_labels`` is given.
+HEAD_PATTERN = re.compile(r"root|(?<!fore)head", re.IGNORECASE)
+
+
+def umeyama(
+    src: np.ndarray, dst: np.ndarray, *, with_scale: bool = True,
+    weights: np.ndarray | None = None,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity ``dst ≈ scale · R @ src + t`` (Umeyama 1991), no reflection.
+
+    Parameters
+    ----------
+    src, dst : ndarray, shape (k, 3)
+        Corresponding points (k >= 3, not collinear).
+    with_scale : bool
+        Estimate the scale (else 1).
+    weights : ndarray, shape (k,), optional
+        Non-negative pair weights.
+
+    Returns
+    -------
+    scale : float
+    R : ndarray, shape (3, 3)
+    t : ndarray, shape (3,)
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> p = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> s, R, t = umeyama(p, 2 * p + 1)
+    >>> round(s, 6), bool(np.allclose(R, np.eye(3))), t.round(6).tolist()
+    (2.0, True, [1.0, 1.0, 1.0])
+    """
+    a = np.asarray(src, dtype=np.float64)
+    b = np.asarray(dst, dtype=np.float64)
+    w = np.ones(len(a)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    ma, mb = w @ a, w @ b
+    ac, bc = a - ma, b - mb
+    cov = (bc * w[:, None]).T @ ac
+    U, S, Vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    Dm = np.diag([1.0, 1.0, d])
+    R = U @ Dm @ Vt
+    var = float(w @ np.sum(ac**2, axis=1))
+    scale = float(np.trace(np.diag(S) @ Dm) / var) if with_scale and var > 0 else 1.0
+    t = mb - scale * R @ ma
+    return scale, R, t
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals, oriented outwards (away from the centroid).
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (n, 3)
+    faces : ndarray of int, shape (k, 3)
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+        Zero rows for vertices in no face. If the faces are wound inwards overall (the
+        mean of ``(v − centroid)·n`` is negative) all normals are flipped.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # 2 × area × normal
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    norm = np.linalg.norm(n, axis=1)
+    n = np.where(norm[:, None] > 0, n / np.where(norm > 0, norm, 1.0)[:, None], 0.0)
+    used = norm > 0
+    if used.any() and np.mean(np.sum((v[used] - v[used].mean(axis=0)) * n[used], axis=1)) < 0:
+        n = -n
+    return n
+
+
+def largest_component(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Vertices of the largest edge-connected component of the mesh (sorted).
+
+    The default marker candidates: in a head rig that is the skin, while eyeballs,
+    eyelashes, teeth and tongue are separate components a marker must not snap onto.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    adj = sp.coo_matrix((np.ones(f.size), (f.ravel(), np.roll(f, 1, axis=1).ravel())),
+                        shape=(n_vertices, n_vertices))
+    _, lab = connected_components(adj, directed=False)
+    used = np.zeros(n_vertices, dtype=bool)
+    used[f.ravel()] = True
+    counts = np.bincount(lab[used], minlength=lab.max() + 1)
+    return np.nonzero((lab == int(np.argmax(counts))) & used)[0].astype(np.int64)
+
+
+def _principal_axes(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c = x.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((x - c).T))
+    axes = vecs[:, ::-1].T  # rows: decreasing variance
+    if np.linalg.det(axes) < 0:
+        axes[2] = -axes[2]
+    return c, axes
+
+
+def _farthest(points: np.ndarray, k: int) -> np.ndarray:
+    """k indices spread over ``points`` by farthest-point sampling (from the first point)."""
+    k = min(k, len(points))
+    chosen = [0]
+    dist = np.linalg.norm(points - points[0], axis=1)
+    for _ in range(k - 1):
+        nxt = int(np.argmax(dist))
+        chosen.append(nxt)
+        dist = np.minimum(dist, np.linalg.norm(points - points[nxt], axis=1))
+    return np.array(chosen, dtype=np.int64)
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation by ``angle`` (rad) about the unit ``axis`` (Rodrigues)."""
+    k = axis / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking direction ``a`` onto direction ``b``."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    c = float(a @ b)
+    axis = np.cross(a, b)
+    if np.linalg.norm(axis) < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        return _axis_angle(perp, np.pi)
+    return _axis_angle(axis, float(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+class _Surface:
+    """Candidate vertices with a KD-tree and normals."""
+
+    def __init__(self, vertices: np.ndarray, normals: np.ndarray, cand: np.ndarray):
+        self.cand = cand
+        self.points = vertices[cand]
+        self.normals = normals[cand]
+        self.tree = cKDTree(self.points)
+
+    def match(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(distance, index into cand, signed distance along the normal) per point."""
+        d, j = self.tree.query(p)
+        signed = np.sum((p - self.points[j]) * self.normals[j], axis=1)
+        return d, j, signed
+
+
+def _cost(d: np.ndarray, signed: np.ndarray, trim: float, offset: float) -> float:
+    """Trimmed RMS of |distance − offset| plus the RMS depth of markers inside the skin."""
+    e = np.abs(d - offset)
+    keep = np.sort(e)[: max(3, int(np.ceil(trim * e.size)))]
+    inside = np.minimum(signed, 0.0)
+    return float(np.sqrt(np.mean(keep**2)) + np.sqrt(np.mean(inside**2)))
+
+
+def _icp(
+    p: np.ndarray, surf: _Surface, scale: float, R: np.ndarray, t: np.ndarray, *,
+    n_iter: int, trim: float, anchors: tuple[np.ndarray, np.ndarray] | None = None,
+    with_scale: bool = False, offset: float = 0.0,
+) -> tuple[float, np.ndarray, np.ndarray, float]:
+    """Trimmed ICP of markers p onto the surface; returns (scale, R, t, cost).
+
+    Rigid (``with_scale=False``): point-to-plane steps (linearised rotation, the vertex
+    normals as planes, markers ``offset`` mm outside them), which slide along smooth skin
+    where point-to-point ICP stalls.
+    With scale: point-to-point Umeyama steps, optionally with fixed anchor pairs.
+    """
+    for _ in range(n_iter):
+        q = scale * p @ R.T + t
+        d, j, _ = surf.match(q)
+        keep = d <= np.quantile(d, trim)
+        if with_scale:
+            src, dst = p[keep], surf.points[j[keep]]
+            if anchors is not None:
+                src = np.vstack([src, anchors[0]])
+                dst = np.vstack([dst, anchors[1]])
+            s_new, R_new, t_new = umeyama(src, dst, with_scale=True)
+        else:
+            qk, nk = q[keep], surf.normals[j[keep]]
+            r = np.sum((qk - surf.points[j[keep]]) * nk, axis=1) - offset
+            A = np.hstack([np.cross(qk, nk), nk])  # d r / d (omega, tau)
+            sol, *_ = np.linalg.lstsq(A, -r, rcond=None)
+            angle = float(np.linalg.norm(sol[:3]))
+            Rw = _axis_angle(sol[:3], angle) if angle > 1e-12 else np.eye(3)
+            s_new, R_new, t_new = scale, Rw @ R, Rw @ t + sol[3:]
+        moved = np.max(np.abs((s_new * p @ R_new.T + t_new) - q))
+        scale, R, t = s_new, R_new, t_new
+        if moved < 1e-4:
+            break
+    q = scale * p @ R.T + t
+    d, _, signed = surf.match(q)
+    return scale, R, t, _cost(d, signed, trim, offset)
+
+
+def propose_marker_map(
+    neutral_markers: np.ndarray,
+    labels: Sequence[str],
+    rig_neutral: np.ndarray,
+    rig_faces: np.ndarray,
+    *,
+    correspondences: Mapping[str, int] | None = None,
+    head_labels: Sequence[str] | None = None,
+    candidate_vertices: np.ndarray | None = None,
+    scale: float = 1.0,
+    estimate_scale: bool = False,
+    marker_offset_mm: float = 0.0,
+    trim: float = 0.8,
+    icp_iter: int = 40,
+    n_seeds: int = 64,
+    n_refine: int = 16,
+    far_mm: float = 10.0,
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Propose a marker-to-vertex map (module docstring).
+
+    Parameters
+    ----------
+    neutral_markers : ndarray, shape (m, 3)
+        The capture's neutral marker positions, mm (e.g. a stabilised neutral reference).
+    labels : sequence of str, length m
+        Marker labels.
+    rig_neutral : ndarray, shape (n, 3)
+        Rig neutral vertices, mm.
+    rig_faces : ndarray of int, shape (k, 3)
+        Rig triangles.
+    correspondences : mapping label -> vertex, optional
+        Named correspondences (at least 3 when given).
+    head_labels : sequence of str, optional
+        Head markers; default: labels matching :data:`HEAD_PATTERN`.
+    candidate_vertices : ndarray of int, optional
+        Vertices a marker may land on (e.g. the outer skin of the face); default the
+        largest connected component of the mesh (:func:`largest_component`).
+    scale : float
+        Scale of the automatic alignment (capture mm to rig mm).
+    estimate_scale : bool
+        Automatic alignment: finish with a similarity ICP that also fits the scale. Off by
+        default: a one-sided marker-to-surface fit is biased towards shrinking (on
+        Facial-Sing → ICT it gives 0.99 with ``trim=0.8`` but 0.92 with ``trim=1``); the
+        RBF retargeting absorbs the remaining size difference anyway.
+    marker_offset_mm : float
+        How far marker centres sit outside the skin (marker radius plus base), mm. The
+        automatic fit places the markers that far out along the normals.
+    trim : float
+        Fraction of markers kept (closest) in each ICP fit and in the cost.
+    icp_iter : int
+        ICP iterations of each refined candidate.
+    n_seeds, n_refine : int
+        Automatic alignment: seed points on the candidate surface, and how many of the
+        24 × ``n_seeds`` coarse candidates are refined.
+    far_mm : float
+        Markers farther than this from their vertex are listed in the report.
+
+    Returns
+    -------
+    rows : DataFrame
+        Columns ``marker, vertex, role, distance_mm`` (``role`` ``face`` or ``head``), in
+        the order of ``labels``; the first three are the marker-map CSV.
+    report : dict
+        ``method``, ``scale``, ``rotation``, ``translation``, ``rms_mm``,
+        ``median_mm``, ``max_mm`` (face markers), ``cost``, ``runner_up_cost``
+        (automatic only), ``duplicates`` (vertex -> labels sharing it), ``far``
+        (labels farther than ``far_mm``).
+
+    Raises
+    ------
+    InputError
+        Non-finite markers, unknown labels or vertices in the correspondences, fewer than
+        3 correspondences, or fewer than 3 face markers.
+    """
+    P = np.asarray(neutral_markers, dtype=np.float64)
+    labels = [str(x) for x in labels]
+    V = np.asarray(rig_neutral, dtype=np.float64)
+    F = np.asarray(rig_faces, dtype=np.int64)
+    if P.ndim != 2 or P.shape[1] != 3 or len(labels) != P.shape[0]:
+        raise ValueError(f"neutral_markers must be (m, 3) with m labels, got {P.shape}, "
+                         f"{len(labels)} labels")
+    bad = [lab for lab, ok in zip(labels, np.isfinite(P).all(axis=1), strict=True) if not ok]
+    if bad:
+        raise InputError(None, "neutral markers", f"markers {bad} have no neutral position",
+                         "fill the neutral reference or leave those markers out")
+    if head_labels is None:
+        head = np.array([bool(HEAD_PATTERN.search(lab)) for lab in labels])
+    else:
+        unknown = sorted(set(head_labels) - set(labels))
+        if unknown:
+            raise InputError(None, "head_labels", f"unknown markers {unknown}",
+                             f"use labels of the capture: {labels}")
+        head = np.isin(labels, list(head_labels))
+    face = ~head
+    if face.sum() < 3:
+        raise InputError(None, "markers", f"only {int(face.sum())} face markers",
+                         "a marker map needs at least 3 face markers")
+    cand = (largest_component(F, V.shape[0]) if candidate_vertices is None
+            else np.unique(np.asarray(candidate_vertices, dtype=np.int64)))
+    if cand.size < 3 or cand.min() < 0 or cand.max() >= V.shape[0]:
+        raise InputError(None, "candidate_vertices",
+                         f"need >= 3 vertex indices in 0..{V.shape[0] - 1}",
+                         "give vertices of the rig's skin")
+    surf = _Surface(V, vertex_normals(V, F), cand)
+    Pf = P[face]
+    report: dict[str, Any] = {}
+
+    if correspondences:
+        idx = {lab: i for i, lab in enumerate(labels)}
+        unknown = sorted(set(correspondences) - set(idx))
+        if unknown:
+            raise InputError(None, "correspondences", f"unknown markers {unknown}",
+                             f"use labels of the capture: {labels}")
+        vtx = np.array([int(v) for v in correspondences.values()], dtype=np.int64)
+        if (vtx < 0).any() or (vtx >= V.shape[0]).any():
+            raise InputError(None, "correspondences",
+                             f"vertex indices must be in 0..{V.shape[0] - 1}",
+                             "give 0-based vertex indices of the rig")
+        if len(vtx) < 3:
+            raise InputError(None, "correspondences", f"{len(vtx)} correspondences given",
+                             "name at least 3 (e.g. nose tip, chin, both mouth corners)")
+        src = P[[idx[lab] for lab in correspondences]]
+        dst = V[vtx]
+        s, R, t = umeyama(src, dst, with_scale=True)
+        s, R, t, cost = _icp(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
+                             anchors=(src, dst), with_scale=True, offset=marker_offset_mm)
+        report.update(method="correspondences", n_correspondences=len(vtx))
+    else:
+        # The marker patch's normal is its least-spread principal axis. Candidates: at
+        # seed points spread over the surface (farthest-point sampling), that normal
+        # turned onto the surface normal (either sign) and spun about it in 30° steps.
+        cp, ap = _principal_axes(Pf)
+        seeds = _farthest(surf.points, n_seeds)
+        coarse: list[tuple[float, float, np.ndarray, np.ndarray]] = []
+        for k in seeds:
+            nk = surf.normals[k]
+            if not np.any(nk):
+                continue
+            for sign in (1.0, -1.0):
+                R_align = _rotation_between(sign * ap[2], nk)
+                for psi in np.radians(np.arange(0, 360, 30)):
+                    R0 = _axis_angle(nk, psi) @ R_align
+                    t0 = surf.points[k] - scale * R0 @ cp
+                    cost0 = _icp(Pf, surf, scale, R0, t0, n_iter=8, trim=trim,
+                                 offset=marker_offset_mm)
+                    coarse.append((cost0[3], *cost0[:3]))
+        coarse.sort(key=lambda c: c[0])
+        best = []
+        for _, s0, R0, t0 in coarse[:n_refine]:
+            s, R, t, cost = _icp(Pf, surf, s0, R0, t0, n_iter=icp_iter, trim=trim,
+                                 offset=marker_offset_mm)
+            best.append((cost, s, R, t))
+        best.sort(key=lambda c: c[0])
+        cost, s, R, t = best[0]
+        if estimate_scale:
+            s, R, t, cost = _icp(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
+                                 with_scale=True, offset=marker_offset_mm)
+        # Runner-up: the best refined candidate that is not the same pose.
+        runner = next((c for c in best[1:]
+                       if np.degrees(np.arccos(np.clip((np.trace(c[2].T @ R) - 1) / 2, -1, 1)))
+                       > 10 or np.linalg.norm(c[3] - t) > 10), None)
+        report.update(method="automatic", n_candidates=len(coarse),
+                      runner_up_cost=None if runner is None else float(runner[0]))
+    Q = s * P @ R.T + t
+    d, j, signed = surf.match(Q)
+    vertex = surf.cand[j]
+    rows = pd.DataFrame({
+        "marker": labels,
+        "vertex": vertex.astype(np.int64),
+        "role": np.where(head, "head", "face"),
+        "distance_mm": d,
+    })
+    df = d[face]
+    dup: dict[int, list[str]] = {}
+    for lab, v in zip(labels, vertex, strict=True):
+        dup.setdefault(int(v), []).append(lab)
+    report.update(
+        scale=float(s), rotation=R.tolist(), translation=t.tolist(), cost=float(cost),
+        rms_mm=float(np.sqrt(np.mean(df**2))), median_mm=float(np.median(df)),
+        max_mm=float(np.max(df)),
+        duplicates={v: labs for v, labs in dup.items() if len(labs) > 1},
+        far=[lab for lab, dd in zip(labels, d, strict=True) if dd > far_mm],
+        inside_mm=float(np.sqrt(np.mean(np.minimum(signed[face], 0.0) ** 2))),
+    )
+    return rows, report

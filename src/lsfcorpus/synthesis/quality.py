@@ -1,0 +1,180 @@
+"""Quality of a solve, measured (issue 3 §7): what the paper only showed as pictures.
+
+Per take and mode: coefficient RMSE against ground truth (when known), marker residual in
+mm in avatar space, fraction of coefficients outside ``[l_inf, l_sup]`` and thin-shell
+energy ``Xᵀ G X``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+import pandas as pd
+
+from lsfcorpus.synthesis.solve import MODES, SolveParams, SolveResult, solve_frames
+
+__all__ = ["compare_modes", "marker_residual_mm", "peak_frame", "solve_quality"]
+
+_OUTSIDE_EPS = 1e-9  # coefficients this close to a bound count as inside
+
+
+def marker_residual_mm(
+    X: np.ndarray, targets: np.ndarray, rest: np.ndarray, basis: np.ndarray
+) -> np.ndarray:
+    """Per-frame RMS over visible markers of the 3-D residual ``||M − (B0[V] + X·B[V])||``.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n_frames, b)
+    targets : ndarray, shape (n_frames, m, 3)
+        Avatar-space markers, mm, NaN where missing.
+    rest : ndarray, shape (m, 3)
+    basis : ndarray, shape (b, m, 3)
+
+    Returns
+    -------
+    ndarray, shape (n_frames,)
+        mm; NaN for frames with NaN coefficients or no visible marker.
+    """
+    pred = rest[None] + np.einsum("fb,bmc->fmc", X, basis)
+    d2 = np.sum((np.asarray(targets) - pred) ** 2, axis=-1)  # (f, m), NaN where missing
+    ok = ~np.isnan(d2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.sqrt(np.where(ok, d2, 0.0).sum(axis=1) / ok.sum(axis=1))
+    out[np.isnan(X).any(axis=1)] = np.nan
+    return out
+
+
+def solve_quality(
+    X: np.ndarray,
+    X_true: np.ndarray | None,
+    targets: np.ndarray,
+    rest: np.ndarray,
+    basis: np.ndarray,
+    G: np.ndarray | None,
+    params: SolveParams,
+) -> dict[str, float | int | str]:
+    """Quality metrics of one take solved in one mode.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n_frames, b)
+        Solved coefficients (NaN rows = invalid frames, left out of every metric).
+    X_true : ndarray, shape (n_frames, b) or None
+        Ground-truth coefficients (demo captures), or None.
+    targets, rest, basis
+        As for :func:`lsfcorpus.synthesis.solve.solve_frames`.
+    G : ndarray, shape (b, b) or None
+        Thin-shell Gram matrix (raw, as built by ``thinshell_gram``).
+    params : SolveParams
+        Gives the mode and the bounds.
+
+    Returns
+    -------
+    dict
+        ``mode``, ``n_frames``, ``n_valid``, ``coef_rmse`` (NaN without truth),
+        ``coef_max_abs_err``, ``marker_residual_mm`` (mean over valid frames of the
+        per-frame RMS), ``marker_residual_p95_mm``, ``fraction_outside`` (of all valid
+        coefficients, outside ``[l_inf, l_sup]`` by more than 1e-9), ``thinshell_energy``
+        (mean over valid frames of ``Xᵀ G X``, mm² for the default Laplacian; NaN without
+        G).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    valid = ~np.isnan(X).any(axis=1)
+    Xv = X[valid]
+    out: dict[str, float | int | str] = {
+        "mode": params.mode,
+        "n_frames": int(X.shape[0]),
+        "n_valid": int(valid.sum()),
+    }
+    if X_true is not None and valid.any():
+        err = Xv - np.asarray(X_true, dtype=np.float64)[valid]
+        out["coef_rmse"] = float(np.sqrt(np.mean(err**2)))
+        out["coef_max_abs_err"] = float(np.max(np.abs(err)))
+    else:
+        out["coef_rmse"] = float("nan")
+        out["coef_max_abs_err"] = float("nan")
+    res = marker_residual_mm(X, targets, rest, basis)[valid]
+    out["marker_residual_mm"] = float(np.mean(res)) if res.size else float("nan")
+    out["marker_residual_p95_mm"] = float(np.percentile(res, 95)) if res.size else float("nan")
+    if Xv.size:
+        outside = (Xv < params.l_inf - _OUTSIDE_EPS) | (Xv > params.l_sup + _OUTSIDE_EPS)
+        out["fraction_outside"] = float(outside.mean())
+    else:
+        out["fraction_outside"] = float("nan")
+    if G is not None and Xv.size:
+        out["thinshell_energy"] = float(np.mean(np.einsum("fi,ij,fj->f", Xv, G, Xv)))
+    else:
+        out["thinshell_energy"] = float("nan")
+    return out
+
+
+def compare_modes(
+    take: str,
+    targets: np.ndarray,
+    rest: np.ndarray,
+    basis: np.ndarray,
+    G: np.ndarray | None,
+    params: SolveParams,
+    *,
+    X_true: np.ndarray | None = None,
+    modes: Sequence[str] = MODES,
+    return_results: bool = False,
+) -> pd.DataFrame | tuple[pd.DataFrame, dict[str, SolveResult]]:
+    """Solve one take in every mode and tabulate :func:`solve_quality`.
+
+    Parameters
+    ----------
+    take : str
+        Take name (first column of the table).
+    targets, rest, basis, G
+        As for :func:`lsfcorpus.synthesis.solve.solve_frames`. Modes that need G are
+        skipped when G is None.
+    params : SolveParams
+        Everything but the mode is shared by all modes.
+    X_true : ndarray, shape (n_frames, b), optional
+        Ground truth.
+    modes : sequence of str
+        Modes to run, in table order.
+    return_results : bool
+        Also return ``{mode: SolveResult}``.
+
+    Returns
+    -------
+    DataFrame
+        One row per mode: ``take, mode`` then the metrics, ``solve_s`` (wall time) and
+        ``iterations_mean``.
+    """
+    rows = []
+    results: dict[str, SolveResult] = {}
+    for mode in modes:
+        p = replace(params, mode=mode)
+        if p.effective_alphas[1] > 0 and G is None:
+            continue
+        t0 = time.perf_counter()
+        res = solve_frames(targets, rest, basis, G, p)
+        dt = time.perf_counter() - t0
+        q = solve_quality(res.X, X_true, targets, rest, basis, G, p)
+        q["solve_s"] = dt
+        q["iterations_mean"] = float(res.iterations[res.valid].mean()) if res.valid.any() else 0.0
+        rows.append({"take": take, **q})
+        results[mode] = res
+    df = pd.DataFrame(rows)
+    return (df, results) if return_results else df
+
+
+def peak_frame(X: np.ndarray) -> int:
+    """Index of the valid frame with the largest total activation ``Σ_j |X_j|``.
+
+    For the fig.-2-style comparison: pass the ground truth when known, else the ``both``
+    solution. Raises ValueError if no frame is valid.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    score = np.abs(X).sum(axis=1)
+    score[np.isnan(score)] = -np.inf
+    if not np.isfinite(score).any():
+        raise ValueError("no valid frame")
+    return int(np.argmax(score))

@@ -1,0 +1,125 @@
+"""Actor-to-avatar adaptation by radial basis functions (eq. 1).
+
+Read as the usual expression-cloning fit (method notes §Synthesis 1): the interpolant's
+centres are the actor's **neutral** marker positions and it is fitted so that every
+neutral marker lands exactly on its avatar vertex ``B0[V]``; it is then applied to every
+marker of every frame. Both sides must already be in millimetres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import RBFInterpolator
+
+from lsfcorpus.errors import InputError
+
+__all__ = ["Retargeter", "fit_retarget", "retarget"]
+
+
+@dataclass(frozen=True, eq=False)
+class Retargeter:
+    """A fitted actor-space → avatar-space map (eq. 1). Call it on marker frames.
+
+    Attributes
+    ----------
+    source : ndarray, shape (m, 3)
+        Actor neutral markers (the RBF centres), mm.
+    target : ndarray, shape (m, 3)
+        Avatar marker vertices ``B0[V]``, mm.
+    interpolator : scipy.interpolate.RBFInterpolator
+        The fitted interpolant.
+    """
+
+    source: np.ndarray
+    target: np.ndarray
+    interpolator: RBFInterpolator
+
+    def __call__(self, positions: np.ndarray) -> np.ndarray:
+        """Map marker positions to avatar space.
+
+        Parameters
+        ----------
+        positions : ndarray, shape (..., 3)
+            Actor-space positions, mm (e.g. ``(n_frames, m, 3)``); NaN rows stay NaN.
+
+        Returns
+        -------
+        ndarray, same shape
+            Avatar-space positions, mm.
+        """
+        x = np.asarray(positions, dtype=np.float64)
+        if x.shape[-1] != 3:
+            raise ValueError(f"positions must end in a coordinate axis of 3, got {x.shape}")
+        flat = x.reshape(-1, 3)
+        ok = ~np.isnan(flat).any(axis=1)
+        out = np.full_like(flat, np.nan)
+        if ok.any():
+            out[ok] = self.interpolator(flat[ok])
+        return out.reshape(x.shape)
+
+
+def fit_retarget(
+    source: np.ndarray,
+    target: np.ndarray,
+    *,
+    kernel: str = "cubic",
+    degree: int = 1,
+    epsilon: float | None = None,
+    smoothing: float = 0.0,
+) -> Retargeter:
+    """Fit the eq. 1 interpolant: cubic RBF φ(r) = r³ plus a linear polynomial.
+
+    ``f(x) = Σ_k w_k φ(||x − c_k||) + a·x + d`` with centres ``c_k`` the actor's neutral
+    markers, solved so that ``f(c_k) = target_k`` exactly (``smoothing=0``). This is
+    ``scipy.interpolate.RBFInterpolator(kernel="cubic", degree=1)``.
+
+    Parameters
+    ----------
+    source : ndarray, shape (m, 3)
+        Actor neutral marker positions, mm (distinct, finite, not all coplanar).
+    target : ndarray, shape (m, 3)
+        Avatar vertex positions ``B0[V]`` of the same markers, mm.
+    kernel, degree, epsilon, smoothing
+        Passed to ``RBFInterpolator``; the defaults are eq. 1. Other values exist for
+        reference checks (e.g. a Gaussian kernel with ``degree=-1``).
+
+    Returns
+    -------
+    Retargeter
+
+    Raises
+    ------
+    InputError
+        Non-finite or duplicate neutral markers (the interpolation system is singular).
+    """
+    src = np.asarray(source, dtype=np.float64)
+    tgt = np.asarray(target, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 3 or tgt.shape != src.shape:
+        raise ValueError(f"source and target must both be (m, 3), got {src.shape}, {tgt.shape}")
+    bad = np.nonzero(~np.isfinite(src).all(axis=1) | ~np.isfinite(tgt).all(axis=1))[0]
+    if bad.size:
+        raise InputError(None, "neutral markers",
+                         f"markers {bad.tolist()} have no finite neutral or vertex position",
+                         "fill the neutral reference (the marker is missing in every neutral "
+                         "frame) or drop the marker from the marker map")
+    _, first, counts = np.unique(src, axis=0, return_index=True, return_counts=True)
+    if (counts > 1).any():
+        raise InputError(None, "neutral markers",
+                         f"markers {sorted(first[counts > 1].tolist())} share a position with "
+                         "another marker",
+                         "remove duplicated markers from the capture or the marker map")
+    kw = {} if epsilon is None else {"epsilon": float(epsilon)}
+    try:
+        interp = RBFInterpolator(src, tgt, kernel=kernel, degree=degree,
+                                 smoothing=smoothing, **kw)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise InputError(None, "neutral markers", f"the RBF fit failed ({exc})",
+                         "check that the neutral markers are distinct and not coplanar") from None
+    return Retargeter(source=src.copy(), target=tgt.copy(), interpolator=interp)
+
+
+def retarget(positions: np.ndarray, source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Fit eq. 1 on (source, target) and apply it to ``positions`` (..., 3), mm."""
+    return fit_retarget(source, target)(positions)

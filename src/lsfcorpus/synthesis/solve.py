@@ -1,0 +1,832 @@
+"""Per-frame blendshape coefficients from avatar-space markers (eqs. 2–6), batched.
+
+Notation (method notes §Synthesis): f frames, m markers, b blendshapes; ``rest = B0[V]``
+(m, 3) the neutral avatar at the marker vertices, ``basis = B[V]`` (b, m, 3) the
+blendshape deltas there, flattened to ``D`` (3m, b) with row ``3k + c`` = coordinate c of
+marker k. Per frame ``Dm = targets − rest`` (eq. 2) and the objective (eq. 6) is
+
+    ||Dm − D X||² + α_thinShell · Xᵀ G X + α_bounds · E_bounds(X),
+    E_bounds(X) = Σ_j exp((l_inf − X_j) / s) + exp((X_j − l_sup) / s)          (eq. 4)
+
+with ``G = ABuᵀ ABu`` (eq. 5, :mod:`lsfcorpus.synthesis.thinshell`). Only the markers
+visible in a frame enter its data term: missing markers drop their rows (never a zero,
+never a stale value). Frames with fewer than ``min_visible`` visible markers get NaN
+coefficients and ``valid = False``.
+
+Scale conventions (so the α's are dimensionless and carry over between rigs, marker
+sets, units and frames with different visibility). With ``n_c = 3 × visible markers``,
+
+- ``κ = ||D||_F² / (3m · b)``: the mean squared marker-coordinate displacement per unit
+  coefficient (mm²) at full visibility;
+- the data term is taken **per visible coordinate**: ``||Dm − D X||² / n_c``;
+- G is rescaled to ``Ĝ = G · κ · b / trace(G)``, i.e. ``trace(Ĝ) = trace(DᵀD) / 3m``: the
+  prior has the same total curvature as the (per-coordinate) data term, so only the
+  *shape* of G matters (k_s, k_b scale out, their ratio stays);
+- the bounds energy is measured in units of κ.
+
+The objective minimised is therefore
+
+    J(X) = ||Dm − D X||² / n_c + α_thinShell · Xᵀ Ĝ X + α_bounds · κ · E_bounds(X),
+
+which for one frame is exactly eq. 6 with ``α'_thinShell = α_thinShell · n_c κ b / trace(G)``
+and ``α'_bounds = α_bounds · n_c κ``. Both α = 1 mean "as strong as the data term".
+
+Modes: ``both`` (default: eq. 6), ``bounds`` (α_thinShell = 0), ``thinshell``
+(α_bounds = 0, a linear solve), ``box`` (data term only under hard bounds
+``l_inf <= X <= l_sup``: bounded least squares, as ``scipy.optimize.lsq_linear``) and
+``none`` (plain least squares, minimum-norm if rank deficient). The smooth and box
+modes add ``ridge · κ · ||X||²`` (default 1e-9) so that shapes no visible marker and no
+prior sees stay determined; it moves a coefficient by about ridge / (its curvature), i.e.
+by nothing measurable except in such unseen directions (there: a few 1e-6).
+
+Note what eq. 4 does to a shape that no visible marker sees (and, in ``bounds`` mode, no
+G constrains): the bounds energy alone is minimal at ``(l_inf + l_sup) / 2``, so it goes
+to 0.5, not to 0. Drop such shapes from the rig or give the solve a thin-shell prior.
+
+Algorithm: the objective is strictly convex and smooth. Each frame is solved by damped
+Newton (exact Hessian ``2Q + α_b κ diag(E''(X))``, Cholesky, Armijo backtracking),
+started at the previous frame's solution (``warm_start``) or the clipped unconstrained
+solution, stopped when the Newton step is below ``tol`` in every coefficient. Once the
+steps are small (below 5 % of s, so E'' changes by less than about 5 %) the last Hessian
+factor is reused (chord steps): same optimum, ~13 % less CPU time per frame. Frames run in
+parallel in a numba kernel; each frame builds its normal equations by downdating the
+full-visibility ``DᵀD`` with its missing rows (so frames need no grouping by visibility
+pattern). ``box`` uses a primal active-set method in the same kernel style; ``none``
+groups frames by visibility pattern and calls ``numpy.linalg.lstsq`` once per pattern.
+
+Defaults (s = 0.05, α_bounds = 0.01, α_thinShell = 0.1) come from a measured sweep,
+``python benchmarks/bench_solve.py --sweep --frames 3000``: the ICT rig, 60 face markers,
+sparse true coefficients in [0, 1], markers from a basis perturbed by 10 % per marker
+(actor/avatar mismatch) plus 0.3 mm noise, 3 % missing. Coefficient RMSE / marker
+residual / fraction outside [0, 1]: ``none`` 5.0 / 0.45 mm / 55 %, ``box`` 0.29 / 0.50 mm
+/ 0 %, ``thinshell`` (α 0.1) 0.28 / 0.52 mm / 50 %, ``bounds`` (s 0.05, α 0.01) 0.28 /
+0.70 mm / 0 %, ``both`` at the defaults 0.20 / 0.72 mm / 0.2 %. Along α_thinShell, in
+``both``, RMSE falls (0.24, 0.22, 0.20, 0.18 for 0.01, 0.03, 0.1, 0.3) while the residual
+grows (0.70, 0.70, 0.72, 0.78 mm): 0.1 is the knee, not the minimum. Smaller α_bounds or s
+lower the RMSE of this synthetic truth (which lives in [0, 1] by construction) further;
+s = 0.05 and α_bounds = 0.01 keep the bounds soft (0.2 % outside) without tuning to it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from lsfcorpus.errors import InputError
+
+__all__ = [
+    "MODES",
+    "SolveParams",
+    "SolveResult",
+    "bounds_energy",
+    "frame_objective",
+    "objective_scales",
+    "solve_frames",
+]
+
+MODES = ("both", "bounds", "thinshell", "box", "none")
+
+_FM = {"nsz", "arcp", "contract", "reassoc"}  # fastmath without nnan/ninf: NaN checks stay
+_EXP_CAP = 100.0  # exponent cap in E_bounds: never reached near any optimum (see _energy)
+_CHORD = 0.05  # reuse the Hessian factor after steps below _CHORD * s (E'' changes < ~5 %)
+
+
+@dataclass(frozen=True)
+class SolveParams:
+    """Parameters of the solve (see the module docstring for the scale conventions).
+
+    Attributes
+    ----------
+    mode : str
+        One of ``both``, ``bounds``, ``thinshell``, ``box``, ``none``.
+    l_inf, l_sup : float
+        Coefficient bounds of eq. 4 (and the hard bounds of ``box``).
+    s : float
+        Softness of the bounds energy, in coefficient units.
+    alpha_bounds, alpha_thinshell : float
+        Dimensionless weights (module docstring).
+    max_iter : int
+        Newton (or active-set) iterations per frame at most.
+    tol : float
+        Convergence: largest Newton step component, coefficient units. Newton converges
+        quadratically, so the error after the last step is of order ``tol²``.
+    min_visible : float
+        Fewer visible markers than this gives an invalid (NaN) frame. A value below 1 is a
+        fraction of the markers, 1 or more a count.
+    ridge : float
+        Relative Tikhonov term of the smooth and box modes (module docstring).
+    warm_start : bool
+        Start each frame from the previous frame's solution (within a block of consecutive
+        frames; the first frame of a block, or every frame if False, from the clipped
+        unconstrained solution). The optimum is unique, so this changes the result only
+        within ``tol``. Measured on synthetic ICT takes (benchmarks/bench_solve.py): 6.1
+        Newton iterations per frame in take order, 9.3 with the frames shuffled, 12.0
+        without warm start (the clipped least-squares start is poor when the basis is
+        ill-conditioned; a solution of another frame of the take is a better guess).
+    """
+
+    mode: str = "both"
+    l_inf: float = 0.0
+    l_sup: float = 1.0
+    s: float = 0.05
+    alpha_bounds: float = 0.01
+    alpha_thinshell: float = 0.1
+    max_iter: int = 100
+    tol: float = 1e-6
+    min_visible: float = 0.5
+    ridge: float = 1e-9
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        def bad(field: str, problem: str, fix: str) -> InputError:
+            return InputError(None, f"solve.{field}", problem, fix)
+
+        if self.mode not in MODES:
+            raise bad("mode", f"unknown mode {self.mode!r}", f"use one of {', '.join(MODES)}")
+        if not np.isfinite(self.l_inf) or not np.isfinite(self.l_sup) or self.l_inf >= self.l_sup:
+            raise bad("l_inf", f"need finite l_inf < l_sup, got {self.l_inf}, {self.l_sup}",
+                      "set e.g. l_inf: 0.0 and l_sup: 1.0")
+        if not self.s > 0:
+            raise bad("s", f"softness must be > 0, got {self.s}", "set s, e.g. 0.05")
+        for name in ("alpha_bounds", "alpha_thinshell", "ridge"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise bad(name, f"must be a finite number >= 0, got {v}", f"set {name} >= 0")
+        if self.max_iter < 1:
+            raise bad("max_iter", f"must be >= 1, got {self.max_iter}", "set max_iter, e.g. 100")
+        if not self.tol > 0:
+            raise bad("tol", f"must be > 0, got {self.tol}", "set tol, e.g. 1e-9")
+        if not self.min_visible >= 0:
+            raise bad("min_visible", f"must be >= 0, got {self.min_visible}",
+                      "give a fraction of the markers (< 1) or a count (>= 1)")
+
+    @property
+    def effective_alphas(self) -> tuple[float, float]:
+        """(α_bounds, α_thinShell) after the mode switches terms off (box/none: both 0)."""
+        if self.mode == "both":
+            return self.alpha_bounds, self.alpha_thinshell
+        if self.mode == "bounds":
+            return self.alpha_bounds, 0.0
+        if self.mode == "thinshell":
+            return 0.0, self.alpha_thinshell
+        return 0.0, 0.0
+
+    def min_markers(self, n_markers: int) -> int:
+        """``min_visible`` as a marker count for ``n_markers`` markers (at least 1)."""
+        if self.min_visible < 1:
+            return max(1, int(np.ceil(self.min_visible * n_markers)))
+        return int(self.min_visible)
+
+
+@dataclass(frozen=True, eq=False)
+class SolveResult:
+    """Coefficients of a take and per-frame diagnostics.
+
+    Attributes
+    ----------
+    X : ndarray, shape (n_frames, b)
+        Coefficients; NaN in invalid frames.
+    residual_mm : ndarray, shape (n_frames,)
+        RMS over visible markers of the 3-D marker residual ``||Dm_k − (D X)_k||``, mm,
+        avatar space; NaN in invalid frames.
+    n_visible : ndarray of int64, shape (n_frames,)
+        Visible markers per frame.
+    valid : ndarray of bool, shape (n_frames,)
+        Frames solved (enough visible markers).
+    iterations : ndarray of int64, shape (n_frames,)
+        Newton / active-set iterations used (0 for ``none`` and invalid frames).
+    converged : ndarray of bool, shape (n_frames,)
+        The stopping test was met (always True for ``none``; False for invalid frames).
+    """
+
+    X: np.ndarray
+    residual_mm: np.ndarray
+    n_visible: np.ndarray
+    valid: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+
+
+def bounds_energy(X: np.ndarray, l_inf: float, l_sup: float, s: float) -> np.ndarray:
+    """``E_bounds`` of eq. 4, summed over the last axis.
+
+    Parameters
+    ----------
+    X : ndarray, shape (..., b)
+        Coefficients.
+    l_inf, l_sup, s : float
+        Bounds and softness.
+
+    Returns
+    -------
+    ndarray, shape (...)
+        ``Σ_j exp((l_inf − X_j)/s) + exp((X_j − l_sup)/s)``.
+
+    Examples
+    --------
+    >>> float(bounds_energy(np.array([0.0, 1.0]), 0.0, 1.0, 0.1).round(6))
+    2.000091
+    """
+    X = np.asarray(X, dtype=np.float64)
+    return (np.exp((l_inf - X) / s) + np.exp((X - l_sup) / s)).sum(axis=-1)
+
+
+def _flat_basis(basis: np.ndarray) -> np.ndarray:
+    """(b, m, 3) -> D (3m, b), row 3k + c."""
+    return np.ascontiguousarray(basis.transpose(1, 2, 0).reshape(-1, basis.shape[0]))
+
+
+def objective_scales(basis: np.ndarray, G: np.ndarray | None) -> tuple[float, float]:
+    """The module docstring's scales: ``(κ in mm², g = b / trace(G))`` so ``Ĝ/κ = g·G``.
+
+    ``g`` is 0 when G is None or has zero trace.
+    """
+    basis = np.asarray(basis, dtype=np.float64)
+    b = basis.shape[0]
+    kappa = float(np.sum(basis**2)) / (basis.shape[1] * 3 * b)
+    if G is None:
+        return kappa, 0.0
+    tr = float(np.trace(G))
+    return kappa, (b / tr if tr > 0 else 0.0)
+
+
+def frame_objective(
+    x: np.ndarray,
+    dm: np.ndarray,
+    D: np.ndarray,
+    G: np.ndarray | None,
+    params: SolveParams,
+    kappa: float,
+    g_scale: float,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Objective J (module docstring), gradient and Hessian for one frame, in plain numpy.
+
+    The reference implementation the batched kernel is tested against, and what the
+    per-frame baseline of benchmarks/bench_solve.py minimises. J is divided by κ.
+
+    Parameters
+    ----------
+    x : ndarray, shape (b,)
+    dm : ndarray, shape (n_c,)
+        ``Dm`` at the visible coordinates, mm.
+    D : ndarray, shape (n_c, b)
+        The basis rows of the visible coordinates, mm.
+    G : ndarray, shape (b, b) or None
+    params : SolveParams
+        Smooth modes only (``both``, ``bounds``, ``thinshell``).
+    kappa, g_scale : float
+        From :func:`objective_scales` (full-visibility basis).
+
+    Returns
+    -------
+    J : float
+    grad : ndarray, shape (b,)
+    hess : ndarray, shape (b, b)
+    """
+    a_b, a_t = params.effective_alphas
+    n_c = dm.shape[0]
+    r = D @ x - dm
+    w = 1.0 / (n_c * kappa)
+    J = w * float(r @ r) + params.ridge * float(x @ x)
+    grad = 2 * w * (D.T @ r) + 2 * params.ridge * x
+    hess = 2 * w * (D.T @ D) + 2 * params.ridge * np.eye(x.size)
+    if a_t > 0 and G is not None:
+        Gs = a_t * g_scale * np.asarray(G)
+        J += float(x @ Gs @ x)
+        grad = grad + 2 * Gs @ x
+        hess = hess + 2 * Gs
+    if a_b > 0:
+        e1 = np.exp((params.l_inf - x) / params.s)
+        e2 = np.exp((x - params.l_sup) / params.s)
+        J += a_b * float(np.sum(e1 + e2))
+        grad = grad + a_b * (e2 - e1) / params.s
+        hess = hess + np.diag(a_b * (e1 + e2) / params.s**2)
+    return J, grad, hess
+
+
+# --------------------------------------------------------------------------- kernels
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _chol(H: np.ndarray, n: int) -> bool:  # pragma: no cover - compiled
+    """In-place lower Cholesky of H[:n, :n] (row-major, lower triangle read and written).
+
+    Left-looking; four rows share each pass over row j (register blocking: at b ≈ 50 the
+    loop overheads, not the flops, dominate). False if H is not positive definite.
+    """
+    for j in range(n):
+        rj = H[j]
+        s = rj[j]
+        for k in range(j):
+            s -= rj[k] * rj[k]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        rj[j] = d
+        inv = 1.0 / d
+        i = j + 1
+        while i + 4 <= n:
+            r0 = H[i]
+            r1 = H[i + 1]
+            r2 = H[i + 2]
+            r3 = H[i + 3]
+            t0 = r0[j]
+            t1 = r1[j]
+            t2 = r2[j]
+            t3 = r3[j]
+            for k in range(j):
+                v = rj[k]
+                t0 -= r0[k] * v
+                t1 -= r1[k] * v
+                t2 -= r2[k] * v
+                t3 -= r3[k] * v
+            r0[j] = t0 * inv
+            r1[j] = t1 * inv
+            r2[j] = t2 * inv
+            r3[j] = t3 * inv
+            i += 4
+        while i < n:
+            ri = H[i]
+            t = ri[j]
+            for k in range(j):
+                t -= ri[k] * rj[k]
+            ri[j] = t * inv
+            i += 1
+    return True
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _chol_solve(L: np.ndarray, n: int, r: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
+    """Solve (L Lᵀ) out = r using the factor in L[:n, :n]."""
+    for i in range(n):
+        t = r[i]
+        for k in range(i):
+            t -= L[i, k] * out[k]
+        out[i] = t / L[i, i]
+    for i in range(n - 1, -1, -1):
+        out[i] = out[i] / L[i, i]
+        xi = out[i]
+        for k in range(i):
+            out[k] -= L[i, k] * xi
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _normal_eq(i, Cm, vis, D, QD, P, kappa, Q, c):  # pragma: no cover
+    """Q = D_visᵀD_vis/(n_c κ) + P and c = D_visᵀ Dm_vis/(n_c κ) for frame i; returns n_c.
+
+    ``Cm[i]`` is ``D_visᵀ Dm_vis`` (computed for all frames at once by BLAS). D_visᵀD_vis
+    is the full-visibility ``QD`` downdated by the missing rows (or built from the
+    visible rows when most are missing); only the lower triangle is computed.
+    """
+    m = vis.shape[1]
+    b = D.shape[1]
+    n_vis = 0
+    for k in range(m):
+        if vis[i, k]:
+            n_vis += 1
+    if 2 * n_vis >= m:  # downdate the full-visibility normal matrix
+        for p in range(b):
+            for q in range(p + 1):
+                Q[p, q] = QD[p, q]
+        for k in range(m):
+            if not vis[i, k]:
+                for r in range(3 * k, 3 * k + 3):
+                    for p in range(b):
+                        drp = D[r, p]
+                        for q in range(p + 1):
+                            Q[p, q] -= drp * D[r, q]
+    else:  # build from the visible rows
+        for p in range(b):
+            for q in range(p + 1):
+                Q[p, q] = 0.0
+        for k in range(m):
+            if vis[i, k]:
+                for r in range(3 * k, 3 * k + 3):
+                    for p in range(b):
+                        drp = D[r, p]
+                        for q in range(p + 1):
+                            Q[p, q] += drp * D[r, q]
+    n_c = 3 * n_vis
+    w = 1.0 / (n_c * kappa)
+    for p in range(b):
+        c[p] = Cm[i, p] * w
+        for q in range(p + 1):
+            v = Q[p, q] * w + P[p, q]
+            Q[p, q] = v
+            Q[q, p] = v
+    return n_c
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _energy(x, Q, c, Qx, E1, E2, alpha_b, lo, hi, s):  # pragma: no cover
+    """J = xᵀQx − 2cᵀx + α_b Σ (E1 + E2); fills Qx and the exponentials E1, E2 at x.
+
+    The exponents are capped at _EXP_CAP: that only lowers J where it is astronomically
+    larger than at the start of the frame, so no such point is ever accepted.
+    """
+    b = x.shape[0]
+    val = 0.0
+    for p in range(b):
+        t = 0.0
+        for q in range(b):
+            t += Q[p, q] * x[q]
+        Qx[p] = t
+        val += x[p] * (t - 2.0 * c[p])
+    if alpha_b > 0.0:
+        inv_s = 1.0 / s
+        e = 0.0
+        for p in range(b):
+            e1 = np.exp(min((lo - x[p]) * inv_s, _EXP_CAP))
+            e2 = np.exp(min((x[p] - hi) * inv_s, _EXP_CAP))
+            E1[p] = e1
+            E2[p] = e2
+            e += e1 + e2
+        val += alpha_b * e
+    return val
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _residual(i, Dm, vis, D, x):  # pragma: no cover
+    """RMS over visible markers of the 3-D residual, mm."""
+    m = vis.shape[1]
+    b = D.shape[1]
+    acc = 0.0
+    n = 0
+    for k in range(m):
+        if vis[i, k]:
+            n += 1
+            for r in range(3 * k, 3 * k + 3):
+                t = -Dm[i, r]
+                for p in range(b):
+                    t += D[r, p] * x[p]
+                acc += t * t
+    return np.sqrt(acc / n)
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _start_ls(Q, c, H, x, b, lo, hi, clip):  # pragma: no cover
+    """x = Q⁻¹c (the unconstrained quadratic minimiser), clipped into [lo, hi] if asked."""
+    for p in range(b):
+        for q in range(p + 1):
+            H[p, q] = Q[p, q]
+    if _chol(H, b):
+        _chol_solve(H, b, c, x)
+    else:
+        for p in range(b):
+            x[p] = 0.5 * (lo + hi)
+    if clip:
+        for p in range(b):
+            x[p] = min(max(x[p], lo), hi)
+
+
+@nb.njit(parallel=True, cache=True, fastmath=_FM)
+def _solve_smooth(Dm, Cm, vis, valid, D, QD, P, kappa, alpha_b, lo, hi, s, max_iter, tol,
+                  n_chunks, warm, X, resid, iters, conv):  # pragma: no cover
+    f = Dm.shape[0]
+    b = D.shape[1]
+    for ch in nb.prange(n_chunks):
+        Q = np.empty((b, b))
+        H = np.empty((b, b))
+        c = np.empty(b)
+        x = np.empty(b)
+        xt = np.empty(b)
+        g = np.empty(b)
+        d = np.empty(b)
+        Qx = np.empty(b)
+        E1 = np.empty(b)
+        E2 = np.empty(b)
+        Qxt = np.empty(b)
+        E1t = np.empty(b)
+        E2t = np.empty(b)
+        prev = np.empty(b)
+        have_prev = False
+        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
+            if not valid[i]:
+                for p in range(b):
+                    X[i, p] = np.nan
+                resid[i] = np.nan
+                iters[i] = 0
+                conv[i] = False
+                continue
+            _normal_eq(i, Cm, vis, D, QD, P, kappa, Q, c)
+            # Start at the previous frame's solution (consecutive frames of a take are
+            # alike, and any frame's solution beats the clipped least-squares guess when
+            # the basis is ill-conditioned), else at the clipped unconstrained minimiser.
+            if warm and have_prev and alpha_b > 0.0:
+                for p in range(b):
+                    x[p] = prev[p]
+            else:
+                _start_ls(Q, c, H, x, b, lo, hi, alpha_b > 0.0)
+            f0 = _energy(x, Q, c, Qx, E1, E2, alpha_b, lo, hi, s)
+            done = False
+            it = 0
+            inv_s = 1.0 / s
+            last = np.inf  # largest coefficient change of the previous step
+            while it < max_iter:
+                it += 1
+                for p in range(b):
+                    g[p] = 2.0 * (Qx[p] - c[p])
+                if alpha_b > 0.0:
+                    for p in range(b):
+                        g[p] += alpha_b * (E2[p] - E1[p]) * inv_s
+                # Near the optimum the Hessian hardly changes (E'' moves by a factor
+                # exp(|Δx|/s)): reuse its factor when the last step was below _CHORD·s.
+                if last > _CHORD * s:
+                    for p in range(b):
+                        for q in range(p + 1):
+                            H[p, q] = 2.0 * Q[p, q]
+                    if alpha_b > 0.0:
+                        for p in range(b):
+                            H[p, p] += alpha_b * (E1[p] + E2[p]) * inv_s * inv_s
+                    if not _chol(H, b):
+                        break
+                _chol_solve(H, b, g, d)
+                step = 0.0
+                dec = 0.0
+                for p in range(b):
+                    d[p] = -d[p]
+                    step = max(step, abs(d[p]))
+                    dec += g[p] * d[p]
+                if step <= tol or alpha_b == 0.0:
+                    # Quadratic regime (or a quadratic objective): take the full step.
+                    for p in range(b):
+                        x[p] += d[p]
+                    done = True
+                    break
+                t = 1.0
+                ft = f0
+                for _ in range(60):
+                    for p in range(b):
+                        xt[p] = x[p] + t * d[p]
+                    ft = _energy(xt, Q, c, Qxt, E1t, E2t, alpha_b, lo, hi, s)
+                    if ft <= f0 + 1e-4 * t * dec:
+                        break
+                    t *= 0.5
+                for p in range(b):
+                    x[p] = xt[p]
+                    Qx[p] = Qxt[p]
+                    E1[p] = E1t[p]
+                    E2[p] = E2t[p]
+                f0 = ft
+                # A damped step means the model is off: refactor next time.
+                last = t * step if t == 1.0 else np.inf
+                if t * step <= tol:
+                    done = t >= 0.25  # not converged if the line search collapsed
+                    break
+            for p in range(b):
+                X[i, p] = x[p]
+                prev[p] = x[p]
+            have_prev = done
+            resid[i] = _residual(i, Dm, vis, D, x)
+            iters[i] = it
+            conv[i] = done
+
+
+@nb.njit(parallel=True, cache=True, fastmath=_FM)
+def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, max_iter, n_chunks, warm, X, resid,
+               iters, conv):  # pragma: no cover
+    """Primal active-set method for min xᵀQx − 2cᵀx, lo <= x <= hi (Q positive definite)."""
+    f = Dm.shape[0]
+    b = D.shape[1]
+    for ch in nb.prange(n_chunks):
+        Q = np.empty((b, b))
+        H = np.empty((b, b))
+        c = np.empty(b)
+        x = np.empty(b)
+        r = np.empty(b)
+        y = np.empty(b)
+        state = np.empty(b, dtype=np.int8)  # 0 free, -1 at lo, +1 at hi
+        free = np.empty(b, dtype=np.int64)
+        prev = np.empty(b)
+        have_prev = False
+        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
+            if not valid[i]:
+                for p in range(b):
+                    X[i, p] = np.nan
+                resid[i] = np.nan
+                iters[i] = 0
+                conv[i] = False
+                continue
+            _normal_eq(i, Cm, vis, D, QD, P, kappa, Q, c)
+            _start_ls(Q, c, H, x, b, lo, hi, True)
+            if warm and have_prev:
+                # The previous frame's solution, if it is the lower (feasible) start.
+                if _energy(prev, Q, c, y, r, r, 0.0, lo, hi, 1.0) < _energy(
+                        x, Q, c, y, r, r, 0.0, lo, hi, 1.0):
+                    for p in range(b):
+                        x[p] = prev[p]
+            cmax = 0.0
+            for p in range(b):
+                cmax = max(cmax, abs(c[p]))
+                if x[p] <= lo:
+                    x[p] = lo
+                    state[p] = -1
+                elif x[p] >= hi:
+                    x[p] = hi
+                    state[p] = 1
+                else:
+                    state[p] = 0
+            eps = 1e-13 * (1.0 + cmax)
+            done = False
+            it = 0
+            while it < max_iter:
+                it += 1
+                nf = 0
+                for p in range(b):
+                    if state[p] == 0:
+                        free[nf] = p
+                        nf += 1
+                if nf > 0:
+                    for a in range(nf):
+                        pa = free[a]
+                        t = c[pa]
+                        for q in range(b):
+                            if state[q] != 0:
+                                t -= Q[pa, q] * x[q]
+                        r[a] = t
+                        for a2 in range(nf):
+                            H[a, a2] = Q[pa, free[a2]]
+                    if not _chol(H, nf):
+                        break
+                    _chol_solve(H, nf, r, y)
+                    # Step towards the subproblem minimiser, stopping at the first bound.
+                    alpha = 1.0
+                    block = -1
+                    side = 0
+                    for a in range(nf):
+                        pa = free[a]
+                        dx = y[a] - x[pa]
+                        if y[a] < lo and dx < 0.0:
+                            ta = (lo - x[pa]) / dx
+                            if ta < alpha:
+                                alpha, block, side = ta, pa, -1
+                        elif y[a] > hi and dx > 0.0:
+                            ta = (hi - x[pa]) / dx
+                            if ta < alpha:
+                                alpha, block, side = ta, pa, 1
+                    for a in range(nf):
+                        pa = free[a]
+                        x[pa] = x[pa] + alpha * (y[a] - x[pa])
+                    if block >= 0:
+                        x[block] = lo if side < 0 else hi
+                        state[block] = side
+                        continue
+                # Subproblem optimal: check the multipliers of the bound coefficients.
+                worst = -1
+                worst_v = eps
+                for p in range(b):
+                    if state[p] != 0:
+                        gp = 0.0
+                        for q in range(b):
+                            gp += Q[p, q] * x[q]
+                        gp -= c[p]  # half the gradient
+                        v = -gp if state[p] < 0 else gp
+                        if v > worst_v:
+                            worst_v, worst = v, p
+                if worst < 0:
+                    done = True
+                    break
+                state[worst] = 0
+            for p in range(b):
+                X[i, p] = x[p]
+                prev[p] = x[p]
+            have_prev = done
+            resid[i] = _residual(i, Dm, vis, D, x)
+            iters[i] = it
+            conv[i] = done
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def _check_inputs(targets, rest, basis, G):
+    T = np.asarray(targets, dtype=np.float64)
+    R = np.asarray(rest, dtype=np.float64)
+    B = np.asarray(basis, dtype=np.float64)
+    if T.ndim != 3 or T.shape[2] != 3:
+        raise ValueError(f"targets must be (n_frames, m, 3), got {T.shape}")
+    m = T.shape[1]
+    if R.shape != (m, 3):
+        raise ValueError(f"rest must be ({m}, 3), got {R.shape}")
+    if B.ndim != 3 or B.shape[1:] != (m, 3):
+        raise ValueError(f"basis must be (b, {m}, 3), got {B.shape}")
+    if not (np.isfinite(R).all() and np.isfinite(B).all()):
+        raise ValueError("rest and basis must be finite")
+    if G is not None:
+        G = np.asarray(G, dtype=np.float64)
+        if G.shape != (B.shape[0], B.shape[0]):
+            raise ValueError(f"G must be ({B.shape[0]}, {B.shape[0]}), got {G.shape}")
+        if not np.isfinite(G).all():
+            raise ValueError("G must be finite")
+    return T, R, B, G
+
+
+def _solve_none(Dm, vis, valid, D, X, resid):
+    """Plain least squares, one lstsq per visibility pattern."""
+    rows_vis = np.repeat(vis, 3, axis=1)  # (f, 3m)
+    idx = np.nonzero(valid)[0]
+    if idx.size == 0:
+        return
+    packed = np.packbits(vis[idx], axis=1)
+    _, inv = np.unique(packed, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    order = np.argsort(inv, kind="stable")
+    splits = np.flatnonzero(np.diff(inv[order])) + 1
+    # Many tiny lstsq calls: a multi-threaded BLAS only adds contention (20x slower when
+    # the machine is busy), so run them single-threaded.
+    with threadpool_limits(limits=1, user_api="blas"):
+        for grp in np.split(order, splits):  # one lstsq per visibility pattern
+            frames = idx[grp]
+            rows = rows_vis[frames[0]]
+            cols = np.nonzero(rows)[0]
+            rhs = Dm[np.ix_(frames, cols)]
+            sol, *_ = np.linalg.lstsq(D[rows], rhs.T, rcond=None)
+            X[frames] = sol.T
+            r = (D[rows] @ sol).T - rhs
+            resid[frames] = np.sqrt((r**2).sum(axis=1) / (cols.size // 3))
+
+
+def solve_frames(
+    targets: np.ndarray,
+    rest: np.ndarray,
+    basis: np.ndarray,
+    G: np.ndarray | None,
+    params: SolveParams | None = None,
+) -> SolveResult:
+    """Solve every frame of a take for its blendshape coefficients (eqs. 2–6).
+
+    Parameters
+    ----------
+    targets : ndarray, shape (n_frames, m, 3)
+        Retargeted markers in avatar space, mm, NaN where missing.
+    rest : ndarray, shape (m, 3)
+        ``B0[V]``: the neutral avatar at the marker vertices, mm.
+    basis : ndarray, shape (b, m, 3)
+        ``B[V]``: the blendshape deltas at the marker vertices, mm.
+    G : ndarray, shape (b, b) or None
+        Thin-shell Gram matrix (eq. 5); required when the mode uses it.
+    params : SolveParams, optional
+        Default ``SolveParams()``.
+
+    Returns
+    -------
+    SolveResult
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> basis = rng.normal(size=(4, 10, 3)); rest = np.zeros((10, 3))
+    >>> X = np.array([[0.2, 0.0, 0.7, 0.4]])
+    >>> targets = rest + np.einsum("fb,bmc->fmc", X, basis)
+    >>> res = solve_frames(targets, rest, basis, None, SolveParams(mode="none"))
+    >>> bool(np.allclose(res.X, X))
+    True
+    """
+    params = SolveParams() if params is None else params
+    T, R, B, G = _check_inputs(targets, rest, basis, G)
+    f, m = T.shape[:2]
+    b = B.shape[0]
+    a_b, a_t = params.effective_alphas
+    if a_t > 0 and G is None:
+        raise InputError(None, "solve.mode",
+                         f"mode {params.mode!r} uses the thin-shell energy but no G was given",
+                         "build G with thinshell_gram (or use mode 'bounds', 'box' or 'none')")
+    vis = ~np.isnan(T).any(axis=-1)
+    n_visible = vis.sum(axis=1).astype(np.int64)
+    valid = n_visible >= params.min_markers(m)
+    D = _flat_basis(B)
+    Dm = np.ascontiguousarray((T - R[None]).reshape(f, 3 * m))
+    X = np.full((f, b), np.nan)
+    resid = np.full(f, np.nan)
+    iters = np.zeros(f, dtype=np.int64)
+    conv = np.zeros(f, dtype=bool)
+    if f == 0:
+        return SolveResult(X, resid, n_visible, valid, iters, conv)
+    if params.mode == "none":
+        _solve_none(Dm, vis, valid, D, X, resid)
+        conv[valid] = True
+        return SolveResult(X, resid, n_visible, valid, iters, conv)
+    kappa, g_scale = objective_scales(B, G)
+    if not kappa > 0:
+        raise ValueError("the basis is zero at every marker: nothing to solve for")
+    P = params.ridge * np.eye(b)
+    if a_t > 0:
+        P = P + a_t * g_scale * 0.5 * (G + G.T)
+    QD = D.T @ D
+    vis_c = np.ascontiguousarray(vis)
+    # D_visᵀ Dm_vis for every frame in one BLAS call: the missing coordinates are set to 0
+    # only here, where a zero contributes nothing; they never enter the normal matrix.
+    Cm = np.where(np.repeat(vis, 3, axis=1), Dm, 0.0) @ D
+    n_chunks = int(min(f, 16 * nb.get_num_threads()))
+    if params.mode == "box":
+        _solve_box(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(params.l_inf), float(params.l_sup),
+                   int(max(params.max_iter, 4 * b)), n_chunks, params.warm_start, X, resid,
+                   iters, conv)
+    else:
+        _solve_smooth(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(a_b), float(params.l_inf),
+                      float(params.l_sup), float(params.s), int(params.max_iter),
+                      float(params.tol), n_chunks, params.warm_start, X, resid, iters, conv)
+    return SolveResult(X, resid, n_visible, valid, iters, conv)

@@ -1,0 +1,109 @@
+"""Model files: round trips (no pickle), versions recorded, atomic writes, clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hmmlearn.hmm import GMMHMM
+
+import lsfcorpus
+from lsfcorpus.annotation.composite import build_composite
+from lsfcorpus.annotation.decode import annotate
+from lsfcorpus.annotation.discriminative import annotate_discriminative, train_discriminative
+from lsfcorpus.annotation.features import fit_feature_scaler
+from lsfcorpus.annotation.gmmhmm import FastGMMHMM, model_parameters
+from lsfcorpus.annotation.persist import load_model, save_model
+from lsfcorpus.annotation.train import TrainResult, train_class_model
+from lsfcorpus.errors import InputError
+
+
+def trained(rng, shift=0.0, n_mix=2) -> TrainResult:
+    X = rng.normal(shift, 1.0, (200, 3))
+    return train_class_model([X[:100], X[100:]], n_states=2, n_mix=n_mix, seeds=(0,),
+                             n_iter=10, class_name=f"c{shift}")
+
+
+def same_model(a, b):
+    for k, v in model_parameters(a).items():
+        np.testing.assert_array_equal(getattr(b, k), v, err_msg=k)
+    assert (a.n_components, a.n_mix, a.covariance_type) == (b.n_components, b.n_mix,
+                                                            b.covariance_type)
+
+
+def test_train_result_round_trip(rng, tmp_path):
+    res = trained(rng)
+    path = save_model(tmp_path / "joy.npz", res)
+    back = load_model(path)
+    assert isinstance(back, TrainResult) and isinstance(back.model, FastGMMHMM)
+    same_model(res.model, back.model)
+    np.testing.assert_array_equal(back.model.covar_floor, res.model.covar_floor)
+    for f in ("log_likelihood", "converged", "history", "seed", "warnings", "fallback",
+              "status", "class_name", "n_frames", "n_states", "n_mix", "repairs", "bic",
+              "attempts"):
+        assert getattr(back, f) == getattr(res, f), f
+    X = rng.normal(size=(30, 3))
+    assert np.array_equal(back.model.predict(X), res.model.predict(X))
+
+
+def test_composite_round_trip_decodes_the_same(rng, tmp_path):
+    models = {"joy": trained(rng, 0.0).model, "neutral_joy": trained(rng, 3.0, n_mix=1).model}
+    scaler = fit_feature_scaler([rng.normal(size=(50, 3))])
+    comp = build_composite(models, prob_out=0.02, scaler=scaler, frame_step=2)
+    back = load_model(save_model(tmp_path / "composite.npz", comp))
+    same_model(comp.model, back.model)
+    assert back.state_class.tolist() == comp.state_class.tolist()
+    assert (back.classes, back.prob_out, back.frame_step, back.padded) == (
+        comp.classes, comp.prob_out, comp.frame_step, comp.padded)
+    X = rng.normal(size=(40, 3))
+    a, b = annotate(comp, X), annotate(back, X)
+    assert a.label.tolist() == b.label.tolist()
+    np.testing.assert_array_equal(a.confidence, b.confidence)
+
+
+def test_scaler_and_discriminative_round_trip(rng, tmp_path):
+    X = [rng.normal(size=(60, 4)), rng.normal(1.0, 1.0, (60, 4))]
+    y = [np.full(60, "neutral", dtype=object), np.full(60, "joy", dtype=object)]
+    m = train_discriminative(X, y)
+    back = load_model(save_model(tmp_path / "disc.npz", m))
+    np.testing.assert_array_equal(back.coef, m.coef)
+    assert back.classes == m.classes and back.n_train == m.n_train
+    T = rng.normal(size=(25, 4))
+    assert annotate_discriminative(m, T).label.tolist() == annotate_discriminative(
+        back, T).label.tolist()
+    sc = load_model(save_model(tmp_path / "scaler.npz", m.scaler))
+    np.testing.assert_array_equal(sc.transform(T), m.scaler.transform(T))
+
+
+def test_plain_gmmhmm_and_versions_recorded(rng, tmp_path):
+    stock = GMMHMM(n_components=2, n_mix=1, init_params="")
+    stock.n_features = 2
+    stock.startprob_ = np.array([0.3, 0.7])
+    stock.transmat_ = np.array([[0.9, 0.1], [0.2, 0.8]])
+    stock.weights_ = np.ones((2, 1))
+    stock.means_ = rng.normal(size=(2, 1, 2))
+    stock.covars_ = np.ones((2, 1, 2))
+    path = save_model(tmp_path / "m.npz", stock)
+    back = load_model(path)
+    same_model(stock, back)
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["__meta__"]))
+    assert meta["lsfcorpus_version"] == lsfcorpus.__version__
+    assert meta["kind"] == "gmmhmm" and meta["format_version"] == 1
+    assert "hmmlearn_version" in meta
+
+
+def test_errors_and_atomicity(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        load_model(tmp_path / "missing.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(InputError, match="readable"):
+        load_model(tmp_path / "junk.npz")
+    np.savez(tmp_path / "other.npz", a=np.ones(3))
+    with pytest.raises(InputError, match="metadata"):
+        load_model(tmp_path / "other.npz")
+    with pytest.raises(TypeError, match="cannot save"):
+        save_model(tmp_path / "bad.npz", object())
+    assert not (tmp_path / "bad.npz").exists()
+    assert not list(tmp_path.glob(".*part*"))

@@ -1,0 +1,35 @@
+"""Fixtures shared by every wing's tests."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+#: The shared data folder (ICT rig, real captures), beside the repository.
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
+
+#: Seed of every test RNG; override with LSFCORPUS_SEED.
+SEED = int(os.environ.get("LSFCORPUS_SEED", "20160601"))
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    """Print the seed so a failing run can be repeated."""
+    return f"lsfcorpus test seed: {SEED} (set LSFCORPUS_SEED to change)"
+
+
+@pytest.fixture
+def shared_dir() -> Path:
+    """The /work/shared folder (resolved), or skip the test when it is absent."""
+    path = SHARED.resolve()
+    if not (path / "data").is_dir():
+        pytest.skip(f"shared data folder not found at {path}")
+    return path
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    """A freshly seeded random generator."""
+    return np.random.default_rng(SEED)

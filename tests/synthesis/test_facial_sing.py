@@ -1,0 +1,91 @@
+"""The real capture end to end (issue 3 §8): Facial-Sing.c3d onto the ICT rig, 3,000 frames.
+
+read → stabilise (root-* head markers) → fill gaps → neutral → propose_marker_map onto
+ICT (cm → mm) → RBF retarget (eq. 1) → solve (eqs. 2–6, default ``both`` mode).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lsfcorpus.io.markers import read_c3d
+from lsfcorpus.io.rig import load_rig
+from lsfcorpus.synthesis.mapping import propose_marker_map
+from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
+from lsfcorpus.synthesis.retarget import fit_retarget
+from lsfcorpus.synthesis.solve import SolveParams, solve_frames
+from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
+from lsfcorpus.synthesis.thinshell import thinshell_gram
+
+pytestmark = pytest.mark.shared
+
+SHARED = (Path(__file__).resolve().parents[2] / ".." / "shared").resolve()
+
+
+@pytest.fixture(scope="module")
+def capture():
+    path = SHARED / "data" / "real-captures" / "Facial-Sing.c3d"
+    if not path.is_file():
+        pytest.skip(f"{path} not found")
+    m = read_c3d(path)
+    # 'Unlabeled1' is a nearly empty slot (99 % missing): not a marker of the face.
+    keep = np.isnan(m.positions[..., 0]).mean(axis=0) < 0.5
+    return m.select([lab for lab, k in zip(m.labels, keep, strict=True) if k])
+
+
+def test_head_markers_are_found_without_names(capture):
+    idx = choose_rigid_markers(capture.positions, n=6)
+    assert sorted(capture.labels[i] for i in idx) == [f"root-{k}" for k in range(1, 7)]
+
+
+def test_facial_sing_through_the_whole_synthesis(capture, tmp_path):
+    m = capture
+    assert m.rate == 100.0 and m.n_frames == 3000 and m.n_markers == 37
+    missing = np.isnan(m.positions[..., 0]).mean()
+    assert 0.002 < missing < 0.05  # ~3 % with the empty slot, 0.7 % without it
+    head = [i for i, lab in enumerate(m.labels) if lab.startswith("root-")]
+    face = [i for i, lab in enumerate(m.labels) if not lab.startswith("root-")]
+    raw_centroid = np.nanmean(m.positions[:, head], axis=1)
+    raw_motion = np.nanmax(raw_centroid, axis=0) - np.nanmin(raw_centroid, axis=0)
+    assert raw_motion.max() > 50.0  # tens of mm of head motion (measured: ~120-140 mm)
+
+    st = stabilise(m.positions, head)
+    res = st.residual_mm
+    print(f"rigid residual: median {np.median(res):.2f} mm, 95th pct "
+          f"{np.percentile(res, 95):.2f} mm, max {res.max():.2f} mm")
+    assert np.isfinite(res).all()
+    assert np.median(res) < 1.0 and np.percentile(res, 95) < 4.0  # measured 0.53 / 3.0
+    head_after = np.nanmean(st.positions[:, head], axis=1)
+    assert (np.nanmax(head_after, axis=0) - np.nanmin(head_after, axis=0)).max() < 10.0
+
+    filled = fill_gaps(st.positions, m.rate, 0.1)
+    assert np.isnan(filled[..., 0]).mean() < missing
+    ref = neutral_reference([NeutralTake("Facial-Sing", "other", filled)])
+    assert ref.method == "quietest-frames" and ref.missing.size == 0
+
+    rig = load_rig(SHARED / "data" / "ict-facekit", neutral="generic_neutral_mesh.obj",
+                   units="cm", cache_dir=tmp_path)
+    rows, rep = propose_marker_map(ref.pose, m.labels, rig.neutral, rig.faces,
+                                   marker_offset_mm=3.0)
+    print("marker map:", {k: rep[k] for k in ("method", "median_mm", "max_mm", "cost",
+                                              "runner_up_cost")})
+    assert list(rows.loc[rows["role"] == "head", "marker"]) == [m.labels[i] for i in head]
+    assert rep["median_mm"] < 6.0 and not rep["duplicates"]
+    vf = rows.loc[rows["role"] == "face", "vertex"].to_numpy()
+    # The face markers land on the face (ICT: face vertices are 0..9408), in front.
+    assert (vf < 9409).all() and (rig.neutral[vf, 2] > 0).all()
+
+    rt = fit_retarget(ref.pose[face], rig.neutral[vf])
+    targets = rt(filled[:, face])
+    G = thinshell_gram(rig.neutral, rig.faces, rig.deltas, vf, 1.0, 1.0)
+    out = solve_frames(targets, rig.neutral[vf], rig.deltas[:, vf], G, SolveParams())
+    print(f"solve: {out.valid.sum()} valid frames, residual median "
+          f"{np.median(out.residual_mm):.2f} mm, iterations {out.iterations.mean():.1f}")
+    assert out.valid.all() and np.isfinite(out.X).all() and out.converged.all()
+    assert np.median(out.residual_mm) < 5.0
+    assert np.mean((out.X < -0.1) | (out.X > 1.1)) < 0.01
+    # The face moves (singing): the solve is not stuck at the neutral.
+    assert np.percentile(np.abs(out.X).sum(axis=1), 90) > 0.5

@@ -1,0 +1,82 @@
+"""Marker-map proposal: Umeyama from correspondences, automatic coarse alignment."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lsfcorpus.errors import InputError
+from lsfcorpus.synthesis.mapping import (
+    largest_component,
+    propose_marker_map,
+    umeyama,
+    vertex_normals,
+)
+
+
+def test_umeyama_recovers_a_similarity(rng, rotations):
+    p = rng.normal(size=(10, 3))
+    R = rotations(rng)
+    s, Rk, t = umeyama(p, 1.7 * p @ R.T + [1.0, 2.0, 3.0])
+    assert s == pytest.approx(1.7) and np.allclose(Rk, R) and np.allclose(t, [1, 2, 3])
+    _, Rm, _ = umeyama(p, p * [-1, 1, 1])  # a mirror image: still a proper rotation
+    assert np.linalg.det(Rm) == pytest.approx(1.0)
+
+
+def _markers_on_mesh(rng, rotations, mesh, n=20):
+    v, f = mesh(60, 80)
+    front = np.nonzero((v[:, 2] > 40) & (np.abs(v[:, 1]) < 80))[0]
+    idx = np.sort(rng.choice(front, n, replace=False))
+    normals = vertex_normals(v, f)
+    R = rotations(rng)
+    # Markers 3 mm off the skin (marker radius), the capture in its own frame.
+    pts = (v[idx] + 3.0 * normals[idx]) @ R.T + rng.uniform(-500, 500, 3)
+    return v, f, idx, pts
+
+
+def test_with_correspondences_recovers_the_vertices(rng, rotations, mesh):
+    v, f, idx, pts = _markers_on_mesh(rng, rotations, mesh)
+    labels = [f"m{k}" for k in range(len(idx))]
+    corr = {labels[k]: int(idx[k]) for k in (0, 7, 13, 19)}
+    rows, rep = propose_marker_map(pts * 1.1, labels, v, f, correspondences=corr)
+    assert rep["method"] == "correspondences"
+    # The 3 mm marker offset makes the face look a little larger than its skin.
+    assert rep["scale"] == pytest.approx(1 / 1.1, rel=0.05)
+    assert (rows["vertex"].to_numpy() == idx).mean() >= 0.9
+    assert list(rows.columns) == ["marker", "vertex", "role", "distance_mm"]
+
+
+def test_automatic_alignment_recovers_the_vertices(rng, rotations, mesh):
+    v, f, idx, pts = _markers_on_mesh(rng, rotations, mesh)
+    labels = [f"m{k}" for k in range(len(idx))]
+    rows, rep = propose_marker_map(pts, labels, v, f, marker_offset_mm=3.0)
+    assert rep["method"] == "automatic"
+    assert (rows["vertex"].to_numpy() == idx).mean() >= 0.9
+    assert rep["median_mm"] < 4.0  # markers sit 3 mm off the skin
+    assert rep["inside_mm"] < 0.5
+    assert rep["runner_up_cost"] is None or rep["runner_up_cost"] > rep["cost"]
+
+
+def test_roles_and_errors(rng, rotations, mesh):
+    v, f, idx, pts = _markers_on_mesh(rng, rotations, mesh, n=6)
+    labels = ["root-1", "head_L", "forehead_C", "a", "b", "c"]
+    corr = {lab: int(i) for lab, i in zip(labels[2:], idx[2:], strict=True)}
+    rows, _ = propose_marker_map(pts, labels, v, f, correspondences=corr)
+    assert list(rows["role"]) == ["head", "head", "face", "face", "face", "face"]
+    rows, _ = propose_marker_map(pts, labels, v, f, correspondences=corr, head_labels=["a"])
+    assert list(rows["role"]).count("head") == 1
+    with pytest.raises(InputError, match="at least 3"):
+        propose_marker_map(pts, labels, v, f, correspondences={"a": 1, "b": 2})
+    with pytest.raises(InputError, match="unknown markers"):
+        propose_marker_map(pts, labels, v, f, correspondences={"zz": 1, "a": 2, "b": 3})
+    bad = pts.copy()
+    bad[4] = np.nan
+    with pytest.raises(InputError, match="no neutral position"):
+        propose_marker_map(bad, labels, v, f)
+
+
+def test_largest_component_drops_separate_parts(mesh):
+    v, f = mesh()
+    v2 = np.vstack([v, v[:3] + 500.0])
+    f2 = np.vstack([f, [[len(v), len(v) + 1, len(v) + 2]]])
+    np.testing.assert_array_equal(largest_component(f2, len(v2)), np.unique(f))

@@ -1,0 +1,67 @@
+"""Per-take, per-mode quality metrics and the mode comparison table."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lsfcorpus.synthesis.quality import (
+    compare_modes,
+    marker_residual_mm,
+    peak_frame,
+    solve_quality,
+)
+from lsfcorpus.synthesis.solve import MODES, SolveParams
+
+
+@pytest.fixture
+def take(toy, rng):
+    v, f, deltas, markers = toy
+    rest, basis = v[markers], deltas[:, markers]
+    X = rng.uniform(0, 1, (30, basis.shape[0]))
+    targets = rest + np.einsum("fb,bmc->fmc", X, basis)
+    return rest, basis, X, targets
+
+
+def test_metrics_on_known_answers(take, rng):
+    rest, basis, X, targets = take
+    G = np.diag(np.arange(1.0, basis.shape[0] + 1))
+    p = SolveParams()
+    q = solve_quality(X, X, targets, rest, basis, G, p)
+    assert q["coef_rmse"] == 0.0 and q["marker_residual_mm"] < 1e-12
+    assert q["fraction_outside"] == 0.0
+    assert q["thinshell_energy"] == pytest.approx(np.mean(np.sum(X**2 * np.diag(G), axis=1)))
+    Y = X.copy()
+    Y[:, 0] += 0.5  # some outside [0, 1], a known error, a known marker offset
+    Y[2] = np.nan  # an invalid frame is left out
+    t = targets.copy()
+    t[0, 1] = np.nan
+    q = solve_quality(Y, X, t, rest, basis, None, p)
+    assert q["n_valid"] == 29 and np.isnan(q["thinshell_energy"])
+    assert q["coef_rmse"] == pytest.approx(0.5 / np.sqrt(basis.shape[0]))
+    assert q["fraction_outside"] == pytest.approx(np.mean(np.delete(X[:, 0], 2) > 0.5)
+                                                  / basis.shape[0])
+    expected = np.linalg.norm(0.5 * basis[0], axis=1)  # (m,)
+    res = marker_residual_mm(Y, t, rest, basis)
+    assert res[1] == pytest.approx(np.sqrt(np.mean(expected**2)))
+    assert res[0] == pytest.approx(np.sqrt(np.mean(np.delete(expected, 1) ** 2)))
+    assert np.isnan(res[2])
+    assert np.isnan(solve_quality(X, None, targets, rest, basis, G, p)["coef_rmse"])
+
+
+def test_compare_modes_table(take, toy):
+    rest, basis, X, targets = take
+    v, f, deltas, markers = toy
+    from lsfcorpus.synthesis.thinshell import thinshell_gram
+
+    G = thinshell_gram(v, f, deltas, markers)
+    df, results = compare_modes("t1", targets, rest, basis, G, SolveParams(), X_true=X,
+                                return_results=True)
+    assert list(df["mode"]) == list(MODES) and set(results) == set(MODES)
+    assert {"take", "coef_rmse", "marker_residual_mm", "fraction_outside",
+            "thinshell_energy", "solve_s", "iterations_mean"} <= set(df.columns)
+    none = df.set_index("mode").loc["none"]
+    assert none["coef_rmse"] < 1e-6  # noiseless: plain least squares is exact
+    no_g = compare_modes("t1", targets, rest, basis, None, SolveParams())
+    assert list(no_g["mode"]) == ["bounds", "box", "none"]
+    assert peak_frame(X) == int(np.argmax(X.sum(axis=1)))

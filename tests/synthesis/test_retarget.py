@@ -1,0 +1,53 @@
+"""Eq. 1: RBF retargeting from actor neutral markers to avatar marker vertices."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.kernel_ridge import KernelRidge
+
+from lsfcorpus.errors import InputError
+from lsfcorpus.synthesis.retarget import fit_retarget, retarget
+
+
+def test_neutral_markers_land_exactly_on_their_vertices(rng):
+    src = rng.normal(size=(40, 3)) * 50
+    tgt = src * 0.9 + rng.normal(size=(40, 3)) * 5 + [0, 100, 0]
+    f = fit_retarget(src, tgt)
+    np.testing.assert_allclose(f(src), tgt, atol=1e-8)
+    frames = np.stack([src, src + 1.0, src])
+    frames[1, 3] = np.nan
+    out = f(frames)
+    assert out.shape == frames.shape
+    assert np.isnan(out[1, 3]).all() and np.isfinite(np.delete(out[1], 3, axis=0)).all()
+    np.testing.assert_allclose(out[2], tgt, atol=1e-8)
+    np.testing.assert_allclose(retarget(frames[2], src, tgt), tgt, atol=1e-8)
+
+
+def test_affine_maps_are_reproduced_everywhere(rng):
+    """The linear polynomial term makes the interpolant exact on affine maps."""
+    A = np.eye(3) * 1.3 + rng.normal(size=(3, 3)) * 0.1
+    b = np.array([10.0, -5.0, 3.0])
+    src = rng.normal(size=(30, 3)) * 40
+    f = fit_retarget(src, src @ A.T + b)
+    x = rng.normal(size=(7, 11, 3)) * 60
+    np.testing.assert_allclose(f(x), x @ A.T + b, atol=1e-6)
+
+
+def test_gaussian_variant_matches_kernel_ridge_in_the_interpolation_limit(rng):
+    """STYLE §2.9: Gaussian RBF without polynomial == KernelRidge(rbf) as alpha -> 0."""
+    src = rng.normal(size=(25, 3))
+    tgt = np.sin(src) + src[:, [1, 2, 0]]
+    eps = 0.7  # RBFInterpolator: exp(-(eps r)^2); KernelRidge: exp(-gamma r^2)
+    f = fit_retarget(src, tgt, kernel="gaussian", degree=-1, epsilon=eps)
+    kr = KernelRidge(alpha=1e-10, kernel="rbf", gamma=eps**2).fit(src, tgt)
+    x = rng.normal(size=(50, 3))
+    np.testing.assert_allclose(f(x), kr.predict(x), atol=1e-4)
+
+
+def test_bad_neutral_markers_raise():
+    src = np.arange(15.0).reshape(5, 3) ** 1.5
+    with pytest.raises(InputError, match="no finite"):
+        fit_retarget(np.where(np.arange(5)[:, None] == 2, np.nan, src), src)
+    with pytest.raises(InputError, match="share a position"):
+        fit_retarget(np.vstack([src, src[:1]]), np.vstack([src, src[:1]]))

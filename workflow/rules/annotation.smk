@@ -1,0 +1,165 @@
+# Annotation (paper 2.3): segment IE takes -> per-class GMM-HMMs -> composite (eqs. 7-9) -> labels.
+
+
+rule segment:
+    input:
+        coefficients="results/solve/{actor}/{take}.parquet",
+        annotation=annotation_path,
+    output:
+        "results/segment/{actor}/{take}.parquet",
+    params:
+        n_states=config["segment"]["n_states"],
+        n_mix=config["segment"]["n_mix"],
+        n_iter=config["segment"]["n_iter"],
+        seed=config["seed"],
+        tier=config["annotation_tier"],
+        emotion=emotion_of,
+        annotation=optional_input("annotation", "annotation"),
+    log:
+        "logs/segment/{actor}/{take}.log",
+    benchmark:
+        "logs/benchmarks/segment/{actor}/{take}.tsv"
+    shell:
+        "lsfcorpus segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
+        " --tier {params.tier} --n-states {params.n_states} --n-mix {params.n_mix}"
+        " --n-iter {params.n_iter} --seed {params.seed} --out {output} 2> {log}"
+
+
+def train_inputs(wildcards):
+    """Coefficients and IE segmentations of every take training a model set, and its scaler."""
+    takes = training_takes(wildcards.model_set)
+    return {
+        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
+        "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
+        "scaler": f"results/models/{wildcards.model_set}/scaler.npz",
+    }
+
+
+def scaler_inputs(wildcards):
+    """Coefficients of every IE take training a model set."""
+    takes = training_takes(wildcards.model_set)
+    return [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes]
+
+
+rule features:
+    input:
+        scaler_inputs,
+    output:
+        "results/models/{model_set}/scaler.npz",
+    log:
+        "logs/features/{model_set}.log",
+    shell:
+        "lsfcorpus features --coefficients {input} --out {output} 2> {log}"
+
+
+rule train:
+    input:
+        unpack(train_inputs),
+    output:
+        "results/models/{model_set}/{cls}.npz",
+    params:
+        n_states=config["train"]["n_states"],
+        n_mix=config["train"]["n_mix"],
+        n_seeds=config["train"]["n_seeds"],
+        n_iter=config["train"]["n_iter"],
+        frame_step=config["train"]["frame_step"],
+        seed=config["seed"],
+    log:
+        "logs/train/{model_set}/{cls}.log",
+    benchmark:
+        "logs/benchmarks/train/{model_set}/{cls}.tsv"
+    resources:
+        mem_mb=3000,
+    shell:
+        "lsfcorpus train --class {wildcards.cls} --scaler {input.scaler}"
+        " --coefficients {input.coefficients}"
+        " --segments {input.segments} --n-states {params.n_states} --n-mix {params.n_mix}"
+        " --n-seeds {params.n_seeds} --n-iter {params.n_iter} --frame-step {params.frame_step}"
+        " --seed {params.seed} --out {output} 2> {log}"
+
+
+rule composite:
+    input:
+        models=expand("results/models/{{model_set}}/{cls}.npz", cls=CLASSES),
+        scaler="results/models/{model_set}/scaler.npz",
+    output:
+        "results/models/{model_set}/composite.npz",
+    params:
+        prob_out=config["composite"]["prob_out"],
+        frame_step=config["train"]["frame_step"],
+    log:
+        "logs/composite/{model_set}.log",
+    benchmark:
+        "logs/benchmarks/composite/{model_set}.tsv"
+    shell:
+        "lsfcorpus composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
+        " --frame-step {params.frame_step} --out {output} 2> {log}"
+
+
+rule discriminative:
+    input:
+        unpack(train_inputs),
+    output:
+        "results/models/{model_set}/discriminative.npz",
+    params:
+        prob_out=config["composite"]["prob_out"],
+        frame_step=config["train"]["frame_step"],
+        seed=config["seed"],
+    log:
+        "logs/discriminative/{model_set}.log",
+    benchmark:
+        "logs/benchmarks/discriminative/{model_set}.tsv"
+    shell:
+        "lsfcorpus train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
+        " --segments {input.segments} --prob-out {params.prob_out}"
+        " --frame-step {params.frame_step} --seed {params.seed} --out {output} 2> {log}"
+
+
+rule annotate:
+    input:
+        coefficients="results/solve/{actor}/{take}.parquet",
+        composite="results/models/{model_set}/composite.npz",
+        discriminative="results/models/{model_set}/discriminative.npz",
+        annotation=annotation_path,
+    output:
+        "results/annotate/{model_set}/{actor}/{take}.parquet",
+    params:
+        tier=config["annotation_tier"],
+        labels=" ".join(EMOTIONS + ["neutral"]),
+        annotation=optional_input("annotation", "annotation"),
+    log:
+        "logs/annotate/{model_set}/{actor}/{take}.log",
+    benchmark:
+        "logs/benchmarks/annotate/{model_set}/{actor}/{take}.tsv"
+    shell:
+        "lsfcorpus annotate {input.coefficients} --composite {input.composite}"
+        " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
+        " --labels {params.labels} --out {output} 2> {log}"
+
+
+def evaluate_inputs(wildcards):
+    """Annotations of every scored take, per model set, and the manual labels."""
+    files = []
+    for model_set in MODEL_SETS:
+        files += [f"results/annotate/{model_set}/{t.actor}/{t.take}.parquet"
+                  for t in scored_takes(model_set)]
+    return {"annotations": files, "segments": [
+        f"results/segment/{t.actor}/{t.take}.parquet" for t in takes_of(take_type="IE")]}
+
+
+rule evaluate:
+    input:
+        unpack(evaluate_inputs),
+    output:
+        metrics="reports/metrics.json",
+        folder=directory("results/evaluation"),
+    params:
+        emotions=" ".join(EMOTIONS),
+    log:
+        "logs/evaluate.log",
+    benchmark:
+        "logs/benchmarks/evaluate.tsv"
+    shell:
+        "lsfcorpus evaluate {input.annotations} --segments {input.segments}"
+        " --emotions {params.emotions}"
+        " --out-dir {output.folder} --metrics {output.metrics} 2> {log}"

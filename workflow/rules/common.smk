@@ -1,0 +1,131 @@
+# Validation, discovery of actors and takes, and input functions. No rule bodies here.
+from pathlib import Path
+
+from snakemake.utils import validate
+
+from lsfcorpus.io.captures import discover_takes
+
+
+validate(config, schema="../schemas/config.schema.yaml", set_default=True)
+
+EMOTIONS = list(config["emotions"])
+CLASSES = EMOTIONS + [f"neutral_{e}" for e in EMOTIONS]
+TAKES = {(t.actor, t.take): t for t in discover_takes(config["captures"], EMOTIONS)}
+ACTORS = sorted({a for a, _ in TAKES})
+# Model sets: 'pooled' trains on every actor's IE takes; 'loao-<actor>' leaves that actor out.
+MODEL_SETS = ["pooled"] + ([f"loao-{a}" for a in ACTORS] if len(ACTORS) > 1 else [])
+RIG = Path(config["rig"])
+RIG_FILES = sorted(str(p) for p in RIG.glob("*.obj")) if RIG.is_dir() else []
+
+
+wildcard_constraints:
+    actor="|".join(ACTORS),
+    take="[A-Za-z0-9][A-Za-z0-9_.-]*",
+    model_set="|".join(MODEL_SETS),
+    cls="|".join(CLASSES),
+
+
+def takes_of(actor=None, take_type=None, emotion=None):
+    """Takes filtered by actor, take type and emotion, sorted."""
+    return [
+        t
+        for (a, _), t in sorted(TAKES.items())
+        if (actor is None or a == actor)
+        and (take_type is None or t.take_type == take_type)
+        and (emotion is None or t.emotion == emotion)
+    ]
+
+
+def capture_path(wildcards):
+    """Marker file of one take."""
+    return str(TAKES[(wildcards.actor, wildcards.take)].path)
+
+
+def annotation_path(wildcards):
+    """Manual annotation of one take, or nothing."""
+    ann = TAKES[(wildcards.actor, wildcards.take)].annotation
+    return [str(ann)] if ann else []
+
+
+def truth_path(wildcards):
+    """Ground-truth table beside a demo take, or nothing."""
+    p = TAKES[(wildcards.actor, wildcards.take)].path.with_suffix(".truth.parquet")
+    return [str(p)] if p.is_file() else []
+
+
+def marker_map_path(wildcards):
+    """An actor's own marker_map.csv if present, else the config's."""
+    own = Path(config["captures"]) / wildcards.actor / "marker_map.csv"
+    return str(own) if own.is_file() else config["marker_map"]
+
+
+def neutral_specs(wildcards):
+    """take:type:annotation triples telling 'lsfcorpus neutral' what each input is."""
+    return " ".join(f"{t.take}:{t.take_type}:{t.annotation or ''}" for t in takes_of(wildcards.actor))
+
+
+def optional_input(flag, key):
+    """A params function giving '--flag <path>' when the optional input ``key`` exists."""
+
+    def _arg(wildcards, input):
+        files = getattr(input, key)
+        files = [files] if isinstance(files, str) else list(files)
+        return f"--{flag} {files[0]}" if files else ""
+
+    return _arg
+
+
+def emotion_of(wildcards):
+    """Nominal emotion of a take ('' for other takes)."""
+    return TAKES[(wildcards.actor, wildcards.take)].emotion or ""
+
+
+def take_meta(wildcards):
+    """Take type and nominal emotion for the CLI."""
+    t = TAKES[(wildcards.actor, wildcards.take)]
+    return {"take_type": t.take_type, "emotion": t.emotion or ""}
+
+
+def training_actors(model_set):
+    """Actors whose IE takes train a model set."""
+    if model_set == "pooled":
+        return ACTORS
+    held_out = model_set.removeprefix("loao-")
+    return [a for a in ACTORS if a != held_out]
+
+
+def training_takes(model_set, emotion=None):
+    """IE takes training a model set (all emotions, or one)."""
+    return [t for a in training_actors(model_set) for t in takes_of(a, "IE", emotion)]
+
+
+def scored_takes(model_set):
+    """Takes a model set annotates: every take for 'pooled', the held-out actor's SE takes otherwise."""
+    if model_set == "pooled":
+        return takes_of()
+    return takes_of(model_set.removeprefix("loao-"), "SE")
+
+
+def corpus_specs(wildcards):
+    """actor:take:type:emotion for every take, in the order of corpus_inputs."""
+    return " ".join(f"{t.actor}:{t.take}:{t.take_type}:{t.emotion or ''}" for t in takes_of())
+
+
+def config_json(wildcards):
+    """The resolved config as compact JSON, shell-quoted, recorded in the manifest."""
+    import json
+    import shlex
+
+    return shlex.quote(json.dumps(config, sort_keys=True, separators=(",", ":")))
+
+
+def get_final_output():
+    """Everything 'rule all' builds."""
+    out = [
+        "results/corpus/MANIFEST.json",
+        "reports/evaluation.html",
+        "reports/metrics.json",
+    ]
+    for t in takes_of():
+        out += [f"results/elan/{t.actor}/{t.take}.eaf", f"results/animation/{t.actor}/{t.take}.glb"]
+    return out

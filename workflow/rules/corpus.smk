@@ -1,0 +1,144 @@
+# Corpus (frames + segments Parquet), synthesis quality table, manifest and the HTML report.
+
+
+def corpus_inputs(wildcards):
+    """Per-take coefficients and pooled annotations, in one order."""
+    takes = takes_of()
+    return {
+        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
+        "annotations": [f"results/annotate/pooled/{t.actor}/{t.take}.parquet" for t in takes],
+    }
+
+
+rule corpus:
+    input:
+        unpack(corpus_inputs),
+        rig=RIG_FILES,
+    output:
+        frames=directory("results/corpus/frames"),
+        segments="results/corpus/segments.parquet",
+    params:
+        rig=config["rig"],
+        neutral=config["rig_neutral"],
+        units=config["rig_units"],
+        specs=corpus_specs,
+    log:
+        "logs/corpus.log",
+    benchmark:
+        "logs/benchmarks/corpus.tsv"
+    resources:
+        mem_mb=4000,
+    shell:
+        "lsfcorpus corpus --coefficients {input.coefficients} --annotations {input.annotations}"
+        " --specs {params.specs} --rig {params.rig} --rig-neutral {params.neutral}"
+        " --rig-units {params.units} --frames {output.frames} --segments {output.segments}"
+        " 2> {log}"
+
+
+def segment_of(wildcards):
+    """The IE segmentation of a take, or nothing for other take types."""
+    t = TAKES[(wildcards.actor, wildcards.take)]
+    return [f"results/segment/{t.actor}/{t.take}.parquet"] if t.take_type == "IE" else []
+
+
+rule elan:
+    input:
+        annotations="results/annotate/pooled/{actor}/{take}.parquet",
+        segments=segment_of,
+        capture=capture_path,
+    output:
+        "results/elan/{actor}/{take}.eaf",
+    params:
+        tier=config["annotation_tier"],
+        labels=" ".join(EMOTIONS + ["neutral"]),
+        review=config["annotate"]["review_confidence"],
+        segments=optional_input("segments", "segments"),
+    log:
+        "logs/elan/{actor}/{take}.log",
+    shell:
+        "lsfcorpus elan {input.annotations} {params.segments} --capture {input.capture}"
+        " --tier {params.tier} --labels {params.labels} --review-below {params.review}"
+        " --participant {wildcards.actor} --out {output} 2> {log}"
+
+
+rule export:
+    input:
+        coefficients="results/solve/{actor}/{take}.parquet",
+        rig=RIG_FILES,
+    output:
+        glb="results/animation/{actor}/{take}.glb",
+        csv="results/animation/{actor}/{take}.arkit.csv",
+    params:
+        rig=config["rig"],
+        neutral=config["rig_neutral"],
+        units=config["rig_units"],
+    log:
+        "logs/export/{actor}/{take}.log",
+    benchmark:
+        "logs/benchmarks/export/{actor}/{take}.tsv"
+    shell:
+        "lsfcorpus export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
+        " --rig-units {params.units} --glb {output.glb} --csv {output.csv} 2> {log}"
+
+
+rule quality_table:
+    input:
+        tables=[f"results/quality/{t.actor}/{t.take}.csv" for t in TAKES.values()],
+        peaks=[f"results/quality/{t.actor}/{t.take}.peak.json" for t in TAKES.values()],
+        rig=RIG_FILES,
+    output:
+        table="results/quality/synthesis_quality.csv",
+        figure="results/quality/modes.png",
+    params:
+        rig=config["rig"],
+        neutral=config["rig_neutral"],
+        units=config["rig_units"],
+    log:
+        "logs/quality_table.log",
+    shell:
+        "lsfcorpus quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
+        " --rig-neutral {params.neutral} --rig-units {params.units}"
+        " --out {output.table} --figure {output.figure} 2> {log}"
+
+
+rule report:
+    input:
+        frames="results/corpus/frames",
+        segments="results/corpus/segments.parquet",
+        metrics="reports/metrics.json",
+        evaluation="results/evaluation",
+        quality="results/quality/synthesis_quality.csv",
+        modes="results/quality/modes.png",
+        manifest="results/corpus/MANIFEST.json",
+    output:
+        "reports/evaluation.html",
+    log:
+        "logs/report.log",
+    shell:
+        "lsfcorpus report --results results --out {output} 2> {log}"
+
+
+rule manifest:
+    input:
+        frames="results/corpus/frames",
+        segments="results/corpus/segments.parquet",
+        metrics="reports/metrics.json",
+        quality="results/quality/synthesis_quality.csv",
+        captures=[str(t.path) for t in TAKES.values()],
+        annotations=[str(t.annotation) for t in TAKES.values() if t.annotation],
+        marker_maps=sorted({marker_map_path(t) for t in TAKES.values()}),
+        rig=RIG_FILES,
+        elan=[f"results/elan/{t.actor}/{t.take}.eaf" for t in TAKES.values()],
+        animation=[f"results/animation/{t.actor}/{t.take}.glb" for t in TAKES.values()],
+    output:
+        "results/corpus/MANIFEST.json",
+    params:
+        config_json=config_json,
+    log:
+        "logs/manifest.log",
+    shell:
+        "lsfcorpus manifest --corpus results/corpus"
+        " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"
+        " --outputs {input.metrics} {input.quality} {input.elan} {input.animation}"
+        " --config-json {params.config_json}"
+        " --out {output} 2> {log}"

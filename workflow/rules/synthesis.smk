@@ -1,0 +1,158 @@
+# Synthesis (paper 2.2): read -> stabilise -> neutral per actor -> retarget (eq. 1) -> solve (eqs. 2-6).
+
+
+rule stabilise:
+    input:
+        capture=capture_path,
+        marker_map=marker_map_path,
+    output:
+        "results/stabilise/{actor}/{take}.parquet",
+    params:
+        max_gap_s=config["stabilise"]["max_gap_s"],
+        lowpass_hz=config["stabilise"]["lowpass_hz"],
+        order=config["stabilise"]["filter_order"],
+        n_rigid=config["stabilise"]["n_rigid"],
+        csv_units=config["markers"]["csv_units"],
+    log:
+        "logs/stabilise/{actor}/{take}.log",
+    benchmark:
+        "logs/benchmarks/stabilise/{actor}/{take}.tsv"
+    resources:
+        mem_mb=2000,
+    shell:
+        "lsfcorpus stabilise {input.capture} --marker-map {input.marker_map} --out {output}"
+        " --max-gap-s {params.max_gap_s} --lowpass-hz {params.lowpass_hz}"
+        " --filter-order {params.order} --n-rigid {params.n_rigid} --csv-units {params.csv_units}"
+        " 2> {log}"
+
+
+def neutral_inputs(wildcards):
+    """Every stabilised take of the actor, with the annotations that exist."""
+    takes = takes_of(wildcards.actor)
+    return {
+        "takes": [f"results/stabilise/{t.actor}/{t.take}.parquet" for t in takes],
+        "annotations": [str(t.annotation) for t in takes if t.annotation],
+    }
+
+
+rule neutral:
+    input:
+        unpack(neutral_inputs),
+    output:
+        "results/neutral/{actor}.json",
+    params:
+        take=config["neutral"]["take"],
+        quiet=config["neutral"]["quiet_fraction"],
+        tier=config["annotation_tier"],
+        specs=neutral_specs,
+    log:
+        "logs/neutral/{actor}.log",
+    benchmark:
+        "logs/benchmarks/neutral/{actor}.tsv"
+    shell:
+        "lsfcorpus neutral {input.takes} --specs {params.specs} --neutral-take {params.take}"
+        " --quiet-fraction {params.quiet} --tier {params.tier} --out {output} 2> {log}"
+
+
+rule thinshell:
+    input:
+        rig=RIG_FILES,
+        marker_map=marker_map_path,
+    output:
+        "results/rig/{actor}/thinshell.npz",
+    params:
+        rig=config["rig"],
+        neutral=config["rig_neutral"],
+        units=config["rig_units"],
+        k_s=config["solve"]["k_s"],
+        k_b=config["solve"]["k_b"],
+    log:
+        "logs/thinshell/{actor}.log",
+    benchmark:
+        "logs/benchmarks/thinshell/{actor}.tsv"
+    resources:
+        mem_mb=4000,
+    shell:
+        "lsfcorpus thinshell --rig {params.rig} --rig-neutral {params.neutral}"
+        " --rig-units {params.units} --marker-map {input.marker_map} --k-s {params.k_s}"
+        " --k-b {params.k_b} --out {output} 2> {log}"
+
+
+rule retarget:
+    input:
+        stabilised="results/stabilise/{actor}/{take}.parquet",
+        neutral="results/neutral/{actor}.json",
+        rig=RIG_FILES,
+        marker_map=marker_map_path,
+    output:
+        "results/retarget/{actor}/{take}.parquet",
+    params:
+        rig=config["rig"],
+        neutral=config["rig_neutral"],
+        units=config["rig_units"],
+    log:
+        "logs/retarget/{actor}/{take}.log",
+    benchmark:
+        "logs/benchmarks/retarget/{actor}/{take}.tsv"
+    shell:
+        "lsfcorpus retarget {input.stabilised} --neutral {input.neutral} --rig {params.rig}"
+        " --rig-neutral {params.neutral} --rig-units {params.units}"
+        " --marker-map {input.marker_map} --out {output} 2> {log}"
+
+
+SOLVE_ARGS = (
+    "--l-inf {l_inf} --l-sup {l_sup} --s {s} --alpha-bounds {alpha_bounds}"
+    " --alpha-thinshell {alpha_thinshell} --min-visible {min_visible}"
+).format(**config["solve"])
+
+
+rule solve:
+    input:
+        retargeted="results/retarget/{actor}/{take}.parquet",
+        gram="results/rig/{actor}/thinshell.npz",
+        rig=RIG_FILES,
+        marker_map=marker_map_path,
+    output:
+        "results/solve/{actor}/{take}.parquet",
+    params:
+        rig=config["rig"],
+        neutral=config["rig_neutral"],
+        units=config["rig_units"],
+        mode=config["solve"]["mode"],
+        args=SOLVE_ARGS,
+    log:
+        "logs/solve/{actor}/{take}.log",
+    benchmark:
+        "logs/benchmarks/solve/{actor}/{take}.tsv"
+    resources:
+        mem_mb=2000,
+    shell:
+        "lsfcorpus solve {input.retargeted} --gram {input.gram} --rig {params.rig}"
+        " --rig-neutral {params.neutral} --rig-units {params.units}"
+        " --marker-map {input.marker_map} --mode {params.mode} {params.args} --out {output} 2> {log}"
+
+
+rule quality:
+    input:
+        retargeted="results/retarget/{actor}/{take}.parquet",
+        gram="results/rig/{actor}/thinshell.npz",
+        truth=truth_path,
+        rig=RIG_FILES,
+        marker_map=marker_map_path,
+    output:
+        table="results/quality/{actor}/{take}.csv",
+        peak="results/quality/{actor}/{take}.peak.json",
+    params:
+        rig=config["rig"],
+        neutral=config["rig_neutral"],
+        units=config["rig_units"],
+        args=SOLVE_ARGS,
+        truth=optional_input("truth", "truth"),
+    log:
+        "logs/quality/{actor}/{take}.log",
+    benchmark:
+        "logs/benchmarks/quality/{actor}/{take}.tsv"
+    shell:
+        "lsfcorpus quality {input.retargeted} --gram {input.gram} --rig {params.rig}"
+        " --rig-neutral {params.neutral} --rig-units {params.units} --marker-map {input.marker_map}"
+        " {params.truth} {params.args} --out {output.table} --peak-out {output.peak} 2> {log}"

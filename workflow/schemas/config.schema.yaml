@@ -1,0 +1,1 @@
+../../src/lsfcorpus/schemas/config.schema.yaml
