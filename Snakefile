@@ -7,6 +7,9 @@ if os.path.exists("config.yaml"):
     configfile: "config.yaml"
 
 
+report: "workflow/report/workflow.rst"
+
+
 include: "workflow/rules/common.smk"
 include: "workflow/rules/synthesis.smk"
 include: "workflow/rules/annotation.smk"

@@ -34,14 +34,29 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     shutil.copy(REPO / "config.yaml", work / "config.yaml")
     t0 = time.perf_counter()
-    subprocess.run([bin_dir / "lsfcorpus", "demo", "--config", "config.yaml"], cwd=work,
-                   check=True, capture_output=True)
+    subprocess.run(
+        [bin_dir / "lsfcorpus", "demo", "--config", "config.yaml"],
+        cwd=work,
+        check=True,
+        capture_output=True,
+    )
     t_demo = time.perf_counter() - t0
     t0 = time.perf_counter()
     proc = subprocess.run(
-        [bin_dir / "snakemake", "--cores", str(args.cores), "--snakefile", REPO / "Snakefile",
-         "--directory", work, "--quiet", "all"],
-        cwd=work, capture_output=True, text=True,
+        [
+            bin_dir / "snakemake",
+            "--cores",
+            str(args.cores),
+            "--snakefile",
+            REPO / "Snakefile",
+            "--directory",
+            work,
+            "--quiet",
+            "all",
+        ],
+        cwd=work,
+        capture_output=True,
+        text=True,
         env={"PATH": f"{bin_dir}:/usr/bin:/bin", "HOME": str(work)},
     )
     t_run = time.perf_counter() - t0
@@ -61,7 +76,9 @@ def main() -> int:
     n_jobs = sum(map(len, jobs.values()))
     print(f"full rebuild with --cores {args.cores}: {t_run:.1f} s wall, {n_jobs} timed jobs")
     ok = t_run < TARGET_S
-    print(f"{'PASS' if ok else 'FAIL'}: full demo rebuild {t_run:.1f} s (target < {TARGET_S:.0f} s)")
+    print(
+        f"{'PASS' if ok else 'FAIL'}: full demo rebuild {t_run:.1f} s (target < {TARGET_S:.0f} s)"
+    )
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
     return 0 if ok else 1

@@ -41,8 +41,18 @@ def _env(work: Path) -> dict[str, str]:
 
 def snakemake(work: Path, *extra: str, check: bool = True) -> subprocess.CompletedProcess:
     """Run the repository's workflow in ``work`` with its my.yaml, from another folder."""
-    cmd = [str(BIN / "snakemake"), "--snakefile", str(REPO / "Snakefile"), "--directory",
-           str(work), "--configfile", str(work / "my.yaml"), "--cores", "2", *extra]
+    cmd = [
+        str(BIN / "snakemake"),
+        "--snakefile",
+        str(REPO / "Snakefile"),
+        "--directory",
+        str(work),
+        "--configfile",
+        str(work / "my.yaml"),
+        "--cores",
+        "2",
+        *extra,
+    ]
     proc = subprocess.run(cmd, cwd=REPO.parent, capture_output=True, text=True, env=_env(work))
     if check and proc.returncode:
         raise AssertionError(f"snakemake failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
@@ -53,8 +63,13 @@ def make_study(work: Path, config: dict = SMALL) -> Path:
     """A study folder with a small demo corpus and its config."""
     work.mkdir(parents=True, exist_ok=True)
     (work / "my.yaml").write_text(yaml.safe_dump(config))
-    subprocess.run([str(BIN / "lsfcorpus"), "demo", "--config", "my.yaml"], cwd=work,
-                   check=True, capture_output=True, env=_env(work))
+    subprocess.run(
+        [str(BIN / "lsfcorpus"), "demo", "--config", "my.yaml"],
+        cwd=work,
+        check=True,
+        capture_output=True,
+        env=_env(work),
+    )
     return work
 
 
@@ -67,8 +82,18 @@ def study(tmp_path_factory) -> Path:
 
 def test_outputs_follow_the_contract(study):
     frames = pd.read_parquet(study / "results/corpus/frames")
-    for col in ("actor", "take", "take_type", "emotion", "frame", "time_s", "marker_rmse_mm",
-                "label_auto", "label_manual", "label_confidence"):
+    for col in (
+        "actor",
+        "take",
+        "take_type",
+        "emotion",
+        "frame",
+        "time_s",
+        "marker_rmse_mm",
+        "label_auto",
+        "label_manual",
+        "label_confidence",
+    ):
         assert col in frames.columns, col
     bs = [c for c in frames.columns if c.startswith("bs_")]
     assert len(bs) >= 30 and all(frames[c].dtype == np.float32 for c in bs)
@@ -103,3 +128,72 @@ def test_second_clean_build_has_the_same_version(study, tmp_path):
     b = json.loads((other / "results/corpus/MANIFEST.json").read_text())
     assert a["corpus_version"] == b["corpus_version"]
     assert [e["sha256"] for e in a["outputs"]] == [e["sha256"] for e in b["outputs"]]
+
+
+def test_new_actor_rebuilds_only_what_depends_on_it(study, tmp_path):
+    """A third actor: its takes, every model set (all their training data changed), the corpus
+    and the report are rebuilt; no synthesis or segmentation of the first two actors is."""
+    work = tmp_path / "grow"
+    shutil.copytree(study, work, symlinks=True)
+    bigger = make_study(tmp_path / "three", {**SMALL, "demo": {**SMALL["demo"], "n_actors": 3}})
+    shutil.copytree(bigger / "demo/captures/actor03", work / "demo/captures/actor03")
+    proc = snakemake(work, "-n", "--quiet", "rules")
+    plan = proc.stdout + proc.stderr
+    jobs = snakemake(work, "-n", "--printshellcmds")
+    text = jobs.stdout
+    for stage in ("stabilise", "retarget", "solve", "segment"):
+        assert f"results/{stage}/actor03/" in text, stage
+        for old in ("actor01", "actor02"):
+            assert f"output: results/{stage}/{old}/" not in text, (stage, old)
+    assert "results/neutral/actor03.json" in text
+    assert "output: results/neutral/actor01.json" not in text
+    for model_set in ("pooled", "loao-actor01", "loao-actor02", "loao-actor03"):
+        assert f"results/models/{model_set}/composite.npz" in text, model_set
+    assert "results/corpus/MANIFEST.json" in text and "reports/evaluation.html" in text
+    assert "train" in plan and "stabilise" in plan
+    snakemake(work)
+    frames = pd.read_parquet(work / "results/corpus/frames", columns=["actor"])
+    assert set(frames["actor"].astype(str)) == {"actor01", "actor02", "actor03"}
+
+
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--hide-scrollbars",
+]
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(
+    _chromium() is None, reason="Debian's chromium is not installed (.ci/run installs it)"
+)
+def test_report_renders_every_section_in_chromium(study, tmp_path):
+    from matplotlib.image import imread
+
+    page = (study / "reports/evaluation.html").resolve().as_uri()
+    base = [_chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}"]
+    dom = subprocess.run([*base, "--dump-dom", page], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    for section in ("summary", "synthesis", "segmentation", "timelines", "evaluation"):
+        assert f'<section id="{section}">' in dom.stdout, section
+    assert dom.stdout.count("<img") >= 6
+    shot = tmp_path / "report.png"
+    proc = subprocess.run(
+        [*base, "--window-size=1200,6000", f"--screenshot={shot}", page],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0 and shot.is_file(), proc.stderr[-2000:]
+    img = imread(shot)[..., :3]
+    rows_with_content = (img.std(axis=(1, 2)) > 0.02).mean()
+    assert rows_with_content > 0.5, rows_with_content  # figures and tables fill the page

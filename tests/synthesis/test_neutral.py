@@ -72,6 +72,10 @@ def test_precedence_neutral_take_then_annotation(rng):
     assert ref.method == "neutral-take" and ref.sources == (("actor1_neutral", 40),)
     np.testing.assert_allclose(ref.pose, other)
     assert is_neutral_take("rest", "NEUTRAL") and not is_neutral_take("neutralise", "IE")
+    rest = NeutralTake("rest_pose", "other", np.repeat(other[None], 10, axis=0))
+    assert neutral_reference([annotated, rest]).method == "annotated-frames"
+    ref = neutral_reference([annotated, rest], neutral_take="rest_pose")
+    assert ref.method == "neutral-take" and ref.sources == (("rest_pose", 10),)
 
 
 def test_missing_markers_are_reported_and_bad_input_raises(rng):

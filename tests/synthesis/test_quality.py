@@ -16,7 +16,7 @@ from lsfcorpus.synthesis.solve import MODES, SolveParams
 
 @pytest.fixture
 def take(toy, rng):
-    v, f, deltas, markers = toy
+    v, _, deltas, markers = toy
     rest, basis = v[markers], deltas[:, markers]
     X = rng.uniform(0, 1, (30, basis.shape[0]))
     targets = rest + np.einsum("fb,bmc->fmc", X, basis)

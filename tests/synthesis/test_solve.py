@@ -27,8 +27,8 @@ def problem(toy, rng):
     G = thinshell_gram(v, f, deltas, markers, 1.0, 1.0)
     n_f, b = 40, basis.shape[0]
     X = np.where(rng.random((n_f, b)) < 0.5, rng.uniform(-0.2, 1.2, (n_f, b)), 0.0)
-    targets = rest + np.einsum("fb,bmc->fmc", X, basis) + 0.2 * rng.normal(size=(n_f,) +
-                                                                           rest.shape)
+    noise = 0.2 * rng.normal(size=(n_f, *rest.shape))
+    targets = rest + np.einsum("fb,bmc->fmc", X, basis) + noise
     targets[rng.random(targets.shape[:2]) < 0.1] = np.nan
     return rest, basis, G, X, targets
 
@@ -136,7 +136,7 @@ def test_modes_behave_as_the_paper_says(problem):
 
 
 def test_unobserved_shape_goes_to_the_middle_of_the_bounds(problem):
-    rest, basis, G, _, targets = problem
+    rest, basis, _, _, targets = problem
     basis = basis.copy()
     basis[3] = 0.0  # a shape no marker sees
     res = solve_frames(targets, rest, basis, None, SolveParams(mode="bounds", ridge=0.0))
@@ -189,11 +189,11 @@ def test_warm_start_and_thread_count_do_not_change_the_optimum(problem):
 
 def test_parameters_are_validated(problem):
     rest, basis, G, _, targets = problem
-    with pytest.raises(InputError, match="solve.mode"):
+    with pytest.raises(InputError, match=r"solve\.mode"):
         SolveParams(mode="fast")
     with pytest.raises(InputError, match="l_inf"):
         SolveParams(l_inf=1.0, l_sup=0.0)
-    with pytest.raises(InputError, match="solve.s"):
+    with pytest.raises(InputError, match=r"solve\.s"):
         SolveParams(s=0.0)
     with pytest.raises(InputError, match="thin-shell"):
         solve_frames(targets, rest, basis, None, SolveParams(mode="thinshell"))

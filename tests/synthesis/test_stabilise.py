@@ -25,7 +25,7 @@ def _moving_take(rng, rot, shape, n_frames=200, noise=0.0):
 
 def test_kabsch_recovers_known_motion_with_nan_and_weights(rng, rotations):
     ref = rng.normal(size=(7, 3)) * 50
-    pts, R, t = _moving_take(rng, rotations, ref, 50)
+    pts, R, _ = _moving_take(rng, rotations, ref, 50)
     pts[::3, 2] = np.nan  # one marker missing in a third of the frames
     Rk, tk = kabsch(pts, ref, weights=rng.uniform(0.5, 2.0, (50, 7)))
     back = np.einsum("fij,fmj->fmi", Rk, np.nan_to_num(pts)) + tk[:, None]

@@ -39,7 +39,7 @@ def test_cotangent_weights_on_known_triangles():
 
 
 def test_laplacian_properties_and_linear_precision(rng, mesh):
-    v, f = mesh()
+    v, f = mesh(12, 16)
     L = cotangent_laplacian(v, f)
     assert sp.issparse(L) and L.shape == (len(v), len(v))
     assert abs(L - L.T).max() < 1e-12

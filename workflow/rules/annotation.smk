@@ -19,6 +19,9 @@ rule segment:
         "logs/segment/{actor}/{take}.log",
     benchmark:
         "logs/benchmarks/segment/{actor}/{take}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
     shell:
         "lsfcorpus segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
         " --tier {params.tier} --n-states {params.n_states} --n-mix {params.n_mix}"
@@ -48,6 +51,9 @@ rule features:
         "results/models/{model_set}/scaler.npz",
     log:
         "logs/features/{model_set}.log",
+    threads: 1
+    resources:
+        mem_mb=1000,
     shell:
         "lsfcorpus features --coefficients {input} --out {output} 2> {log}"
 
@@ -70,6 +76,7 @@ rule train:
         "logs/benchmarks/train/{model_set}/{cls}.tsv"
     resources:
         mem_mb=3000,
+    threads: 1
     shell:
         "lsfcorpus train --class {wildcards.cls} --scaler {input.scaler}"
         " --coefficients {input.coefficients}"
@@ -91,6 +98,9 @@ rule composite:
         "logs/composite/{model_set}.log",
     benchmark:
         "logs/benchmarks/composite/{model_set}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
     shell:
         "lsfcorpus composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
         " --frame-step {params.frame_step} --out {output} 2> {log}"
@@ -109,6 +119,9 @@ rule discriminative:
         "logs/discriminative/{model_set}.log",
     benchmark:
         "logs/benchmarks/discriminative/{model_set}.tsv"
+    threads: 1
+    resources:
+        mem_mb=3000,
     shell:
         "lsfcorpus train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
         " --segments {input.segments} --prob-out {params.prob_out}"
@@ -131,6 +144,9 @@ rule annotate:
         "logs/annotate/{model_set}/{actor}/{take}.log",
     benchmark:
         "logs/benchmarks/annotate/{model_set}/{actor}/{take}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
     shell:
         "lsfcorpus annotate {input.coefficients} --composite {input.composite}"
         " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
@@ -151,7 +167,7 @@ rule evaluate:
     input:
         unpack(evaluate_inputs),
     output:
-        metrics="reports/metrics.json",
+        metrics=report("reports/metrics.json", caption="../report/metrics.rst", category="Annotation"),
         folder=directory("results/evaluation"),
     params:
         emotions=" ".join(EMOTIONS),
@@ -159,6 +175,9 @@ rule evaluate:
         "logs/evaluate.log",
     benchmark:
         "logs/benchmarks/evaluate.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
     shell:
         "lsfcorpus evaluate {input.annotations} --segments {input.segments}"
         " --emotions {params.emotions}"

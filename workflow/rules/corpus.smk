@@ -28,6 +28,7 @@ rule corpus:
         "logs/benchmarks/corpus.tsv"
     resources:
         mem_mb=4000,
+    threads: 1
     shell:
         "lsfcorpus corpus --coefficients {input.coefficients} --annotations {input.annotations}"
         " --specs {params.specs} --rig {params.rig} --rig-neutral {params.neutral}"
@@ -55,6 +56,9 @@ rule elan:
         segments=optional_input("segments", "segments"),
     log:
         "logs/elan/{actor}/{take}.log",
+    threads: 1
+    resources:
+        mem_mb=1000,
     shell:
         "lsfcorpus elan {input.annotations} {params.segments} --capture {input.capture}"
         " --tier {params.tier} --labels {params.labels} --review-below {params.review}"
@@ -76,6 +80,9 @@ rule export:
         "logs/export/{actor}/{take}.log",
     benchmark:
         "logs/benchmarks/export/{actor}/{take}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
     shell:
         "lsfcorpus export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --glb {output.glb} --csv {output.csv} 2> {log}"
@@ -87,14 +94,23 @@ rule quality_table:
         peaks=[f"results/quality/{t.actor}/{t.take}.peak.json" for t in TAKES.values()],
         rig=RIG_FILES,
     output:
-        table="results/quality/synthesis_quality.csv",
-        figure="results/quality/modes.png",
+        table=report(
+            "results/quality/synthesis_quality.csv",
+            caption="../report/quality.rst",
+            category="Synthesis",
+        ),
+        figure=report(
+            "results/quality/modes.png", caption="../report/modes.rst", category="Synthesis"
+        ),
     params:
         rig=config["rig"],
         neutral=config["rig_neutral"],
         units=config["rig_units"],
     log:
         "logs/quality_table.log",
+    threads: 1
+    resources:
+        mem_mb=3000,
     shell:
         "lsfcorpus quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
@@ -111,9 +127,12 @@ rule report:
         modes="results/quality/modes.png",
         manifest="results/corpus/MANIFEST.json",
     output:
-        "reports/evaluation.html",
+        report("reports/evaluation.html", caption="../report/evaluation.rst", category="Report"),
     log:
         "logs/report.log",
+    threads: 1
+    resources:
+        mem_mb=2000,
     shell:
         "lsfcorpus report --results results --out {output} 2> {log}"
 
@@ -136,6 +155,9 @@ rule manifest:
         config_json=config_json,
     log:
         "logs/manifest.log",
+    threads: 1
+    resources:
+        mem_mb=1000,
     shell:
         "lsfcorpus manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"

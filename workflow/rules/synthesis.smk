@@ -19,6 +19,7 @@ rule stabilise:
         "logs/benchmarks/stabilise/{actor}/{take}.tsv"
     resources:
         mem_mb=2000,
+    threads: 1
     shell:
         "lsfcorpus stabilise {input.capture} --marker-map {input.marker_map} --out {output}"
         " --max-gap-s {params.max_gap_s} --lowpass-hz {params.lowpass_hz}"
@@ -49,6 +50,9 @@ rule neutral:
         "logs/neutral/{actor}.log",
     benchmark:
         "logs/benchmarks/neutral/{actor}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
     shell:
         "lsfcorpus neutral {input.takes} --specs {params.specs} --neutral-take {params.take}"
         " --quiet-fraction {params.quiet} --tier {params.tier} --out {output} 2> {log}"
@@ -72,6 +76,7 @@ rule thinshell:
         "logs/benchmarks/thinshell/{actor}.tsv"
     resources:
         mem_mb=4000,
+    threads: 1
     shell:
         "lsfcorpus thinshell --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --marker-map {input.marker_map} --k-s {params.k_s}"
@@ -94,6 +99,9 @@ rule retarget:
         "logs/retarget/{actor}/{take}.log",
     benchmark:
         "logs/benchmarks/retarget/{actor}/{take}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
     shell:
         "lsfcorpus retarget {input.stabilised} --neutral {input.neutral} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
@@ -126,6 +134,7 @@ rule solve:
         "logs/benchmarks/solve/{actor}/{take}.tsv"
     resources:
         mem_mb=2000,
+    threads: 1
     shell:
         "lsfcorpus solve {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
@@ -152,6 +161,9 @@ rule quality:
         "logs/quality/{actor}/{take}.log",
     benchmark:
         "logs/benchmarks/quality/{actor}/{take}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
     shell:
         "lsfcorpus quality {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units} --marker-map {input.marker_map}"

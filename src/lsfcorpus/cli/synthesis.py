@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-gap-s", type=float, default=0.1)
     p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
     p.add_argument("--filter-order", type=int, default=4)
-    p.add_argument("--n-rigid", type=int, default=4)
+    p.add_argument("--n-rigid", type=int, default=6)
     p.add_argument("--csv-units", default="mm")
     p.set_defaults(func=cmd_stabilise)
 
@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("takes", nargs="+", help="stabilised take tables of one actor")
     p.add_argument("--specs", nargs="+", required=True, help="take:type:annotation per table")
     p.add_argument("--neutral-take", default="neutral")
-    p.add_argument("--quiet-fraction", type=float, default=0.25)
+    p.add_argument("--quiet-fraction", type=float, default=0.1)
     p.add_argument("--tier", default="emotion")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_neutral)
@@ -92,9 +92,32 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("map-markers", help="propose a marker map for a capture and a rig")
     p.add_argument("capture")
     _rig_args(p)
-    p.add_argument("--frame", type=int, default=None, help="neutral frame (default: quietest)")
+    p.add_argument(
+        "--frame",
+        type=int,
+        default=None,
+        help="frame to align (default: the take's neutral pose from its quietest frames)",
+    )
+    p.add_argument(
+        "--min-seen",
+        type=float,
+        default=0.5,
+        help="drop marker slots visible in fewer than this fraction of frames",
+    )
+    p.add_argument("--n-rigid", type=int, default=6, help="rigid markers when --head is not given")
+    p.add_argument(
+        "--marker-offset-mm",
+        type=float,
+        default=3.0,
+        help="how far marker centres sit outside the skin",
+    )
     p.add_argument("--correspondence", nargs="*", default=[], metavar="MARKER=VERTEX")
-    p.add_argument("--head", nargs="*", default=None, help="labels of head markers")
+    p.add_argument(
+        "--head",
+        nargs="*",
+        default=None,
+        help="labels of head markers (default: the least-moving markers)",
+    )
     p.add_argument("--csv-units", default="mm")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_map_markers)
@@ -274,7 +297,9 @@ def cmd_neutral(args: argparse.Namespace) -> None:
         if name == args.neutral_take:
             take_type = "neutral"
         takes.append(NeutralTake(name=name, take_type=take_type, positions=pos, neutral_mask=mask))
-    ref = neutral_reference(takes, keep_fraction=args.quiet_fraction)
+    ref = neutral_reference(
+        takes, neutral_take=args.neutral_take, quiet_fraction=args.quiet_fraction
+    )
     if len(ref.missing):
         raise InputError(
             args.out,
@@ -538,35 +563,57 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
 
 
 def cmd_map_markers(args: argparse.Namespace) -> None:
-    """Propose a marker map by similarity alignment and nearest surface vertex."""
+    """Propose a marker map: stabilise the take, take its neutral pose, align it to the rig."""
     from lsfcorpus.io.markers import read_markers
     from lsfcorpus.synthesis.mapping import propose_marker_map
-    from lsfcorpus.synthesis.neutral import quietest_frames
+    from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
+    from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
 
     take = read_markers(args.capture, csv_units=args.csv_units)
-    rig = _load_rig(args)
-    frame = args.frame
-    if frame is None:  # the stillest frame among the quietest ones
-        frame = int(np.flatnonzero(quietest_frames([take.positions])[0])[0])
+    seen = 1.0 - np.isnan(take.positions[..., 0]).mean(axis=0)
+    dropped = [lab for lab, f in zip(take.labels, seen, strict=True) if f < args.min_seen]
+    take = take.select(
+        [lab for lab, f in zip(take.labels, seen, strict=True) if f >= args.min_seen]
+    )
     corr = {}
     for item in args.correspondence:
         label, _, vertex = item.partition("=")
-        if not vertex.isdigit():
+        if not vertex.isdigit() or label not in take.labels:
             raise InputError(
-                None,
+                args.capture,
                 "--correspondence",
-                f"'{item}' is not MARKER=VERTEX",
-                "write e.g. --correspondence nose_tip=8123",
+                f"'{item}' is not MARKER=VERTEX with a marker of the capture",
+                f"write e.g. --correspondence {take.labels[0]}=8123",
             )
         corr[label] = int(vertex)
+    if args.head:
+        head = [take.labels.index(lab) for lab in args.head if lab in take.labels]
+    else:
+        head = choose_rigid_markers(take.positions, n=args.n_rigid)
+    st = stabilise(take.positions, head)
+    pos = fill_gaps(st.positions, take.rate, 0.1)
+    if args.frame is not None:
+        pose, how = pos[args.frame], f"frame {args.frame}"
+    else:
+        ref = neutral_reference([NeutralTake(Path(args.capture).stem, "other", pos)])
+        pose, how = ref.pose, f"neutral pose ({ref.method}, {ref.n_frames} frames)"
+    rig = _load_rig(args)
+    head_labels = args.head or [take.labels[i] for i in head]
     rows, report = propose_marker_map(
-        take.positions[frame],
+        pose,
         list(take.labels),
         rig.neutral,
         rig.faces,
         correspondences=corr or None,
-        head_labels=args.head,
+        head_labels=head_labels,
+        marker_offset_mm=args.marker_offset_mm,
     )
     with atomic_path(args.out) as tmp:
         rows.to_csv(tmp, index=False, float_format="%.3f")
-    progress("map-markers", f"{args.out}: {len(rows)} markers from frame {frame}; {report}")
+    summary = {k: report[k] for k in ("method", "median_mm", "max_mm") if k in report}
+    progress(
+        "map-markers",
+        f"{args.out}: {len(rows)} markers from the {how}; "
+        f"dropped (seen in < {args.min_seen:.0%} of frames): {dropped or 'none'}; "
+        f"head: {head_labels}; {summary}. Check it before use.",
+    )

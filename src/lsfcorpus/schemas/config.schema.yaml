@@ -72,7 +72,7 @@ properties:
       max_gap_s: {type: number, minimum: 0, default: 0.1, description: Longest occlusion gap filled by interpolation; longer gaps stay missing.}
       lowpass_hz: {type: number, minimum: 0, default: 0, description: Zero-phase low-pass cutoff in Hz; 0 switches the filter off.}
       filter_order: {type: integer, minimum: 1, maximum: 8, default: 4, description: Butterworth order of the low-pass filter.}
-      n_rigid: {type: integer, minimum: 3, default: 4, description: Face markers used for stabilisation when the marker map has no head markers.}
+      n_rigid: {type: integer, minimum: 3, default: 6, description: Face markers used for stabilisation when the marker map has no head markers.}
   neutral:
     type: object
     additionalProperties: false
@@ -80,7 +80,7 @@ properties:
     description: Choice of each actor's neutral reference pose.
     properties:
       take: {type: string, default: neutral, description: Stem of a take recorded as neutral; used when the actor has it.}
-      quiet_fraction: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.25, description: Fraction of the stillest IE frames kept (those closest to their common pose) whose median is the neutral pose when no neutral take or neutral annotation exists.}
+      quiet_fraction: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.1, description: Fraction of the quietest IE frames (still, and closest to their common pose) whose median is the neutral pose when no neutral take or neutral annotation exists.}
   solve:
     type: object
     additionalProperties: false
@@ -91,8 +91,8 @@ properties:
       l_inf: {type: number, default: 0.0, description: Lower coefficient bound of eq. 4.}
       l_sup: {type: number, default: 1.0, description: Upper coefficient bound of eq. 4.}
       s: {type: number, exclusiveMinimum: 0, default: 0.05, description: Softness of the bounds energy (eq. 4).}
-      alpha_bounds: {type: number, minimum: 0, default: 1.0, description: Weight of the bounds energy.}
-      alpha_thinshell: {type: number, minimum: 0, default: 0.05, description: Weight of the thin-shell energy (dimensionless; G is normalised).}
+      alpha_bounds: {type: number, minimum: 0, default: 0.01, description: Weight of the bounds energy (eq. 4), relative to the data term per visible marker coordinate.}
+      alpha_thinshell: {type: number, minimum: 0, default: 0.1, description: Weight of the thin-shell energy (eq. 5), dimensionless (G is rescaled so trace(G) = trace(DᵀD)/3m).}
       k_s: {type: number, minimum: 0, default: 1.0, description: Stretching stiffness in A = -k_s L + k_b L^2.}
       k_b: {type: number, minimum: 0, default: 1.0, description: Bending stiffness in A = -k_s L + k_b L^2.}
       min_visible: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.5, description: Fraction of face markers that must be visible for a frame to be solved.}

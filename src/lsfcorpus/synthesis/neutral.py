@@ -3,8 +3,8 @@
 The rule, in order of precedence:
 
 1. **A neutral take**: if the actor has takes named neutral (``take_type`` ``"neutral"``,
-   or a name with ``neutral`` as a word, e.g. ``actor1_neutral``), the per-coordinate
-   median of all their frames.
+   the configured ``neutral_take`` name, or by default a name with ``neutral`` as a word,
+   e.g. ``actor1_neutral``), the per-coordinate median of all their frames.
 2. **Annotated neutral frames**: else, if any take carries a manual neutral mask, the
    median of those frames.
 3. **The quietest frames of the IE takes**: else the median of the frames chosen by
@@ -19,9 +19,10 @@ The rule, in order of precedence:
 - *Common*: an IE take alternates neutral with one emotion, and every IE take shares the
   neutral while each emotion appears in only one. Among the pooled still frames of all IE
   takes the neutral is therefore the dominant pose. Starting from the pooled median, the
-  ``keep_fraction`` of still frames closest to the current median (RMS marker distance,
-  mm) are kept and the median recomputed, a few times (a trimmed, mode-seeking median).
-  With a single IE take this reduces to "closest to the take's median among its holds".
+  still frames closest to the current median (RMS marker distance, mm), as many as
+  ``quiet_fraction`` of all the frames, are kept and the median recomputed, a few times
+  (a trimmed, mode-seeking median). With a single IE take this reduces to "closest to the
+  take's median among its holds".
 
 Positions must be stabilised (same head-fixed frame in every take: see
 :mod:`lsfcorpus.synthesis.stabilise`).
@@ -138,8 +139,8 @@ def _rms_distance(frames: np.ndarray, pose: np.ndarray) -> np.ndarray:
 def quietest_frames(
     positions: Sequence[np.ndarray],
     *,
+    quiet_fraction: float = 0.1,
     speed_quantile: float = 0.3,
-    keep_fraction: float = 0.25,
     min_visible: float = 0.8,
     n_iter: int = 3,
 ) -> list[np.ndarray]:
@@ -149,10 +150,11 @@ def quietest_frames(
     ----------
     positions : sequence of ndarray, each (n_frames_i, n_markers, 3)
         Stabilised takes, mm.
+    quiet_fraction : float
+        Fraction of all the takes' frames chosen (the still frames closest to the mode);
+        at most the number of still frames.
     speed_quantile : float
         Per take, frames with speed at most this quantile of the take's speeds are still.
-    keep_fraction : float
-        Fraction of the pooled still frames kept around the mode.
     min_visible : float
         Frames with fewer visible markers than this fraction are never chosen.
     n_iter : int
@@ -163,8 +165,8 @@ def quietest_frames(
     list of ndarray of bool, each (n_frames_i,)
         The chosen frames of every take.
     """
-    if not 0 < speed_quantile <= 1 or not 0 < keep_fraction <= 1:
-        raise ValueError("speed_quantile and keep_fraction must be in (0, 1]")
+    if not 0 < speed_quantile <= 1 or not 0 < quiet_fraction <= 1:
+        raise ValueError("speed_quantile and quiet_fraction must be in (0, 1]")
     still: list[np.ndarray] = []
     for pos in positions:
         vis = (~np.isnan(pos).any(axis=-1)).mean(axis=1)
@@ -181,7 +183,8 @@ def quietest_frames(
     index = np.concatenate([np.nonzero(m)[0] for m in still])
     keep = np.ones(pooled.shape[0], dtype=bool)
     pose = _nanmedian(pooled, axis=0)
-    n_keep = max(1, int(np.ceil(keep_fraction * pooled.shape[0])))
+    n_total = sum(pos.shape[0] for pos in positions)
+    n_keep = min(pooled.shape[0], max(1, int(np.ceil(quiet_fraction * n_total))))
     for _ in range(max(1, n_iter)):
         dist = _rms_distance(pooled, pose)
         dist = np.where(np.isnan(dist), np.inf, dist)
@@ -197,8 +200,9 @@ def quietest_frames(
 def neutral_reference(
     takes: Sequence[NeutralTake],
     *,
+    neutral_take: str | None = None,
+    quiet_fraction: float = 0.1,
     speed_quantile: float = 0.3,
-    keep_fraction: float = 0.25,
     min_visible: float = 0.8,
     fallback_all_takes: bool = True,
 ) -> NeutralReference:
@@ -208,7 +212,9 @@ def neutral_reference(
     ----------
     takes : sequence of NeutralTake
         All takes of one actor, stabilised, same marker order.
-    speed_quantile, keep_fraction, min_visible
+    neutral_take : str, optional
+        Name of the neutral take (config); default: :func:`is_neutral_take`.
+    quiet_fraction, speed_quantile, min_visible
         Passed to :func:`quietest_frames`.
     fallback_all_takes : bool
         With no neutral take, no annotation and no IE take, use the quietest frames of
@@ -235,7 +241,11 @@ def neutral_reference(
                              f"positions must be (n_frames, {m}, 3), got {p.shape}",
                              "give every take of an actor the same markers in the same order")
 
-    neutral = [i for i, t in enumerate(takes) if is_neutral_take(t.name, t.take_type)]
+    if neutral_take is not None:
+        neutral = [i for i, t in enumerate(takes)
+                   if t.name == neutral_take or t.take_type.strip().lower() == "neutral"]
+    else:
+        neutral = [i for i, t in enumerate(takes) if is_neutral_take(t.name, t.take_type)]
     if neutral:
         masks = {i: np.ones(pos[i].shape[0], dtype=bool) for i in neutral}
         method = "neutral-take"
@@ -262,8 +272,8 @@ def neutral_reference(
                                      "name a take neutral, annotate neutral frames, or "
                                      "include the IE takes")
                 ie, method = list(range(len(takes))), "quietest-frames"
-            chosen = quietest_frames([pos[i] for i in ie], speed_quantile=speed_quantile,
-                                     keep_fraction=keep_fraction, min_visible=min_visible)
+            chosen = quietest_frames([pos[i] for i in ie], quiet_fraction=quiet_fraction,
+                                     speed_quantile=speed_quantile, min_visible=min_visible)
             masks = {i: c for i, c in zip(ie, chosen, strict=True) if c.any()}
             if not masks:
                 raise InputError(None, "takes", "no frame is still and visible enough to be "

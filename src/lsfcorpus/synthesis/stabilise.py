@@ -32,7 +32,6 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from lsfcorpus.errors import InputError
 
@@ -532,6 +531,8 @@ def lowpass(
                          "choose a cutoff below half the frame rate, e.g. 10 Hz")
     if order < 1:
         raise ValueError(f"order must be >= 1, got {order}")
+    from scipy import signal  # imported here: scipy.signal costs ~1 s at start-up
+
     sos = signal.butter(order, cutoff_hz, fs=rate, output="sos")
     padlen = 3 * (2 * len(sos) + 1 - min(int((sos[:, 2] == 0).sum()),
                                          int((sos[:, 5] == 0).sum())))

@@ -1,0 +1,44 @@
+"""The real vendor capture through the command line, as a user would run it (issue 3 §8):
+map-markers proposes a map onto the ICT rig, then stabilise, neutral, thinshell, retarget and
+solve give coefficients for all 3,000 frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lsfcorpus.cli import main
+from lsfcorpus.io.tables import read_table
+
+pytestmark = pytest.mark.shared
+
+
+def test_facial_sing_onto_ict_through_the_cli(shared_dir, tmp_path):
+    capture = shared_dir / "data" / "real-captures" / "Facial-Sing.c3d"
+    rig = ["--rig", str(shared_dir / "data" / "ict-facekit"), "--rig-neutral",
+           "generic_neutral_mesh.obj", "--rig-units", "cm", "--cache-dir", str(tmp_path / "cache")]
+    mmap = tmp_path / "marker_map.csv"
+    assert main(["map-markers", str(capture), *rig, "--out", str(mmap)]) == 0
+    lines = mmap.read_text().splitlines()
+    assert lines[0] == "marker,vertex,role,distance_mm" and len(lines) == 38  # 37 kept slots
+    assert sum(",head," in line for line in lines) == 6
+    st, neutral = tmp_path / "st.parquet", tmp_path / "neutral.json"
+    assert main(["stabilise", str(capture), "--marker-map", str(mmap), "--out", str(st)]) == 0
+    df, meta = read_table(st)
+    assert meta["rigid_from"] == "head markers" and len(df) == 3000
+    assert np.nanmedian(df["rigid_residual_mm"]) < 1.0  # from ~130 mm of head motion
+    assert main(["neutral", str(st), "--specs", "Facial-Sing:other:", "--out", str(neutral)]) == 0
+    gram, rt, coef = tmp_path / "g.npz", tmp_path / "rt.parquet", tmp_path / "coef.parquet"
+    assert main(["thinshell", *rig, "--marker-map", str(mmap), "--out", str(gram)]) == 0
+    assert main(["retarget", str(st), "--neutral", str(neutral), *rig, "--marker-map",
+                 str(mmap), "--out", str(rt)]) == 0
+    assert main(["solve", str(rt), "--gram", str(gram), *rig, "--marker-map", str(mmap),
+                 "--out", str(coef)]) == 0
+    out, meta = read_table(coef)
+    X = out[[f"bs_{s}" for s in meta["shapes"]]].to_numpy()
+    assert len(meta["shapes"]) == 53 and X.shape == (3000, 53)
+    assert out["valid"].all() and np.isfinite(X).all()
+    assert np.median(out["marker_rmse_mm"]) < 5.0
+    assert Path(coef).stat().st_size > 0
