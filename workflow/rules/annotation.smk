@@ -15,6 +15,10 @@ rule segment:
         tier=config["annotation_tier"],
         emotion=emotion_of,
         annotation=optional_input("annotation", "annotation"),
+        extra=(
+            "--smooth-s {smooth_s} --min-duration-s {min_duration_s} --dwell-s {dwell_s}"
+            " --dwell-prior-s {dwell_prior_s} --boundary-tolerance-s {boundary_tolerance_s}"
+        ).format(**config["segment"]),
     log:
         "logs/segment/{actor}/{take}.log",
     benchmark:
@@ -25,7 +29,7 @@ rule segment:
     shell:
         "lsfcorpus segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
         " --tier {params.tier} --n-states {params.n_states} --n-mix {params.n_mix}"
-        " --n-iter {params.n_iter} --seed {params.seed} --out {output} 2> {log}"
+        " --n-iter {params.n_iter} --seed {params.seed} {params.extra} --out {output} 2> {log}"
 
 
 def train_inputs(wildcards):
@@ -69,6 +73,7 @@ rule train:
         n_seeds=config["train"]["n_seeds"],
         n_iter=config["train"]["n_iter"],
         frame_step=config["train"]["frame_step"],
+        smooth_s=config["train"]["smooth_s"],
         seed=config["seed"],
     log:
         "logs/train/{model_set}/{cls}.log",
@@ -82,6 +87,7 @@ rule train:
         " --coefficients {input.coefficients}"
         " --segments {input.segments} --n-states {params.n_states} --n-mix {params.n_mix}"
         " --n-seeds {params.n_seeds} --n-iter {params.n_iter} --frame-step {params.frame_step}"
+        " --smooth-s {params.smooth_s}"
         " --seed {params.seed} --out {output} 2> {log}"
 
 
@@ -114,6 +120,7 @@ rule discriminative:
     params:
         prob_out=config["composite"]["prob_out"],
         frame_step=config["train"]["frame_step"],
+        smooth_s=config["train"]["smooth_s"],
         seed=config["seed"],
     log:
         "logs/discriminative/{model_set}.log",
@@ -125,7 +132,8 @@ rule discriminative:
     shell:
         "lsfcorpus train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
         " --segments {input.segments} --prob-out {params.prob_out}"
-        " --frame-step {params.frame_step} --seed {params.seed} --out {output} 2> {log}"
+        " --frame-step {params.frame_step} --smooth-s {params.smooth_s} --seed {params.seed}"
+        " --out {output} 2> {log}"
 
 
 rule annotate:
@@ -140,6 +148,7 @@ rule annotate:
         tier=config["annotation_tier"],
         labels=" ".join(EMOTIONS + ["neutral"]),
         annotation=optional_input("annotation", "annotation"),
+        smooth_s=config["train"]["smooth_s"],
     log:
         "logs/annotate/{model_set}/{actor}/{take}.log",
     benchmark:
@@ -150,7 +159,7 @@ rule annotate:
     shell:
         "lsfcorpus annotate {input.coefficients} --composite {input.composite}"
         " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
-        " --labels {params.labels} --out {output} 2> {log}"
+        " --labels {params.labels} --smooth-s {params.smooth_s} --out {output} 2> {log}"
 
 
 def evaluate_inputs(wildcards):

@@ -33,6 +33,12 @@ hmmlearn ignores ``min_covar`` during fit, its issue #365) and repairs of degene
 M-step results (``repair=True``: states or components that lost all responsibility keep their
 previous parameters instead of becoming NaN, all-zero ``transmat_`` rows keep their previous
 row). What was repaired is counted in ``repairs_``.
+
+With Dirichlet priors (``startprob_prior``, ``transmat_prior``, ``weights_prior`` other than
+1), EM maximises the log *posterior*, not the log-likelihood, and only the former is monotone:
+the quantity monitored (``monitor_.history``) is then ``log p(X) + log_prior()`` (the
+Dirichlet terms; with every prior at 1 it is exactly stock hmmlearn's log-likelihood), and the
+plain log-likelihoods are kept in ``log_likelihood_history_``.
 """
 
 from __future__ import annotations
@@ -148,6 +154,9 @@ class FastGMMHMM(GMMHMM):
     repairs_ : collections.Counter
         Counts of repairs made during the last ``fit``: ``dead_states``, ``dead_components``,
         ``zero_transmat_rows``, ``nonfinite_restored``, ``covars_floored``.
+    log_likelihood_history_ : list of float
+        ``log p(X)`` at each EM iteration of the last ``fit`` (``monitor_.history`` holds the
+        monitored objective, which adds :meth:`log_prior`).
     """
 
     def __init__(
@@ -359,7 +368,40 @@ class FastGMMHMM(GMMHMM):
     def fit(self, X: np.ndarray, lengths: Any = None) -> FastGMMHMM:
         """Estimate parameters by EM (hmmlearn's ``fit``); ``repairs_`` counts repairs."""
         self.repairs_ = Counter()
+        self.log_likelihood_history_ = []
         return super().fit(X, lengths)
+
+    def log_prior(self) -> float:
+        """Log density, up to its constant, of the Dirichlet priors at the current parameters.
+
+        ``sum (alpha - 1) * log(p)`` over ``startprob_``, ``transmat_`` and ``weights_`` (for
+        the parameters being fitted, ``params``); entries whose prior is exactly 1 contribute
+        nothing, so with hmmlearn's default priors this is 0. The normal / inverse-gamma
+        priors on means and covariances are not included (flat by default here).
+
+        Returns
+        -------
+        float
+        """
+        total = 0.0
+        for letter, prior, value in (("s", self.startprob_prior, getattr(self, "startprob_", None)),
+                                     ("t", self.transmat_prior, getattr(self, "transmat_", None)),
+                                     ("w", self.weights_prior, getattr(self, "weights_", None))):
+            if letter not in self.params or value is None:
+                continue
+            value = np.asarray(value, dtype=float)
+            a = np.broadcast_to(np.asarray(prior, dtype=float) - 1.0, value.shape)
+            nz = a != 0
+            if nz.any():
+                with np.errstate(divide="ignore"):
+                    total += float((a[nz] * np.log(value[nz])).sum())
+        return total
+
+    def _compute_lower_bound(self, curr_logprob: float) -> float:
+        # Called by hmmlearn's fit after each E-step, with the E-step's parameters in place.
+        if hasattr(self, "log_likelihood_history_"):
+            self.log_likelihood_history_.append(float(curr_logprob))
+        return float(curr_logprob) + self.log_prior()
 
     def _do_estep(self, X: np.ndarray, lengths: Any) -> tuple[dict, float]:
         self._cache_estep = True

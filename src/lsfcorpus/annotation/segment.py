@@ -11,12 +11,48 @@ frames the Viterbi path assigns to it, of the mean absolute coefficient
 
 Features: the take's raw coefficients, minus the dimensions that are constant on the take
 (:class:`~lsfcorpus.annotation.features.FeatureScaler` with ``standardise=False`` unless
-asked), with a per-feature variance floor of 1e-3 of the take's variance
-(:func:`~lsfcorpus.annotation.train.default_covar_floor`).
+asked), smoothed in time (below), with a per-feature variance floor of 1e-3 of the take's
+variance (:func:`~lsfcorpus.annotation.train.default_covar_floor`).
 
 Invalid frames (NaN rows): never labelled. The take is split at runs of invalid frames; the
 runs of valid frames are the model's sequences (hmmlearn ``lengths``), each decoded on its
 own, so no state is carried across a gap; invalid frames get phase None.
+
+Frame noise, and what is done about it (measured on the demo's 200 Hz coefficients solved
+from noisy markers): the per-frame noise of the coefficients is white (lag-1 autocorrelation
+about 0.1) and as large as the expression signal on most shapes (noise std about 0.04, take
+std about 0.05). An HMM treats every frame as independent evidence given its state; with 20
+mixture components per state in 45 dimensions, maximum likelihood then prefers to spend two
+states on the same region (e.g. neutral), split by noise, over a temporal segmentation, and
+the learned ``transmat_`` is not sticky: the Viterbi path changed state about 1,000 times per
+take for about 11 manual boundaries. k-means on the raw frames already makes that split, and a
+sticky Dirichlet prior on ``transmat_`` does not undo it (the emission log-likelihood
+differences, about 15 nats per frame, dwarf any transition cost). Hence, by default:
+
+* **temporal smoothing of the features** (``smooth_s``, default 0.02 s: a Gaussian kernel of
+  that standard deviation, half power at about 9 Hz, far above the rate at which facial
+  expressions change; :func:`smooth_features`), applied to the features the model is fitted
+  and decoded on, per run of valid frames. The model itself is unchanged (the paper's 3 states
+  x 20 components on the coefficients); its initialisation (k-means) sees the smoothed frames
+  too, so it starts from temporally coherent groups;
+* **decoding with a minimum segment duration** (``min_duration_s``, default 0.1 s;
+  :func:`min_duration_viterbi`): no state run shorter than that, except where the sequence
+  edges cut one;
+* optionally a **sticky Dirichlet prior on the transition matrix** (``dwell_prior_s``, off by
+  default; :func:`dwell_prior`) with prior mean dwell time ``dwell_s``; EM then maximises the
+  posterior, and convergence is checked on it.
+
+Every option is given in seconds and converted to frames with the frame rate (``rate``), so
+it means the same time span at any capture rate. ``smooth_s=0, min_duration_s=0,
+dwell_prior_s=0`` is the plain per-frame model of earlier versions (same path, bit for bit).
+What was used is recorded in :attr:`Segmentation.settings`.
+
+Known limitation of the 3-state reading (measured, not fixed here): the middle state is a
+*cluster* of poses, not a phase of motion. When the repetitions of a take differ in intensity
+more than a ramp spans, the three clusters become neutral / weaker repetitions / stronger
+repetitions, and whole weaker repetitions read "transition" (on the demo: 3 of 12 takes kept
+only 2 of their 5-6 repetitions as "peak"). That is not flicker; :func:`score_segmentation`
+shows it as missed boundaries.
 """
 
 from __future__ import annotations
@@ -26,8 +62,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pandas as pd
+from hmmlearn import _hmmc
+from scipy.ndimage import gaussian_filter1d
+from scipy.optimize import linear_sum_assignment
 
-from lsfcorpus.annotation.evaluate import boundary_errors_ms, known
+from lsfcorpus.annotation.evaluate import boundary_errors_ms, known, label_runs, segmental_f1
 from lsfcorpus.annotation.features import (
     decimate,
     fit_feature_scaler,
@@ -44,6 +84,8 @@ from lsfcorpus.annotation.train import (
 )
 
 PHASES = ("neutral", "transition", "peak")
+#: Frame rate (Hz) assumed by :func:`segment_take` when it is not given one: the paper's.
+DEFAULT_RATE = 200.0
 
 
 @dataclass
@@ -73,6 +115,21 @@ class Segmentation:
     warnings : list of str
     model : FastGMMHMM
         The fitted per-take model (not persisted by default).
+    settings : dict
+        What was used, for the log: ``rate`` (Hz) and ``rate_assumed`` (True when
+        :data:`DEFAULT_RATE` stood in for a missing rate), ``smooth_s`` and
+        ``smooth_sigma_frames``, ``min_duration_s`` and ``min_duration_frames``, ``dwell_s``,
+        ``dwell_prior_s`` and ``dwell_prior_frames``, ``frame_step``, ``n_states``, ``n_mix``,
+        ``covariance_type``, ``standardise``.
+    n_state_changes : int
+        State changes along the Viterbi path (within runs of valid frames).
+    transmat : list of list of float
+        The fitted transition matrix (rows sum to 1).
+
+    Notes
+    -----
+    ``history`` is the monitored EM objective: the log-likelihood, plus the log prior density
+    when ``dwell_prior_s > 0``; ``log_likelihood`` is always the plain log-likelihood.
     """
 
     phase: np.ndarray
@@ -86,6 +143,9 @@ class Segmentation:
     seed: int = 0
     warnings: list[str] = field(default_factory=list)
     model: FastGMMHMM | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+    n_state_changes: int = 0
+    transmat: list[list[float]] = field(default_factory=list)
 
 
 def activation(X: np.ndarray) -> np.ndarray:
@@ -141,6 +201,167 @@ def map_states(state: np.ndarray, act: np.ndarray, n_states: int) -> tuple[dict[
     return mapping, {s: float(mean[s]) for s in range(n_states)}
 
 
+def smooth_features(F: np.ndarray, rate: float, sigma_s: float) -> np.ndarray:
+    """Gaussian temporal smoothing of per-frame features, run by run of valid frames.
+
+    Each run of valid (finite) frames is filtered on its own, with its edge values extended
+    (scipy's ``mode="nearest"``), so nothing leaks across a gap; NaN rows stay NaN. The
+    kernel is symmetric: no delay.
+
+    Parameters
+    ----------
+    F : (n_frames, n_features) float
+        Features; NaN rows are invalid frames.
+    rate : float
+        Frame rate in Hz.
+    sigma_s : float
+        Standard deviation of the Gaussian kernel in seconds; 0 returns a copy unchanged.
+
+    Returns
+    -------
+    (n_frames, n_features) float
+        A new array.
+
+    Examples
+    --------
+    >>> F = np.array([[0.0], [0.0], [0.0], [3.0], [0.0], [0.0], [0.0], [np.nan], [1.0]])
+    >>> smooth_features(F, rate=100.0, sigma_s=0.01).round(2).ravel().tolist()
+    [0.01, 0.16, 0.73, 1.2, 0.73, 0.16, 0.01, nan, 1.0]
+    """
+    out = np.array(F, dtype=float, copy=True)
+    if not rate > 0:
+        raise ValueError(f"rate must be positive, got {rate!r}")
+    if sigma_s < 0:
+        raise ValueError(f"sigma_s must be >= 0 seconds, got {sigma_s!r}")
+    sigma = float(sigma_s) * float(rate)
+    if sigma == 0:
+        return out
+    for a, b in runs(valid_frames(out)):  # loop over runs of valid frames, not frames
+        out[a:b] = gaussian_filter1d(out[a:b], sigma, axis=0, mode="nearest")
+    return out
+
+
+def dwell_prior(n_states: int, dwell_frames: float, weight_frames: float) -> np.ndarray:
+    """Dirichlet concentration of a sticky transition matrix (hmmlearn's ``transmat_prior``).
+
+    Row ``i`` is ``1 + weight_frames * m_i`` with prior mean ``m_ii = 1 - 1 / dwell_frames``
+    (a geometric dwell time of mean ``dwell_frames``) and ``m_ij = (1 / dwell_frames) /
+    (n_states - 1)``. The MAP M-step is then ``A_ij ∝ n_ij + weight_frames * m_ij``: the
+    prior weighs as much as ``weight_frames`` observed transitions out of each state.
+
+    Parameters
+    ----------
+    n_states : int
+    dwell_frames : float
+        Prior mean dwell time in frames (> 1).
+    weight_frames : float
+        Pseudo-transitions per row (>= 0; 0 gives all ones, i.e. no prior).
+
+    Returns
+    -------
+    (n_states, n_states) float
+
+    Examples
+    --------
+    >>> dwell_prior(2, 10.0, 100.0)
+    array([[91., 11.],
+           [11., 91.]])
+    """
+    if not dwell_frames > 1:
+        raise ValueError(f"the dwell time must be more than one frame, got {dwell_frames!r} "
+                         "frames (dwell_s * rate / frame_step)")
+    if weight_frames < 0:
+        raise ValueError(f"the prior weight must be >= 0, got {weight_frames!r}")
+    stay = 1.0 - 1.0 / float(dwell_frames)
+    leave = (1.0 - stay) / (n_states - 1) if n_states > 1 else 0.0
+    mean = np.where(np.eye(n_states, dtype=bool), stay, leave)
+    return 1.0 + float(weight_frames) * mean
+
+
+def _expanded_chain(
+    startprob: np.ndarray, transmat: np.ndarray, min_frames: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Start vector, transition matrix and owner state of the minimum-duration chain."""
+    d = np.asarray(min_frames, dtype=np.int64)
+    n = d.size
+    first = np.concatenate([[0], np.cumsum(d)[:-1]])
+    last = first + d - 1
+    owner = np.repeat(np.arange(n), d)
+    size = int(d.sum())
+    A = np.zeros((size, size))
+    inner = np.flatnonzero(np.isin(np.arange(size), last, invert=True))
+    A[inner, inner + 1] = 1.0  # forced steps through the chain
+    A[np.ix_(last, first)] = transmat  # exits; the diagonal lands on ...
+    A[last, first] = 0.0
+    A[last, last] = np.diag(transmat)  # ... the last sub-state's self-loop
+    pi = (np.asarray(startprob, dtype=float) / d)[owner]
+    return pi, A, owner
+
+
+def min_duration_viterbi(
+    startprob: np.ndarray,
+    transmat: np.ndarray,
+    log_frameprob: np.ndarray,
+    min_frames: int | Sequence[int],
+) -> tuple[float, np.ndarray]:
+    """Viterbi path of an HMM whose state runs last at least ``min_frames`` frames.
+
+    Each state ``k`` becomes a chain of ``d_k`` sub-states sharing its emission: entering
+    ``k`` leads through ``d_k - 1`` forced steps to the chain's last sub-state, which keeps
+    ``transmat[k, k]`` as its self-loop and ``transmat[k, l]`` as its exits (a run of ``k``
+    lasts ``d_k - 1`` frames plus a geometric number of mean ``1 / (1 - transmat[k, k])``).
+    The first and last runs of the sequence may be shorter, since the sequence edges cut
+    them: the path may start in any sub-state (probability ``startprob[k] / d_k`` each) and
+    end in any. With every ``d_k = 1`` this is the plain Viterbi path.
+
+    Parameters
+    ----------
+    startprob : (n_states,) float
+    transmat : (n_states, n_states) float
+    log_frameprob : (n_frames, n_states) float
+        Emission log-likelihoods.
+    min_frames : int or (n_states,) int
+        Minimum run length per state, in frames (>= 1).
+
+    Returns
+    -------
+    log_prob : float
+        Log probability of the path in the expanded chain.
+    states : (n_frames,) int
+        State per frame.
+
+    Notes
+    -----
+    Runs hmmlearn's compiled Viterbi on the expanded chain: time
+    ``O(n_frames * (sum d_k)^2)``, memory ``O(n_frames * sum d_k)``.
+
+    Examples
+    --------
+    >>> p = np.array([[.99, .01], [.01, .99], [.99, .01], [.99, .01], [.01, .99], [.01, .99]])
+    >>> A = np.array([[.8, .2], [.2, .8]])
+    >>> min_duration_viterbi(np.array([.5, .5]), A, np.log(p), 1)[1].tolist()
+    [0, 1, 0, 0, 1, 1]
+
+    With runs of at least 3 frames the one-frame excursion goes; the last run, cut by the end
+    of the sequence, may be shorter:
+
+    >>> min_duration_viterbi(np.array([.5, .5]), A, np.log(p), 3)[1].tolist()
+    [0, 0, 0, 0, 1, 1]
+    """
+    lp = np.asarray(log_frameprob, dtype=float)
+    n_states = lp.shape[1]
+    d = np.broadcast_to(np.asarray(min_frames, dtype=np.int64), (n_states,))
+    if (d < 1).any():
+        raise ValueError(f"min_frames must be >= 1, got {d.tolist()}")
+    if (d == 1).all():
+        log_prob, states = _hmmc.viterbi(np.asarray(startprob, float),
+                                         np.asarray(transmat, float), lp)
+        return float(log_prob), np.asarray(states, dtype=np.int64)
+    pi, A, owner = _expanded_chain(np.asarray(startprob, float), np.asarray(transmat, float), d)
+    log_prob, path = _hmmc.viterbi(pi, A, np.ascontiguousarray(lp[:, owner]))
+    return float(log_prob), owner[np.asarray(path, dtype=np.int64)]
+
+
 def segment_take(
     X: np.ndarray,
     *,
@@ -155,6 +376,11 @@ def segment_take(
     covar_floor_rel: float = 1e-3,
     frame_step: int = 1,
     min_std: float = 1e-3,
+    rate: float | None = None,
+    smooth_s: float = 0.02,
+    min_duration_s: float = 0.1,
+    dwell_s: float = 1.0,
+    dwell_prior_s: float = 0.0,
 ) -> Segmentation:
     """Segment one IE take with a GMM-HMM (paper section 2.3; 3 states, 20 components).
 
@@ -165,7 +391,7 @@ def segment_take(
     n_states, n_mix : int
         Model size (paper: 3 and 20).
     seed : int or sequence of int
-        EM seed(s); with several, the best final likelihood among acceptable runs is kept.
+        EM seed(s); with several, the best final objective among acceptable runs is kept.
     n_iter, tol : int, float
         EM iterations and convergence threshold on the gain (hmmlearn's meaning).
     tol_per_frame : float, optional
@@ -175,12 +401,32 @@ def segment_take(
     standardise : bool
         Standardise the take's coefficients before fitting (the paper uses them raw).
     covar_floor_rel : float
-        Variance floor as a fraction of each feature's variance on the take.
+        Variance floor as a fraction of each feature's variance on the take (after
+        smoothing).
     frame_step : int
-        Fit and decode every ``frame_step``-th frame; phases are held over the skipped
-        frames (boundary resolution ``frame_step / rate``).
+        Fit and decode every ``frame_step``-th frame (after smoothing, which then also acts
+        as the anti-aliasing filter); phases are held over the skipped frames (boundary
+        resolution ``frame_step / rate``).
     min_std : float
         Coefficients with a standard deviation below this on the take are left out.
+    rate : float, optional
+        Frame rate of ``X`` in Hz, to convert the options in seconds to frames. If None,
+        :data:`DEFAULT_RATE` (200 Hz, the paper's) is assumed and a warning is recorded:
+        pass the take's rate.
+    smooth_s : float
+        Standard deviation, in seconds, of the Gaussian temporal smoothing applied to the
+        features before fitting and decoding (:func:`smooth_features`); 0 disables it.
+        Default 0.02 s (half power at about 9 Hz).
+    min_duration_s : float
+        Minimum duration, in seconds, of a run of one state in the decoded path
+        (:func:`min_duration_viterbi`); 0 (or anything below one decoded frame) is the plain
+        Viterbi path. Default 0.1 s.
+    dwell_s : float
+        Prior mean dwell time of a state in seconds (only used when ``dwell_prior_s > 0``).
+    dwell_prior_s : float
+        Weight of a sticky Dirichlet prior on the transition matrix (:func:`dwell_prior`), in
+        seconds of pseudo-observations per state: ``dwell_prior_s * rate / frame_step``
+        pseudo-transitions per row. Default 0: no prior (maximum likelihood, as the paper).
 
     Returns
     -------
@@ -190,8 +436,35 @@ def segment_take(
     ------
     TrainingError
         Too few valid frames, or no seed gave an acceptable model.
+    ValueError
+        A negative time option or a non-positive rate.
     """
     X = np.asarray(X, dtype=float)
+    rate_assumed = rate is None
+    rate_hz = DEFAULT_RATE if rate is None else float(rate)
+    if not rate_hz > 0:
+        raise ValueError(f"rate must be a positive frame rate in Hz, got {rate!r}")
+    for name, value in (("smooth_s", smooth_s), ("min_duration_s", min_duration_s),
+                        ("dwell_s", dwell_s), ("dwell_prior_s", dwell_prior_s)):
+        if not value >= 0:
+            raise ValueError(f"{name} must be >= 0 seconds, got {value!r}")
+    if int(frame_step) < 1:
+        raise ValueError(f"frame_step must be a positive integer, got {frame_step!r}")
+    step_rate = rate_hz / int(frame_step)
+    min_frames = max(1, round(min_duration_s * step_rate))
+    prior_weight = float(dwell_prior_s) * step_rate
+    transmat_prior: np.ndarray | float = 1.0
+    if prior_weight > 0:
+        transmat_prior = dwell_prior(n_states, dwell_s * step_rate, prior_weight)
+    settings: dict[str, Any] = {
+        "rate": rate_hz, "rate_assumed": rate_assumed,
+        "smooth_s": float(smooth_s), "smooth_sigma_frames": float(smooth_s) * rate_hz,
+        "min_duration_s": float(min_duration_s), "min_duration_frames": min_frames,
+        "dwell_s": float(dwell_s), "dwell_prior_s": float(dwell_prior_s),
+        "dwell_prior_frames": prior_weight, "frame_step": int(frame_step),
+        "n_states": int(n_states), "n_mix": int(n_mix),
+        "covariance_type": covariance_type, "standardise": bool(standardise),
+    }
     valid = valid_frames(X)
     n_frames = X.shape[0]
     spans = runs(valid)
@@ -204,7 +477,7 @@ def segment_take(
     except ValueError as exc:
         raise TrainingError(f"IE take: {exc}. Fix: check the take's coefficients (a take "
                             "where no shape moves cannot be segmented)") from exc
-    F = scaler.transform(X)
+    F = smooth_features(scaler.transform(X), rate_hz, smooth_s)
     parts = [decimate(F[a:b], frame_step) for a, b in spans]
     Xc = np.concatenate(parts)
     lengths = np.array([len(p) for p in parts])
@@ -214,10 +487,13 @@ def segment_take(
     seeds = [seed] if np.isscalar(seed) else list(seed)  # type: ignore[list-item]
     best: dict[str, Any] | None = None
     notes: list[str] = []
+    if rate_assumed and (smooth_s > 0 or min_duration_s > 0 or dwell_prior_s > 0):
+        notes.append(f"IE segmentation: no frame rate given; {DEFAULT_RATE:g} Hz assumed to "
+                     "convert smooth_s / min_duration_s / dwell_s to frames (pass rate=)")
     for sd in seeds:
         model, history, status, message, logs = fit_gmmhmm(
             Xc, lengths, n_states=n_states, n_mix=n_mix, seed=int(sd), n_iter=n_iter, tol=tol,
-            covariance_type=covariance_type, covar_floor=floor)
+            covariance_type=covariance_type, covar_floor=floor, transmat_prior=transmat_prior)
         if status not in ("converged", "max_iter"):
             notes.append(f"IE segmentation seed {sd}: {message}; seed rejected")
             continue
@@ -230,8 +506,11 @@ def segment_take(
                             "components (segment.n_mix) or a larger covariance floor")
     model = best["model"]
     state = np.full(n_frames, -1, dtype=np.int64)
+    n_changes = 0
     for (a, b), part in zip(spans, parts, strict=True):
-        _, st = model.decode(part)
+        _, st = min_duration_viterbi(model.startprob_, model.transmat_,
+                                     model._compute_log_likelihood(part), min_frames)
+        n_changes += int(np.count_nonzero(st[1:] != st[:-1]))
         state[a:b] = undecimate(st, b - a, frame_step)
     mapping, mean_act = map_states(state, activation(np.where(valid[:, None], X, 0.0)),
                                    n_states)
@@ -244,18 +523,22 @@ def segment_take(
     if sum(v == "peak" for v in mapping.values()) == 0:
         warn.append("IE segmentation: the Viterbi path visits a single state; no peak found")
     warn += [f"IE segmentation: hmmlearn: {m}" for m in best["logs"]]
+    ll_hist = getattr(model, "log_likelihood_history_", None) or best["history"]
     return Segmentation(
         phase=phase,
         state=state,
         state_map=mapping,
         activation=mean_act,
-        log_likelihood=float(best["history"][-1]),
+        log_likelihood=float(ll_hist[-1]),
         converged=check_convergence(best["history"], tol=tol, n_iter=n_iter)[0] == "converged",
         history=list(best["history"]),
         status=best["status"],
         seed=best["seed"],
         warnings=warn,
         model=model,
+        settings=settings,
+        n_state_changes=n_changes,
+        transmat=np.asarray(model.transmat_, dtype=float).tolist(),
     )
 
 
@@ -306,18 +589,91 @@ def manual_to_binary(manual: np.ndarray, neutral: str = "neutral") -> np.ndarray
     return out
 
 
+def _label_boundaries(a: np.ndarray) -> np.ndarray:
+    """Positions ``i`` (between frames i-1 and i) where two known consecutive labels differ."""
+    k = known(a)
+    codes = pd.factorize(pd.Series(a, dtype=object))[0]
+    return np.flatnonzero((codes[1:] != codes[:-1]) & k[1:] & k[:-1]) + 1
+
+
+def match_boundaries(
+    true_b: np.ndarray, pred_b: np.ndarray, tolerance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one matching of boundary positions within a tolerance.
+
+    Each true boundary is matched to at most one predicted boundary and each predicted
+    boundary to at most one true boundary, only where they are at most ``tolerance`` apart;
+    among such matchings, the one with the most pairs and then the least total distance
+    (an assignment problem, solved exactly).
+
+    Parameters
+    ----------
+    true_b, pred_b : (n_true,), (n_pred,) int or float
+        Boundary positions (frames or seconds, the same unit as ``tolerance``).
+    tolerance : float
+
+    Returns
+    -------
+    true_idx, pred_idx : (n_matched,) int
+        Indices of the matched pairs into ``true_b`` and ``pred_b``.
+
+    Examples
+    --------
+    >>> t, p = match_boundaries(np.array([10, 50]), np.array([9, 11, 12, 90]), 5)
+    >>> t.tolist(), p.tolist()
+    ([0], [0])
+    """
+    true_b = np.asarray(true_b, dtype=float)
+    pred_b = np.asarray(pred_b, dtype=float)
+    empty = np.empty(0, dtype=np.int64)
+    if true_b.size == 0 or pred_b.size == 0:
+        return empty, empty
+    d = np.abs(true_b[:, None] - pred_b[None, :])
+    near = d <= tolerance
+    rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
+    if rows.size == 0:
+        return empty, empty
+    sub = d[np.ix_(rows, cols)]
+    # an out-of-tolerance pair costs more than every in-tolerance pair together, so the
+    # assignment maximises the number of matches first, then minimises their total distance
+    big = (float(tolerance) + 1.0) * (min(sub.shape) + 1)
+    r, c = linear_sum_assignment(np.where(sub <= tolerance, sub, big))
+    keep = sub[r, c] <= tolerance
+    return rows[r[keep]].astype(np.int64), cols[c[keep]].astype(np.int64)
+
+
 def score_segmentation(
-    phase: np.ndarray, manual: np.ndarray, rate: float, *, neutral: str = "neutral"
+    phase: np.ndarray,
+    manual: np.ndarray,
+    rate: float,
+    *,
+    neutral: str = "neutral",
+    tolerance_s: float = 0.2,
+    iou: float = 0.5,
 ) -> dict[str, Any]:
     """Score an IE segmentation against the manual annotation.
 
-    * ``accuracy``: frame accuracy of neutral versus peak, on the frames whose manual label
-      is known (neutral or the emotion) and whose phase is neutral or peak (transition and
-      invalid frames are left out; their numbers are reported);
-    * ``median_boundary_error_ms``: for every manual neutral/expressive boundary, the
-      distance to the nearest predicted boundary, where the predicted neutral/expressive
-      sequence splits each transition run at its middle (:func:`phase_to_binary`); median
-      over boundaries, in ms (see :func:`lsfcorpus.annotation.evaluate.boundary_errors_ms`).
+    Frames: ``accuracy`` is the frame accuracy of neutral versus peak, on the frames whose
+    manual label is known (neutral or the emotion) and whose phase is neutral or peak
+    (transition and invalid frames are left out; their numbers are reported).
+
+    Boundaries and segments are compared on neutral / expressive sequences: the manual labels
+    (:func:`manual_to_binary`) and the phases with each transition run split at its middle
+    (:func:`phase_to_binary`); predicted labels where the manual one is unknown are ignored.
+    Frame accuracy and "distance to the nearest predicted boundary" cannot see a flickering
+    path (many predicted boundaries, some always close to each true one), so:
+
+    * true and predicted boundaries are matched one to one within ``tolerance_s``
+      (:func:`match_boundaries`): ``median_boundary_error_ms`` is the median distance over
+      the matched pairs, ``boundary_precision`` / ``recall`` / ``f1`` count the pairs against
+      the predicted / true boundaries, ``n_unmatched_pred_boundaries`` the spurious ones and
+      ``n_missed_boundaries`` the true ones without a partner;
+    * ``segment_count_ratio`` is predicted over true neutral / expressive segments (1 is
+      right, flicker makes it large), ``segmental_f1`` the segmental F1 at IoU ``iou``
+      (:func:`lsfcorpus.annotation.evaluate.segmental_f1`);
+    * ``nearest_boundary_error_ms`` is the flicker-blind figure of earlier versions (median
+      over true boundaries of the distance to the nearest predicted one), kept for
+      comparison.
 
     Parameters
     ----------
@@ -329,17 +685,28 @@ def score_segmentation(
         Frame rate in Hz.
     neutral : str
         The neutral label.
+    tolerance_s : float
+        Boundary matching tolerance in seconds.
+    iou : float
+        IoU threshold of the segmental F1.
 
     Returns
     -------
     dict with ``accuracy, n_scored, n_transition, n_invalid, n_unannotated,
-    median_boundary_error_ms, n_boundaries``
+    median_boundary_error_ms, n_boundaries, n_pred_boundaries, n_matched_boundaries,
+    n_unmatched_pred_boundaries, n_missed_boundaries, boundary_precision, boundary_recall,
+    boundary_f1, boundary_tolerance_ms, nearest_boundary_error_ms, n_true_segments,
+    n_pred_segments, segment_count_ratio, segmental_f1``
     """
     phase = np.asarray(phase, dtype=object)
     manual = np.asarray(manual, dtype=object)
     if phase.shape != manual.shape:
         raise ValueError(f"phase and manual labels must have the same length, got "
                          f"{phase.size} and {manual.size}")
+    if not rate > 0:
+        raise ValueError(f"rate must be positive, got {rate!r}")
+    if not tolerance_s >= 0:
+        raise ValueError(f"tolerance_s must be >= 0, got {tolerance_s!r}")
     true_bin = manual_to_binary(manual, neutral)
     k = known(true_bin)
     p_valid = known(phase)
@@ -349,13 +716,39 @@ def score_segmentation(
     true_expr = true_bin == "expressive"
     n_scored = int(scored.sum())
     acc = float((pred_expr[scored] == true_expr[scored]).mean()) if n_scored else float("nan")
-    errors = boundary_errors_ms(true_bin, phase_to_binary(phase), rate, return_all=True)
+    pred_bin = phase_to_binary(phase)
+    pred_bin[~k] = None
+    nearest = boundary_errors_ms(true_bin, pred_bin, rate, return_all=True)
+    tb, pb = _label_boundaries(true_bin), _label_boundaries(pred_bin)
+    ti, pi = match_boundaries(tb, pb, tolerance_s * rate)
+    err_ms = np.abs(tb[ti] - pb[pi]).astype(float) * 1000.0 / float(rate)
+    n_match = int(ti.size)
+    precision = n_match / pb.size if pb.size else float("nan")
+    recall = n_match / tb.size if tb.size else float("nan")
+    f1 = (2 * precision * recall / (precision + recall) if n_match
+          else (0.0 if tb.size and pb.size else float("nan")))
+    n_true_seg = int(label_runs(true_bin)[0].size)
+    n_pred_seg = int(label_runs(pred_bin)[0].size)
     return {
         "accuracy": acc,
         "n_scored": n_scored,
         "n_transition": int((k & p_trans).sum()),
         "n_invalid": int((k & ~p_valid).sum()),
         "n_unannotated": int((~k).sum()),
-        "median_boundary_error_ms": float(np.median(errors)) if errors.size else float("nan"),
-        "n_boundaries": int(errors.size),
+        "median_boundary_error_ms": float(np.median(err_ms)) if n_match else float("nan"),
+        "n_boundaries": int(tb.size),
+        "n_pred_boundaries": int(pb.size),
+        "n_matched_boundaries": n_match,
+        "n_unmatched_pred_boundaries": int(pb.size - n_match),
+        "n_missed_boundaries": int(tb.size - n_match),
+        "boundary_precision": float(precision),
+        "boundary_recall": float(recall),
+        "boundary_f1": float(f1),
+        "boundary_tolerance_ms": float(tolerance_s) * 1000.0,
+        "nearest_boundary_error_ms": (float(np.nanmedian(nearest))
+                                      if np.isfinite(nearest).any() else float("nan")),
+        "n_true_segments": n_true_seg,
+        "n_pred_segments": n_pred_seg,
+        "segment_count_ratio": n_pred_seg / n_true_seg if n_true_seg else float("nan"),
+        "segmental_f1": float(segmental_f1(true_bin, pred_bin, rate, iou=iou)["f1"]),
     }

@@ -360,6 +360,7 @@ def fit_gmmhmm(
     tol: float,
     covariance_type: str = "diag",
     covar_floor: np.ndarray | float = 1e-3,
+    transmat_prior: np.ndarray | float = 1.0,
 ) -> tuple[FastGMMHMM, list[float], str, str, list[str]]:
     """One EM run from :func:`initial_parameters`, with repairs and the covariance floor.
 
@@ -372,11 +373,18 @@ def fit_gmmhmm(
         As :func:`train_class_model`.
     covar_floor : float or (n_features,) float
         Variance floor in feature units.
+    transmat_prior : float or (n_states, n_states) float
+        Dirichlet concentration of each ``transmat_`` row (hmmlearn's ``transmat_prior``;
+        1, the default, is no prior: maximum likelihood). With a prior EM maximises the
+        log posterior, and that is what ``history`` holds (see
+        :meth:`~lsfcorpus.annotation.gmmhmm.FastGMMHMM.log_prior`); the plain
+        log-likelihoods are in ``model.log_likelihood_history_``.
 
     Returns
     -------
     model : FastGMMHMM
     history : list of float
+        Monitored EM objective per iteration (the log-likelihood without a prior).
     status, message : str
         From :func:`check_convergence`.
     log_messages : list of str
@@ -389,7 +397,7 @@ def fit_gmmhmm(
     model = FastGMMHMM(
         n_components=n_states, n_mix=n_mix, covariance_type=covariance_type,
         n_iter=n_iter, tol=tol, init_params="", params="stmcw", random_state=seed,
-        covar_floor=floor, repair=True,
+        covar_floor=floor, repair=True, transmat_prior=transmat_prior,
     )
     for name, value in initial_parameters(X, lengths, n_states, n_mix, covariance_type,
                                           seed, floor_arr).items():

@@ -9,8 +9,10 @@ commands so that ``lsfcorpus --help`` and short stages start fast.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 from lsfcorpus import __version__
 from lsfcorpus.errors import InputError
@@ -49,6 +51,24 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 3
         raise
     return 0
+
+
+@contextlib.contextmanager
+def naming(path: str | Path | None) -> Iterator[None]:
+    """Name ``path`` in the errors raised inside: library functions work on arrays and raise
+    :class:`InputError` without a file, and :class:`TrainingError` with none."""
+    from lsfcorpus.annotation.train import TrainingError
+
+    try:
+        yield
+    except InputError as exc:
+        if exc.path is not None or path is None:
+            raise
+        raise InputError(path, exc.field, exc.problem, exc.fix) from None
+    except TrainingError as exc:
+        if path is None or str(exc).startswith(str(path)):
+            raise
+        raise TrainingError(f"{path}: {exc}") from None
 
 
 def progress(

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lsfcorpus.cli import progress
+from lsfcorpus.cli import naming, progress
 from lsfcorpus.errors import InputError
 
 
@@ -19,10 +19,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--emotion", required=True)
     p.add_argument("--annotation", default=None, help="manual annotation (.eaf or .csv)")
     p.add_argument("--tier", default="emotion")
+    p.add_argument(
+        "--labels", nargs="+", default=None, help="allowed manual labels (checked when given)"
+    )
     p.add_argument("--n-states", type=int, default=3)
     p.add_argument("--n-mix", type=int, default=20)
     p.add_argument("--n-iter", type=int, default=30)
     p.add_argument("--seed", type=int, default=2016)
+    p.add_argument("--smooth-s", type=float, default=0.02)
+    p.add_argument("--min-duration-s", type=float, default=0.1)
+    p.add_argument("--dwell-s", type=float, default=1.0)
+    p.add_argument("--dwell-prior-s", type=float, default=0.0)
+    p.add_argument("--boundary-tolerance-s", type=float, default=0.2)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_segment)
 
@@ -63,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--annotation", default=None, help="manual annotation (.eaf or .csv)")
     p.add_argument("--tier", default="emotion")
     p.add_argument("--labels", nargs="+", required=True, help="allowed manual labels")
+    _smoothing(p)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_annotate)
 
@@ -76,11 +85,28 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _training_inputs(p: argparse.ArgumentParser) -> None:
+    _smoothing(p)
     p.add_argument("--scaler", required=True, help="feature scaler of the model set")
     p.add_argument("--coefficients", nargs="+", required=True, help="solve tables of IE takes")
     p.add_argument("--segments", nargs="+", required=True, help="their segmentations, same order")
     p.add_argument("--frame-step", type=int, default=1)
     p.add_argument("--seed", type=int, default=2016)
+
+
+def _smoothing(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--smooth-s",
+        type=float,
+        default=0.02,
+        help="temporal smoothing (s.d., s) of the coefficients; same for training and annotation",
+    )
+
+
+def _smoothed(X: np.ndarray, rate: float, smooth_s: float) -> np.ndarray:
+    """The coefficients as the class models and annotators see them."""
+    from lsfcorpus.annotation.segment import smooth_features
+
+    return smooth_features(X, rate, smooth_s) if smooth_s > 0 else X
 
 
 def _coefficients(path: str) -> tuple[np.ndarray, dict]:
@@ -111,7 +137,15 @@ def manual_annotation(path: str | None, tier: str) -> str | None:
     return path
 
 
-def _manual(path: str | None, tier: str, n_frames: int, rate: float, labels=None) -> np.ndarray:
+def manual_labels(
+    path: str | None, tier: str, n_frames: int, rate: float, labels=None
+) -> np.ndarray:
+    """Manual label of every frame, shape (n_frames,) object, None where unannotated.
+
+    The annotation is checked: tier present, labels in ``labels`` (when given), no overlap,
+    nothing past the end of the take (``n_frames / rate`` s). A pre-filled, uncorrected
+    lsfcorpus ELAN file counts as no annotation (:func:`manual_annotation`).
+    """
     from lsfcorpus.io.annotations import check_annotations, read_annotations, segments_to_frames
 
     path = manual_annotation(path, tier)
@@ -132,12 +166,28 @@ def cmd_segment(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     X, meta = _coefficients(args.coefficients)
     rate = meta["rate"]
-    seg = segment_take(
-        X, n_states=args.n_states, n_mix=args.n_mix, n_iter=args.n_iter, seed=args.seed
-    )
-    manual = _manual(args.annotation, args.tier, len(X), rate)
+    manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels)
+    with naming(args.coefficients):
+        seg = segment_take(
+            X,
+            n_states=args.n_states,
+            n_mix=args.n_mix,
+            n_iter=args.n_iter,
+            seed=args.seed,
+            rate=rate,
+            smooth_s=args.smooth_s,
+            min_duration_s=args.min_duration_s,
+            dwell_s=args.dwell_s,
+            dwell_prior_s=args.dwell_prior_s,
+        )
+    for w in seg.warnings:
+        progress("segment", f"{args.coefficients}: warning: {w}")
     known = any(m is not None for m in manual)
-    score = score_segmentation(seg.phase, manual, rate) if known else None
+    score = (
+        score_segmentation(seg.phase, manual, rate, tolerance_s=args.boundary_tolerance_s)
+        if known
+        else None
+    )
     n = len(X)
     df = pd.DataFrame(
         {
@@ -158,6 +208,10 @@ def cmd_segment(args: argparse.Namespace) -> None:
         "history": list(seg.history),
         "score": score,
         "seed": args.seed,
+        "settings": seg.settings,
+        "n_state_changes": int(seg.n_state_changes),
+        "transmat": np.asarray(seg.transmat).tolist(),
+        "warnings": list(seg.warnings),
         "source": str(args.coefficients),
     }
     write_table(args.out, df, out_meta)
@@ -203,7 +257,8 @@ def _training_data(args: argparse.Namespace):
         )
     takes = []
     for coef, segp in zip(args.coefficients, args.segments, strict=True):
-        X, _ = _coefficients(coef)
+        X, meta = _coefficients(coef)
+        X = _smoothed(X, meta["rate"], args.smooth_s)
         seg, smeta = read_table(segp)
         if len(seg) != len(X):
             raise InputError(
@@ -212,7 +267,7 @@ def _training_data(args: argparse.Namespace):
                 f"{len(seg)} rows for {len(X)} coefficient frames",
                 "rerun 'segment' on the current coefficients",
             )
-        takes.append((X, seg["phase"].to_numpy(object), smeta["emotion"], coef))
+        takes.append((X, seg["phase"].to_numpy(object), smeta["emotion"], segp))
     return takes, load_model(args.scaler)
 
 
@@ -233,25 +288,47 @@ def cmd_train(args: argparse.Namespace) -> None:
     takes, scaler = _training_data(args)
     emotion = args.cls.removeprefix("neutral_")
     phase = "neutral" if args.cls.startswith("neutral_") else "peak"
-    seqs = []
-    for X, ph, take_emotion, _ in takes:
+    seqs, used, empty = [], [], []
+    for X, ph, take_emotion, segp in takes:
         if take_emotion != emotion:
             continue
         Z = scaler.transform(X)
-        for run in _runs((ph == phase) & np.isfinite(X).all(1)):
+        runs = _runs((ph == phase) & np.isfinite(X).all(1))
+        (used if runs else empty).append(segp)
+        for run in runs:
             seqs.append(Z[run][:: args.frame_step])
-    if not seqs:
+    what = "no expressive peak was found" if phase == "peak" else "no neutral phase was found"
+    if not seqs and not empty:
         raise InputError(
             None,
-            "--class",
-            f"no '{phase}' frames in the IE takes of '{emotion}'",
-            f"check that IE_{emotion} takes exist and that their segmentation found "
-            "an expressive peak (results/segment/*/IE_*.parquet)",
+            "--segments",
+            f"no IE take of '{emotion}' among the training takes, nothing trains '{args.cls}'",
+            f"record an IE_{emotion} take for at least one actor of this model set",
+        )
+    if not seqs:
+        raise InputError(
+            ", ".join(empty),
+            "phase",
+            f"{what} in any IE take of '{emotion}': no valid '{phase}' frames train '{args.cls}'",
+            f"check these IE_{emotion} takes (capture, solve, segmentation) or record one "
+            "with clear expressions",
+        )
+    for segp in empty:
+        progress(
+            "train",
+            f"{args.cls}: warning: {segp}: {what} (no valid '{phase}' frames); this take "
+            f"does not train '{args.cls}'",
         )
     seeds = tuple(range(args.seed, args.seed + args.n_seeds))
-    res = train_class_model(
-        seqs, n_states=args.n_states, n_mix=args.n_mix, seeds=seeds, n_iter=args.n_iter
-    )
+    with naming(", ".join(used)):
+        res = train_class_model(
+            seqs,
+            n_states=args.n_states,
+            n_mix=args.n_mix,
+            seeds=seeds,
+            n_iter=args.n_iter,
+            class_name=args.cls,
+        )
     for w in res.warnings:
         progress("train", f"{args.cls}: warning: {w}")
     save_model(args.out, res)
@@ -320,9 +397,10 @@ def cmd_annotate(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     X, meta = _coefficients(args.coefficients)
     rate = meta["rate"]
-    hmm = annotate(load_model(args.composite), X)
-    dis = annotate_discriminative(load_model(args.discriminative), X)
-    manual = _manual(args.annotation, args.tier, len(X), rate, labels=args.labels)
+    manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels)
+    Xs = _smoothed(X, rate, args.smooth_s)
+    hmm = annotate(load_model(args.composite), Xs)
+    dis = annotate_discriminative(load_model(args.discriminative), Xs)
     n = len(X)
     df = pd.DataFrame(
         {
@@ -343,6 +421,7 @@ def cmd_annotate(args: argparse.Namespace) -> None:
             "rate": rate,
             "composite": args.composite,
             "discriminative": args.discriminative,
+            "smooth_s": args.smooth_s,
             "source": str(args.coefficients),
         },
     )

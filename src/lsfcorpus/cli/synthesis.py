@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lsfcorpus.cli import progress
+from lsfcorpus.cli import naming, progress
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 
@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--neutral-take", default="neutral")
     p.add_argument("--quiet-fraction", type=float, default=0.1)
     p.add_argument("--tier", default="emotion")
+    p.add_argument(
+        "--labels", nargs="+", default=None, help="allowed manual labels (checked when given)"
+    )
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_neutral)
 
@@ -171,6 +174,17 @@ def _face_map(path: str, rig=None, labels=None):
     mm = read_marker_map(path)
     if labels is None:
         labels = mm.markers
+    if rig is None:
+        negative = [
+            f"{m}->{v}" for m, v in zip(mm.markers, mm.vertices.tolist(), strict=True) if v < 0
+        ]
+        if negative:
+            raise InputError(
+                path,
+                "vertex",
+                f"negative vertex indices: {negative}",
+                "use 0-based vertex indices of the rig's neutral OBJ",
+            )
     n_vertices = len(rig.neutral) if rig is not None else int(mm.vertices.max()) + 1
     check_marker_map(mm, labels, n_vertices, path)
     return mm
@@ -217,16 +231,28 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
     take = take.select(mm.markers)
     pos = take.positions
     head = np.flatnonzero(np.asarray(mm.roles) == "head")
-    if len(head) >= 3:
-        rigid, how = head, "head markers"
-    else:
-        face = np.flatnonzero(np.asarray(mm.roles) == "face")
-        rigid = face[choose_rigid_markers(pos[:, face], n=args.n_rigid)]
-        how = "least-moving face markers"
-    st = stabilise(pos, rigid)
-    out = fill_gaps(st.positions, take.rate, args.max_gap_s)
-    if args.lowpass_hz > 0:
-        out = lowpass(out, take.rate, args.lowpass_hz, order=args.filter_order)
+    with naming(args.capture):
+        if len(head) >= 3:
+            rigid, how = head, "head markers"
+        else:
+            face = np.flatnonzero(np.asarray(mm.roles) == "face")
+            rigid = face[choose_rigid_markers(pos[:, face], n=args.n_rigid)]
+            how = "least-moving face markers"
+        try:
+            st = stabilise(pos, rigid)
+        except InputError as exc:
+            seen = 1.0 - np.isnan(pos[:, rigid, 0]).mean(axis=0)
+            shown = ", ".join(f"{take.labels[i]} {f:.0%}" for i, f in zip(rigid, seen, strict=True))
+            raise InputError(
+                args.capture,
+                exc.field,
+                f"{exc.problem} ({how}, seen in this fraction of frames: {shown})",
+                f"{exc.fix}; if they were not captured, remove them from {args.marker_map} "
+                "(the least-moving face markers then stabilise the take)",
+            ) from None
+        out = fill_gaps(st.positions, take.rate, args.max_gap_s)
+        if args.lowpass_hz > 0:
+            out = lowpass(out, take.rate, args.lowpass_hz, order=args.filter_order)
     df = markers_to_frame(out, take.labels, take.rate)
     df.insert(2, "rigid_residual_mm", st.residual_mm)
     missing_before = float(np.isnan(pos[..., 0]).mean())
@@ -264,8 +290,7 @@ def _nanmedian(x: np.ndarray) -> float:
 
 def cmd_neutral(args: argparse.Namespace) -> None:
     """Pick the actor's neutral pose from a neutral take, neutral annotations or quiet frames."""
-    from lsfcorpus.cli.annotation import manual_annotation
-    from lsfcorpus.io.annotations import read_annotations, segments_to_frames
+    from lsfcorpus.cli.annotation import manual_annotation, manual_labels
     from lsfcorpus.io.tables import frame_to_markers, read_table
     from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
 
@@ -276,7 +301,7 @@ def cmd_neutral(args: argparse.Namespace) -> None:
             f"{len(args.specs)} specs for {len(args.takes)} takes",
             "give one take:type:annotation per table",
         )
-    takes, labels = [], None
+    takes, labels, sources = [], None, []
     for path, spec in zip(args.takes, args.specs, strict=True):
         name, take_type, ann = spec.split(":", 2)
         df, meta = read_table(path)
@@ -289,20 +314,22 @@ def cmd_neutral(args: argparse.Namespace) -> None:
                 "use one marker map per actor",
             )
         pos = frame_to_markers(df, labels)
+        sources.append(str(meta.get("source") or path))
         mask = None
         if manual_annotation(ann or None, args.tier):
-            seg = read_annotations(ann, tier=args.tier)
-            frames = segments_to_frames(seg, len(df), meta["rate"])
+            frames = manual_labels(ann, args.tier, len(df), meta["rate"], labels=args.labels)
             mask = np.array([lab == "neutral" for lab in frames])
         if name == args.neutral_take:
             take_type = "neutral"
         takes.append(NeutralTake(name=name, take_type=take_type, positions=pos, neutral_mask=mask))
-    ref = neutral_reference(
-        takes, neutral_take=args.neutral_take, quiet_fraction=args.quiet_fraction
-    )
+    actor_folder = str(Path(sources[0]).parent) if sources else None
+    with naming(actor_folder):
+        ref = neutral_reference(
+            takes, neutral_take=args.neutral_take, quiet_fraction=args.quiet_fraction
+        )
     if len(ref.missing):
         raise InputError(
-            args.out,
+            actor_folder,
             "neutral pose",
             f"markers {[labels[i] for i in ref.missing]} are missing in every neutral frame",
             "check these markers in the captures, or remove them from the marker map",
@@ -375,8 +402,9 @@ def cmd_retarget(args: argparse.Namespace) -> None:
             "marker map or record a neutral take",
         )
     target = rig.neutral[mm.vertices]
-    _check_scale(source, target, args)
-    rbf = fit_retarget(source, target)
+    _check_scale(source, target, args, meta.get("source") or args.stabilised)
+    with naming(args.neutral):
+        rbf = fit_retarget(source, target)
     pos = frame_to_markers(df, face_labels)
     out = rbf(pos)
     table = markers_to_frame(out, face_labels, meta["rate"])
@@ -392,22 +420,42 @@ def cmd_retarget(args: argparse.Namespace) -> None:
     progress("retarget", str(args.stabilised), len(df), time.perf_counter() - t0)
 
 
-def _check_scale(source: np.ndarray, target: np.ndarray, args: argparse.Namespace) -> None:
-    """Refuse a face 10x too large or too small for the rig: almost always a units mistake."""
+def _check_scale(
+    source: np.ndarray, target: np.ndarray, args: argparse.Namespace, capture: str
+) -> None:
+    """Refuse a face 10x too large or too small for the rig: almost always a units mistake.
+
+    ``source`` (m, 3) is the actor's neutral pose and ``target`` (m, 3) the rig's marker
+    vertices, both in mm; their RMS spread about the centroid is compared.
+    """
+    from lsfcorpus.io.rig import RIG_UNITS
 
     def spread(x: np.ndarray) -> float:
         return float(np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean()))
 
     ratio = spread(source) / max(spread(target), 1e-12)
-    if not 0.2 < ratio < 5.0:
-        raise InputError(
-            args.rig,
-            "rig_units",
-            f"the actor's face is {ratio:.3g}x the size of the rig's marker vertices "
-            f"(rig read as '{args.rig_units}')",
-            "check rig_units in the config (ICT-FaceKit is cm) and the capture's units "
-            "(C3D POINT:UNITS, TRC Units, markers.csv_units for CSV)",
-        )
+    if 0.2 < ratio < 5.0:
+        return
+    step = 10.0 ** round(float(np.log10(ratio))) if ratio > 0 else float("inf")
+    size = "large" if ratio > 1 else "small"
+    times = f"{step:g}" if ratio > 1 else f"{1 / step:g}"
+    # The rig unit that would make the sizes agree, if there is one.
+    factor = RIG_UNITS.get(args.rig_units, 1.0) * ratio
+    rig_fix = [u for u, f in RIG_UNITS.items() if u != args.rig_units and 0.5 < factor / f < 2]
+    hint = (
+        f"if the rig's OBJ files are in {rig_fix[0]}, set rig_units: {rig_fix[0]}; otherwise "
+        if rig_fix
+        else ""
+    )
+    raise InputError(
+        capture,
+        "units",
+        f"the face is {ratio:.3g}x the size of the rig at the marker-map vertices (about "
+        f"{times}x too {size}; capture converted to mm from its own units, rig {args.rig} "
+        f"read as '{args.rig_units}')",
+        f"{hint}check the capture's units (C3D POINT:UNITS, TRC Units, markers.csv_units for "
+        "CSV) and rig_units in the config (ICT-FaceKit is cm)",
+    )
 
 
 def _rig_basis(rig, mm) -> tuple[np.ndarray, np.ndarray]:
@@ -429,6 +477,13 @@ def cmd_solve(args: argparse.Namespace) -> None:
     targets = frame_to_markers(df, list(mm.markers))
     rest, basis = _rig_basis(rig, mm)
     params = _solve_params(args, args.mode)
+    if G.shape != (len(rig.shape_names),) * 2:
+        raise InputError(
+            args.gram,
+            "G",
+            f"thin-shell matrix is {G.shape} for a rig of {len(rig.shape_names)} shapes",
+            "rerun 'thinshell' with this rig",
+        )
     res = solve_frames(targets, rest, basis, G, params)
     cols = {"frame": df["frame"].to_numpy(), "time_s": df["time_s"].to_numpy()}
     for j, name in enumerate(rig.shape_names):

@@ -109,13 +109,17 @@ def _synthesis(results: Path) -> str:
     if not q.is_file():
         return "<p>No synthesis quality table.</p>"
     df = pd.read_csv(q)
-    metrics = [c for c in df.columns if c not in ("actor", "take", "mode")]
-    mean = df.groupby("mode", sort=False)[metrics].mean(numeric_only=True).reset_index()
-    out = [
-        "<p>Every take solved in each regularisation mode, measured against the ground "
-        "truth where it is known (demo takes). Means over takes:</p>",
-        _table(mean),
-    ]
+    metrics = [c for c in ("coef_rmse", "coef_max_abs_err", "marker_residual_mm",
+                           "marker_residual_p95_mm", "fraction_outside", "thinshell_energy",
+                           "iterations_mean") if c in df.columns]
+    mean = df.groupby("mode", sort=False)[metrics].mean().reset_index()
+    frames = df.groupby("mode", sort=False)["n_valid"].sum().to_numpy()
+    mean.insert(1, "frames", [f"{int(n):,}" for n in frames])
+    out = ["<p>Every take solved in each regularisation mode (<b>both</b> is the default, the "
+           "paper's choice; <b>box</b> is a hard-bounded least squares; <b>none</b> plain least "
+           "squares), measured against the ground truth where it is known (demo takes): "
+           "coefficient RMSE, marker residual in mm in avatar space, fraction of coefficients "
+           "outside [l_inf, l_sup], thin-shell energy XᵀGX. Means over takes:</p>", _table(mean)]
     fig = results / "quality" / "modes.png"
     if fig.is_file():
         out.append(

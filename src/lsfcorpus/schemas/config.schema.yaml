@@ -105,6 +105,11 @@ properties:
       n_states: {type: integer, minimum: 3, default: 3, description: Hidden states per take.}
       n_mix: {type: integer, minimum: 1, default: 20, description: Mixture components per state.}
       n_iter: {type: integer, minimum: 1, default: 30, description: EM iterations.}
+      smooth_s: {type: number, minimum: 0, default: 0.02, description: "Gaussian temporal smoothing (s.d. in s) of the coefficients before fitting and decoding: white solver noise otherwise makes states split by noise and flicker frame to frame. 0 = off (the paper's raw coefficients)."}
+      min_duration_s: {type: number, minimum: 0, default: 0.1, description: Shortest state run the Viterbi decoding allows (s); 0 = plain Viterbi.}
+      dwell_s: {type: number, exclusiveMinimum: 0, default: 1.0, description: Expected state dwell time (s) of the optional Dirichlet transition prior.}
+      dwell_prior_s: {type: number, minimum: 0, default: 0.0, description: Weight of the Dirichlet transition prior in seconds of pseudo-data per state; 0 = off (measured to change nothing once features are smoothed).}
+      boundary_tolerance_s: {type: number, exclusiveMinimum: 0, default: 0.2, description: A predicted boundary matches a manual one (one to one) when closer than this; unmatched ones count against the boundary F1.}
   train:
     type: object
     additionalProperties: false
@@ -115,7 +120,8 @@ properties:
       n_mix: {type: integer, minimum: 1, default: 20, description: Mixture components per state.}
       n_seeds: {type: integer, minimum: 1, default: 3, description: Random restarts; the best likelihood is kept.}
       n_iter: {type: integer, minimum: 1, default: 30, description: EM iterations per restart.}
-      frame_step: {type: integer, minimum: 1, default: 4, description: Train on every n-th frame (200 Hz captures are highly redundant).}
+      frame_step: {type: integer, minimum: 1, default: 4, description: Train and decode on every n-th frame (200 Hz captures are highly redundant); labels are held over the skipped frames.}
+      smooth_s: {type: number, minimum: 0, default: 0.02, description: "Gaussian temporal smoothing (s.d. in s) of the coefficients seen by the class models, the composite decoding and the discriminative annotator (the same for all). 0 = off."}
   composite:
     type: object
     additionalProperties: false

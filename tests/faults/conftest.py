@@ -1,0 +1,47 @@
+"""Fixtures of the fault tests: one tiny study built by the workflow, shared by every module.
+
+The full workflow run (about a minute on 2 cores) is the expensive part, so it is done once
+per test session; each test copies what it needs and never writes into it.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from faultkit import make_study, snakemake
+
+from lsfcorpus.cli import main
+
+
+@pytest.fixture(scope="session")
+def study(tmp_path_factory) -> Path:
+    """The tiny demo study after one uninterrupted ``snakemake --cores 2`` (read only)."""
+    work = make_study(tmp_path_factory.mktemp("faults") / "study")
+    snakemake(work, check=True)
+    return work
+
+
+@pytest.fixture(scope="session")
+def corpus_version(study) -> str:
+    """``corpus_version`` of the uninterrupted build."""
+    return json.loads((study / "results/corpus/MANIFEST.json").read_text())["corpus_version"]
+
+
+@pytest.fixture
+def cli(capsys, monkeypatch):
+    """Run ``lsfcorpus <argv>`` in-process from a folder; return (exit code, stderr)."""
+
+    def run(*argv: str, cwd: Path | None = None) -> tuple[int, str]:
+        if cwd is not None:
+            monkeypatch.chdir(cwd)
+        capsys.readouterr()
+        code = main([str(a) for a in argv])
+        return code, capsys.readouterr().err
+
+    return run

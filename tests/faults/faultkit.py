@@ -1,0 +1,367 @@
+"""Helpers of the fault tests: a tiny study, the workflow runner, bad inputs, folder hashes.
+
+Every bad input is made from a good file of the demo study, the way a user's files go bad:
+cut short, overwritten, exported without data, edited by hand.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from lsfcorpus.io.markers import Markers, read_c3d, write_c3d, write_marker_csv, write_trc
+
+REPO = Path(__file__).resolve().parents[2]
+BIN = Path(sys.executable).parent
+
+#: The smallest demo the schema allows (2 actors, 2 emotions, short takes, small models).
+TINY = {
+    "captures": "demo/captures",
+    "rig": "demo/rig",
+    "marker_map": "demo/marker_map.csv",
+    "emotions": ["joy", "anger"],
+    "seed": 11,
+    "demo": {"out": "demo", "n_actors": 2, "duration_scale": 0.15},
+    "segment": {"n_mix": 3, "n_iter": 15},
+    "train": {"n_mix": 3, "n_seeds": 1, "n_iter": 15},
+}
+CAPTURES = "demo/captures"
+
+
+def env(work: Path) -> dict[str, str]:
+    """The environment of a workflow run: the venv's commands first, HOME in the study."""
+    return {**os.environ, "PATH": f"{BIN}:{os.environ.get('PATH', '')}", "HOME": str(work)}
+
+
+def snakemake_cmd(work: Path, *extra: str) -> list[str]:
+    """The repository's workflow on study ``work`` with its my.yaml, run from another folder."""
+    return [
+        str(BIN / "snakemake"),
+        "--snakefile",
+        str(REPO / "Snakefile"),
+        "--directory",
+        str(work),
+        "--configfile",
+        str(work / "my.yaml"),
+        "--cores",
+        "2",
+        *extra,
+    ]
+
+
+def snakemake(work: Path, *extra: str, check: bool = False) -> subprocess.CompletedProcess:
+    """Run the workflow to the end; with ``check`` a failure raises with its output."""
+    proc = subprocess.run(
+        snakemake_cmd(work, *extra), cwd=REPO.parent, capture_output=True, text=True,
+        env=env(work), timeout=600,
+    )
+    if check and proc.returncode:
+        raise AssertionError(f"snakemake failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
+    return proc
+
+
+def start_snakemake(work: Path, *extra: str) -> subprocess.Popen:
+    """Start the workflow in its own session (process group), output to ``work/run.log``."""
+    with open(work / "run.log", "w") as log:  # the child keeps its own copy of the file
+        return subprocess.Popen(
+            snakemake_cmd(work, *extra), cwd=REPO.parent, stdout=log, stderr=subprocess.STDOUT,
+            env=env(work), start_new_session=True,
+        )
+
+
+def kill_group(proc: subprocess.Popen) -> None:
+    """SIGKILL the whole process group of ``proc`` (snakemake, its shells, lsfcorpus)."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait(timeout=30)
+    deadline = time.monotonic() + 10
+    while group_commands(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
+def group_commands(pgid: int) -> list[str]:
+    """Command lines of the live processes of process group ``pgid`` (from /proc)."""
+    out = []
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = Path(entry.path, "stat").read_text()
+            fields = stat[stat.rindex(")") + 2 :].split()
+            if int(fields[2]) != pgid or fields[0] == "Z":
+                continue
+            cmd = Path(entry.path, "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, ValueError, IndexError):
+            continue
+        out.append(cmd)
+    return out
+
+
+def wait_for(pred: Callable[[], bool], timeout: float, interval: float = 0.002) -> bool:
+    """Poll ``pred`` until it is true or ``timeout`` seconds pass; return its last value."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(interval)
+    return pred()
+
+
+def make_study(work: Path, config: dict = TINY) -> Path:
+    """A study folder: the tiny demo and its config (my.yaml)."""
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "my.yaml").write_text(yaml.safe_dump(config))
+    subprocess.run(
+        [str(BIN / "lsfcorpus"), "demo", "--config", "my.yaml"], cwd=work, check=True,
+        capture_output=True, env=env(work),
+    )
+    return work
+
+
+def copy_study(study: Path, to: Path) -> Path:
+    """A copy of a built study, mtimes kept (Snakemake sees it as up to date)."""
+    shutil.copytree(study, to, symlinks=True)
+    (to / "run.log").unlink(missing_ok=True)
+    return to
+
+
+def snapshot(folder: Path) -> dict[str, str]:
+    """sha256 of every file under ``folder`` (hidden ones too), by relative path."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            out[p.relative_to(folder).as_posix()] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def visible(snap: dict[str, str]) -> dict[str, str]:
+    """The entries of a snapshot that are not hidden (no part of the path starts with '.'),
+    e.g. without Snakemake's ``.snakemake_timestamp`` in ``directory()`` outputs."""
+    return {k: v for k, v in snap.items() if not any(p.startswith(".") for p in k.split("/"))}
+
+
+def changes(before: dict[str, str], after: dict[str, str]) -> tuple[set, set, set]:
+    """(changed, removed, added) relative paths between two snapshots."""
+    changed = {p for p in before.keys() & after.keys() if before[p] != after[p]}
+    return changed, before.keys() - after.keys(), after.keys() - before.keys()
+
+
+def failed_outputs(text: str) -> set[str]:
+    """Outputs of the jobs Snakemake reports as failed ("Error in rule ..." blocks)."""
+    out: set[str] = set()
+    for block in re.split(r"\n(?=Error in rule )", text)[1:]:
+        m = re.search(r"^\s+output: (.+)$", block, re.M)
+        if m:
+            out.update(x.strip() for x in m.group(1).split(","))
+    return out
+
+
+def error_lines(work: Path) -> dict[str, str]:
+    """``lsfcorpus ... error|training failed`` lines of every rule log, by log path."""
+    out = {}
+    for log in sorted((work / "logs").rglob("*.log")):
+        lines = [ln for ln in log.read_text(errors="replace").splitlines()
+                 if ln.startswith("lsfcorpus ") and (": error: " in ln or "training failed" in ln)]
+        if lines:
+            out[log.relative_to(work).as_posix()] = "\n".join(lines)
+    return out
+
+
+# ---- bad inputs -----------------------------------------------------------------------------
+
+def _load_c3d_builder():
+    """``build_c3d`` of tests/io/conftest.py (a byte-level C3D writer for odd files)."""
+    spec = importlib.util.spec_from_file_location(
+        "lsfcorpus_io_test_conftest", REPO / "tests" / "io" / "conftest.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.build_c3d
+
+
+def write_bad_marker_file(kind: str, good: Path, out_dir: Path) -> Path:
+    """Write a bad marker file made from the good C3D ``good``; return its path.
+
+    Kinds: ``truncated`` (cut in the middle of the frames), ``corrupt`` (the header
+    overwritten), ``no_points``, ``zero_frames``, ``all_nan``, ``all_inf``, ``trc_ragged``
+    (a data row lost its last marker), ``csv_missing_column`` (one ``_z`` column gone).
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data = good.read_bytes()
+    take = read_c3d(good)
+    if kind == "truncated":
+        path = out_dir / "truncated.c3d"
+        path.write_bytes(data[: len(data) * 2 // 3])
+    elif kind == "corrupt":
+        path = out_dir / "corrupt.c3d"
+        path.write_bytes(np.random.default_rng(6).bytes(512) + data[512:])
+    elif kind in ("no_points", "zero_frames"):
+        build = _load_c3d_builder()
+        path = out_dir / f"{kind}.c3d"
+        if kind == "no_points":
+            path.write_bytes(build(np.zeros((take.n_frames, 0, 3)), [], take.rate))
+        else:
+            path.write_bytes(build(np.zeros((0, take.n_markers, 3)), take.labels, take.rate))
+    elif kind in ("all_nan", "all_inf"):
+        path = out_dir / f"{kind}.c3d"
+        fill = np.nan if kind == "all_nan" else np.inf
+        write_c3d(path, Markers(np.full(take.positions.shape, fill), take.labels, take.rate))
+    elif kind == "trc_ragged":
+        path = out_dir / "ragged.trc"
+        write_trc(path, take)
+        lines = path.read_text().splitlines()
+        lines[12] = "\t".join(lines[12].split("\t")[:-3])  # the last marker's x y z gone
+        path.write_text("\n".join(lines) + "\n")
+    elif kind == "csv_missing_column":
+        path = out_dir / "missing_column.csv"
+        write_marker_csv(path, take)
+        df = pd.read_csv(path)
+        df.drop(columns=[f"{take.labels[5]}_z"]).to_csv(path, index=False)
+    else:
+        raise ValueError(kind)
+    return path
+
+
+#: What each bad marker file's message must say (the field, the problem).
+MARKER_FILE_CASES = {
+    "truncated": ("data", "truncated"),
+    "corrupt": ("header", "not a C3D file"),
+    "no_points": ("POINT:USED", "no 3D points"),
+    "zero_frames": ("header", "zero frames"),
+    "all_nan": ("data", "every marker sample is missing"),
+    "all_inf": ("data", "every marker sample is missing"),
+    "trc_ragged": ("line 13", "ragged row"),
+    "csv_missing_column": ("columns", "missing coordinate columns"),
+}
+
+
+def write_bad_marker_map(kind: str, good: Path, path: Path) -> tuple[str, str]:
+    """Write a bad marker map made from ``good``; return (field, text the message must hold)."""
+    df = pd.read_csv(good)
+    if kind == "absent":
+        df.loc[[3, 7], "marker"] = ["chin_tip", "nose_bridge"]
+        expect = ("marker", "['chin_tip', 'nose_bridge'] are not in the capture")
+    elif kind == "vertex_range":
+        df.loc[4, "vertex"] = 123456
+        expect = ("vertex", f"{df.loc[4, 'marker']}->123456")
+    elif kind == "duplicate":
+        df = pd.concat([df, df.iloc[[6]]], ignore_index=True)
+        expect = ("marker", f"duplicate markers ['{df.loc[6, 'marker']}']")
+    else:
+        raise ValueError(kind)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    df.to_csv(path, index=False)
+    return expect
+
+
+def break_rig(kind: str, rig: Path) -> tuple[Path, str, str]:
+    """Break the rig folder in place; return (file the message names, field, text)."""
+    shapes = sorted(p for p in rig.glob("*.obj") if p.name != "neutral.obj")
+    victim = shapes[1]
+    if kind == "vertex_count":
+        lines = victim.read_text().splitlines()
+        v = [i for i, ln in enumerate(lines) if ln.startswith("v ")]
+        drop = set(v[-25:])
+        victim.write_text("\n".join(ln for i, ln in enumerate(lines) if i not in drop) + "\n")
+        n = len(v)
+        return victim, "v", f"{n - 25} vertices where the neutral 'neutral.obj' has {n}"
+    if kind == "no_vertices":
+        lines = victim.read_text().splitlines()
+        victim.write_text("\n".join(ln for ln in lines if not ln.startswith("v ")) + "\n")
+        return victim, "v", "no vertices"
+    if kind == "name_clash":
+        twin = rig / (victim.stem[0].swapcase() + victim.stem[1:] + ".obj")
+        shutil.copy2(victim, twin)
+        return rig, "shape names", "file names clash"
+    raise ValueError(kind)
+
+
+_BOMB = (
+    '<?xml version="1.0"?>\n<!DOCTYPE lolz [\n <!ENTITY lol "lol">\n'
+    ' <!ENTITY lol2 "&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;">\n'
+    ' <!ENTITY lol3 "&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;">\n'
+    ' <!ENTITY lol4 "&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;">\n]>\n'
+    "<ANNOTATION_DOCUMENT>&lol4;</ANNOTATION_DOCUMENT>\n"
+)
+_XXE = (
+    '<?xml version="1.0"?>\n<!DOCTYPE d [<!ENTITY x SYSTEM "file:///etc/passwd">]>\n'
+    "<ANNOTATION_DOCUMENT>&x;</ANNOTATION_DOCUMENT>\n"
+)
+
+
+def write_bad_eaf(kind: str, good: Path, path: Path) -> tuple[str, str]:
+    """Write a bad ELAN file made from the demo's SE_joy.eaf; return (field, text).
+
+    The demo SE take alternates neutral, joy, anger, joy, neutral; its time slots are
+    edited as a user would in a text editor.
+    """
+    text = good.read_text()
+    slots = dict(re.findall(r'TIME_SLOT_ID="(ts\d+)" TIME_VALUE="(\d+)"', text))
+    values = re.findall(r"<ANNOTATION_VALUE>([^<]*)</ANNOTATION_VALUE>", text)
+    assert values[:3] == ["neutral", "joy", "anger"], values
+    ends = sorted(slots, key=lambda k: int(k[2:]))
+    if kind == "unknown_label":
+        text = text.replace("<ANNOTATION_VALUE>anger<", "<ANNOTATION_VALUE>angry<", 1)
+        expect = ("tier 'emotion'", "unknown labels ['angry']")
+    elif kind == "overlap":
+        # the joy annotation (2nd) ends 40 ms after the anger annotation (3rd) starts
+        joy_end = ends[3]
+        text = text.replace(f'"{joy_end}" TIME_VALUE="{slots[joy_end]}"',
+                            f'"{joy_end}" TIME_VALUE="{int(slots[ends[4]]) + 40}"')
+        expect = ("tier 'emotion'", "annotations overlap: 'joy'")
+    elif kind == "missing_tier":
+        text = text.replace('TIER_ID="emotion"', 'TIER_ID="emotions"')
+        expect = ("tier 'emotion'", "no such tier (tiers present: ['emotions'])")
+    elif kind == "past_end":
+        last = ends[-1]
+        text = text.replace(f'"{last}" TIME_VALUE="{slots[last]}"',
+                            f'"{last}" TIME_VALUE="{int(slots[last]) + 5000}"')
+        expect = ("annotations", "run past the end of the take")
+    elif kind == "malformed":
+        text = text.replace("</ALIGNABLE_ANNOTATION>", "</ALIGNABLE_ANOTATION>", 1)
+        expect = ("line ", "malformed XML")
+    elif kind == "entity_bomb":
+        text = _BOMB
+        expect = ("XML", "refused unsafe XML")
+    elif kind == "external_entity":
+        text = _XXE
+        expect = ("XML", "refused unsafe XML")
+    else:
+        raise ValueError(kind)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return expect
+
+
+EAF_CASES = ("unknown_label", "overlap", "missing_tier", "past_end", "malformed",
+             "entity_bomb", "external_entity")
+
+
+def write_scaled_take(good: Path, path: Path, factor: float) -> None:
+    """The take ``good`` with every coordinate times ``factor`` (its units mislabelled)."""
+    take = read_c3d(good)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_c3d(path, Markers(take.positions * factor, take.labels, take.rate))
+
+
+def assert_names(message: str, path: str | Path, field: str, text: str) -> None:
+    """The one-line message names the file, the field, the problem and the fix."""
+    assert str(path) in message, (str(path), message)
+    assert f": {field}" in message, (field, message)
+    assert text in message, (text, message)
+    assert ". Fix: " in message and len(message.split(". Fix: ", 1)[1]) > 10, message
