@@ -182,15 +182,6 @@ def test_bad_eaf(refuse, study, tmp_path, kind, stage):
         assert "root:" not in line and "lol" * 20 not in line  # nothing was expanded
 
 
-def test_unknown_label_needs_the_label_list_at_neutral(cli, study, tmp_path):
-    """Without --labels the neutral stage reads only 'neutral' spans (as the workflow did)."""
-    eaf = tmp_path / "in/SE_joy.eaf"
-    write_bad_eaf("unknown_label", study / "demo/captures/actor01/SE_joy.eaf", eaf)
-    rc, err = cli("neutral", study / "results/stabilise/actor01/SE_joy.parquet", "--specs",
-                  f"SE_joy:SE:{eaf}", "--out", tmp_path / "n.json")
-    assert rc == 0, err
-
-
 # ---- a take whose markers are mostly missing -----------------------------------------------
 
 def _holes(study: Path, path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -69,8 +69,13 @@ def _resume_and_check(work: Path, study: Path, corpus_version: str) -> str:
     before = snapshot(study / "results")
     after = snapshot(work / "results")
     changed, removed, added = changes(before, after)
-    # Re-run jobs rewrote byte-identical files.
+    # Re-run jobs rewrote byte-identical files (the manifest records the git commit, which
+    # moves if the repository gets a commit during the session).
     assert not removed and not added, (removed, added)
+    if "corpus/MANIFEST.json" in changed:
+        old = json.loads((study / "results/corpus/MANIFEST.json").read_text())
+        assert {**man, "git_commit": None} == {**old, "git_commit": None}
+        changed.discard("corpus/MANIFEST.json")
     assert not changed, changed
     return proc.stderr
 
@@ -85,13 +90,16 @@ def test_sigkill_during_the_solve(study, corpus_version, tmp_path):
             (work / "run.log").read_text()[-3000:])
         out_dir = (work / SOLVE).parent
         wait_for(lambda: bool(_temporaries(out_dir)) or not _running(proc, "solve"), timeout=0.8)
+        during = _running(proc, "solve")
     finally:
         kill_group(proc)
+    assert during, "the solve ended before the kill"
     assert not group_commands(proc.pid)
     # Nothing half-written: the target is absent or complete, every other file untouched.
     changed, removed, added = changes(before, snapshot(work / "results"))
     assert not changed and not removed, (changed, removed)
-    assert {a for a in added if not Path(a).name.startswith(".")} <= {SOLVE[8:]}
+    visible_added = {a for a in added if not Path(a).name.startswith(".")}
+    assert visible_added <= {SOLVE.removeprefix("results/")}, visible_added
     if (work / SOLVE).exists():
         assert (work / SOLVE).read_bytes() == (study / SOLVE).read_bytes()
     _resume_and_check(work, study, corpus_version)

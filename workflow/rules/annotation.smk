@@ -15,6 +15,7 @@ rule segment:
         tier=config["annotation_tier"],
         emotion=emotion_of,
         annotation=optional_input("annotation", "annotation"),
+        labels=" ".join(EMOTIONS + ["neutral"]),
         extra=(
             "--smooth-s {smooth_s} --min-duration-s {min_duration_s} --dwell-s {dwell_s}"
             " --dwell-prior-s {dwell_prior_s} --boundary-tolerance-s {boundary_tolerance_s}"
@@ -29,7 +30,8 @@ rule segment:
     shell:
         "lsfcorpus segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
         " --tier {params.tier} --n-states {params.n_states} --n-mix {params.n_mix}"
-        " --n-iter {params.n_iter} --seed {params.seed} {params.extra} --out {output} 2> {log}"
+        " --n-iter {params.n_iter} --seed {params.seed} {params.extra} --labels {params.labels}"
+        " --out {output} 2> {log}"
 
 
 def train_inputs(wildcards):

@@ -46,6 +46,7 @@ rule neutral:
         quiet=config["neutral"]["quiet_fraction"],
         tier=config["annotation_tier"],
         specs=neutral_specs,
+        labels=" ".join(EMOTIONS + ["neutral"]),
     log:
         "logs/neutral/{actor}.log",
     benchmark:
@@ -55,7 +56,8 @@ rule neutral:
         mem_mb=2000,
     shell:
         "lsfcorpus neutral {input.takes} --specs {params.specs} --neutral-take {params.take}"
-        " --quiet-fraction {params.quiet} --tier {params.tier} --out {output} 2> {log}"
+        " --quiet-fraction {params.quiet} --tier {params.tier} --labels {params.labels}"
+        " --out {output} 2> {log}"
 
 
 rule thinshell:

@@ -135,7 +135,8 @@ def _segmentation(results: Path, tmp: Path) -> str:
     from lsfcorpus.io.tables import read_table
     from lsfcorpus.report.figures import segmentation_figure
 
-    files = sorted((results / "segment").glob("*/*.parquet"))
+    files = sorted(p for p in (results / "segment").glob("*/*.parquet")
+                   if not p.name.startswith("."))
     if not files:
         return "<p>No IE take was segmented.</p>"
     rows, out = [], []
