@@ -121,3 +121,33 @@ def test_write_killed_by_sigkill_leaves_target_and_a_hidden_temporary(tmp_path):
     time.sleep(0.01)
     atomic_write_text(target, "new")
     assert target.read_text() == "new" and not leftover.exists()
+
+
+def test_flushing_flushes_what_was_written_not_the_folder_around_it(tmp_path, monkeypatch):
+    """A file is flushed, then its folder's entry; files already in the folder (a study's
+    results/, or /tmp) are not each flushed again. A folder target is flushed file by file."""
+    for i in range(30):
+        (tmp_path / "other" / str(i % 3)).mkdir(parents=True, exist_ok=True)
+        (tmp_path / "other" / str(i % 3) / f"{i}.bin").write_bytes(b"x")
+    flushed: list[str] = []
+    real_open = os.open
+
+    def spy_open(path, flags, *args):
+        fd = real_open(path, flags, *args)
+        names[fd] = str(path)
+        return fd
+
+    names: dict[int, str] = {}
+    monkeypatch.setattr(atomic.os, "open", spy_open)
+    monkeypatch.setattr(atomic.os, "fsync", lambda fd: flushed.append(names[fd]))
+    atomic_write_text(tmp_path / "x.txt", "hello")
+    assert len(flushed) == 2 and flushed[-1] == str(tmp_path), flushed
+    assert Path(flushed[0]).name.startswith(".x.txt.part-")
+    flushed.clear()
+    with atomic_path(tmp_path / "folder") as tmp:
+        (tmp / "sub").mkdir(parents=True)
+        for name in ("a", "sub/b"):
+            (tmp / name).write_text(name)
+    # a, sub/b, the temporary folder and sub, then the parent's entry: never tmp_path/other
+    assert len(flushed) == 5 and flushed[-1] == str(tmp_path), flushed
+    assert not any("other" in f for f in flushed)

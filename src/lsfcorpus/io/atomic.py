@@ -94,10 +94,14 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def _fsync(path: Path) -> None:
-    """Flush a written file, or every file of a written folder and the folder, to disk."""
+def _fsync(path: Path, recursive: bool = True) -> None:
+    """Flush a written file, or every file of a written folder and the folder, to disk.
+
+    With ``recursive=False`` a folder is flushed alone (its entries, after a rename into it),
+    not the files below it.
+    """
     paths = [path]
-    if path.is_dir():
+    if recursive and path.is_dir():
         paths = [Path(root) / name for root, _, files in os.walk(path) for name in files]
         paths += [Path(root) for root, _, _ in os.walk(path)]
     for p in paths:
@@ -148,7 +152,7 @@ def atomic_path(target: str | Path, suffix: str | None = None) -> Iterator[Path]
         if tmp.is_dir() and (target.exists() or target.is_symlink()):
             _remove(target)
         os.replace(tmp, target)
-        _fsync(target.parent)
+        _fsync(target.parent, recursive=False)
     except BaseException:
         _remove(tmp)
         raise
