@@ -1,4 +1,7 @@
-"""Errors shared by every wing: one class for bad user input."""
+"""Errors shared by every wing: bad user input, and a model that cannot be trained.
+
+They live here, apart from the modules that raise them, so that the CLI can name them
+without importing the heavy numerical stack of every stage."""
 
 from __future__ import annotations
 
@@ -20,3 +23,10 @@ class InputError(ValueError):
         if field:
             where = f"{where}: {field}"
         super().__init__(f"{where}: {problem}. Fix: {fix}")
+
+
+class TrainingError(ValueError):
+    """A class model could not be trained at any size; the message names the class and fix.
+
+    The CLI turns it into one line on stderr and exit code 3.
+    """

@@ -46,15 +46,12 @@ from sklearn.exceptions import ConvergenceWarning
 
 from lsfcorpus.annotation.features import decimate, runs, valid_frames
 from lsfcorpus.annotation.gmmhmm import FastGMMHMM, blas_threads_limit
+from lsfcorpus.errors import TrainingError
 
 #: Relative drop of the log-likelihood tolerated as rounding noise by :func:`check_convergence`.
 REL_DROP_TOL = 1e-10
 #: Absolute drop tolerated (hmmlearn uses sqrt(eps) ~ 1.5e-8 in its own warning).
 ABS_DROP_TOL = 1.5e-8
-
-
-class TrainingError(ValueError):
-    """A class model could not be trained at any size; the message names the class and fix."""
 
 
 @dataclass

@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from lsfcorpus import __version__
-from lsfcorpus.errors import InputError
+from lsfcorpus.errors import InputError, TrainingError
 
 Command = Callable[[argparse.Namespace], None]
 
@@ -43,13 +43,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"lsfcorpus {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except Exception as exc:
-        from lsfcorpus.annotation.train import TrainingError
-
-        if isinstance(exc, TrainingError):
-            print(f"lsfcorpus {args.command}: training failed: {exc}", file=sys.stderr)
-            return 3
-        raise
+    except TrainingError as exc:
+        print(f"lsfcorpus {args.command}: training failed: {exc}", file=sys.stderr)
+        return 3
     return 0
 
 
@@ -57,8 +53,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 def naming(path: str | Path | None) -> Iterator[None]:
     """Name ``path`` in the errors raised inside: library functions work on arrays and raise
     :class:`InputError` without a file, and :class:`TrainingError` with none."""
-    from lsfcorpus.annotation.train import TrainingError
-
     try:
         yield
     except InputError as exc:

@@ -133,30 +133,33 @@ def _rig_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", default="results/cache/rig")
 
 
-def _solve_args(p: argparse.ArgumentParser) -> None:
-    from lsfcorpus.synthesis.solve import SolveParams
+_SOLVE_OPTIONS = {
+    "l_inf": "lower coefficient bound of eq. 4",
+    "l_sup": "upper coefficient bound of eq. 4",
+    "s": "softness of the bounds energy, coefficient units",
+    "alpha_bounds": "weight of the bounds energy (dimensionless)",
+    "alpha_thinshell": "weight of the thin-shell energy (dimensionless)",
+    "min_visible": "fewer visible markers make a frame invalid (fraction below 1, else count)",
+}
 
-    d = SolveParams()
-    p.add_argument("--l-inf", type=float, default=d.l_inf)
-    p.add_argument("--l-sup", type=float, default=d.l_sup)
-    p.add_argument("--s", type=float, default=d.s)
-    p.add_argument("--alpha-bounds", type=float, default=d.alpha_bounds)
-    p.add_argument("--alpha-thinshell", type=float, default=d.alpha_thinshell)
-    p.add_argument("--min-visible", type=float, default=d.min_visible)
+
+def _solve_args(p: argparse.ArgumentParser) -> None:
+    """Options of the solve; unset ones take the library's SolveParams defaults (not imported
+    here: it loads numba, which every other stage would then pay for at start-up)."""
+    for name, what in _SOLVE_OPTIONS.items():
+        p.add_argument(
+            f"--{name.replace('_', '-')}",
+            type=float,
+            default=None,
+            help=f"{what} (default: the SolveParams value)",
+        )
 
 
 def _solve_params(args: argparse.Namespace, mode: str):
     from lsfcorpus.synthesis.solve import SolveParams
 
-    return SolveParams(
-        mode=mode,
-        l_inf=args.l_inf,
-        l_sup=args.l_sup,
-        s=args.s,
-        alpha_bounds=args.alpha_bounds,
-        alpha_thinshell=args.alpha_thinshell,
-        min_visible=args.min_visible,
-    )
+    given = {k: getattr(args, k) for k in _SOLVE_OPTIONS if getattr(args, k) is not None}
+    return SolveParams(mode=mode, **given)
 
 
 def _load_rig(args: argparse.Namespace):
