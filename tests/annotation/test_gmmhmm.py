@@ -205,3 +205,38 @@ def test_hmmlearn_monitor_reports_converged_on_a_fall():
     mon.history.extend([-10.0, -5.0, -6.0])
     mon.iter = 3
     assert mon.converged
+
+
+# ---- decoding without hmmlearn's model classes -------------------------------------------
+
+@pytest.mark.parametrize("ct", COV_TYPES)
+def test_mixture_chain_decodes_exactly_as_fast_and_as_stock(rng, ct):
+    """A MixtureChain made from a model's parameters gives its emissions, Viterbi path,
+    posteriors and likelihood; against stock hmmlearn the path is the same."""
+    from lsfcorpus.annotation.emissions import MixtureChain
+
+    p = random_params(rng, ct=ct)
+    fast = make_model(**p, covariance_type=ct)
+    chain = MixtureChain(**p, covariance_type=ct)
+    X = rng.normal(size=(300, 5))
+    np.testing.assert_array_equal(chain._compute_log_likelihood(X),
+                                  fast._compute_log_likelihood(X))
+    a, b = viterbi_with_posteriors(chain, X), viterbi_with_posteriors(fast, X)
+    assert a[0] == b[0] and a[3] == b[3]
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_array_equal(a[2], b[2])
+    stock_lp, stock_path = stock_from(fast).decode(X)
+    np.testing.assert_array_equal(a[1], stock_path)
+    assert rel(a[0], stock_lp) < 1e-12
+
+
+def test_mixture_chain_refuses_inconsistent_parameters(rng):
+    from lsfcorpus.annotation.emissions import MixtureChain
+
+    p = random_params(rng)
+    with pytest.raises(ValueError, match=r"transmat_ must have shape \(4, 4\)"):
+        MixtureChain(**{**p, "transmat": p["transmat"][:3]})
+    with pytest.raises(ValueError, match="startprob_ rows must sum to 1"):
+        MixtureChain(**{**p, "startprob": p["startprob"] * 2})
+    with pytest.raises(ValueError, match="covariance_type must be one of"):
+        MixtureChain(**p, covariance_type="banded")

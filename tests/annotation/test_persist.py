@@ -60,6 +60,42 @@ def test_composite_round_trip_decodes_the_same(rng, tmp_path):
     a, b = annotate(comp, X), annotate(back, X)
     assert a.label.tolist() == b.label.tolist()
     np.testing.assert_array_equal(a.confidence, b.confidence)
+    light = load_model(tmp_path / "composite.npz", inference=True)
+    assert type(light.model).__name__ == "MixtureChain"
+    same_model(comp.model, light.model)
+    c = annotate(light, X)
+    assert c.label.tolist() == a.label.tolist()
+    np.testing.assert_array_equal(c.confidence, a.confidence)
+
+
+def test_annotating_imports_neither_scikit_learn_nor_hmmlearn_models(rng, tmp_path):
+    """The annotate stage runs once per take and model set: loading a composite and a
+    discriminative model and labelling a take must not pay for scikit-learn's import."""
+    import subprocess
+    import sys
+
+    models = {"joy": trained(rng, 0.0).model, "neutral_joy": trained(rng, 3.0).model}
+    save_model(tmp_path / "c.npz", build_composite(models, scaler=fit_feature_scaler(
+        [rng.normal(size=(50, 3))])))
+    X = [rng.normal(size=(60, 3)), rng.normal(1.0, 1.0, (60, 3))]
+    y = [np.full(60, "neutral", dtype=object), np.full(60, "joy", dtype=object)]
+    save_model(tmp_path / "d.npz", train_discriminative(X, y))
+    code = (
+        "import sys, numpy as np\n"
+        "from lsfcorpus.annotation.persist import load_model\n"
+        "from lsfcorpus.annotation.decode import annotate\n"
+        "from lsfcorpus.annotation.discriminative import annotate_discriminative\n"
+        "from lsfcorpus.annotation.features import smooth_features\n"
+        f"X = smooth_features(np.random.default_rng(0).normal(size=(80, 3)), 100.0, 0.02)\n"
+        f"a = annotate(load_model({str(tmp_path / 'c.npz')!r}, inference=True), X)\n"
+        f"b = annotate_discriminative(load_model({str(tmp_path / 'd.npz')!r}), X)\n"
+        "assert len(a.label) == len(b.label) == 80\n"
+        "print(sorted(m for m in ('sklearn', 'hmmlearn.hmm', 'hmmlearn.base', "
+        "'scipy.ndimage', 'numba') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
 
 
 def test_scaler_and_discriminative_round_trip(rng, tmp_path):

@@ -235,6 +235,25 @@ def test_smooth_features_keeps_gaps_and_does_not_leak_across_them():
     assert F[10, 0] == 1.0  # input unchanged
 
 
+@pytest.mark.parametrize("sigma_s", [0.004, 0.02, 0.25, 3.0])
+def test_smooth_features_is_scipy_gaussian_filter_run_by_run(rng, sigma_s):
+    """The NumPy filter equals scipy's gaussian_filter1d (mode 'nearest') on each valid run,
+    including runs shorter than the kernel."""
+    from scipy.ndimage import gaussian_filter1d
+
+    F = rng.normal(size=(3000, 7))
+    F[[0, 400, 401, 2995]] = np.nan
+    F[1000:1003, 2] = np.nan  # one missing feature invalidates the frame
+    S = smooth_features(F, rate=200.0, sigma_s=sigma_s)
+    invalid = ~np.isfinite(F).all(axis=1)
+    np.testing.assert_array_equal(S[invalid], F[invalid])  # invalid frames left as they are
+    assert np.isfinite(S[~invalid]).all()
+    edges = np.flatnonzero(np.diff(np.concatenate([[1], invalid.astype(int), [1]])))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        ref = gaussian_filter1d(F[a:b], sigma_s * 200.0, axis=0, mode="nearest")
+        np.testing.assert_allclose(S[a:b], ref, rtol=0, atol=1e-12)
+
+
 # --------------------------------------------------------------------------- decoding
 def brute_force_min_duration(startprob, transmat, lp, d):
     """Best path by enumeration, scored as the expanded chain scores it."""

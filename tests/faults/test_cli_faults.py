@@ -386,6 +386,41 @@ def _both(study: Path) -> list[tuple[str, Path]]:
     return [(a, study / f"results/segment/{a}/IE_joy.parquet") for a in ("actor01", "actor02")]
 
 
+def test_one_train_call_trains_an_emotion_and_its_neutral_as_separate_calls_would(
+    cli, study, tmp_path
+):
+    """The workflow trains HMM[joy] and HMM[neutral_joy] in one job (same IE takes): each
+    model equals the one a call for that class alone gives."""
+    from lsfcorpus.annotation.gmmhmm import model_parameters
+    from lsfcorpus.annotation.persist import load_model
+
+    argv = _train_argv(study, _both(study))
+    argv.insert(argv.index("joy") + 1, "neutral_joy")
+    pair = [tmp_path / "pair/joy.npz", tmp_path / "pair/neutral_joy.npz"]
+    rc, err = cli(*argv, "--out", *pair)
+    assert rc == 0, err
+    for cls, path in zip(("joy", "neutral_joy"), pair, strict=True):
+        alone = tmp_path / f"alone/{cls}.npz"
+        rc, err = cli(*_train_argv(study, _both(study), cls=cls), "--out", alone)
+        assert rc == 0, err
+        a, b = load_model(path), load_model(alone)
+        assert a.class_name == b.class_name == cls and a.n_frames == b.n_frames > 0
+        for k, v in model_parameters(b.model).items():
+            np.testing.assert_array_equal(getattr(a.model, k), v, err_msg=f"{cls} {k}")
+
+
+def test_train_writes_no_class_when_one_fails_or_outputs_do_not_match(cli, study, tmp_path):
+    argv = _train_argv(study, _both(study))
+    argv.insert(argv.index("joy") + 1, "sadness")  # no IE_sadness take among the inputs
+    outs = [tmp_path / "joy.npz", tmp_path / "sadness.npz"]
+    rc, err = cli(*argv, "--out", *outs)
+    assert rc == 2 and "nothing trains 'sadness'" in err, err
+    assert not any(p.exists() for p in outs)  # joy trained fine but was not written
+    rc, err = cli(*_train_argv(study, _both(study)), "--out", *outs)
+    assert rc == 2 and "--out: 2 output files for the classes joy" in err, err
+    assert not any(p.exists() for p in outs)
+
+
 def test_class_model_not_converged_warns(cli, study, tmp_path):
     from lsfcorpus.annotation.persist import load_model
 

@@ -22,12 +22,17 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-from hmmlearn.hmm import GMMHMM
 
 from lsfcorpus.annotation.features import FeatureScaler
-from lsfcorpus.annotation.gmmhmm import FastGMMHMM, make_model
+
+if TYPE_CHECKING:  # hmmlearn's model classes import scikit-learn: only building needs them
+    from hmmlearn.hmm import GMMHMM
+
+    from lsfcorpus.annotation.emissions import MixtureChain
+    from lsfcorpus.annotation.gmmhmm import FastGMMHMM
 
 NEUTRAL = "neutral"
 NEUTRAL_PREFIX = "neutral_"
@@ -55,8 +60,9 @@ class Composite:
 
     Attributes
     ----------
-    model : FastGMMHMM
-        ``n_components = sum of the class models' states``.
+    model : FastGMMHMM or MixtureChain
+        ``n_components = sum of the class models' states``; a ``MixtureChain`` (decoding
+        only) when loaded with ``load_model(..., inference=True)``.
     state_class : (n_states_total,) str
         Class of each state (e.g. ``"joy"``, ``"neutral_joy"``).
     classes : list of str
@@ -71,7 +77,7 @@ class Composite:
         Zero-weight mixture components added per class (0 when none).
     """
 
-    model: FastGMMHMM
+    model: FastGMMHMM | MixtureChain
     state_class: np.ndarray
     classes: list[str]
     prob_out: float = 0.01
@@ -275,6 +281,8 @@ def build_composite(
         raise ValueError(f"transmat_ rows must sum to 1 (got row sums of {s})")
     if not np.isclose(startprob.sum(), 1.0):
         raise ValueError(f"startprob_ must sum to 1 (got {startprob.sum():.4f})")
+    from lsfcorpus.annotation.gmmhmm import make_model
+
     model = make_model(startprob, transmat, weights, means, covars, ctype)
     state_class = np.concatenate([np.full(m.n_components, n, dtype=object)
                                   for n, m in zip(names, ms, strict=True)])

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from lsfcorpus.annotation.composite import Composite
+from lsfcorpus.annotation.emissions import viterbi_with_posteriors
 from lsfcorpus.annotation.features import decimate, runs, undecimate, valid_frames
-from lsfcorpus.annotation.gmmhmm import viterbi_with_posteriors
 
 
 @dataclass

@@ -31,11 +31,9 @@ from typing import Any
 
 import numpy as np
 from hmmlearn import _hmmc
-from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.linear_model import LogisticRegression
 
 from lsfcorpus.annotation.decode import Annotation
+from lsfcorpus.annotation.emissions import logsumexp_axis
 from lsfcorpus.annotation.evaluate import known
 from lsfcorpus.annotation.features import (
     FeatureScaler,
@@ -45,7 +43,6 @@ from lsfcorpus.annotation.features import (
     undecimate,
     valid_frames,
 )
-from lsfcorpus.annotation.gmmhmm import logsumexp_axis
 
 EXCLUDED_LABELS = ("transition",)
 
@@ -179,6 +176,11 @@ def train_discriminative(
     if scaler is None:
         scaler = fit_feature_scaler(list(X_list), standardise=standardise)
     F = scaler.transform(X)
+    # scikit-learn is imported here, not at module level: annotating needs only the arrays
+    from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.linear_model import LogisticRegression
+
     if method == "lda":
         clf: Any = LinearDiscriminantAnalysis(solver="lsqr", shrinkage=shrinkage)
     elif method == "logistic":

@@ -79,6 +79,54 @@ def runs(mask: np.ndarray, lengths: Sequence[int] | None = None) -> list[tuple[i
     return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 
+def smooth_features(F: np.ndarray, rate: float, sigma_s: float) -> np.ndarray:
+    """Gaussian temporal smoothing of per-frame features, run by run of valid frames.
+
+    Each run of valid (finite) frames is filtered on its own, with its edge values extended
+    (scipy's ``mode="nearest"``), so nothing leaks across a gap; NaN rows stay NaN. The
+    kernel is symmetric: no delay. The filter is scipy's ``gaussian_filter1d`` (kernel
+    truncated at 4 standard deviations, normalised), written with NumPy: importing
+    ``scipy.ndimage`` takes longer than annotating a take.
+
+    Parameters
+    ----------
+    F : (n_frames, n_features) float
+        Features; NaN rows are invalid frames.
+    rate : float
+        Frame rate in Hz.
+    sigma_s : float
+        Standard deviation of the Gaussian kernel in seconds; 0 returns a copy unchanged.
+
+    Returns
+    -------
+    (n_frames, n_features) float
+        A new array.
+
+    Examples
+    --------
+    >>> F = np.array([[0.0], [0.0], [0.0], [3.0], [0.0], [0.0], [0.0], [np.nan], [1.0]])
+    >>> smooth_features(F, rate=100.0, sigma_s=0.01).round(2).ravel().tolist()
+    [0.01, 0.16, 0.73, 1.2, 0.73, 0.16, 0.01, nan, 1.0]
+    """
+    out = np.array(F, dtype=float, copy=True)
+    if not rate > 0:
+        raise ValueError(f"rate must be positive, got {rate!r}")
+    if sigma_s < 0:
+        raise ValueError(f"sigma_s must be >= 0 seconds, got {sigma_s!r}")
+    sigma = float(sigma_s) * float(rate)
+    if sigma == 0:
+        return out
+    radius = int(4.0 * sigma + 0.5)
+    x = np.arange(-radius, radius + 1, dtype=float)
+    kernel = np.exp(-0.5 * (x / sigma) ** 2)
+    kernel /= kernel.sum()
+    for a, b in runs(valid_frames(out)):  # loop over runs of valid frames, not frames
+        padded = np.pad(out[a:b], ((radius, radius), (0, 0)), mode="edge")
+        windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * radius + 1, axis=0)
+        out[a:b] = windows @ kernel  # (run, n_features, taps) @ (taps,): symmetric kernel
+    return out
+
+
 def split_runs(X: np.ndarray, mask: np.ndarray, min_length: int = 1) -> list[np.ndarray]:
     """The sub-sequences of ``X`` where ``mask`` is True (and every value finite).
 

@@ -43,84 +43,29 @@ plain log-likelihoods are kept in ``log_likelihood_history_``.
 
 from __future__ import annotations
 
-import contextlib
 from collections import Counter
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 from hmmlearn import _hmmc
 from hmmlearn.base import BaseHMM
 from hmmlearn.hmm import GMMHMM
-from threadpoolctl import ThreadpoolController
 
-_LOG_2PI = float(np.log(2.0 * np.pi))
-_TINY = float(np.finfo(float).tiny)
-_EXP_CLIP = -700.0
-_THREADPOOLS: ThreadpoolController | None = None
+from lsfcorpus.annotation.emissions import (  # noqa: F401  (re-exported: the public home)
+    _TINY,
+    MixtureChain,
+    MixtureEmissions,
+    blas_threads_limit,
+    logsumexp_axis,
+    normalised_exp,
+    viterbi_with_posteriors,
+)
+
 #: Responsibility (in frames) below which a state or a mixture component counts as dead.
 DEAD_RESPONSIBILITY = 1e-8
 
 
-@contextlib.contextmanager
-def blas_threads_limit(n: int | None, user_api: str | None = "blas") -> Iterator[None]:
-    """Limit native threads to ``n`` inside the block (``None``: leave the process setting).
-
-    Parameters
-    ----------
-    n : int or None
-    user_api : {"blas", "openmp"} or None
-        Which thread pools (None: all, e.g. for scikit-learn's OpenMP k-means).
-    """
-    global _THREADPOOLS
-    if n is None:
-        yield
-        return
-    if _THREADPOOLS is None:
-        _THREADPOOLS = ThreadpoolController()
-    with _THREADPOOLS.limit(limits=int(n), user_api=user_api):
-        yield
-
-
-def logsumexp_axis(a: np.ndarray, axis: int = -1) -> np.ndarray:
-    """``log(sum(exp(a), axis))``, stable; ``-inf`` where every entry is ``-inf``.
-
-    Terms more than 700 below the maximum are clipped to ``exp(-700)`` (1e-304) before
-    exponentiation: their true contribution is below 1e-304 relative to the maximum term, and
-    NumPy's vectorised ``exp`` is about 20x slower on arguments whose result underflows.
-
-    Parameters
-    ----------
-    a : (..., n, ...) float
-    axis : int
-
-    Returns
-    -------
-    ndarray, ``a.shape`` without ``axis``
-    """
-    m_raw = a.max(axis=axis, keepdims=True)
-    finite = np.isfinite(m_raw)
-    m = np.where(finite, m_raw, 0.0)
-    d = a - m
-    np.maximum(d, _EXP_CLIP, out=d)
-    np.exp(d, out=d)
-    out = np.log(d.sum(axis=axis)) + np.squeeze(m, axis=axis)
-    bad = ~np.squeeze(finite, axis=axis)
-    out[bad] = np.squeeze(m_raw, axis=axis)[bad]  # all -inf -> -inf; NaN stays NaN
-    return out
-
-
-def normalised_exp(a: np.ndarray, lse: np.ndarray, axis: int = -1) -> np.ndarray:
-    """``exp(a - lse)`` broadcast along ``axis``, with exact zeros below ``exp(-700)``."""
-    d = a - np.expand_dims(lse, axis)
-    keep = d > _EXP_CLIP
-    np.maximum(d, _EXP_CLIP, out=d)
-    np.exp(d, out=d)
-    d *= keep
-    return d
-
-
-class FastGMMHMM(GMMHMM):
+class FastGMMHMM(MixtureEmissions, GMMHMM):
     """Hidden Markov model with Gaussian-mixture emissions; hmmlearn's ``GMMHMM``, faster.
 
     Same constructor arguments, attributes and shapes as :class:`hmmlearn.hmm.GMMHMM`
@@ -213,145 +158,6 @@ class FastGMMHMM(GMMHMM):
         self.exact_var_below = exact_var_below
         self.blas_threads = blas_threads
 
-    # ------------------------------------------------------------------ emissions
-    # Internally components are ordered mixture-major, j = m * n_components + s, so that the
-    # reduction over mixtures runs over a middle axis of (n, n_mix, n_components) blocks:
-    # NumPy reduces that elementwise, much faster than over a short last axis.
-    def _prepare_emissions(self) -> dict[str, Any]:
-        """Precompute what every chunk of frames needs (depends on parameters only)."""
-        nc, nm = self.n_components, self.n_mix
-        nf = self.means_.shape[-1]
-        k = nc * nm
-        means = np.asarray(self.means_, dtype=float).transpose(1, 0, 2).reshape(k, nf)
-        with np.errstate(divide="ignore"):
-            log_w = np.log(np.asarray(self.weights_, dtype=float)).T.reshape(k)
-        ct = self.covariance_type
-        prep: dict[str, Any] = {"type": ct, "k": k, "nf": nf}
-        if ct in ("diag", "spherical"):
-            cov = np.asarray(self.covars_, dtype=float)
-            var = np.broadcast_to(cov[..., None], (nc, nm, nf)) if ct == "spherical" else cov
-            var = np.maximum(var.transpose(1, 0, 2).reshape(k, nf), _TINY)  # as hmmlearn
-            exact = var.min(axis=1) < self.exact_var_below
-            centre = means[~exact].mean(axis=0) if (~exact).any() else np.zeros(nf)
-            mu = means - centre
-            prec = 1.0 / var
-            with np.errstate(over="ignore"):
-                const = -0.5 * (nf * _LOG_2PI + np.log(var).sum(axis=1) + (mu * mu * prec).sum(1))
-            prep.update(
-                centre=centre,
-                w=np.ascontiguousarray(np.vstack([-0.5 * prec.T, (mu * prec).T])),
-                const=const + log_w,
-                exact=np.flatnonzero(exact),
-                means=means,
-                var=var,
-                log_w=log_w,
-            )
-        elif ct == "full":
-            cov = np.asarray(self.covars_, dtype=float).transpose(1, 0, 2, 3).reshape(k, nf, nf)
-            chol = _cholesky_lower(cov)
-            inv = _inverse_lower(chol)  # (k, nf, nf): L^-1
-            log_det = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
-            prep.update(
-                w=np.ascontiguousarray(inv.transpose(2, 0, 1).reshape(nf, k * nf)),
-                b=np.einsum("kij,kj->ki", inv, means),
-                const=-0.5 * (nf * _LOG_2PI + log_det) + log_w,
-            )
-        elif ct == "tied":
-            cov = np.asarray(self.covars_, dtype=float)  # (nc, nf, nf)
-            chol = _cholesky_lower(cov)
-            inv = _inverse_lower(chol)  # (nc, nf, nf)
-            log_det = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
-            bm = np.einsum("sij,msj->msi", inv, means.reshape(nm, nc, nf))  # (nm, nc, nf)
-            prep.update(
-                w=np.ascontiguousarray(inv.transpose(2, 0, 1).reshape(nf, nc * nf)),
-                bm=np.ascontiguousarray(bm.transpose(1, 2, 0)),  # (nc, nf, nm)
-                bsq=(bm * bm).sum(axis=2),  # (nm, nc)
-                const=(-0.5 * (nf * _LOG_2PI + np.tile(log_det, nm))) + log_w,
-            )
-        else:
-            raise ValueError("covariance_type must be one of 'spherical', 'diag', 'full', "
-                             f"'tied'; got {ct!r}")
-        return prep
-
-    def _chunk_log_densities(self, x: np.ndarray, prep: dict[str, Any]) -> np.ndarray:
-        """Weighted component log-densities of a chunk, mixture-major: (n, n_mix, n_comp)."""
-        nc, nm = self.n_components, self.n_mix
-        n = x.shape[0]
-        ct = prep["type"]
-        if ct in ("diag", "spherical"):
-            xc = x - prep["centre"]
-            out = np.hstack([xc * xc, xc]) @ prep["w"]
-            out += prep["const"]
-            for j in prep["exact"]:  # loop over (rare) degenerate components, not frames
-                d = x - prep["means"][j]
-                with np.errstate(over="ignore", divide="ignore"):
-                    out[:, j] = -0.5 * (prep["nf"] * _LOG_2PI + np.log(prep["var"][j]).sum()
-                                        + (d * d / prep["var"][j]).sum(axis=1)) + prep["log_w"][j]
-        elif ct == "full":
-            nf, k = prep["nf"], prep["k"]
-            y = (x @ prep["w"]).reshape(n, k, nf)
-            y -= prep["b"]
-            out = -0.5 * np.einsum("tki,tki->tk", y, y) + prep["const"]
-        else:  # tied
-            nf = prep["nf"]
-            y = (x @ prep["w"]).reshape(n, nc, nf)  # whitened per state
-            ysq = np.einsum("tsi,tsi->ts", y, y)
-            cross = np.matmul(y.transpose(1, 0, 2), prep["bm"])  # (nc, n, nm)
-            maha = ysq[:, None, :] - 2.0 * cross.transpose(1, 2, 0) + prep["bsq"][None]
-            out = (-0.5 * maha).reshape(n, nm * nc) + prep["const"]
-        return out.reshape(n, nm, nc)
-
-    def _mixture_major_densities(self, X: np.ndarray) -> np.ndarray:
-        """All frames' weighted component log-densities, mixture-major (n, n_mix, n_comp)."""
-        X = np.asarray(X, dtype=float)
-        prep = self._prepare_emissions()
-        out = np.empty((X.shape[0], self.n_mix, self.n_components))
-        step = max(1, int(self.chunk_size))
-        for s in range(0, X.shape[0], step):
-            blk = X[s:s + step]
-            out[s:s + len(blk)] = self._chunk_log_densities(blk, prep)
-        return out
-
-    def _log_component_densities(self, X: np.ndarray) -> np.ndarray:
-        """Weighted log-densities ``log w_sm + log N(x_t; mu_sm, C_sm)``.
-
-        Parameters
-        ----------
-        X : (n_frames, n_features) float
-
-        Returns
-        -------
-        (n_frames, n_components, n_mix) float
-        """
-        return self._mixture_major_densities(X).transpose(0, 2, 1)
-
-    def _compute_log_likelihood(self, X: np.ndarray) -> np.ndarray:
-        """Per-state emission log-likelihood ``log p(x_t | state)``, shape (n_frames, n_states).
-
-        Computed chunk by chunk; during an E-step the per-component densities are kept for
-        :meth:`_accumulate_sufficient_statistics` so that they are not computed twice.
-        """
-        if getattr(self, "_cache_estep", False):
-            dens = self._mixture_major_densities(X)
-            lse = logsumexp_axis(dens, axis=1)
-            self._dens_cache = (X, dens, lse)
-            return lse
-        X = np.asarray(X, dtype=float)
-        out = np.empty((X.shape[0], self.n_components))
-        with blas_threads_limit(self.blas_threads):
-            prep = self._prepare_emissions()
-            step = max(1, int(self.chunk_size))
-            for s in range(0, X.shape[0], step):
-                blk = X[s:s + step]
-                out[s:s + len(blk)] = logsumexp_axis(self._chunk_log_densities(blk, prep), 1)
-        return out
-
-    def _compute_posteriors_log(self, fwdlattice: np.ndarray, bwdlattice: np.ndarray
-                                ) -> np.ndarray:
-        """State posteriors from log forward/backward lattices (as hmmlearn, faster)."""
-        log_gamma = fwdlattice + bwdlattice
-        return normalised_exp(log_gamma, logsumexp_axis(log_gamma, axis=1), axis=1)
-
     # ------------------------------------------------------------------ training
     def _init(self, X: np.ndarray, lengths: Any = None) -> None:
         # Stock GMMHMM._init runs k-means (with the global NumPy RNG for small clusters) even
@@ -404,13 +210,39 @@ class FastGMMHMM(GMMHMM):
         return float(curr_logprob) + self.log_prior()
 
     def _do_estep(self, X: np.ndarray, lengths: Any) -> tuple[dict, float]:
-        self._cache_estep = True
-        try:
-            with blas_threads_limit(self.blas_threads):
-                return super()._do_estep(X, lengths)
-        finally:
-            self._cache_estep = False
-            self._dens_cache = None
+        """hmmlearn's E-step, with the emissions and the mixture statistics computed once over
+        all sequences (as products on every frame) instead of sequence by sequence: training
+        sets are many short runs, where per-sequence overhead dominated. Forward-backward and
+        the start / transition statistics stay per sequence, as in hmmlearn."""
+        if self.implementation != "log":
+            self._cache_estep = True
+            try:
+                with blas_threads_limit(self.blas_threads):
+                    return super()._do_estep(X, lengths)
+            finally:
+                self._cache_estep = False
+                self._dens_cache = None
+        X = np.asarray(X, dtype=float)
+        ends = np.cumsum([len(X)] if lengths is None else np.asarray(lengths, dtype=int))
+        if ends[-1] != len(X):
+            raise ValueError(f"lengths array {lengths} doesn't sum to {len(X)} samples")
+        with blas_threads_limit(self.blas_threads):
+            dens = self._mixture_major_densities(X)
+            lse = logsumexp_axis(dens, axis=1)  # per-state emission log-likelihoods
+            stats = self._initialize_sufficient_statistics()
+            self._estep_begin()
+            post = np.empty_like(lse)
+            total = 0.0
+            for a, b in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True):  # sequences
+                lattice = lse[a:b]
+                logprob, fwd = _hmmc.forward_log(self.startprob_, self.transmat_, lattice)
+                bwd = _hmmc.backward_log(self.startprob_, self.transmat_, lattice)
+                post[a:b] = self._compute_posteriors_log(fwd, bwd)
+                BaseHMM._accumulate_sufficient_statistics(
+                    self, stats, X[a:b], lattice, post[a:b], fwd, bwd)
+                total += logprob
+            self._accumulate_mixture_statistics(stats, X, dens, lse, post)
+        return stats, total
 
     def _accumulate_sufficient_statistics(
         self, stats: dict, X: np.ndarray, lattice: np.ndarray, post_comp: np.ndarray,
@@ -425,6 +257,13 @@ class FastGMMHMM(GMMHMM):
             dens = self._mixture_major_densities(X)
             lse = logsumexp_axis(dens, axis=1)  # (n, nc)
         self._dens_cache = None
+        self._accumulate_mixture_statistics(stats, X, dens, lse, post_comp)
+
+    def _accumulate_mixture_statistics(
+        self, stats: dict, X: np.ndarray, dens: np.ndarray, lse: np.ndarray,
+        post_comp: np.ndarray,
+    ) -> None:
+        """Responsibility-weighted counts, sums and squared deviations of the components."""
         nc, nm = self.n_components, self.n_mix
         n, nf = X.shape
         finite = np.isfinite(lse)
@@ -598,65 +437,6 @@ def _weighted_sq_dev_full(
     cross = mu[:, :, None] * s1[:, None, :]
     out = s2 - cross - np.swapaxes(cross, 1, 2) + nk[:, None, None] * (mu[:, :, None] * mu[:, None])
     return 0.5 * (out + np.swapaxes(out, 1, 2))
-
-
-def _cholesky_lower(cov: np.ndarray) -> np.ndarray:
-    """Batched lower Cholesky factors; as hmmlearn, retry with ``1e-7 I`` added, then fail."""
-    try:
-        return np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
-        pass
-    nf = cov.shape[-1]
-    out = np.empty_like(cov)
-    for i, c in enumerate(cov):  # loop over components (fallback path only)
-        try:
-            out[i] = np.linalg.cholesky(c)
-        except np.linalg.LinAlgError:
-            try:
-                out[i] = np.linalg.cholesky(c + 1e-7 * np.eye(nf))
-            except np.linalg.LinAlgError as exc:
-                raise ValueError("'covars' must be symmetric, positive-definite") from exc
-    return out
-
-
-def _inverse_lower(chol: np.ndarray) -> np.ndarray:
-    """Batched inverse of lower-triangular matrices, shape preserved."""
-    nf = chol.shape[-1]
-    eye = np.broadcast_to(np.eye(nf), chol.shape)
-    return np.linalg.solve(chol, eye)
-
-
-def viterbi_with_posteriors(
-    model: GMMHMM, X: np.ndarray
-) -> tuple[float, np.ndarray, np.ndarray, float]:
-    """Viterbi path and forward-backward posteriors of one sequence, emissions computed once.
-
-    Parameters
-    ----------
-    model : GMMHMM (or FastGMMHMM)
-        A fitted model.
-    X : (n_frames, n_features) float
-        One sequence, no NaN.
-
-    Returns
-    -------
-    path_log_prob : float
-        Log probability of the Viterbi path.
-    states : (n_frames,) int
-        Viterbi state sequence.
-    posteriors : (n_frames, n_components) float
-        State posteriors ``P(state_t = i | X)``.
-    log_likelihood : float
-        ``log p(X)`` (forward algorithm).
-    """
-    model._check()
-    X = np.asarray(X, dtype=float)
-    logp = model._compute_log_likelihood(X)
-    path_lp, states = _hmmc.viterbi(model.startprob_, model.transmat_, logp)
-    ll, fwd = _hmmc.forward_log(model.startprob_, model.transmat_, logp)
-    bwd = _hmmc.backward_log(model.startprob_, model.transmat_, logp)
-    post = model._compute_posteriors_log(fwd, bwd)
-    return float(path_lp), np.asarray(states, dtype=np.int64), post, float(ll)
 
 
 def model_parameters(model: GMMHMM) -> dict[str, np.ndarray]:

@@ -10,6 +10,12 @@ Supported objects: :class:`~lsfcorpus.annotation.train.TrainResult`,
 :class:`~lsfcorpus.annotation.features.FeatureScaler`,
 :class:`~lsfcorpus.annotation.discriminative.DiscriminativeModel`, and a bare
 ``GMMHMM``/``FastGMMHMM`` (loaded as ``FastGMMHMM``).
+
+``load_model(path, inference=True)`` gives every HMM back as a
+:class:`~lsfcorpus.annotation.emissions.MixtureChain` instead: same parameters and decoding,
+without importing hmmlearn's model classes and scikit-learn (about a second of start-up,
+paid by every annotate job otherwise). Those are imported only when a training object is
+saved or loaded for training.
 """
 
 from __future__ import annotations
@@ -20,16 +26,14 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-import hmmlearn
+import hmmlearn  # the package alone (its version); hmmlearn.hmm is imported where needed
 import numpy as np
-from hmmlearn.hmm import GMMHMM
 
 import lsfcorpus
 from lsfcorpus.annotation.composite import Composite
 from lsfcorpus.annotation.discriminative import DiscriminativeModel
+from lsfcorpus.annotation.emissions import MixtureChain
 from lsfcorpus.annotation.features import FeatureScaler
-from lsfcorpus.annotation.gmmhmm import FastGMMHMM, make_model
-from lsfcorpus.annotation.train import TrainResult
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.atomic import atomic_path
 
@@ -60,7 +64,7 @@ def _unclean_float(x: Any) -> float:
     return float(x)  # float("nan"), float("inf") parse the repr strings
 
 
-def _model_to(prefix: str, model: GMMHMM, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+def _model_to(prefix: str, model: Any, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     for name in _PARAMS:
         arrays[f"{prefix}{name}"] = np.asarray(getattr(model, name), dtype=float)
     floor = getattr(model, "covar_floor", None)
@@ -74,7 +78,21 @@ def _model_to(prefix: str, model: GMMHMM, arrays: dict[str, np.ndarray]) -> dict
     return meta
 
 
-def _model_from(prefix: str, meta: dict[str, Any], arrays: Any) -> FastGMMHMM:
+def _model_from(
+    prefix: str, meta: dict[str, Any], arrays: Any, inference: bool = False
+) -> Any:
+    """A stored HMM as a ``FastGMMHMM``, or as a ``MixtureChain`` when ``inference``."""
+    if inference:
+        model = MixtureChain(
+            *(np.asarray(arrays[f"{prefix}{n}"]) for n in _PARAMS),
+            covariance_type=meta["covariance_type"],
+            **{h: meta[h] for h in ("chunk_size", "exact_var_below") if h in meta},
+        )
+        if model.n_components != meta["n_components"] or model.n_mix != meta["n_mix"]:
+            raise ValueError("stored model size does not match its parameter arrays")
+        return model
+    from lsfcorpus.annotation.gmmhmm import make_model
+
     kwargs = {h: meta[h] for h in _HYPER if h in meta}
     if "tol" in kwargs:
         kwargs["tol"] = _unclean_float(kwargs["tol"])
@@ -106,6 +124,10 @@ def _scaler_from(prefix: str, meta: dict[str, Any], arrays: Any) -> FeatureScale
 
 
 def _encode(obj: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    from hmmlearn.hmm import GMMHMM
+
+    from lsfcorpus.annotation.train import TrainResult
+
     arrays: dict[str, np.ndarray] = {}
     if isinstance(obj, TrainResult):
         meta: dict[str, Any] = {
@@ -168,16 +190,19 @@ def save_model(path: str | Path, obj: Any) -> Path:
     return path
 
 
-def load_model(path: str | Path) -> Any:
+def load_model(path: str | Path, *, inference: bool = False) -> Any:
     """Load an object written by :func:`save_model`.
 
     Parameters
     ----------
     path : path
+    inference : bool
+        Give HMMs back as :class:`~lsfcorpus.annotation.emissions.MixtureChain` (decoding
+        only, fast to import) instead of ``FastGMMHMM`` (which can be trained further).
 
     Returns
     -------
-    TrainResult, Composite, FeatureScaler, DiscriminativeModel or FastGMMHMM
+    TrainResult, Composite, FeatureScaler, DiscriminativeModel, FastGMMHMM or MixtureChain
 
     Raises
     ------
@@ -207,8 +232,10 @@ def load_model(path: str | Path) -> Any:
                          f"this one reads {FORMAT_VERSION})", "upgrade lsfcorpus or retrain")
     kind = meta.get("kind")
     if kind == "train_result":
+        from lsfcorpus.annotation.train import TrainResult
+
         return TrainResult(
-            model=_model_from("model/", meta["model"], arrays),
+            model=_model_from("model/", meta["model"], arrays, inference),
             log_likelihood=_unclean_float(meta["log_likelihood"]),
             converged=bool(meta["converged"]),
             history=[_unclean_float(h) for h in meta["history"]],
@@ -224,7 +251,7 @@ def load_model(path: str | Path) -> Any:
     if kind == "composite":
         sc = meta["scaler"]
         return Composite(
-            model=_model_from("model/", meta["model"], arrays),
+            model=_model_from("model/", meta["model"], arrays, inference),
             state_class=np.asarray(meta["state_class"], dtype=str),
             classes=list(meta["classes"]), prob_out=float(meta["prob_out"]),
             scaler=None if sc is None else _scaler_from("scaler/", sc, arrays),
@@ -242,6 +269,6 @@ def load_model(path: str | Path) -> Any:
             frame_step=int(meta["frame_step"]), n_train=dict(meta["n_train"]),
         )
     if kind == "gmmhmm":
-        return _model_from("model/", meta["model"], arrays)
+        return _model_from("model/", meta["model"], arrays, inference)
     raise InputError(path, "kind", f"unknown model kind {kind!r}",
                      "save models with lsfcorpus.annotation.persist.save_model")

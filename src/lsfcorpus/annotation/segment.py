@@ -64,7 +64,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from hmmlearn import _hmmc
-from scipy.ndimage import gaussian_filter1d
 from scipy.optimize import linear_sum_assignment
 
 from lsfcorpus.annotation.evaluate import boundary_errors_ms, known, label_runs, segmental_f1
@@ -72,6 +71,7 @@ from lsfcorpus.annotation.features import (
     decimate,
     fit_feature_scaler,
     runs,
+    smooth_features,
     undecimate,
     valid_frames,
 )
@@ -199,46 +199,6 @@ def map_states(state: np.ndarray, act: np.ndarray, n_states: int) -> tuple[dict[
         if order.size > 1:
             mapping[int(order[-1])] = "peak"
     return mapping, {s: float(mean[s]) for s in range(n_states)}
-
-
-def smooth_features(F: np.ndarray, rate: float, sigma_s: float) -> np.ndarray:
-    """Gaussian temporal smoothing of per-frame features, run by run of valid frames.
-
-    Each run of valid (finite) frames is filtered on its own, with its edge values extended
-    (scipy's ``mode="nearest"``), so nothing leaks across a gap; NaN rows stay NaN. The
-    kernel is symmetric: no delay.
-
-    Parameters
-    ----------
-    F : (n_frames, n_features) float
-        Features; NaN rows are invalid frames.
-    rate : float
-        Frame rate in Hz.
-    sigma_s : float
-        Standard deviation of the Gaussian kernel in seconds; 0 returns a copy unchanged.
-
-    Returns
-    -------
-    (n_frames, n_features) float
-        A new array.
-
-    Examples
-    --------
-    >>> F = np.array([[0.0], [0.0], [0.0], [3.0], [0.0], [0.0], [0.0], [np.nan], [1.0]])
-    >>> smooth_features(F, rate=100.0, sigma_s=0.01).round(2).ravel().tolist()
-    [0.01, 0.16, 0.73, 1.2, 0.73, 0.16, 0.01, nan, 1.0]
-    """
-    out = np.array(F, dtype=float, copy=True)
-    if not rate > 0:
-        raise ValueError(f"rate must be positive, got {rate!r}")
-    if sigma_s < 0:
-        raise ValueError(f"sigma_s must be >= 0 seconds, got {sigma_s!r}")
-    sigma = float(sigma_s) * float(rate)
-    if sigma == 0:
-        return out
-    for a, b in runs(valid_frames(out)):  # loop over runs of valid frames, not frames
-        out[a:b] = gaussian_filter1d(out[a:b], sigma, axis=0, mode="nearest")
-    return out
 
 
 def dwell_prior(n_states: int, dwell_frames: float, weight_frames: float) -> np.ndarray:

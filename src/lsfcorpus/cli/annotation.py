@@ -40,14 +40,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_features)
 
-    p = sub.add_parser("train", help="train one class GMM-HMM (an emotion or neutral_<emotion>)")
-    p.add_argument("--class", dest="cls", required=True)
+    p = sub.add_parser(
+        "train", help="train class GMM-HMMs (an emotion and/or neutral_<emotion>)"
+    )
+    p.add_argument(
+        "--class",
+        dest="cls",
+        nargs="+",
+        required=True,
+        help="classes to train; they share one read of the training data",
+    )
     _training_inputs(p)
     p.add_argument("--n-states", type=int, default=5)
     p.add_argument("--n-mix", type=int, default=20)
     p.add_argument("--n-seeds", type=int, default=3)
     p.add_argument("--n-iter", type=int, default=30)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", nargs="+", required=True, help="one model file per --class, in order")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("composite", help="assemble the composite HMM of eqs. 7-9")
@@ -104,7 +112,7 @@ def _smoothing(p: argparse.ArgumentParser) -> None:
 
 def _smoothed(X: np.ndarray, rate: float, smooth_s: float) -> np.ndarray:
     """The coefficients as the class models and annotators see them."""
-    from lsfcorpus.annotation.segment import smooth_features
+    from lsfcorpus.annotation.features import smooth_features
 
     return smooth_features(X, rate, smooth_s) if smooth_s > 0 else X
 
@@ -280,14 +288,33 @@ def _runs(mask: np.ndarray) -> list[slice]:
 
 
 def cmd_train(args: argparse.Namespace) -> None:
-    """Train HMM[emotion] on peak runs, or HMM[neutral_emotion] on neutral runs, of IE takes."""
+    """Train HMM[emotion] on peak runs and HMM[neutral_emotion] on neutral runs of IE takes.
+
+    Several classes share one read of the training data; every class is trained before any
+    file is written, so a failure writes none.
+    """
     from lsfcorpus.annotation.persist import save_model
+
+    if len(args.out) != len(args.cls) or len(set(args.cls)) != len(args.cls):
+        raise InputError(
+            None,
+            "--out",
+            f"{len(args.out)} output files for the classes {', '.join(args.cls)}",
+            "give each class once, and one --out file per --class in the same order",
+        )
+    takes, scaler = _training_data(args)
+    results = [_train_class(args, cls, takes, scaler) for cls in args.cls]
+    for out, res in zip(args.out, results, strict=True):
+        save_model(out, res)
+
+
+def _train_class(args: argparse.Namespace, cls: str, takes, scaler):
+    """One class model from the runs of its phase in the IE takes of its emotion."""
     from lsfcorpus.annotation.train import train_class_model
 
     t0 = time.perf_counter()
-    takes, scaler = _training_data(args)
-    emotion = args.cls.removeprefix("neutral_")
-    phase = "neutral" if args.cls.startswith("neutral_") else "peak"
+    emotion = cls.removeprefix("neutral_")
+    phase = "neutral" if cls.startswith("neutral_") else "peak"
     seqs, used, empty = [], [], []
     for X, ph, take_emotion, segp in takes:
         if take_emotion != emotion:
@@ -302,22 +329,22 @@ def cmd_train(args: argparse.Namespace) -> None:
         raise InputError(
             None,
             "--segments",
-            f"no IE take of '{emotion}' among the training takes, nothing trains '{args.cls}'",
+            f"no IE take of '{emotion}' among the training takes, nothing trains '{cls}'",
             f"record an IE_{emotion} take for at least one actor of this model set",
         )
     if not seqs:
         raise InputError(
             ", ".join(empty),
             "phase",
-            f"{what} in any IE take of '{emotion}': no valid '{phase}' frames train '{args.cls}'",
+            f"{what} in any IE take of '{emotion}': no valid '{phase}' frames train '{cls}'",
             f"check these IE_{emotion} takes (capture, solve, segmentation) or record one "
             "with clear expressions",
         )
     for segp in empty:
         progress(
             "train",
-            f"{args.cls}: warning: {segp}: {what} (no valid '{phase}' frames); this take "
-            f"does not train '{args.cls}'",
+            f"{cls}: warning: {segp}: {what} (no valid '{phase}' frames); this take "
+            f"does not train '{cls}'",
         )
     seeds = tuple(range(args.seed, args.seed + args.n_seeds))
     with naming(", ".join(used)):
@@ -327,20 +354,19 @@ def cmd_train(args: argparse.Namespace) -> None:
             n_mix=args.n_mix,
             seeds=seeds,
             n_iter=args.n_iter,
-            class_name=args.cls,
+            class_name=cls,
         )
     for w in res.warnings:
-        progress("train", f"{args.cls}: warning: {w}")
-    save_model(args.out, res)
-    n = sum(len(s) for s in seqs)
+        progress("train", f"{cls}: warning: {w}")
     progress(
         "train",
-        f"{args.cls}: {len(seqs)} sequences, log-likelihood "
+        f"{cls}: {len(seqs)} sequences, log-likelihood "
         f"{res.log_likelihood:.1f}, converged {res.converged}, seed {res.seed}"
         + (f", fallback {res.fallback}" if res.fallback else ""),
-        n,
+        sum(len(s) for s in seqs),
         time.perf_counter() - t0,
     )
+    return res
 
 
 def cmd_composite(args: argparse.Namespace) -> None:
@@ -399,7 +425,7 @@ def cmd_annotate(args: argparse.Namespace) -> None:
     rate = meta["rate"]
     manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels)
     Xs = _smoothed(X, rate, args.smooth_s)
-    hmm = annotate(load_model(args.composite), Xs)
+    hmm = annotate(load_model(args.composite, inference=True), Xs)
     dis = annotate_discriminative(load_model(args.discriminative), Xs)
     n = len(X)
     df = pd.DataFrame(
