@@ -28,6 +28,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--keep", default=None, help="run in this folder and keep it")
+    ap.add_argument(
+        "snakemake_args",
+        nargs="*",
+        help="extra Snakemake arguments (after --), e.g. -- --scheduler greedy",
+    )
     args = ap.parse_args()
     bin_dir = Path(sys.executable).parent
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="lsfcorpus-bench-"))
@@ -52,6 +57,7 @@ def main() -> int:
             "--directory",
             work,
             "--quiet",
+            *args.snakemake_args,
             "all",
         ],
         cwd=work,

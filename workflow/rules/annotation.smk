@@ -64,11 +64,24 @@ rule features:
         "lsfcorpus features --coefficients {input} --out {output} 2> {log}"
 
 
+def class_train_inputs(wildcards):
+    """Coefficients and IE segmentations of the takes of one emotion in a model set (the only
+    data its two class models see), and the model set's scaler."""
+    takes = training_takes(wildcards.model_set, wildcards.emotion)
+    return {
+        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
+        "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
+        "scaler": f"results/models/{wildcards.model_set}/scaler.npz",
+    }
+
+
+# HMM[emotion] and HMM[neutral_emotion] learn from the same IE takes: one job trains both.
 rule train:
     input:
-        unpack(train_inputs),
+        unpack(class_train_inputs),
     output:
-        "results/models/{model_set}/{cls}.npz",
+        peak="results/models/{model_set}/{emotion}.npz",
+        neutral="results/models/{model_set}/neutral_{emotion}.npz",
     params:
         n_states=config["train"]["n_states"],
         n_mix=config["train"]["n_mix"],
@@ -78,19 +91,19 @@ rule train:
         smooth_s=config["train"]["smooth_s"],
         seed=config["seed"],
     log:
-        "logs/train/{model_set}/{cls}.log",
+        "logs/train/{model_set}/{emotion}.log",
     benchmark:
-        "logs/benchmarks/train/{model_set}/{cls}.tsv"
+        "logs/benchmarks/train/{model_set}/{emotion}.tsv"
     resources:
         mem_mb=3000,
     threads: 1
     shell:
-        "lsfcorpus train --class {wildcards.cls} --scaler {input.scaler}"
-        " --coefficients {input.coefficients}"
+        "lsfcorpus train --class {wildcards.emotion} neutral_{wildcards.emotion}"
+        " --scaler {input.scaler} --coefficients {input.coefficients}"
         " --segments {input.segments} --n-states {params.n_states} --n-mix {params.n_mix}"
         " --n-seeds {params.n_seeds} --n-iter {params.n_iter} --frame-step {params.frame_step}"
         " --smooth-s {params.smooth_s}"
-        " --seed {params.seed} --out {output} 2> {log}"
+        " --seed {params.seed} --out {output.peak} {output.neutral} 2> {log}"
 
 
 rule composite:

@@ -22,7 +22,7 @@ wildcard_constraints:
     actor="|".join(ACTORS),
     take="[A-Za-z0-9][A-Za-z0-9_.-]*",
     model_set="|".join(MODEL_SETS),
-    cls="|".join(CLASSES),
+    emotion="|".join(EMOTIONS),
 
 
 def takes_of(actor=None, take_type=None, emotion=None):

@@ -39,7 +39,8 @@ def marker_residual_mm(
     ndarray, shape (n_frames,)
         mm; NaN for frames with NaN coefficients or no visible marker.
     """
-    pred = rest[None] + np.einsum("fb,bmc->fmc", X, basis)
+    b, m, _ = basis.shape
+    pred = rest[None] + (X @ basis.reshape(b, m * 3)).reshape(-1, m, 3)  # one BLAS product
     d2 = np.sum((np.asarray(targets) - pred) ** 2, axis=-1)  # (f, m), NaN where missing
     ok = ~np.isnan(d2)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -106,7 +107,7 @@ def solve_quality(
     else:
         out["fraction_outside"] = float("nan")
     if G is not None and Xv.size:
-        out["thinshell_energy"] = float(np.mean(np.einsum("fi,ij,fj->f", Xv, G, Xv)))
+        out["thinshell_energy"] = float(np.mean(((Xv @ G) * Xv).sum(axis=1)))  # Xᵀ G X
     else:
         out["thinshell_energy"] = float("nan")
     return out
