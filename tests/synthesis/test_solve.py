@@ -200,3 +200,40 @@ def test_parameters_are_validated(problem):
     with pytest.raises(ValueError, match="basis"):
         solve_frames(targets, rest, basis[:, :3], G, SolveParams())
     assert bounds_energy(np.zeros(2), 0.0, 1.0, 0.5) == pytest.approx(2 * (1 + np.exp(-2)))
+
+
+_SOLVE_IN_A_PROCESS = """
+import hashlib, numpy as np
+from lsfcorpus.synthesis.solve import SolveParams, solve_frames
+rng = np.random.default_rng(7)
+basis = rng.normal(size=(45, 55, 3)) * rng.uniform(0.2, 3.0, (45, 1, 1))
+rest = rng.normal(size=(55, 3)) * 50.0
+X = np.clip(rng.normal(0.3, 0.3, (4000, 45)), -0.2, 1.2)
+T = rest + (X @ basis.reshape(45, -1)).reshape(4000, 55, 3) + rng.normal(0, 0.5, (4000, 55, 3))
+T[rng.random((4000, 55)) < 0.03] = np.nan
+A = rng.normal(size=(45, 45))
+h = hashlib.sha256()
+for mode in ("both", "box"):
+    r = solve_frames(T, rest, basis, A @ A.T / 45, SolveParams(mode=mode))
+    h.update(r.X.tobytes() + r.residual_mm.tobytes())
+print(h.hexdigest())
+"""
+
+
+@pytest.mark.slow
+def test_results_do_not_depend_on_whether_numbas_cache_existed(tmp_path):
+    """The first process after an install compiles the kernels; later ones load them from
+    numba's cache. Numba optimises the two differently (its issue #10617), so the solve
+    compiles in a child first: both processes must give the same bits."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    env.pop("LSFCORPUS_NUMBA_WARM_UP", None)
+    first, second = (
+        subprocess.run([sys.executable, "-c", _SOLVE_IN_A_PROCESS], env=env, check=True,
+                       capture_output=True, text=True).stdout
+        for _ in range(2)
+    )
+    assert first == second

@@ -69,7 +69,11 @@ s = 0.05 and α_bounds = 0.01 keep the bounds soft (0.2 % outside) without tunin
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import numba as nb
 import numpy as np
@@ -702,6 +706,57 @@ def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, max_iter, n_chunks, 
 # --------------------------------------------------------------------------- driver
 
 
+_CACHE_CHECKED = False
+_WARMING = "LSFCORPUS_NUMBA_WARM_UP"
+
+
+def _index_file(kernel) -> Path:
+    """The index file of ``kernel`` in numba's disk cache (``<module>.<name>-<line>.pyXY.nbi``)."""
+    f = kernel.py_func
+    v = f"py{sys.version_info.major}{sys.version_info.minor}"
+    return Path(kernel.stats.cache_path) / (
+        f"{Path(__file__).stem}.{f.__qualname__}-{f.__code__.co_firstlineno}.{v}.nbi")
+
+
+def _ensure_disk_cache() -> None:
+    """Compile the kernels in a child process when numba's disk cache lacks them.
+
+    Numba optimises code compiled in the running process differently from the same code
+    loaded from its cache (numba issue #10617); with fast-math reassociation the results
+    differ in the last bits (measured on a demo take: residuals by 4e-16, and the corpus
+    version changed). Compiling in a child and then loading from the cache makes every
+    process run the same machine code, so a corpus does not depend on whether the cache
+    existed when a job started. If the cache cannot be written, numba compiles here.
+    """
+    global _CACHE_CHECKED
+    if _CACHE_CHECKED or os.environ.get(_WARMING):
+        return
+    _CACHE_CHECKED = True
+    source = Path(__file__).stat().st_mtime
+    index = [_index_file(k) for k in (_solve_smooth, _solve_box)]
+    if all(p.is_file() and p.stat().st_mtime >= source for p in index):
+        return
+    code = "from lsfcorpus.synthesis.solve import _warm_up; _warm_up()"
+    subprocess.run([sys.executable, "-c", code], env={**os.environ, _WARMING: "1"},
+                   capture_output=True, check=False)
+    if not all(p.is_file() for p in index):
+        print(f"lsfcorpus: warning: numba could not write its cache in {index[0].parent}; "
+              "the solver is compiled in every process and its results may differ in the "
+              "last bits from a cached run (set NUMBA_CACHE_DIR to a writable folder)",
+              file=sys.stderr)
+
+
+def _warm_up() -> None:
+    """Compile every kernel, with the argument types of real use, on a tiny problem."""
+    rng = np.random.default_rng(0)
+    basis = rng.normal(size=(3, 4, 3))
+    rest = np.zeros((4, 3))
+    X = rng.uniform(size=(8, 3))
+    targets = rest + (X @ basis.reshape(3, 12)).reshape(8, 4, 3)
+    for mode in ("both", "box"):
+        solve_frames(targets, rest, basis, np.eye(3), SolveParams(mode=mode))
+
+
 def _check_inputs(targets, rest, basis, G):
     T = np.asarray(targets, dtype=np.float64)
     R = np.asarray(rest, dtype=np.float64)
@@ -821,12 +876,15 @@ def solve_frames(
     # only here, where a zero contributes nothing; they never enter the normal matrix.
     Cm = np.where(np.repeat(vis, 3, axis=1), Dm, 0.0) @ D
     n_chunks = int(min(f, 16 * nb.get_num_threads()))
+    _ensure_disk_cache()
     if params.mode == "box":
-        _solve_box(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(params.l_inf), float(params.l_sup),
-                   int(max(params.max_iter, 4 * b)), n_chunks, params.warm_start, X, resid,
-                   iters, conv)
+        args = (Dm, Cm, vis_c, valid, D, QD, P, kappa, float(params.l_inf), float(params.l_sup),
+                int(max(params.max_iter, 4 * b)), n_chunks, params.warm_start, X, resid, iters,
+                conv)
+        _solve_box(*args)
     else:
-        _solve_smooth(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(a_b), float(params.l_inf),
-                      float(params.l_sup), float(params.s), int(params.max_iter),
-                      float(params.tol), n_chunks, params.warm_start, X, resid, iters, conv)
+        args = (Dm, Cm, vis_c, valid, D, QD, P, kappa, float(a_b), float(params.l_inf),
+                float(params.l_sup), float(params.s), int(params.max_iter), float(params.tol),
+                n_chunks, params.warm_start, X, resid, iters, conv)
+        _solve_smooth(*args)
     return SolveResult(X, resid, n_visible, valid, iters, conv)
