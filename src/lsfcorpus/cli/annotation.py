@@ -5,11 +5,16 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from lsfcorpus.cli import naming, progress
 from lsfcorpus.errors import InputError
+
+if TYPE_CHECKING:
+    from lsfcorpus.annotation.features import FeatureScaler
+    from lsfcorpus.annotation.train import TrainResult
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -308,7 +313,9 @@ def cmd_train(args: argparse.Namespace) -> None:
         save_model(out, res)
 
 
-def _train_class(args: argparse.Namespace, cls: str, takes, scaler):
+def _train_class(
+    args: argparse.Namespace, cls: str, takes: list, scaler: FeatureScaler
+) -> TrainResult:
     """One class model from the runs of its phase in the IE takes of its emotion."""
     from lsfcorpus.annotation.train import train_class_model
 

@@ -878,13 +878,11 @@ def solve_frames(
     n_chunks = int(min(f, 16 * nb.get_num_threads()))
     _ensure_disk_cache()
     if params.mode == "box":
-        args = (Dm, Cm, vis_c, valid, D, QD, P, kappa, float(params.l_inf), float(params.l_sup),
-                int(max(params.max_iter, 4 * b)), n_chunks, params.warm_start, X, resid, iters,
-                conv)
-        _solve_box(*args)
+        _solve_box(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(params.l_inf), float(params.l_sup),
+                   int(max(params.max_iter, 4 * b)), n_chunks, params.warm_start, X, resid,
+                   iters, conv)
     else:
-        args = (Dm, Cm, vis_c, valid, D, QD, P, kappa, float(a_b), float(params.l_inf),
-                float(params.l_sup), float(params.s), int(params.max_iter), float(params.tol),
-                n_chunks, params.warm_start, X, resid, iters, conv)
-        _solve_smooth(*args)
+        _solve_smooth(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(a_b), float(params.l_inf),
+                      float(params.l_sup), float(params.s), int(params.max_iter),
+                      float(params.tol), n_chunks, params.warm_start, X, resid, iters, conv)
     return SolveResult(X, resid, n_visible, valid, iters, conv)
