@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))  # tests/studykit.py, shared by workflow tests
 
 #: The shared data folder (ICT rig, real captures), beside the repository.
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"

@@ -8,69 +8,31 @@ rebuilds only what depends on it.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-import yaml
+
+import studykit
+from studykit import TINY
 
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
-SMALL = {
-    "captures": "demo/captures",
-    "rig": "demo/rig",
-    "marker_map": "demo/marker_map.csv",
-    "emotions": ["joy", "anger"],
-    "seed": 11,
-    "demo": {"out": "demo", "n_actors": 2, "duration_scale": 0.3},
-    "segment": {"n_mix": 3, "n_iter": 15},
-    "train": {"n_mix": 3, "n_seeds": 1, "n_iter": 15},
-}
+#: A little longer takes than the fault tests' TINY study: label agreement is asserted below.
+SMALL = {**TINY, "demo": {**TINY["demo"], "duration_scale": 0.3}}
 
 
-def _env(work: Path) -> dict[str, str]:
-    return {**os.environ, "PATH": f"{BIN}:{os.environ.get('PATH', '')}", "HOME": str(work)}
-
-
-def snakemake(work: Path, *extra: str, check: bool = True) -> subprocess.CompletedProcess:
-    """Run the repository's workflow in ``work`` with its my.yaml, from another folder."""
-    cmd = [
-        str(BIN / "snakemake"),
-        "--snakefile",
-        str(REPO / "Snakefile"),
-        "--directory",
-        str(work),
-        "--configfile",
-        str(work / "my.yaml"),
-        "--cores",
-        "2",
-        *extra,
-    ]
-    proc = subprocess.run(cmd, cwd=REPO.parent, capture_output=True, text=True, env=_env(work))
-    if check and proc.returncode:
-        raise AssertionError(f"snakemake failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
-    return proc
+def snakemake(work: Path, *extra: str) -> subprocess.CompletedProcess:
+    """Run the repository's workflow in ``work``; a failure raises with its output."""
+    return studykit.snakemake(work, *extra, check=True)
 
 
 def make_study(work: Path, config: dict = SMALL) -> Path:
     """A study folder with a small demo corpus and its config."""
-    work.mkdir(parents=True, exist_ok=True)
-    (work / "my.yaml").write_text(yaml.safe_dump(config))
-    subprocess.run(
-        [str(BIN / "lsfcorpus"), "demo", "--config", "my.yaml"],
-        cwd=work,
-        check=True,
-        capture_output=True,
-        env=_env(work),
-    )
-    return work
+    return studykit.make_study(work, config)
 
 
 @pytest.fixture(scope="module")

@@ -13,64 +13,15 @@ import re
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
 
 from lsfcorpus.io.markers import Markers, read_c3d, write_c3d, write_marker_csv, write_trc
-
-REPO = Path(__file__).resolve().parents[2]
-BIN = Path(sys.executable).parent
-
-#: The smallest demo the schema allows (2 actors, 2 emotions, short takes, small models).
-TINY = {
-    "captures": "demo/captures",
-    "rig": "demo/rig",
-    "marker_map": "demo/marker_map.csv",
-    "emotions": ["joy", "anger"],
-    "seed": 11,
-    "demo": {"out": "demo", "n_actors": 2, "duration_scale": 0.15},
-    "segment": {"n_mix": 3, "n_iter": 15},
-    "train": {"n_mix": 3, "n_seeds": 1, "n_iter": 15},
-}
-CAPTURES = "demo/captures"
-
-
-def env(work: Path) -> dict[str, str]:
-    """The environment of a workflow run: the venv's commands first, HOME in the study."""
-    return {**os.environ, "PATH": f"{BIN}:{os.environ.get('PATH', '')}", "HOME": str(work)}
-
-
-def snakemake_cmd(work: Path, *extra: str) -> list[str]:
-    """The repository's workflow on study ``work`` with its my.yaml, run from another folder."""
-    return [
-        str(BIN / "snakemake"),
-        "--snakefile",
-        str(REPO / "Snakefile"),
-        "--directory",
-        str(work),
-        "--configfile",
-        str(work / "my.yaml"),
-        "--cores",
-        "2",
-        *extra,
-    ]
-
-
-def snakemake(work: Path, *extra: str, check: bool = False) -> subprocess.CompletedProcess:
-    """Run the workflow to the end; with ``check`` a failure raises with its output."""
-    proc = subprocess.run(
-        snakemake_cmd(work, *extra), cwd=REPO.parent, capture_output=True, text=True,
-        env=env(work), timeout=600,
-    )
-    if check and proc.returncode:
-        raise AssertionError(f"snakemake failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
-    return proc
+from studykit import BIN, CAPTURES, REPO, TINY, env, make_study, snakemake, snakemake_cmd  # noqa: F401
 
 
 def start_snakemake(work: Path, *extra: str) -> subprocess.Popen:
@@ -120,17 +71,6 @@ def wait_for(pred: Callable[[], bool], timeout: float, interval: float = 0.002) 
             return True
         time.sleep(interval)
     return pred()
-
-
-def make_study(work: Path, config: dict = TINY) -> Path:
-    """A study folder: the tiny demo and its config (my.yaml)."""
-    work.mkdir(parents=True, exist_ok=True)
-    (work / "my.yaml").write_text(yaml.safe_dump(config))
-    subprocess.run(
-        [str(BIN / "lsfcorpus"), "demo", "--config", "my.yaml"], cwd=work, check=True,
-        capture_output=True, env=env(work),
-    )
-    return work
 
 
 def copy_study(study: Path, to: Path) -> Path:
