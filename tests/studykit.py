@@ -27,8 +27,12 @@ CAPTURES = "demo/captures"
 
 
 def env(work: Path) -> dict[str, str]:
-    """The environment of a workflow run: the venv's commands first, HOME in the study."""
-    return {**os.environ, "PATH": f"{BIN}:{os.environ.get('PATH', '')}", "HOME": str(work)}
+    """The environment of a workflow run as a user's fresh shell has it: the venv is *not*
+    on PATH (the README's commands call ``.venv/bin/snakemake`` by path and nothing else may
+    depend on activation), HOME in the study."""
+    path = [p for p in os.environ.get("PATH", "").split(os.pathsep)
+            if p and Path(p).resolve() != BIN.resolve()]
+    return {**os.environ, "PATH": os.pathsep.join(path or ["/usr/bin", "/bin"]), "HOME": str(work)}
 
 
 def snakemake_cmd(work: Path, *extra: str) -> list[str]:
@@ -55,6 +59,30 @@ def snakemake(work: Path, *extra: str, check: bool = False) -> subprocess.Comple
     )
     if check and proc.returncode:
         raise AssertionError(f"snakemake failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
+    return proc
+
+
+def readme_run_command() -> list[str]:
+    """The README's own-captures run command, word for word (it names the study ``my-study``)."""
+    import re
+    import shlex
+
+    text = (REPO / "README.md").read_text()
+    found = re.findall(r"^(\.venv/bin/snakemake --cores 2 --directory my-study .*)$", text, re.M)
+    assert found, "README: the own-captures run command is gone"
+    return shlex.split(found[0])
+
+
+def snakemake_as_readme(work: Path) -> subprocess.CompletedProcess:
+    """Run the README's command literally from the repository, ``my-study`` being ``work``,
+    in a shell environment without the venv on PATH."""
+    cmd = [str(work) if w == "my-study" else w.replace("my-study/", f"{work}/")
+           for w in readme_run_command()]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env(work),
+                          timeout=900)
+    if proc.returncode:
+        raise AssertionError(f"README command {cmd} failed:\n{proc.stdout[-3000:]}\n"
+                             f"{proc.stderr[-6000:]}")
     return proc
 
 

@@ -38,7 +38,8 @@ def make_study(work: Path, config: dict = SMALL) -> Path:
 @pytest.fixture(scope="module")
 def study(tmp_path_factory) -> Path:
     work = make_study(tmp_path_factory.mktemp("wf") / "study")
-    snakemake(work)
+    # Built by the README's documented command, as a user types it (no venv on PATH).
+    studykit.snakemake_as_readme(work)
     return work
 
 

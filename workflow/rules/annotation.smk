@@ -28,7 +28,7 @@ rule segment:
     resources:
         mem_mb=2000,
     shell:
-        "lsfcorpus segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
+        "{LSF} segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
         " --tier {params.tier} --n-states {params.n_states} --n-mix {params.n_mix}"
         " --n-iter {params.n_iter} --seed {params.seed} {params.extra} --labels {params.labels}"
         " --out {output} 2> {log}"
@@ -61,7 +61,7 @@ rule features:
     resources:
         mem_mb=1000,
     shell:
-        "lsfcorpus features --coefficients {input} --out {output} 2> {log}"
+        "{LSF} features --coefficients {input} --out {output} 2> {log}"
 
 
 def class_train_inputs(wildcards):
@@ -98,7 +98,7 @@ rule train:
         mem_mb=3000,
     threads: 1
     shell:
-        "lsfcorpus train --class {wildcards.emotion} neutral_{wildcards.emotion}"
+        "{LSF} train --class {wildcards.emotion} neutral_{wildcards.emotion}"
         " --scaler {input.scaler} --coefficients {input.coefficients}"
         " --segments {input.segments} --n-states {params.n_states} --n-mix {params.n_mix}"
         " --n-seeds {params.n_seeds} --n-iter {params.n_iter} --frame-step {params.frame_step}"
@@ -123,7 +123,7 @@ rule composite:
     resources:
         mem_mb=2000,
     shell:
-        "lsfcorpus composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
+        "{LSF} composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
         " --frame-step {params.frame_step} --out {output} 2> {log}"
 
 
@@ -145,7 +145,7 @@ rule discriminative:
     resources:
         mem_mb=3000,
     shell:
-        "lsfcorpus train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
+        "{LSF} train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
         " --segments {input.segments} --prob-out {params.prob_out}"
         " --frame-step {params.frame_step} --smooth-s {params.smooth_s} --seed {params.seed}"
         " --out {output} 2> {log}"
@@ -172,7 +172,7 @@ rule annotate:
     resources:
         mem_mb=2000,
     shell:
-        "lsfcorpus annotate {input.coefficients} --composite {input.composite}"
+        "{LSF} annotate {input.coefficients} --composite {input.composite}"
         " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
         " --labels {params.labels} --smooth-s {params.smooth_s} --out {output} 2> {log}"
 
@@ -203,6 +203,6 @@ rule evaluate:
     resources:
         mem_mb=2000,
     shell:
-        "lsfcorpus evaluate {input.annotations} --segments {input.segments}"
+        "{LSF} evaluate {input.annotations} --segments {input.segments}"
         " --emotions {params.emotions}"
         " --out-dir {output.folder} --metrics {output.metrics} 2> {log}"

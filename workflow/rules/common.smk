@@ -1,4 +1,6 @@
 # Validation, discovery of actors and takes, and input functions. No rule bodies here.
+import shlex
+import sys
 from pathlib import Path
 
 from snakemake.utils import validate
@@ -7,6 +9,10 @@ from lsfcorpus.io.captures import discover_takes
 
 
 validate(config, schema="../schemas/config.schema.yaml", set_default=True)
+
+# Every rule calls the package through the interpreter running Snakemake, so a rule never
+# depends on PATH (no venv activation needed; cluster jobs run the same interpreter).
+LSF = f"{shlex.quote(sys.executable)} -m lsfcorpus"
 
 EMOTIONS = list(config["emotions"])
 CLASSES = EMOTIONS + [f"neutral_{e}" for e in EMOTIONS]

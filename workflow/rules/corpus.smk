@@ -30,7 +30,7 @@ rule corpus:
         mem_mb=4000,
     threads: 1
     shell:
-        "lsfcorpus corpus --coefficients {input.coefficients} --annotations {input.annotations}"
+        "{LSF} corpus --coefficients {input.coefficients} --annotations {input.annotations}"
         " --specs {params.specs} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --frames {output.frames} --segments {output.segments}"
         " 2> {log}"
@@ -60,7 +60,7 @@ rule elan:
     resources:
         mem_mb=1000,
     shell:
-        "lsfcorpus elan {input.annotations} {params.segments} --capture {input.capture}"
+        "{LSF} elan {input.annotations} {params.segments} --capture {input.capture}"
         " --tier {params.tier} --labels {params.labels} --review-below {params.review}"
         " --participant {wildcards.actor} --out {output} 2> {log}"
 
@@ -84,7 +84,7 @@ rule export:
     resources:
         mem_mb=2000,
     shell:
-        "lsfcorpus export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
+        "{LSF} export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --glb {output.glb} --csv {output.csv} 2> {log}"
 
 
@@ -112,7 +112,7 @@ rule quality_table:
     resources:
         mem_mb=3000,
     shell:
-        "lsfcorpus quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
+        "{LSF} quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
         " --out {output.table} --figure {output.figure} 2> {log}"
 
@@ -134,7 +134,7 @@ rule report:
     resources:
         mem_mb=2000,
     shell:
-        "lsfcorpus report --results results --out {output} 2> {log}"
+        "{LSF} report --results results --out {output} 2> {log}"
 
 
 rule manifest:
@@ -159,7 +159,7 @@ rule manifest:
     resources:
         mem_mb=1000,
     shell:
-        "lsfcorpus manifest --corpus results/corpus"
+        "{LSF} manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"
         " --outputs {input.metrics} {input.quality} {input.elan} {input.animation}"
         " --config-json {params.config_json}"

@@ -21,7 +21,7 @@ rule stabilise:
         mem_mb=2000,
     threads: 1
     shell:
-        "lsfcorpus stabilise {input.capture} --marker-map {input.marker_map} --out {output}"
+        "{LSF} stabilise {input.capture} --marker-map {input.marker_map} --out {output}"
         " --max-gap-s {params.max_gap_s} --lowpass-hz {params.lowpass_hz}"
         " --filter-order {params.order} --n-rigid {params.n_rigid} --csv-units {params.csv_units}"
         " 2> {log}"
@@ -55,7 +55,7 @@ rule neutral:
     resources:
         mem_mb=2000,
     shell:
-        "lsfcorpus neutral {input.takes} --specs {params.specs} --neutral-take {params.take}"
+        "{LSF} neutral {input.takes} --specs {params.specs} --neutral-take {params.take}"
         " --quiet-fraction {params.quiet} --tier {params.tier} --labels {params.labels}"
         " --out {output} 2> {log}"
 
@@ -80,7 +80,7 @@ rule thinshell:
         mem_mb=4000,
     threads: 1
     shell:
-        "lsfcorpus thinshell --rig {params.rig} --rig-neutral {params.neutral}"
+        "{LSF} thinshell --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --marker-map {input.marker_map} --k-s {params.k_s}"
         " --k-b {params.k_b} --out {output} 2> {log}"
 
@@ -105,7 +105,7 @@ rule retarget:
     resources:
         mem_mb=2000,
     shell:
-        "lsfcorpus retarget {input.stabilised} --neutral {input.neutral} --rig {params.rig}"
+        "{LSF} retarget {input.stabilised} --neutral {input.neutral} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
         " --marker-map {input.marker_map} --out {output} 2> {log}"
 
@@ -138,7 +138,7 @@ rule solve:
         mem_mb=2000,
     threads: 1
     shell:
-        "lsfcorpus solve {input.retargeted} --gram {input.gram} --rig {params.rig}"
+        "{LSF} solve {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
         " --marker-map {input.marker_map} --mode {params.mode} {params.args} --out {output} 2> {log}"
 
@@ -167,6 +167,6 @@ rule quality:
     resources:
         mem_mb=2000,
     shell:
-        "lsfcorpus quality {input.retargeted} --gram {input.gram} --rig {params.rig}"
+        "{LSF} quality {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units} --marker-map {input.marker_map}"
         " {params.truth} {params.args} --out {output.table} --peak-out {output.peak} 2> {log}"
