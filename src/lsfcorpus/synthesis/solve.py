@@ -3,7 +3,7 @@
 Notation (method notes §Synthesis): f frames, m markers, b blendshapes; ``rest = B0[V]``
 (m, 3) the neutral avatar at the marker vertices, ``basis = B[V]`` (b, m, 3) the
 blendshape deltas there, flattened to ``D`` (3m, b) with row ``3k + c`` = coordinate c of
-marker k. Per frame ``Dm = targets − rest`` (eq. 2) and the objective (eq. 6) is
+marker k. Per frame ``Dm = targets − rest`` (eq. 2) and the paper's objective (eq. 6) is
 
     ||Dm − D X||² + α_thinShell · Xᵀ G X + α_bounds · E_bounds(X),
     E_bounds(X) = Σ_j exp((l_inf − X_j) / s) + exp((X_j − l_sup) / s)          (eq. 4)
@@ -31,13 +31,29 @@ The objective minimised is therefore
 which for one frame is exactly eq. 6 with ``α'_thinShell = α_thinShell · n_c κ b / trace(G)``
 and ``α'_bounds = α_bounds · n_c κ``. Both α = 1 mean "as strong as the data term".
 
-Modes: ``both`` (default: eq. 6), ``bounds`` (α_thinShell = 0), ``thinshell``
-(α_bounds = 0, a linear solve), ``box`` (data term only under hard bounds
-``l_inf <= X <= l_sup``: bounded least squares, as ``scipy.optimize.lsq_linear``) and
-``none`` (plain least squares, minimum-norm if rank deficient). The smooth and box
-modes add ``ridge · κ · ||X||²`` (default 1e-9) so that shapes no visible marker and no
-prior sees stay determined; it moves a coefficient by about ridge / (its curvature), i.e.
-by nothing measurable except in such unseen directions (there: a few 1e-6).
+Modes:
+
+- ``sparse`` (default): the data term under hard bounds ``l_inf <= X <= l_sup`` plus a
+  sparsity prior ``l1 · Σ X_j`` (ℓ1, linear under ``X >= l_inf >= 0``) and a Tikhonov term
+  ``tikhonov · ||X||²`` toward 0, both in the units of the data term above. Zero
+  coefficients cost nothing beyond the data term, so the solve is neutral at rest.
+- ``temporal``: ``sparse`` plus a roughness penalty on the second differences over the
+  take, ``(τ · rate)⁴ · Σ_i ||X_{i−1} − 2 X_i + X_{i+1}||²`` with ``τ = temporal_s``
+  seconds: for a shape of mean data curvature this is a smoother with a cut-off near
+  ``1/(2πτ)`` Hz at any frame rate. Solved over the whole take at once (ADMM below).
+- ``paper``: eq. 6 exactly as written (the bounds energy of eq. 4 and the thin-shell
+  energy): kept for the fig.-2 comparison. With ``l_inf = 0`` eq. 4's gradient at
+  ``X = 0`` is ``−1/s``: it pushes every coefficient off zero, so a face at rest gets many
+  non-zero coefficients (measured on the demo: coefficient sum 8.8 on neutral frames).
+- ``bounds`` (α_thinShell = 0), ``thinshell`` (α_bounds = 0, a linear solve): the paper's
+  two halves, as in fig. 2.
+- ``box``: the data term only, under hard bounds (bounded least squares, as
+  ``scipy.optimize.lsq_linear``); ``none``: plain least squares (minimum-norm if rank
+  deficient).
+
+Every mode but ``none`` adds ``ridge · κ · ||X||²`` (default 1e-9) so that shapes no
+visible marker and no prior sees stay determined; it moves a coefficient by about
+ridge / (its curvature), i.e. by nothing measurable except in such unseen directions.
 
 Note what eq. 4 does to a shape that no visible marker sees (and, in ``bounds`` mode, no
 G constrains): the bounds energy alone is minimal at ``(l_inf + l_sup) / 2``, so it goes
@@ -51,17 +67,29 @@ steps are small (below 5 % of s, so E'' changes by less than about 5 %) the last
 factor is reused (chord steps): same optimum, ~13 % less CPU time per frame. Frames run in
 parallel in a numba kernel; each frame builds its normal equations by downdating the
 full-visibility ``DᵀD`` with its missing rows (so frames need no grouping by visibility
-pattern). ``box`` uses a primal active-set method in the same kernel style; ``none``
+pattern). ``box`` and ``sparse`` use a primal active-set method in the same kernel style (the ℓ1
+term only shifts the linear term); ``none``
 groups frames by visibility pattern and calls ``numpy.linalg.lstsq`` once per pattern.
 
-Defaults (s = 0.05, α_bounds = 0.01, α_thinShell = 0.1) come from a measured sweep,
+``temporal``: ADMM over the take with three copies of X, one carrying the data, ℓ1 and
+Tikhonov terms (per frame: a fixed Cholesky factor of ``2Q_i + ρI``), one the roughness
+(a pentadiagonal system per take, the same for every coefficient, factored once), one
+the bounds (a clip); over-relaxed (1.6), started from the per-frame ``sparse`` solution,
+stopped when the copies agree and W moves by less than ``admm_tol``. The chain runs
+across invalid frames (their data term is empty, they are output as NaN) and is cut at
+runs of invalid frames longer than ``temporal_gap_s``.
+
+The strengths ``tikhonov``, ``l1`` and ``temporal_s`` are rig- and capture-dependent: the
+workflow chooses them per actor by leave-markers-out cross-validation
+(:mod:`lsfcorpus.synthesis.strengths`). The ``paper`` mode's defaults (s = 0.05,
+α_bounds = 0.01, α_thinShell = 0.1) come from a measured sweep,
 ``python benchmarks/bench_solve.py --sweep --frames 3000``: the ICT rig, 60 face markers,
 sparse true coefficients in [0, 1], markers from a basis perturbed by 10 % per marker
 (actor/avatar mismatch) plus 0.3 mm noise, 3 % missing. Coefficient RMSE / marker
 residual / fraction outside [0, 1]: ``none`` 5.0 / 0.45 mm / 55 %, ``box`` 0.29 / 0.50 mm
 / 0 %, ``thinshell`` (α 0.1) 0.28 / 0.52 mm / 50 %, ``bounds`` (s 0.05, α 0.01) 0.28 /
-0.70 mm / 0 %, ``both`` at the defaults 0.20 / 0.72 mm / 0.2 %. Along α_thinShell, in
-``both``, RMSE falls (0.24, 0.22, 0.20, 0.18 for 0.01, 0.03, 0.1, 0.3) while the residual
+0.70 mm / 0 %, ``paper`` (then called ``both``) at the defaults 0.20 / 0.72 mm / 0.2 %. Along α_thinShell, in
+``paper``, RMSE falls (0.24, 0.22, 0.20, 0.18 for 0.01, 0.03, 0.1, 0.3) while the residual
 grows (0.70, 0.70, 0.72, 0.78 mm): 0.1 is the knee, not the minimum. Smaller α_bounds or s
 lower the RMSE of this synthetic truth (which lives in [0, 1] by construction) further;
 s = 0.05 and α_bounds = 0.01 keep the bounds soft (0.2 % outside) without tuning to it.
@@ -88,10 +116,16 @@ __all__ = [
     "bounds_energy",
     "frame_objective",
     "objective_scales",
+    "roughness_energy",
+    "roughness_weight",
     "solve_frames",
+    "take_objective",
 ]
 
-MODES = ("both", "bounds", "thinshell", "box", "none")
+MODES = ("sparse", "temporal", "paper", "bounds", "thinshell", "box", "none")
+#: Modes with hard bounds, an ℓ1 and a Tikhonov term (solved by the active-set kernel).
+SPARSE_MODES = ("sparse", "temporal")
+_ADMM_RELAX = 1.6  # over-relaxation of the temporal ADMM (1.5–1.8 is the usual range)
 
 _FM = {"nsz", "arcp", "contract", "reassoc"}  # fastmath without nnan/ninf: NaN checks stay
 _EXP_CAP = 100.0  # exponent cap in E_bounds: never reached near any optimum (see _energy)
@@ -105,7 +139,8 @@ class SolveParams:
     Attributes
     ----------
     mode : str
-        One of ``both``, ``bounds``, ``thinshell``, ``box``, ``none``.
+        One of :data:`MODES` (module docstring); ``both``, the former name of ``paper``,
+        is accepted.
     l_inf, l_sup : float
         Coefficient bounds of eq. 4 (and the hard bounds of ``box``).
     s : float
@@ -121,7 +156,25 @@ class SolveParams:
         Fewer visible markers than this gives an invalid (NaN) frame. A value below 1 is a
         fraction of the markers, 1 or more a count.
     ridge : float
-        Relative Tikhonov term of the smooth and box modes (module docstring).
+        Tiny relative Tikhonov term of every mode but ``none`` (module docstring).
+    tikhonov, l1 : float
+        Strengths of the Tikhonov term toward 0 and of the ℓ1 sparsity term of the
+        ``sparse`` and ``temporal`` modes, in units of the data term (a coefficient of
+        mean observability has data curvature 1). The workflow chooses them per actor by
+        cross-validation; these defaults are what that chose on the demo rig.
+    temporal_s : float
+        Roughness time constant τ of the ``temporal`` mode, seconds.
+    temporal_gap_s : float
+        The ``temporal`` chain is cut at runs of invalid frames longer than this.
+    admm_tol, admm_iter : float, int
+        ``temporal`` stops when the ADMM copies agree and move by less than ``admm_tol``
+        (coefficient units), or after ``admm_iter`` iterations.
+    admm_rho : float
+        Initial ADMM penalty, in units of the data term's mean curvature (then balanced).
+    bridge_invalid : bool
+        ``temporal`` only: invalid frames inside a chain get the chain's coefficients (the
+        roughness interpolation) instead of NaN; ``valid`` stays False. Used by the
+        cross-validation of τ, which holds out whole frames.
     warm_start : bool
         Start each frame from the previous frame's solution (within a block of consecutive
         frames; the first frame of a block, or every frame if False, from the clipped
@@ -132,7 +185,7 @@ class SolveParams:
         ill-conditioned; a solution of another frame of the take is a better guess).
     """
 
-    mode: str = "both"
+    mode: str = "sparse"
     l_inf: float = 0.0
     l_sup: float = 1.0
     s: float = 0.05
@@ -143,11 +196,21 @@ class SolveParams:
     min_visible: float = 0.5
     ridge: float = 1e-9
     warm_start: bool = True
+    tikhonov: float = 0.1
+    l1: float = 0.001
+    temporal_s: float = 0.02
+    temporal_gap_s: float = 0.25
+    admm_tol: float = 1e-4
+    admm_iter: int = 2000
+    admm_rho: float = 1.0
+    bridge_invalid: bool = False
 
     def __post_init__(self) -> None:
         def bad(field: str, problem: str, fix: str) -> InputError:
             return InputError(None, f"solve.{field}", problem, fix)
 
+        if self.mode == "both":  # the paper mode's former name
+            object.__setattr__(self, "mode", "paper")
         if self.mode not in MODES:
             raise bad("mode", f"unknown mode {self.mode!r}", f"use one of {', '.join(MODES)}")
         if not np.isfinite(self.l_inf) or not np.isfinite(self.l_sup) or self.l_inf >= self.l_sup:
@@ -155,10 +218,17 @@ class SolveParams:
                       "set e.g. l_inf: 0.0 and l_sup: 1.0")
         if not self.s > 0:
             raise bad("s", f"softness must be > 0, got {self.s}", "set s, e.g. 0.05")
-        for name in ("alpha_bounds", "alpha_thinshell", "ridge"):
+        for name in ("alpha_bounds", "alpha_thinshell", "ridge", "tikhonov", "l1", "temporal_s",
+                     "temporal_gap_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise bad(name, f"must be a finite number >= 0, got {v}", f"set {name} >= 0")
+        if self.mode in SPARSE_MODES and self.l1 > 0 and self.l_inf < 0:
+            raise bad("l1", f"the l1 term is linear only under X >= 0, but l_inf = {self.l_inf}",
+                      "set l_inf >= 0, or l1: 0")
+        if not (self.admm_tol > 0 and self.admm_rho > 0 and self.admm_iter >= 1):
+            raise bad("admm_tol", "admm_tol and admm_rho must be > 0 and admm_iter >= 1",
+                      "keep the defaults (1e-4, 1.0, 2000)")
         if self.max_iter < 1:
             raise bad("max_iter", f"must be >= 1, got {self.max_iter}", "set max_iter, e.g. 100")
         if not self.tol > 0:
@@ -169,14 +239,23 @@ class SolveParams:
 
     @property
     def effective_alphas(self) -> tuple[float, float]:
-        """(α_bounds, α_thinShell) after the mode switches terms off (box/none: both 0)."""
-        if self.mode == "both":
+        """(α_bounds, α_thinShell) after the mode switches terms off (0 outside the paper's)."""
+        if self.mode == "paper":
             return self.alpha_bounds, self.alpha_thinshell
         if self.mode == "bounds":
             return self.alpha_bounds, 0.0
         if self.mode == "thinshell":
             return 0.0, self.alpha_thinshell
         return 0.0, 0.0
+
+    @property
+    def effective_priors(self) -> tuple[float, float, float]:
+        """(tikhonov, l1, roughness τ in s) after the mode switches terms off."""
+        if self.mode == "temporal":
+            return self.tikhonov, self.l1, self.temporal_s
+        if self.mode == "sparse":
+            return self.tikhonov, self.l1, 0.0
+        return 0.0, 0.0, 0.0
 
     def min_markers(self, n_markers: int) -> int:
         """``min_visible`` as a marker count for ``n_markers`` markers (at least 1)."""
@@ -266,10 +345,12 @@ def frame_objective(
     kappa: float,
     g_scale: float,
 ) -> tuple[float, np.ndarray, np.ndarray]:
-    """Objective J (module docstring), gradient and Hessian for one frame, in plain numpy.
+    """Objective J of one frame (module docstring), gradient and Hessian, in plain numpy.
 
-    The reference implementation the batched kernel is tested against, and what the
-    per-frame baseline of benchmarks/bench_solve.py minimises. J is divided by κ.
+    The reference the compiled kernels are tested against (for every mode), and what the
+    per-frame baseline of benchmarks/bench_solve.py minimises. J is divided by κ. The hard
+    bounds of ``box``, ``sparse`` and ``temporal`` are constraints, not part of J; the
+    roughness of ``temporal`` couples frames (:func:`take_objective`).
 
     Parameters
     ----------
@@ -280,7 +361,6 @@ def frame_objective(
         The basis rows of the visible coordinates, mm.
     G : ndarray, shape (b, b) or None
     params : SolveParams
-        Smooth modes only (``both``, ``bounds``, ``thinshell``).
     kappa, g_scale : float
         From :func:`objective_scales` (full-visibility basis).
 
@@ -291,12 +371,14 @@ def frame_objective(
     hess : ndarray, shape (b, b)
     """
     a_b, a_t = params.effective_alphas
+    tik, l1, _ = params.effective_priors
     n_c = dm.shape[0]
     r = D @ x - dm
     w = 1.0 / (n_c * kappa)
-    J = w * float(r @ r) + params.ridge * float(x @ x)
-    grad = 2 * w * (D.T @ r) + 2 * params.ridge * x
-    hess = 2 * w * (D.T @ D) + 2 * params.ridge * np.eye(x.size)
+    ridge = 0.0 if params.mode == "none" else params.ridge + tik
+    J = w * float(r @ r) + ridge * float(x @ x) + l1 * float(np.sum(x))
+    grad = 2 * w * (D.T @ r) + 2 * ridge * x + l1
+    hess = 2 * w * (D.T @ D) + 2 * ridge * np.eye(x.size)
     if a_t > 0 and G is not None:
         Gs = a_t * g_scale * np.asarray(G)
         J += float(x @ Gs @ x)
@@ -309,6 +391,59 @@ def frame_objective(
         grad = grad + a_b * (e2 - e1) / params.s
         hess = hess + np.diag(a_b * (e1 + e2) / params.s**2)
     return J, grad, hess
+
+
+def roughness_weight(temporal_s: float, rate: float) -> float:
+    """Per-frame weight ``(τ · rate)⁴`` of the second-difference roughness (module docstring)."""
+    return float((temporal_s * rate) ** 4)
+
+
+def roughness_energy(X: np.ndarray, temporal_s: float, rate: float) -> float:
+    """``(τ·rate)⁴ Σ_i ||X_{i−1} − 2X_i + X_{i+1}||²`` over one chain of frames (no NaN)."""
+    X = np.asarray(X, dtype=np.float64)
+    if len(X) < 3:
+        return 0.0
+    d2 = X[:-2] - 2 * X[1:-1] + X[2:]
+    return roughness_weight(temporal_s, rate) * float(np.sum(d2**2))
+
+
+def take_objective(
+    X: np.ndarray,
+    targets: np.ndarray,
+    rest: np.ndarray,
+    basis: np.ndarray,
+    G: np.ndarray | None,
+    params: SolveParams,
+    rate: float,
+) -> tuple[float, np.ndarray]:
+    """The ``temporal`` objective of a whole take (one chain) and its gradient, in numpy.
+
+    ``Σ_i J_i(X_i)`` over the frames with visible markers (:func:`frame_objective`) plus
+    :func:`roughness_energy`; the reference the ADMM kernel is tested against (its
+    minimiser under the bounds, checked by the KKT conditions).
+    """
+    T = np.asarray(targets, dtype=np.float64)
+    X = np.asarray(X, dtype=np.float64)
+    kappa, g_scale = objective_scales(basis, G)
+    D = _flat_basis(np.asarray(basis, dtype=np.float64))
+    Dm = (T - np.asarray(rest)[None]).reshape(len(T), -1)
+    total, grad = 0.0, np.zeros_like(X)
+    for i in range(len(T)):
+        rows = ~np.isnan(Dm[i])
+        if rows.any():
+            J, g, _ = frame_objective(X[i], Dm[i, rows], D[rows], G, params, kappa, g_scale)
+            total += J
+            grad[i] = g
+    _, _, tau = params.effective_priors
+    if tau > 0 and len(X) >= 3:
+        w = roughness_weight(tau, rate)
+        d2 = X[:-2] - 2 * X[1:-1] + X[2:]
+        total += w * float(np.sum(d2**2))
+        gd = 2 * w * d2
+        grad[:-2] += gd
+        grad[1:-1] -= 2 * gd
+        grad[2:] += gd
+    return total, grad
 
 
 # --------------------------------------------------------------------------- kernels
@@ -590,9 +725,10 @@ def _solve_smooth(Dm, Cm, vis, valid, D, QD, P, kappa, alpha_b, lo, hi, s, max_i
 
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, max_iter, n_chunks, warm, X, resid,
-               iters, conv):  # pragma: no cover
-    """Primal active-set method for min xᵀQx − 2cᵀx, lo <= x <= hi (Q positive definite)."""
+def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, shift, max_iter, n_chunks, warm, X,
+               resid, iters, conv):  # pragma: no cover
+    """Primal active-set method for min xᵀQx − 2(c − shift)ᵀx, lo <= x <= hi (Q positive
+    definite); ``shift = l1 / 2`` carries the ℓ1 term of ``sparse`` (linear under x >= 0)."""
     f = Dm.shape[0]
     b = D.shape[1]
     for ch in nb.prange(n_chunks):
@@ -615,6 +751,8 @@ def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, max_iter, n_chunks, 
                 conv[i] = False
                 continue
             _normal_eq(i, Cm, vis, D, QD, P, kappa, Q, c)
+            for p in range(b):
+                c[p] -= shift
             _start_ls(Q, c, H, x, b, lo, hi, True)
             if warm and have_prev:
                 # The previous frame's solution, if it is the lower (feasible) start.
@@ -703,6 +841,134 @@ def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, max_iter, n_chunks, 
             conv[i] = done
 
 
+@nb.njit(cache=True)
+def _d2_bands(j, n):  # pragma: no cover
+    """Row j of D2ᵀD2 for a chain of n frames: (A[j, j], A[j, j−1], A[j, j−2]); D2's row k
+    puts (1, −2, 1) at frames k, k+1, k+2 (k = 0 … n−3)."""
+    d0 = 0.0
+    if j <= n - 3:
+        d0 += 1.0
+    if 1 <= j <= n - 2:
+        d0 += 4.0
+    if 2 <= j <= n - 1:
+        d0 += 1.0
+    d1 = 0.0
+    if 1 <= j <= n - 2:
+        d1 -= 2.0  # row k = j − 1: frames j − 1 (1) and j (−2)
+    if 2 <= j <= n - 1:
+        d1 -= 2.0  # row k = j − 2: frames j − 1 (−2) and j (1)
+    d2 = 1.0 if 2 <= j <= n - 1 else 0.0
+    return d0, d1, d2
+
+
+@nb.njit(parallel=True, cache=True, fastmath=_FM)
+def _band_factor(starts, ends, diag, wr, L0, L1, L2):  # pragma: no cover
+    """Banded Cholesky, per chain [start, end) and per column p, of
+    ``diag(diag[:, p]) + 2·wr·D2ᵀD2``: bands L0 (diagonal), L1 (L[i, i−1]), L2 (L[i, i−2])."""
+    b = diag.shape[1]
+    for p in nb.prange(b):
+        for s_ in range(starts.shape[0]):
+            a, e = starts[s_], ends[s_]
+            n = e - a
+            for j in range(n):
+                i = a + j
+                d0, d1, d2 = _d2_bands(j, n)
+                l2 = 2.0 * wr * d2 / L0[i - 2, p] if j >= 2 else 0.0
+                l1 = 0.0
+                if j >= 1:
+                    t = 2.0 * wr * d1
+                    if j >= 2:
+                        t -= l2 * L1[i - 1, p]
+                    l1 = t / L0[i - 1, p]
+                L2[i, p] = l2
+                L1[i, p] = l1
+                L0[i, p] = np.sqrt(diag[i, p] + 2.0 * wr * d0 - l1 * l1 - l2 * l2)
+
+
+@nb.njit(parallel=True, cache=True, fastmath=_FM)
+def _band_solve(starts, ends, L0, L1, L2, n_blocks, R):  # pragma: no cover
+    """Solve the factored banded systems of :func:`_band_factor` in place, R (n, b); the
+    columns in ``n_blocks`` blocks so that each thread reads contiguous rows."""
+    b = R.shape[1]
+    for blk in nb.prange(n_blocks):
+        p0 = blk * b // n_blocks
+        p1 = (blk + 1) * b // n_blocks
+        for s_ in range(starts.shape[0]):
+            a, e = starts[s_], ends[s_]
+            for i in range(a, e):
+                for p in range(p0, p1):
+                    t = R[i, p]
+                    if i - 1 >= a:
+                        t -= L1[i, p] * R[i - 1, p]
+                    if i - 2 >= a:
+                        t -= L2[i, p] * R[i - 2, p]
+                    R[i, p] = t / L0[i, p]
+            for i in range(e - 1, a - 1, -1):
+                for p in range(p0, p1):
+                    t = R[i, p]
+                    if i + 1 < e:
+                        t -= L1[i + 1, p] * R[i + 1, p]
+                    if i + 2 < e:
+                        t -= L2[i + 2, p] * R[i + 2, p]
+                    R[i, p] = t / L0[i, p]
+
+
+@nb.njit(parallel=True, cache=True, fastmath=_FM)
+def _frame_grad(X, QDX, C, vis, has_data, D, w, p_reg, n_chunks, out):  # pragma: no cover
+    """out[i] = 2(Q_i x_i − c_i): ``QDX[i] = DᵀD x_i`` (one BLAS product for all frames)
+    downdated by the frame's missing markers' rows, times ``w[i] = 1/(n_c κ)``, plus the
+    Tikhonov term; 0 for frames without data."""
+    f, b = X.shape
+    m = vis.shape[1]
+    for ch in nb.prange(n_chunks):
+        g = np.empty(b)
+        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
+            if not has_data[i]:
+                for q in range(b):
+                    out[i, q] = 0.0
+                continue
+            for q in range(b):
+                g[q] = QDX[i, q]
+            for k in range(m):
+                if not vis[i, k]:
+                    for r in range(3 * k, 3 * k + 3):
+                        t = 0.0
+                        for q in range(b):
+                            t += D[r, q] * X[i, q]
+                        for q in range(b):
+                            g[q] -= D[r, q] * t
+            for q in range(b):
+                out[i, q] = 2.0 * (g[q] * w[i] + p_reg * X[i, q] - C[i, q])
+
+
+@nb.njit(parallel=True, cache=True, fastmath=_FM)
+def _box_step(X, W, U, lo, hi, relax, n_chunks, prim, dual):  # pragma: no cover
+    """ADMM W- and U-steps (the bounds: a clip), over-relaxed; ``prim[ch]`` and ``dual[ch]``
+    get the chunk's largest |X − W| and |ΔW|."""
+    f, b = X.shape
+    for ch in nb.prange(n_chunks):
+        big = 0.0
+        mv = 0.0
+        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
+            for p in range(b):
+                wo = W[i, p]
+                xh = relax * X[i, p] + (1.0 - relax) * wo
+                wn = min(max(xh + U[i, p], lo), hi)
+                U[i, p] += xh - wn
+                W[i, p] = wn
+                big = max(big, abs(X[i, p] - wn))
+                mv = max(mv, abs(wn - wo))
+        prim[ch] = big
+        dual[ch] = mv
+
+
+@nb.njit(parallel=True, cache=True, fastmath=_FM)
+def _residuals(Dm, vis, valid, D, X, resid):  # pragma: no cover
+    """Marker residual of every valid frame (NaN elsewhere)."""
+    for i in nb.prange(Dm.shape[0]):
+        resid[i] = _residual(i, Dm, vis, D, X[i]) if valid[i] else np.nan
+
+
 # --------------------------------------------------------------------------- driver
 
 
@@ -733,7 +999,8 @@ def _ensure_disk_cache() -> None:
         return
     _CACHE_CHECKED = True
     source = Path(__file__).stat().st_mtime
-    index = [_index_file(k) for k in (_solve_smooth, _solve_box)]
+    index = [_index_file(k) for k in (_solve_smooth, _solve_box, _band_factor, _band_solve,
+                                      _frame_grad, _box_step, _residuals)]
     if all(p.is_file() and p.stat().st_mtime >= source for p in index):
         return
     code = "from lsfcorpus.synthesis.solve import _warm_up; _warm_up()"
@@ -753,8 +1020,8 @@ def _warm_up() -> None:
     rest = np.zeros((4, 3))
     X = rng.uniform(size=(8, 3))
     targets = rest + (X @ basis.reshape(3, 12)).reshape(8, 4, 3)
-    for mode in ("both", "box"):
-        solve_frames(targets, rest, basis, np.eye(3), SolveParams(mode=mode))
+    for mode in ("paper", "box", "temporal"):
+        solve_frames(targets, rest, basis, np.eye(3), SolveParams(mode=mode), rate=100.0)
 
 
 def _check_inputs(targets, rest, basis, G):
@@ -810,13 +1077,16 @@ def solve_frames(
     basis: np.ndarray,
     G: np.ndarray | None,
     params: SolveParams | None = None,
+    rate: float | None = None,
 ) -> SolveResult:
-    """Solve every frame of a take for its blendshape coefficients (eqs. 2–6).
+    """Solve every frame of a take for its blendshape coefficients (eqs. 2–6 and the modes
+    of the module docstring).
 
     Parameters
     ----------
     targets : ndarray, shape (n_frames, m, 3)
-        Retargeted markers in avatar space, mm, NaN where missing.
+        Retargeted markers in avatar space, mm, NaN where missing; consecutive frames of one
+        take (the ``temporal`` mode couples them).
     rest : ndarray, shape (m, 3)
         ``B0[V]``: the neutral avatar at the marker vertices, mm.
     basis : ndarray, shape (b, m, 3)
@@ -825,6 +1095,8 @@ def solve_frames(
         Thin-shell Gram matrix (eq. 5); required when the mode uses it.
     params : SolveParams, optional
         Default ``SolveParams()``.
+    rate : float, optional
+        Frame rate, Hz; required by the ``temporal`` mode.
 
     Returns
     -------
@@ -845,10 +1117,14 @@ def solve_frames(
     f, m = T.shape[:2]
     b = B.shape[0]
     a_b, a_t = params.effective_alphas
+    tik, l1, tau = params.effective_priors
     if a_t > 0 and G is None:
         raise InputError(None, "solve.mode",
                          f"mode {params.mode!r} uses the thin-shell energy but no G was given",
-                         "build G with thinshell_gram (or use mode 'bounds', 'box' or 'none')")
+                         "build G with thinshell_gram (or use mode 'sparse', 'box' or 'none')")
+    if params.mode == "temporal" and not (rate is not None and np.isfinite(rate) and rate > 0):
+        raise InputError(None, "solve.mode", "mode 'temporal' needs the take's frame rate",
+                         "pass rate= (Hz), or use mode 'sparse'")
     vis = ~np.isnan(T).any(axis=-1)
     n_visible = vis.sum(axis=1).astype(np.int64)
     valid = n_visible >= params.min_markers(m)
@@ -867,7 +1143,7 @@ def solve_frames(
     kappa, g_scale = objective_scales(B, G)
     if not kappa > 0:
         raise ValueError("the basis is zero at every marker: nothing to solve for")
-    P = params.ridge * np.eye(b)
+    P = (params.ridge + tik) * np.eye(b)
     if a_t > 0:
         P = P + a_t * g_scale * 0.5 * (G + G.T)
     QD = D.T @ D
@@ -877,12 +1153,110 @@ def solve_frames(
     Cm = np.where(np.repeat(vis, 3, axis=1), Dm, 0.0) @ D
     n_chunks = int(min(f, 16 * nb.get_num_threads()))
     _ensure_disk_cache()
-    if params.mode == "box":
-        _solve_box(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(params.l_inf), float(params.l_sup),
+    lo, hi = float(params.l_inf), float(params.l_sup)
+    if params.mode in ("box",) + SPARSE_MODES:
+        _solve_box(Dm, Cm, vis_c, valid, D, QD, P, kappa, lo, hi, 0.5 * float(l1),
                    int(max(params.max_iter, 4 * b)), n_chunks, params.warm_start, X, resid,
                    iters, conv)
+        if params.mode == "temporal" and valid.sum() >= 3:
+            _temporal(Dm, Cm, vis_c, valid, D, QD, kappa, params.ridge + tik, l1, tau,
+                      float(rate), params, n_chunks, X, resid, iters, conv)
     else:
-        _solve_smooth(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(a_b), float(params.l_inf),
-                      float(params.l_sup), float(params.s), int(params.max_iter),
-                      float(params.tol), n_chunks, params.warm_start, X, resid, iters, conv)
+        _solve_smooth(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(a_b), lo, hi, float(params.s),
+                      int(params.max_iter), float(params.tol), n_chunks, params.warm_start, X,
+                      resid, iters, conv)
     return SolveResult(X, resid, n_visible, valid, iters, conv)
+
+
+def temporal_chains(valid: np.ndarray, rate: float, gap_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(starts, ends) of the chains the roughness couples: runs of frames from a valid frame
+    to a valid frame, cut where more than ``gap_s · rate`` consecutive frames are invalid."""
+    idx = np.flatnonzero(valid)
+    if idx.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    cut = np.flatnonzero(np.diff(idx) - 1 > gap_s * rate)
+    starts = np.concatenate([idx[:1], idx[cut + 1]]).astype(np.int64)
+    ends = np.concatenate([idx[cut], idx[-1:]]).astype(np.int64) + 1
+    return starts, ends
+
+
+def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, tau, rate, params, n_chunks, X,
+              resid, iters, conv) -> None:
+    """Refine the per-frame ``sparse`` solution X in place into the ``temporal`` optimum.
+
+    Proximal ADMM with one split, X = W (W carries the bounds): the X-step minimises the
+    data, Tikhonov, ℓ1 and roughness terms exactly for frames that see every marker, by
+    one step with the majoriser ``M = blockdiag(2 a_i S + 2p) + 2wr·D2ᵀD2 + ρ``, S the
+    full-visibility data Hessian and ``a_i = n_full / n_c,i`` (a frame with missing
+    markers has a data Hessian below ``a_i S``). All frames share S's eigenvectors, so in
+    that basis M is one pentadiagonal system per coefficient and chain: an X-step costs
+    three (f, b) × (b, b) products and banded solves. The semi-proximal ADMM converges for
+    any such M ⪰ the Hessian (Fazel, Pong, Sun, Tseng 2013).
+    """
+    f, b = X.shape
+    m = vis.shape[1]
+    rho = float(params.admm_rho)
+    starts, ends = temporal_chains(valid, rate, params.temporal_gap_s)
+    sel = np.concatenate([np.arange(a, e) for a, e in zip(starts, ends, strict=True)])
+    lens = ends - starts
+    cs = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    c0, c1 = cs[:-1].copy(), cs[1:].copy()
+    chain = np.repeat(np.arange(lens.size), lens)
+    has = valid[sel]
+    vis_s = np.ascontiguousarray(vis[sel])
+    n_c = 3 * vis_s.sum(axis=1)
+    w = np.where(has, 1.0 / (np.maximum(n_c, 1) * kappa), 0.0)
+    C = np.where(has[:, None], Cm[sel] * w[:, None] - 0.5 * l1, 0.0)
+    lam, V = np.linalg.eigh(QD / (3 * m * kappa))
+    lam = np.clip(lam, 0.0, None)
+    scale = np.where(has, 3.0 * m / np.maximum(n_c, 1), 0.0)
+    diag = 2.0 * scale[:, None] * lam[None] + 2.0 * p_reg * has[:, None] + rho
+    wr = roughness_weight(tau, rate)
+    L0, L1, L2 = (np.empty_like(diag) for _ in range(3))
+    _band_factor(c0, c1, diag, wr, L0, L1, L2)
+    base = diag - rho
+    # Start: the per-frame solution; invalid frames inside a chain from their neighbours.
+    Xs = X[sel]
+    ok = np.flatnonzero(has)
+    if ok.size < has.size:
+        gaps = np.flatnonzero(~has)
+        for p in range(b):  # columns, not frames
+            Xs[gaps, p] = np.interp(gaps, ok, Xs[ok, p])
+    Xs = np.ascontiguousarray(Xs)
+    W = Xs.copy()
+    U = np.zeros_like(Xs)
+    grad = np.empty_like(Xs)
+    n = Xs.shape[0]
+    nch = int(min(n, n_chunks))
+    prim, dual = np.zeros(nch), np.zeros(nch)
+    n_blocks = int(min(b, nb.get_num_threads()))
+    same = chain[:-2] == chain[2:] if n >= 3 else np.zeros(0, bool)  # triples inside a chain
+    used = params.admm_iter + 1
+    for it in range(1, params.admm_iter + 1):
+        _frame_grad(Xs, Xs @ QD, C, vis_s, has, D, w, float(p_reg), nch, grad)
+        if n >= 3:
+            d2 = (Xs[:-2] - 2.0 * Xs[1:-1] + Xs[2:]) * (2.0 * wr * same[:, None])
+            grad[:-2] += d2
+            grad[1:-1] -= 2.0 * d2
+            grad[2:] += d2
+        grad += rho * (Xs - W + U)
+        R = np.ascontiguousarray(grad @ V)
+        _band_solve(c0, c1, L0, L1, L2, n_blocks, R)
+        Xs -= R @ V.T
+        _box_step(Xs, W, U, float(params.l_inf), float(params.l_sup), _ADMM_RELAX, nch, prim,
+                  dual)
+        r_p, r_d = prim.max(), dual.max()
+        if max(r_p, r_d) <= params.admm_tol:
+            used = it
+            break
+        # Residual balancing (Boyd et al. 2011, §3.4.1): refactoring costs O(f·b) here.
+        if it % 5 == 0 and (r_p > 5 * r_d or r_d > 5 * r_p):
+            new = float(np.clip(rho * np.sqrt(r_p / max(r_d, 1e-300)), rho / 10, rho * 10))
+            U *= rho / new
+            rho = new
+            _band_factor(c0, c1, base + rho, wr, L0, L1, L2)
+    keep = np.ones_like(has) if params.bridge_invalid else has
+    X[sel[keep]] = W[keep]
+    _residuals(Dm, vis, valid, D, X, resid)
+    iters[valid] += min(used, params.admm_iter)
+    conv[valid] &= used <= params.admm_iter
