@@ -58,3 +58,18 @@ def test_rebuild_is_byte_identical(tmp_path):
         )
     for rel in ("frames/actor=a/part-0.parquet", "segments.parquet"):
         assert (tmp_path / "one" / rel).read_bytes() == (tmp_path / "two" / rel).read_bytes()
+
+
+def test_quality_flag_marks_every_frame_of_a_flagged_take(tmp_path):
+    from dataclasses import replace
+
+    takes = [
+        make_take("a", "IE_joy"),
+        replace(make_take("a", "SE_joy", seed=1), quality_flag="median_residual_mm"),
+    ]
+    meta = corpus_metadata(SHAPES, rig="rig", rates={}, quality_flags={"a/SE_joy": "m"})
+    write_corpus(tmp_path / "frames", tmp_path / "segments.parquet", takes, SHAPES, meta)
+    df = read_frames(tmp_path / "frames")
+    flags = df.groupby("take")["quality_flag"].agg(lambda s: set(s.fillna("<null>")))
+    assert flags.to_dict() == {"IE_joy": {"<null>"}, "SE_joy": {"median_residual_mm"}}
+    assert read_corpus_meta(tmp_path / "frames")["quality_flags"] == {"a/SE_joy": "m"}

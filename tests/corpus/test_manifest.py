@@ -86,3 +86,31 @@ def test_diff_reports_takes_and_changed_labels(tmp_path, capsys):
         == 0
     )
     assert json.loads(capsys.readouterr().out)["takes_added"] == ["y/SE_joy"]
+
+
+def test_manifest_records_the_quality_gates(tmp_path, capsys):
+    """The gate tables of 'lsfcorpus gate' enter MANIFEST.json: numbers and flag per take."""
+    root = tmp_path / "corpus"
+    _corpus(root, [make_take("a", "IE_joy")])
+    gates = tmp_path / "a.csv"
+    pd.DataFrame(
+        {
+            "actor": ["a", "a"],
+            "take": ["IE_joy", "SE_joy"],
+            "median_residual_mm": [1.1, 88.0],
+            "p95_residual_mm": [2.0, 120.0],
+            "invalid_fraction": [0.0, 0.1],
+            "neutral_coef_sum": [0.2, float("nan")],
+            "quality_flag": ["", "median_residual_mm;p95_residual_mm"],
+        }
+    ).to_csv(gates, index=False)
+    code = main(["manifest", "--corpus", str(root), "--gates", str(gates),
+                 "--out", str(root / "MANIFEST.json")])
+    assert code == 0, capsys.readouterr().err
+    q = json.loads((root / "MANIFEST.json").read_text())["quality"]
+    assert q["flagged"] == ["a/SE_joy"]
+    assert q["takes"]["a/IE_joy"] == {"median_residual_mm": 1.1, "p95_residual_mm": 2.0,
+                                       "invalid_fraction": 0.0, "neutral_coef_sum": 0.2,
+                                       "quality_flag": None}
+    assert q["takes"]["a/SE_joy"]["neutral_coef_sum"] is None
+    assert q["takes"]["a/SE_joy"]["quality_flag"] == "median_residual_mm;p95_residual_mm"

@@ -7,6 +7,7 @@ import pytest
 
 from lsfcorpus.synthesis.quality import (
     compare_modes,
+    mark_default,
     marker_residual_mm,
     peak_frame,
     solve_quality,
@@ -65,3 +66,38 @@ def test_compare_modes_table(take, toy):
     no_g = compare_modes("t1", targets, rest, basis, None, SolveParams())
     assert list(no_g["mode"]) == ["bounds", "box", "none"]
     assert peak_frame(X) == int(np.argmax(X.sum(axis=1)))
+
+
+def test_trust_metrics_on_a_step_with_known_answers(take):
+    """Five frames at rest then a step to 0.5 in every shape: rest sum 0, cardinality
+    25·b/30, roughness 2·(0.5·b) / (28·b) = 1/28 (only the two triples around the step)."""
+    rest, basis, _, _ = take
+    b = basis.shape[0]
+    X = np.full((30, b), 0.5)
+    X[:5] = 0.0
+    targets = rest + np.einsum("fb,bmc->fmc", X, basis)
+    neutral = np.arange(30) < 5
+    q = solve_quality(X, X, targets, rest, basis, None, SolveParams(), neutral=neutral)
+    assert q["rest_coef_sum"] == 0.0
+    assert q["cardinality"] == pytest.approx(25 * b / 30)
+    assert q["roughness"] == pytest.approx(1 / 28)
+    assert np.isnan(solve_quality(X, X, targets, rest, basis, None, SolveParams())[
+        "rest_coef_sum"])  # no neutral frames known
+
+
+def test_compare_modes_measures_rest_and_marks_the_default(take):
+    rest, basis, X, _ = take
+    X = X.copy()
+    X[:6] = 0.0
+    targets = rest + np.einsum("fb,bmc->fmc", X, basis)
+    neutral = np.arange(len(X)) < 6
+    df = compare_modes("t1", targets, rest, basis, None, SolveParams(), X_true=X,
+                       neutral=neutral, modes=["box", "none"])
+    by = df.set_index("mode")
+    assert by.loc["none", "rest_coef_sum"] < 1e-6  # noiseless plain least squares: exact
+    assert by.loc["box", "rest_coef_sum"] < 1e-3
+    assert {"cardinality", "roughness"} <= set(df.columns)
+    marked = mark_default(df, "box", {"cv_error_mm": 0.78, "chosen_by": "cv"})
+    assert marked["default"].tolist() == [True, False]
+    assert marked["cv_error_mm"].iloc[0] == 0.78 and np.isnan(marked["cv_error_mm"].iloc[1])
+    assert mark_default(df, "box")["cv_error_mm"].isna().all()  # strengths fixed in config

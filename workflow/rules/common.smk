@@ -117,6 +117,19 @@ def corpus_specs(wildcards):
     return " ".join(f"{t.actor}:{t.take}:{t.take_type}:{t.emotion or ''}" for t in takes_of())
 
 
+def gate_args():
+    """The quality_gates block as 'lsfcorpus gate' options (null -> off)."""
+    gates = config["quality_gates"]
+    opts = [f"--on-fail {gates['on_fail']}"]
+    for key, value in gates.items():
+        if key != "on_fail":
+            opts.append(f"--{key.replace('_', '-')} {'off' if value is None else value}")
+    return " ".join(opts)
+
+
+GATE_ARGS = gate_args()
+
+
 def config_json(wildcards):
     """The resolved config as compact JSON, shell-quoted, recorded in the manifest."""
     import json

@@ -7,6 +7,7 @@ def corpus_inputs(wildcards):
     return {
         "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
         "annotations": [f"results/annotate/pooled/{t.actor}/{t.take}.parquet" for t in takes],
+        "gates": [f"results/gates/{a}.csv" for a in ACTORS],
     }
 
 
@@ -31,7 +32,7 @@ rule corpus:
     threads: 1
     shell:
         "{LSF} corpus --coefficients {input.coefficients} --annotations {input.annotations}"
-        " --specs {params.specs} --rig {params.rig} --rig-neutral {params.neutral}"
+        " --gates {input.gates} --specs {params.specs} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --frames {output.frames} --segments {output.segments}"
         " 2> {log}"
 
@@ -125,6 +126,7 @@ rule report:
         evaluation="results/evaluation",
         quality="results/quality/synthesis_quality.csv",
         modes="results/quality/modes.png",
+        gates=[f"results/gates/{a}.csv" for a in ACTORS],
         manifest="results/corpus/MANIFEST.json",
     output:
         report("reports/evaluation.html", caption="../report/evaluation.rst", category="Report"),
@@ -143,6 +145,7 @@ rule manifest:
         segments="results/corpus/segments.parquet",
         metrics="reports/metrics.json",
         quality="results/quality/synthesis_quality.csv",
+        gates=[f"results/gates/{a}.csv" for a in ACTORS],
         captures=[str(t.path) for t in TAKES.values()],
         annotations=[str(t.annotation) for t in TAKES.values() if t.annotation],
         marker_maps=sorted({marker_map_path(t) for t in TAKES.values()}),
@@ -161,6 +164,6 @@ rule manifest:
     shell:
         "{LSF} manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"
-        " --outputs {input.metrics} {input.quality} {input.elan} {input.animation}"
-        " --config-json {params.config_json}"
+        " --outputs {input.metrics} {input.quality} {input.gates} {input.elan} {input.animation}"
+        " --gates {input.gates} --config-json {params.config_json}"
         " --out {output} 2> {log}"

@@ -146,8 +146,10 @@ rule solve:
 rule quality:
     input:
         retargeted="results/retarget/{actor}/{take}.parquet",
+        solve="results/solve/{actor}/{take}.parquet",
         gram="results/rig/{actor}/thinshell.npz",
         truth=truth_path,
+        annotation=annotation_path,
         rig=RIG_FILES,
         marker_map=marker_map_path,
     output:
@@ -159,6 +161,10 @@ rule quality:
         units=config["rig_units"],
         args=SOLVE_ARGS,
         truth=optional_input("truth", "truth"),
+        annotation=optional_input("annotation", "annotation"),
+        neutral_take=config["neutral"]["take"],
+        tier=config["annotation_tier"],
+        labels=" ".join(EMOTIONS + ["neutral"]),
     log:
         "logs/quality/{actor}/{take}.log",
     benchmark:
@@ -169,4 +175,37 @@ rule quality:
     shell:
         "{LSF} quality {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units} --marker-map {input.marker_map}"
-        " {params.truth} {params.args} --out {output.table} --peak-out {output.peak} 2> {log}"
+        " {params.truth} --solve {input.solve} {params.annotation} --tier {params.tier}"
+        " --labels {params.labels} --neutral-take {params.neutral_take}"
+        " {params.args} --out {output.table} --peak-out {output.peak} 2> {log}"
+
+
+def gate_inputs(wildcards):
+    """Every solved take of the actor, with the annotations that exist."""
+    takes = takes_of(wildcards.actor)
+    return {
+        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
+        "annotations": [str(t.annotation) for t in takes if t.annotation],
+    }
+
+
+rule gate:
+    input:
+        unpack(gate_inputs),
+    output:
+        "results/gates/{actor}.csv",
+    params:
+        specs=neutral_specs,
+        neutral_take=config["neutral"]["take"],
+        tier=config["annotation_tier"],
+        labels=" ".join(EMOTIONS + ["neutral"]),
+        args=GATE_ARGS,
+    log:
+        "logs/gate/{actor}.log",
+    threads: 1
+    resources:
+        mem_mb=1000,
+    shell:
+        "{LSF} gate {input.coefficients} --specs {params.specs} --actor {wildcards.actor}"
+        " --neutral-take {params.neutral_take} --tier {params.tier} --labels {params.labels}"
+        " {params.args} --out {output} 2> {log}"

@@ -17,6 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("corpus", help="write the frame and segment corpora (Parquet)")
     p.add_argument("--coefficients", nargs="+", required=True, help="solve tables, one per take")
     p.add_argument("--annotations", nargs="+", required=True, help="annotate tables, same order")
+    p.add_argument(
+        "--gates", nargs="*", default=[], help="gate tables (lsfcorpus gate): flags takes"
+    )
     p.add_argument("--specs", nargs="+", required=True, help="actor:take:type:emotion, same order")
     p.add_argument("--rig", required=True)
     p.add_argument("--rig-neutral", default="neutral.obj")
@@ -30,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--inputs", nargs="*", default=[])
     p.add_argument("--outputs", nargs="*", default=[], help="other outputs to list")
     p.add_argument("--config-json", default="{}")
+    p.add_argument("--gates", nargs="*", default=[], help="gate tables: recorded per take")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_manifest)
 
@@ -89,9 +93,17 @@ def cmd_corpus(args: argparse.Namespace) -> None:
             "give one of each per take",
         )
     t0 = time.perf_counter()
+    flags = _gate_flags(args.gates)
     takes, shapes, rates = [], None, {}
     for coef, ann, spec in zip(args.coefficients, args.annotations, args.specs, strict=True):
         actor, take, take_type, emotion = spec.split(":")
+        if args.gates and (actor, take) not in flags:
+            raise InputError(
+                args.gates[0],
+                "take",
+                f"no quality gate row for {actor}/{take}",
+                "rerun 'gate' for the actor's current takes",
+            )
         c, meta = read_table(coef)
         a, _ = read_table(ann)
         shapes = shapes or meta["shapes"]
@@ -103,25 +115,54 @@ def cmd_corpus(args: argparse.Namespace) -> None:
                 "rebuild every take with one rig",
             )
         rates[f"{actor}/{take}"] = meta["rate"]
-        takes.append(TakeFrames(actor, take, take_type, emotion or None, c, a, meta["rate"]))
+        takes.append(
+            TakeFrames(
+                actor, take, take_type, emotion or None, c, a, meta["rate"],
+                quality_flag=flags.get((actor, take)),
+            )
+        )
+    flagged = {f"{t.actor}/{t.take}": t.quality_flag for t in takes if t.quality_flag}
     meta = corpus_metadata(
         shapes,
         rig=str(args.rig),
         rates=rates,
         rig_units=args.rig_units,
         rig_neutral=args.rig_neutral,
+        quality_flags=dict(sorted(flagged.items())),
     )
     counts = write_corpus(args.frames, args.segments, takes, shapes, meta)
     n = sum(counts.values())
-    progress("corpus", f"{len(takes)} takes of {len(counts)} actors", n, time.perf_counter() - t0)
+    note = f", {len(flagged)} flagged by the quality gates: {sorted(flagged)}" if flagged else ""
+    progress(
+        "corpus", f"{len(takes)} takes of {len(counts)} actors{note}", n, time.perf_counter() - t0
+    )
+
+
+def _gate_flags(paths: list[str]) -> dict[tuple[str, str], str | None]:
+    """``(actor, take) -> quality_flag`` (None when the take passed) from gate tables."""
+    from lsfcorpus.corpus.manifest import read_gates
+
+    table = read_gates(paths)
+    return {
+        (a, t): (f or None)
+        for a, t, f in table[["actor", "take", "quality_flag"]].itertuples(index=False)
+    }
 
 
 def cmd_manifest(args: argparse.Namespace) -> None:
     """Write MANIFEST.json for a corpus folder."""
-    from lsfcorpus.corpus.manifest import build_manifest, write_manifest
+    from lsfcorpus.corpus.manifest import (
+        build_manifest,
+        quality_summary,
+        read_gates,
+        write_manifest,
+    )
 
     config = json.loads(args.config_json)
-    man = build_manifest(args.corpus, args.inputs, config, extra_outputs=args.outputs)
+    quality = quality_summary(read_gates(args.gates)) if args.gates else None
+    man = build_manifest(
+        args.corpus, args.inputs, config, extra_outputs=args.outputs, quality=quality
+    )
     path = write_manifest(args.corpus, man)
     if Path(args.out).resolve() != path.resolve():
         raise InputError(

@@ -79,10 +79,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     _rig_args(p)
     p.add_argument("--marker-map", required=True)
     p.add_argument("--truth", default=None, help="ground-truth table (demo takes)")
+    p.add_argument(
+        "--solve",
+        default=None,
+        help="the take's production solve table: its mode is the default row, its parameters "
+        "(strengths included) are shared by every mode, its cross-validated error is reported",
+    )
+    p.add_argument("--mode", default=None, help="default mode when --solve is not given")
+    _neutral_args(p)
     _solve_args(p)
     p.add_argument("--out", required=True)
     p.add_argument("--peak-out", required=True)
     p.set_defaults(func=cmd_quality)
+
+    p = sub.add_parser("gate", help="quality gates of an actor's solved takes (stop or flag)")
+    p.add_argument("coefficients", nargs="+", help="solve tables of one actor's takes")
+    p.add_argument("--specs", nargs="+", required=True, help="take:type:annotation per table")
+    p.add_argument("--actor", default=None, help="actor name (default: the tables' folder)")
+    p.add_argument("--neutral-take", default="neutral")
+    p.add_argument("--tier", default="emotion")
+    p.add_argument("--labels", nargs="+", default=None, help="allowed manual labels")
+    for name, what in _GATE_OPTIONS.items():
+        p.add_argument(
+            f"--{name.replace('_', '-')}", type=_limit, default=argparse.SUPPRESS,
+            help=f"{what} ('off' disables; default: the GateThresholds value)",
+        )
+    p.add_argument("--on-fail", choices=["stop", "flag"], default="stop")
+    p.add_argument("--out", required=True, help="gate table (CSV)")
+    p.set_defaults(func=cmd_gate)
 
     p = sub.add_parser("quality-table", help="gather per-take quality and render the mode figure")
     p.add_argument("tables", nargs="+")
@@ -141,6 +165,54 @@ _SOLVE_OPTIONS = {
     "alpha_thinshell": "weight of the thin-shell energy (dimensionless)",
     "min_visible": "fewer visible markers make a frame invalid (fraction below 1, else count)",
 }
+
+
+_GATE_OPTIONS = {
+    "median_residual_mm": "fail a take whose median marker residual exceeds this (mm)",
+    "actor_median_factor": "fail a take whose median is this many times its actor's other takes",
+    "relative_floor_mm": "medians below this never fail the relative test (mm)",
+    "p95_residual_mm": "fail a take whose 95th percentile marker residual exceeds this (mm)",
+    "max_invalid_fraction": "fail a take with a larger fraction of unsolved frames",
+    "max_neutral_coef_mean": (
+        "fail a take whose mean coefficient per shape on neutral frames is above this"
+    ),
+}
+
+
+def _limit(text: str) -> float | None:
+    """A gate threshold: a number, or 'off' / 'none' / 'null' for no limit."""
+    if text.strip().lower() in ("off", "none", "null"):
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number or 'off': {text!r}") from None
+
+
+def _neutral_args(p: argparse.ArgumentParser) -> None:
+    """Where a take's neutral frames come from: its manual annotation or the neutral take."""
+    p.add_argument("--annotation", default=None, help="manual annotation of the take")
+    p.add_argument("--tier", default="emotion")
+    p.add_argument("--labels", nargs="+", default=None, help="allowed manual labels")
+    p.add_argument("--neutral-take", default="neutral", help="stem of the actor's neutral take")
+
+
+def _neutral_mask(
+    take: str, annotation: str | None, n_frames: int, rate: float, tier: str, labels,
+    neutral_take: str,
+) -> np.ndarray | None:
+    """The actor's neutral frames in a take, as ``cmd_neutral`` finds them: every frame of
+    the neutral take, else the frames manually labelled ``neutral``; None when unknown."""
+    from lsfcorpus.cli.annotation import manual_labels
+
+    if take == neutral_take:
+        return np.ones(n_frames, dtype=bool)
+    if not annotation:
+        return None
+    frames = manual_labels(annotation, tier, n_frames, rate, labels=labels)
+    if all(lab is None for lab in frames):
+        return None  # a pre-filled, uncorrected ELAN file: no manual labels
+    return np.array([lab == "neutral" for lab in frames], dtype=bool)
 
 
 def _solve_args(p: argparse.ArgumentParser) -> None:
@@ -516,11 +588,17 @@ def cmd_solve(args: argparse.Namespace) -> None:
 
 def cmd_quality(args: argparse.Namespace) -> None:
     """Solve one take in every mode and measure each against the truth when known."""
-    from lsfcorpus.io.tables import frame_to_markers, read_table
-    from lsfcorpus.synthesis.quality import compare_modes, peak_frame, solve_quality
+    from lsfcorpus.io.tables import frame_to_markers, read_meta, read_table
+    from lsfcorpus.synthesis.quality import (
+        compare_modes,
+        mark_default,
+        peak_frame,
+        solve_quality,
+    )
+    from lsfcorpus.synthesis.solve import SolveParams
 
     t0 = time.perf_counter()
-    df, _ = read_table(args.retargeted)
+    df, meta = read_table(args.retargeted)
     rig = _load_rig(args)
     mm = _face_map(args.marker_map, rig=rig).face()
     G = np.load(args.gram)["G"]
@@ -533,15 +611,37 @@ def cmd_quality(args: argparse.Namespace) -> None:
         if all(n in tdf.columns for n in names) and len(tdf) == len(df):
             truth = tdf[names].to_numpy(dtype=float)
     actor, take = Path(args.retargeted).parent.name, Path(args.retargeted).stem
-    base = _solve_params(args, "both")
-    table, results = compare_modes(
-        take, targets, rest, basis, G, base, X_true=truth, return_results=True
+    solve_meta = read_meta(args.solve) if args.solve else {}
+    # Every mode shares the production solve's parameters (strengths chosen by
+    # cross-validation included), so the comparison is of the modes, not of their settings.
+    used = {
+        k: v
+        for k, v in (solve_meta.get("params") or {}).items()
+        if k in SolveParams.__dataclass_fields__
+    }
+    default_mode = used.pop("mode", None) or args.mode or SolveParams().mode
+    base = _solve_params(args, default_mode)
+    if used:
+        from dataclasses import replace
+
+        base = replace(base, **used)
+    neutral = _neutral_mask(
+        take, args.annotation, len(df), meta["rate"], args.tier, args.labels, args.neutral_take
     )
+    table, results = compare_modes(
+        take, targets, rest, basis, G, base, X_true=truth, return_results=True,
+        neutral=neutral, rate=meta["rate"],
+    )
+    table = mark_default(table, default_mode, solve_meta.get("strengths"))
     table.insert(0, "actor", actor)
     with atomic_path(args.out) as tmp:
         table.to_csv(tmp, index=False, float_format="%.6g")
-    # The fig.-2 frame: the most expressive one (ground truth when known, else the 'both' solve).
-    ref = truth if truth is not None else results["both"].X
+    # The fig.-2 frame: the most expressive one (ground truth when known, else the
+    # production mode's solve).
+    if truth is not None:
+        ref = truth
+    else:
+        ref = results[default_mode if default_mode in results else next(iter(results))].X
     frame = peak_frame(ref)
     coeffs, captions = {}, {}
     for mode, res in results.items():
@@ -618,6 +718,78 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
             title=f"{best['actor']} {best['take']} frame {best['frame']}",
         )
     progress("quality-table", f"{len(table)} rows; figure of {best['actor']}/{best['take']}")
+
+
+def cmd_gate(args: argparse.Namespace) -> None:
+    """Gate an actor's solved takes: one line naming the first failing take and exit 2
+    (``--on-fail stop``), or the gate table with the failing takes flagged (``flag``)."""
+    from lsfcorpus.io.tables import read_table
+    from lsfcorpus.synthesis.gates import (
+        GateThresholds,
+        failure_message,
+        gate_takes,
+        take_gate_stats,
+    )
+
+    if len(args.specs) != len(args.coefficients):
+        raise InputError(
+            None,
+            "--specs",
+            f"{len(args.specs)} specs for {len(args.coefficients)} tables",
+            "give one take:type:annotation per solve table",
+        )
+    # Unset options are absent from args (SUPPRESS); 'off' ones are present as None.
+    given = {k: getattr(args, k) for k in _GATE_OPTIONS if hasattr(args, k)}
+    thresholds = GateThresholds(on_fail=args.on_fail, **given)
+    stats, paths = [], {}
+    for path, spec in zip(args.coefficients, args.specs, strict=True):
+        take, _take_type, ann = spec.split(":", 2)
+        actor = args.actor or Path(path).parent.name
+        df, meta = read_table(path)
+        X = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(np.float64)
+        neutral = _neutral_mask(
+            take, ann or None, len(df), meta["rate"], args.tier, args.labels, args.neutral_take
+        )
+        stats.append(
+            take_gate_stats(
+                actor,
+                take,
+                X,
+                df["marker_rmse_mm"].to_numpy(np.float64),
+                df["valid"].to_numpy(bool),
+                neutral,
+                mode=str((meta.get("params") or {}).get("mode", "")),
+            )
+        )
+        paths[(actor, take)] = path
+    table = gate_takes(stats, thresholds)
+    failed = table[~table["passed"]]
+    messages = [failure_message(row, thresholds) for _, row in failed.iterrows()]
+    if len(failed) and thresholds.on_fail == "stop":
+        first = failed.iloc[0]
+        more = (
+            f" ({len(failed) - 1} more failing: "
+            + ", ".join(f"{a}/{t}" for a, t in failed[["actor", "take"]].to_numpy()[1:])
+            + ")"
+            if len(failed) > 1
+            else ""
+        )
+        raise InputError(
+            paths[(first["actor"], first["take"])],
+            "quality gate",
+            messages[0] + more,
+            "fix the cause and run again; to keep going with the take flagged in the corpus "
+            "and the report, set quality_gates: {on_fail: flag}",
+        )
+    with atomic_path(args.out) as tmp:
+        table.to_csv(tmp, index=False, float_format="%.6g")
+    for line in messages:
+        progress("gate", f"warning: flagged {line}")
+    progress(
+        "gate",
+        f"{args.out}: {len(table) - len(failed)} of {len(table)} takes pass"
+        + (f", {len(failed)} flagged" if len(failed) else ""),
+    )
 
 
 def cmd_map_markers(args: argparse.Namespace) -> None:

@@ -2,10 +2,12 @@
 
 Column contract of ``results/corpus/frames/`` (schema version :data:`SCHEMA_VERSION`):
 ``actor, take, take_type, emotion, frame, time_s, bs_<shape>... (float32), marker_rmse_mm,
-valid, label_auto, label_confidence, label_discriminative, confidence_discriminative,
-label_manual``. ``actor`` is the hive partition key (``actor=<name>/part-0.parquet``).
-Labels are the config's emotions plus ``neutral``; null where unknown (no manual
-annotation, or a frame the solver flagged invalid).
+valid, quality_flag, label_auto, label_confidence, label_discriminative,
+confidence_discriminative, label_manual``. ``actor`` is the hive partition key
+(``actor=<name>/part-0.parquet``). Labels are the config's emotions plus ``neutral``; null
+where unknown (no manual annotation, or a frame the solver flagged invalid).
+``quality_flag`` is null for a take that passed the quality gates, else the names of the
+gates it failed joined by ``;`` (kept only with ``quality_gates.on_fail: flag``).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import pyarrow.parquet as pq
 from lsfcorpus.io.annotations import frames_to_segments
 from lsfcorpus.io.atomic import atomic_path
 
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 META_KEY = b"lsfcorpus"
 SEGMENT_SCHEMA = pa.schema(
     [
@@ -52,6 +54,7 @@ def frame_schema(shapes: Sequence[str], with_actor: bool = True) -> pa.Schema:
     fields += [
         ("marker_rmse_mm", pa.float64()),
         ("valid", pa.bool_()),
+        ("quality_flag", pa.string()),
         ("label_auto", pa.string()),
         ("label_confidence", pa.float64()),
         ("label_discriminative", pa.string()),
@@ -74,6 +77,7 @@ class TakeFrames:
         pd.DataFrame
     )  # label_hmm, confidence_hmm, label_disc, confidence_disc, label_manual
     rate: float
+    quality_flag: str | None = None  # failed quality gates ("a;b"), None when it passed
 
 
 def take_frame_table(t: TakeFrames, shapes: Sequence[str]) -> pd.DataFrame:
@@ -94,6 +98,7 @@ def take_frame_table(t: TakeFrames, shapes: Sequence[str]) -> pd.DataFrame:
         out[f"bs_{s}"] = c[f"bs_{s}"].to_numpy(np.float32)
     out["marker_rmse_mm"] = c["marker_rmse_mm"].to_numpy(np.float64)
     out["valid"] = c["valid"].to_numpy(bool)
+    out["quality_flag"] = np.full(n, t.quality_flag or None, dtype=object)
     out["label_auto"] = a["label_hmm"].to_numpy(object)
     out["label_confidence"] = a["confidence_hmm"].to_numpy(np.float64)
     out["label_discriminative"] = a["label_disc"].to_numpy(object)

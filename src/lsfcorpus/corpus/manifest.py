@@ -12,11 +12,14 @@ import json
 import subprocess
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from lsfcorpus import __version__
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.atomic import atomic_write_text
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 MANIFEST = "MANIFEST.json"
 _CHUNK = 1 << 20
@@ -88,13 +91,15 @@ def build_manifest(
     config: dict,
     extra_outputs: Iterable[str | Path] = (),
     root: str | Path = ".",
+    quality: dict | None = None,
 ) -> dict:
-    """A corpus folder's manifest: inputs, outputs, resolved config, package version, commit."""
+    """A corpus folder's manifest: inputs, outputs, resolved config, package version, commit,
+    and the quality gates' verdict per take (``quality``, from :func:`quality_summary`)."""
     corpus, root = Path(corpus), Path(root)
     outputs = [file_entry(p, corpus) for p in corpus_files(corpus)]
     others = [file_entry(Path(p), root) for p in sorted({str(p) for p in extra_outputs})]
     ins = [file_entry(Path(p), root) for p in sorted({str(p) for p in inputs})]
-    return {
+    out = {
         "corpus_version": content_version(outputs),
         "lsfcorpus_version": __version__,
         "git_commit": git_commit(),
@@ -102,6 +107,53 @@ def build_manifest(
         "inputs": ins,
         "outputs": outputs,
         "other_outputs": others,
+    }
+    if quality is not None:
+        out["quality"] = quality
+    return out
+
+
+def read_gates(paths: Iterable[str | Path]) -> pd.DataFrame:
+    """The gate tables written by ``lsfcorpus gate``, concatenated; ``quality_flag`` is ''
+    for a take that passed."""
+    import pandas as pd
+
+    frames = []
+    for p in paths:
+        try:
+            df = pd.read_csv(p, dtype={"quality_flag": str, "cause": str})
+        except (FileNotFoundError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+            raise InputError(p, None, f"not a readable gate table ({exc})",
+                             "rerun 'gate' for this actor") from None
+        missing = {"actor", "take", "quality_flag"} - set(df.columns)
+        if missing:
+            raise InputError(p, "columns", f"missing {sorted(missing)}",
+                             "rerun 'gate' for this actor")
+        frames.append(df)
+    if not frames:
+        return pd.DataFrame(columns=["actor", "take", "quality_flag"])
+    table = pd.concat(frames, ignore_index=True)
+    table["actor"] = table["actor"].astype(str)
+    table["take"] = table["take"].astype(str)
+    table["quality_flag"] = table["quality_flag"].fillna("")
+    table["cause"] = table.get("cause", pd.Series("", index=table.index)).fillna("")
+    return table
+
+
+def quality_summary(gates: pd.DataFrame) -> dict:
+    """The manifest's ``quality`` entry: per take its gate numbers and flag, and the
+    flagged takes."""
+    import pandas as pd
+
+    numbers = ("median_residual_mm", "p95_residual_mm", "invalid_fraction", "neutral_coef_sum")
+    takes = {}
+    for row in gates.sort_values(["actor", "take"]).to_dict("records"):
+        entry = {k: (None if pd.isna(row[k]) else float(row[k])) for k in numbers if k in row}
+        entry["quality_flag"] = row["quality_flag"] or None
+        takes[f"{row['actor']}/{row['take']}"] = entry
+    return {
+        "flagged": sorted(k for k, v in takes.items() if v["quality_flag"]),
+        "takes": takes,
     }
 
 

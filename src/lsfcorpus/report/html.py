@@ -29,6 +29,8 @@ img{max-width:100%;border:1px solid #eee;margin:.4em 0}
 .note{color:#555;font-size:.9em} .grid{display:flex;flex-wrap:wrap;gap:1em}
 .grid figure{margin:0;flex:1 1 480px} figcaption{font-size:.85em;color:#555}
 nav a{margin-right:1em}
+tr.fail td{background:#fde0e0;color:#a00000;font-weight:600}
+p.fail{color:#a00000;font-weight:600}
 """
 SECTIONS = [
     ("summary", "Corpus"),
@@ -44,16 +46,23 @@ def _img(path: Path, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
 
 
-def _table(df: pd.DataFrame, floatfmt: str = "{:.3g}") -> str:
+def _table(
+    df: pd.DataFrame, floatfmt: str = "{:.3g}", row_classes: list[str] | None = None
+) -> str:
+    """An HTML table; ``row_classes`` gives each row a CSS class (e.g. ``fail``: red)."""
+
     def cell(v: Any) -> str:
         if isinstance(v, float | np.floating):
             return "–" if not np.isfinite(v) else floatfmt.format(v)
         return html.escape(str(v))
 
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
+    classes = row_classes or [""] * len(df)
     rows = "".join(
-        "<tr>" + "".join(f"<td>{cell(v)}</td>" for v in row) + "</tr>"
-        for row in df.itertuples(index=False)
+        (f'<tr class="{c}">' if c else "<tr>")
+        + "".join(f"<td>{cell(v)}</td>" for v in row)
+        + "</tr>"
+        for row, c in zip(df.itertuples(index=False), classes, strict=True)
     )
     return f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>"
 
@@ -101,25 +110,63 @@ def _summary(results: Path) -> tuple[str, dict]:
         f"{100 * facts['valid']:.2f}% of frames solved (the rest are flagged invalid).</p>"
         + _table(per_actor, "{:.1f}")
     )
+    flagged = meta.get("quality_flags") or {}
+    if flagged:
+        body += (
+            f'<p class="fail">{len(flagged)} takes are flagged by the quality gates '
+            f"(quality_flag): {html.escape(', '.join(sorted(flagged)))}; see "
+            '<a href="#synthesis">Synthesis quality</a>.</p>'
+        )
     return body, facts
+
+
+#: Per-mode columns of the synthesis table, in order (those present are shown).
+MODE_METRICS = (
+    "coef_rmse",
+    "coef_max_abs_err",
+    "marker_residual_mm",
+    "marker_residual_p95_mm",
+    "cv_error_mm",
+    "rest_coef_sum",
+    "cardinality",
+    "roughness",
+    "fraction_outside",
+    "thinshell_energy",
+    "iterations_mean",
+)
 
 
 def _synthesis(results: Path) -> str:
     q = results / "quality" / "synthesis_quality.csv"
+    out = [_gates(results)]
     if not q.is_file():
-        return "<p>No synthesis quality table.</p>"
+        return "\n".join([*out, "<p>No synthesis quality table.</p>"])
     df = pd.read_csv(q)
-    metrics = [c for c in ("coef_rmse", "coef_max_abs_err", "marker_residual_mm",
-                           "marker_residual_p95_mm", "fraction_outside", "thinshell_energy",
-                           "iterations_mean") if c in df.columns]
+    metrics = [c for c in MODE_METRICS if c in df.columns]
     mean = df.groupby("mode", sort=False)[metrics].mean().reset_index()
     frames = df.groupby("mode", sort=False)["n_valid"].sum().to_numpy()
     mean.insert(1, "frames", [f"{int(n):,}" for n in frames])
-    out = ["<p>Every take solved in each regularisation mode (<b>both</b> is the default, the "
-           "paper's choice; <b>box</b> is a hard-bounded least squares; <b>none</b> plain least "
-           "squares), measured against the ground truth where it is known (demo takes): "
-           "coefficient RMSE, marker residual in mm in avatar space, fraction of coefficients "
-           "outside [l_inf, l_sup], thin-shell energy XᵀGX. Means over takes:</p>", _table(mean)]
+    default = ""
+    if "default" in df.columns:
+        modes = df.loc[df["default"].astype(str) == "True", "mode"].unique()
+        if len(modes):
+            default = str(modes[0])
+            mean["mode"] = [f"{m} (default)" if m == default else m for m in mean["mode"]]
+    out += [
+        "<p>Every take solved in each regularisation mode, with the same parameters as the "
+        "corpus' solve"
+        + (f" (the corpus is solved in <b>{html.escape(default)}</b>, marked default)"
+           if default else "")
+        + ". Means over takes: coefficient RMSE against the ground truth where it is known "
+        "(demo takes); marker residual in mm in avatar space (mean and 95th percentile of "
+        "the per-frame RMS); cross-validated held-out-marker error of the strengths chosen "
+        "for the default mode (– when they were fixed in the config); <b>rest sum</b>: "
+        "coefficient sum on neutral frames (0 for a face at rest); <b>cardinality</b>: shapes "
+        "above 0.05 per frame; <b>roughness</b>: mean |second difference| of the coefficients "
+        "over consecutive frames; fraction of coefficients outside [l_inf, l_sup]; "
+        "thin-shell energy XᵀGX.</p>",
+        _table(mean),
+    ]
     fig = results / "quality" / "modes.png"
     if fig.is_file():
         out.append(
@@ -128,6 +175,40 @@ def _synthesis(results: Path) -> str:
             "frame's numbers under each.</figcaption></figure>"
         )
     out.append("<details><summary>Per take</summary>" + _table(df) + "</details>")
+    return "\n".join(out)
+
+
+def _gates(results: Path) -> str:
+    """The quality gates per take (``results/gates/*.csv``), failing takes in red."""
+    files = sorted(p for p in (results / "gates").glob("*.csv") if not p.name.startswith("."))
+    if not files:
+        return "<p>No quality gate table.</p>"
+    df = pd.concat([pd.read_csv(f, dtype={"quality_flag": str}) for f in files],
+                   ignore_index=True)
+    df["quality_flag"] = df["quality_flag"].fillna("")
+    failed = df["quality_flag"] != ""
+    cols = [c for c in ("actor", "take", "mode", "median_residual_mm", "p95_residual_mm",
+                        "invalid_fraction", "neutral_coef_sum", "actor_median_residual_mm",
+                        "quality_flag") if c in df.columns]
+    shown = df[cols].copy()
+    shown["quality_flag"] = shown["quality_flag"].where(failed, "pass")
+    out = ["<h3>Quality gates</h3>"]
+    if failed.any():
+        names = ", ".join(f"{a}/{t}" for a, t in df.loc[failed, ["actor", "take"]].to_numpy())
+        out.append(
+            f'<p class="fail">{int(failed.sum())} of {len(df)} takes failed the quality gates '
+            f"and are flagged in the corpus (column quality_flag): {html.escape(names)}. "
+            "Their coefficients are not to be trusted; the likely causes are in "
+            "results/gates/.</p>"
+        )
+    else:
+        out.append(f"<p>All {len(df)} takes pass the quality gates.</p>")
+    out.append(
+        "<p class=note>Per take: median and 95th-percentile marker residual (mm), fraction "
+        "of frames unsolved, mean coefficient sum on the actor's neutral frames, and the "
+        "median residual of the actor's other takes.</p>"
+    )
+    out.append(_table(shown, row_classes=["fail" if f else "" for f in failed]))
     return "\n".join(out)
 
 

@@ -96,6 +96,19 @@ properties:
       k_s: {type: number, minimum: 0, default: 1.0, description: Stretching stiffness in A = -k_s L + k_b L^2.}
       k_b: {type: number, minimum: 0, default: 1.0, description: Bending stiffness in A = -k_s L + k_b L^2.}
       min_visible: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.5, description: Fraction of face markers that must be visible for a frame to be solved.}
+  quality_gates:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: "Quality gates after the solve (rule gate, one per actor): a take over a limit stops the workflow with one line naming it, the number, the limit and the likely cause, or (on_fail: flag) is flagged in the corpus (quality_flag) and shown in red in the report. null switches a gate off."
+    properties:
+      median_residual_mm: {type: [number, "null"], exclusiveMinimum: 0, default: 5.0, description: "Largest median marker residual of a take (mm, avatar space)."}
+      actor_median_factor: {type: [number, "null"], exclusiveMinimum: 1, default: 3.0, description: "A take's median marker residual may not exceed this many times the median of its actor's other takes (a take off on its own: head frame, relabelled markers)."}
+      relative_floor_mm: {type: number, minimum: 0, default: 1.0, description: "The actor-relative test compares against at least this (mm): sub-millimetre medians differ by marker noise."}
+      p95_residual_mm: {type: [number, "null"], exclusiveMinimum: 0, default: 15.0, description: "Largest 95th-percentile marker residual of a take (mm)."}
+      max_invalid_fraction: {type: [number, "null"], minimum: 0, maximum: 1, default: 0.5, description: "Largest fraction of a take's frames left unsolved (too few visible markers)."}
+      max_neutral_coef_mean: {type: [number, "null"], minimum: 0, default: 0.5, description: "Largest mean coefficient per shape over the actor's neutral frames (manual label neutral, or its neutral take); 0.5 is the midpoint of [0, 1], where eq. 4's bounds energy alone puts every coefficient: a face at rest sits near 0."}
+      on_fail: {type: string, enum: [stop, flag], default: stop, description: "stop: a failing take fails the workflow before the corpus is written. flag: keep going; the take is flagged in the corpus, MANIFEST.json and the report."}
   segment:
     type: object
     additionalProperties: false

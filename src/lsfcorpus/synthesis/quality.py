@@ -1,22 +1,35 @@
-"""Quality of a solve, measured (issue 3 §7): what the paper only showed as pictures.
+"""Quality of a solve, measured (issue 3 §7, issue 10 §6): what the paper only showed as
+pictures.
 
 Per take and mode: coefficient RMSE against ground truth (when known), marker residual in
-mm in avatar space, fraction of coefficients outside ``[l_inf, l_sup]`` and thin-shell
-energy ``Xᵀ G X``.
+mm in avatar space, fraction of coefficients outside ``[l_inf, l_sup]``, thin-shell energy
+``Xᵀ G X``, and the numbers that say whether the coefficients can be trusted without truth
+(:mod:`lsfcorpus.synthesis.metrics`): coefficient sum on neutral frames (0 at rest),
+cardinality (shapes active per frame) and roughness (mean |second difference|). The
+cross-validated marker error of the production solve's strengths is read from the solve
+table (:func:`mark_default`).
 """
 
 from __future__ import annotations
 
+import inspect
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 
 import numpy as np
 import pandas as pd
 
+from lsfcorpus.synthesis.metrics import cardinality, rest_coef_sum, roughness
 from lsfcorpus.synthesis.solve import MODES, SolveParams, SolveResult, solve_frames
 
-__all__ = ["compare_modes", "marker_residual_mm", "peak_frame", "solve_quality"]
+__all__ = [
+    "compare_modes",
+    "mark_default",
+    "marker_residual_mm",
+    "peak_frame",
+    "solve_quality",
+]
 
 _OUTSIDE_EPS = 1e-9  # coefficients this close to a bound count as inside
 
@@ -57,6 +70,7 @@ def solve_quality(
     basis: np.ndarray,
     G: np.ndarray | None,
     params: SolveParams,
+    neutral: np.ndarray | None = None,
 ) -> dict[str, float | int | str]:
     """Quality metrics of one take solved in one mode.
 
@@ -72,6 +86,8 @@ def solve_quality(
         Thin-shell Gram matrix (raw, as built by ``thinshell_gram``).
     params : SolveParams
         Gives the mode and the bounds.
+    neutral : ndarray of bool, shape (n_frames,), optional
+        The actor's neutral frames (manual label ``neutral``, or its neutral take).
 
     Returns
     -------
@@ -81,7 +97,9 @@ def solve_quality(
         per-frame RMS), ``marker_residual_p95_mm``, ``fraction_outside`` (of all valid
         coefficients, outside ``[l_inf, l_sup]`` by more than 1e-9), ``thinshell_energy``
         (mean over valid frames of ``Xᵀ G X``, mm² for the default Laplacian; NaN without
-        G).
+        G), ``rest_coef_sum`` (mean ``Σ|x|`` over valid neutral frames; NaN without them),
+        ``cardinality`` (mean number of shapes with ``|x| > 0.05`` per valid frame) and
+        ``roughness`` (mean ``|second difference|`` over consecutive valid frames).
     """
     X = np.asarray(X, dtype=np.float64)
     valid = ~np.isnan(X).any(axis=1)
@@ -110,7 +128,17 @@ def solve_quality(
         out["thinshell_energy"] = float(np.mean(((Xv @ G) * Xv).sum(axis=1)))  # Xᵀ G X
     else:
         out["thinshell_energy"] = float("nan")
+    out["rest_coef_sum"] = rest_coef_sum(X, neutral)
+    out["cardinality"] = cardinality(X)
+    out["roughness"] = roughness(X)
     return out
+
+
+def _solve(targets, rest, basis, G, p: SolveParams, rate: float | None) -> SolveResult:
+    """``solve_frames``, passing the frame rate to a solver that takes one (temporal modes)."""
+    if rate is not None and "rate" in inspect.signature(solve_frames).parameters:
+        return solve_frames(targets, rest, basis, G, p, rate=rate)
+    return solve_frames(targets, rest, basis, G, p)
 
 
 def compare_modes(
@@ -124,6 +152,8 @@ def compare_modes(
     X_true: np.ndarray | None = None,
     modes: Sequence[str] = MODES,
     return_results: bool = False,
+    neutral: np.ndarray | None = None,
+    rate: float | None = None,
 ) -> pd.DataFrame | tuple[pd.DataFrame, dict[str, SolveResult]]:
     """Solve one take in every mode and tabulate :func:`solve_quality`.
 
@@ -142,6 +172,10 @@ def compare_modes(
         Modes to run, in table order.
     return_results : bool
         Also return ``{mode: SolveResult}``.
+    neutral : ndarray of bool, shape (n_frames,), optional
+        Neutral frames, for ``rest_coef_sum``.
+    rate : float, optional
+        Frame rate (Hz), passed to the solver when it takes one.
 
     Returns
     -------
@@ -156,9 +190,9 @@ def compare_modes(
         if p.effective_alphas[1] > 0 and G is None:
             continue
         t0 = time.perf_counter()
-        res = solve_frames(targets, rest, basis, G, p)
+        res = _solve(targets, rest, basis, G, p, rate)
         dt = time.perf_counter() - t0
-        q = solve_quality(res.X, X_true, targets, rest, basis, G, p)
+        q = solve_quality(res.X, X_true, targets, rest, basis, G, p, neutral=neutral)
         q["solve_s"] = dt
         q["iterations_mean"] = float(res.iterations[res.valid].mean()) if res.valid.any() else 0.0
         rows.append({"take": take, **q})
@@ -167,10 +201,27 @@ def compare_modes(
     return (df, results) if return_results else df
 
 
+def mark_default(
+    table: pd.DataFrame, default_mode: str, strengths: Mapping | None = None
+) -> pd.DataFrame:
+    """Mark the production mode's rows (``default``) and give them ``cv_error_mm``.
+
+    ``strengths`` is the solve table's ``strengths`` metadata (the strengths chosen by
+    cross-validation and their held-out-marker error, mm); the error belongs to the mode
+    they were chosen for, so other modes get NaN, as do all without ``strengths``.
+    """
+    out = table.copy()
+    cv = float((strengths or {}).get("cv_error_mm", np.nan))
+    is_default = out["mode"].to_numpy(object) == default_mode
+    out["default"] = is_default
+    out["cv_error_mm"] = np.where(is_default, cv, np.nan)
+    return out
+
+
 def peak_frame(X: np.ndarray) -> int:
     """Index of the valid frame with the largest total activation ``Σ_j |X_j|``.
 
-    For the fig.-2-style comparison: pass the ground truth when known, else the ``both``
+    For the fig.-2-style comparison: pass the ground truth when known, else the production
     solution. Raises ValueError if no frame is valid.
     """
     X = np.asarray(X, dtype=np.float64)
