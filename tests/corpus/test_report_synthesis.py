@@ -1,0 +1,60 @@
+"""The report's synthesis section: trust metrics per mode and the quality gates in red."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pandas as pd
+
+from lsfcorpus.report.html import _synthesis
+
+
+def _results(tmp_path, flags):
+    gates = tmp_path / "results/gates"
+    gates.mkdir(parents=True)
+    pd.DataFrame(
+        {
+            "actor": ["alice"] * len(flags),
+            "take": [f"T{i}" for i in range(len(flags))],
+            "mode": "sparse",
+            "median_residual_mm": [1.0 if not f else 88.0 for f in flags],
+            "p95_residual_mm": 2.0,
+            "invalid_fraction": 0.0,
+            "neutral_coef_sum": 0.3,
+            "actor_median_residual_mm": 1.0,
+            "passed": [not f for f in flags],
+            "quality_flag": flags,
+            "cause": ["" if not f else "head frame" for f in flags],
+        }
+    ).to_csv(gates / "alice.csv", index=False)
+    q = tmp_path / "results/quality"
+    q.mkdir()
+    rows = []
+    for take in ("T0", "T1"):
+        for mode, rest in (("sparse", 0.2), ("paper", 8.8)):
+            rows.append({"actor": "alice", "take": take, "mode": mode, "n_frames": 10,
+                         "n_valid": 10, "coef_rmse": 0.1, "marker_residual_mm": 1.0,
+                         "rest_coef_sum": rest, "cardinality": 3.0, "roughness": 0.01,
+                         "default": mode == "sparse",
+                         "cv_error_mm": 0.78 if mode == "sparse" else np.nan})
+    pd.DataFrame(rows).to_csv(q / "synthesis_quality.csv", index=False)
+    return tmp_path / "results"
+
+
+def test_flagged_take_is_red_and_metrics_are_per_mode(tmp_path):
+    html = _synthesis(_results(tmp_path, ["", "median_residual_mm", ""]))
+    red = re.findall(r'<tr class="fail">(.*?)</tr>', html)
+    assert len(red) == 1 and "<td>T1</td>" in red[0] and "median_residual_mm" in red[0]
+    assert '<p class="fail">1 of 3 takes failed the quality gates' in html
+    for col in ("rest_coef_sum", "cardinality", "roughness", "cv_error_mm", "coef_rmse"):
+        assert f"<th>{col}</th>" in html, col
+    mean = html[html.index("<td>sparse (default)</td>"):]
+    row = mean[: mean.index("</tr>")]
+    assert "<td>0.2</td>" in row and "<td>0.78</td>" in row  # rest sum, cv error of the default
+    assert "<td>8.8</td>" in html  # the paper mode's rest sum beside it
+
+
+def test_all_pass(tmp_path):
+    html = _synthesis(_results(tmp_path, ["", ""]))
+    assert 'class="fail"' not in html and "All 2 takes pass the quality gates." in html
