@@ -634,6 +634,9 @@ def cmd_quality(args: argparse.Namespace) -> None:
     )
     table = mark_default(table, default_mode, solve_meta.get("strengths"))
     table.insert(0, "actor", actor)
+    # Wall times go to the log, not the table: the table is listed in the manifest, and a
+    # rerun (e.g. after an interrupted solve) must rewrite it byte for byte.
+    seconds = dict(zip(table["mode"], table.pop("solve_s"), strict=True))
     with atomic_path(args.out) as tmp:
         table.to_csv(tmp, index=False, float_format="%.6g")
     # The fig.-2 frame: the most expressive one (ground truth when known, else the
@@ -668,7 +671,9 @@ def cmd_quality(args: argparse.Namespace) -> None:
     atomic_write_text(args.peak_out, json.dumps(peak))
     progress(
         "quality",
-        f"{args.retargeted}: {len(results)} modes",
+        f"{args.retargeted}: {len(results)} modes (solve s: "
+        + ", ".join(f"{m} {t:.2f}" for m, t in seconds.items())
+        + ")",
         len(df) * len(results),
         time.perf_counter() - t0,
     )
