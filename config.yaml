@@ -15,7 +15,7 @@ stabilise:
   lowpass_hz: 0
 
 solve:
-  mode: both
+  mode: temporal   # strengths: auto (cross-validated per actor, results/strengths/)
 
 segment:
   n_states: 3

@@ -20,7 +20,7 @@ def test_repo_config_is_valid_and_defaults_are_filled():
     assert cfg["composite"]["prob_out"] == 0.01
     assert cfg["train"]["n_states"] == 5 and cfg["train"]["n_mix"] == 20
     assert cfg["segment"]["n_states"] == 3
-    assert cfg["solve"]["mode"] == "both"
+    assert cfg["solve"]["mode"] == "temporal"
     assert cfg["annotation_tier"] == "emotion"
 
 

@@ -113,12 +113,50 @@ rule retarget:
 SOLVE_ARGS = (
     "--l-inf {l_inf} --l-sup {l_sup} --s {s} --alpha-bounds {alpha_bounds}"
     " --alpha-thinshell {alpha_thinshell} --min-visible {min_visible}"
+    " --tikhonov {tikhonov} --l1 {l1} --temporal-s {temporal_s}"
 ).format(**config["solve"])
+
+
+def strengths_inputs(wildcards):
+    """Every retargeted take of the actor."""
+    return [f"results/retarget/{t.actor}/{t.take}.parquet" for t in takes_of(wildcards.actor)]
+
+
+rule strengths:
+    input:
+        takes=strengths_inputs,
+        rig=RIG_FILES,
+        marker_map=marker_map_path,
+    output:
+        "results/strengths/{actor}.json",
+    params:
+        rig=config["rig"],
+        neutral=config["rig_neutral"],
+        units=config["rig_units"],
+        mode=config["solve"]["mode"],
+        args=SOLVE_ARGS,
+        folds=config["solve"]["cv_folds"],
+        frames=config["solve"]["cv_frames"],
+        tframes=config["solve"]["cv_temporal_frames"],
+        seed=config["seed"],
+    log:
+        "logs/strengths/{actor}.log",
+    benchmark:
+        "logs/benchmarks/strengths/{actor}.tsv"
+    resources:
+        mem_mb=3000,
+    threads: 2
+    shell:
+        "{LSF} strengths {input.takes} --rig {params.rig} --rig-neutral {params.neutral}"
+        " --rig-units {params.units} --marker-map {input.marker_map} --mode {params.mode}"
+        " {params.args} --folds {params.folds} --frames {params.frames}"
+        " --temporal-frames {params.tframes} --seed {params.seed} --out {output} 2> {log}"
 
 
 rule solve:
     input:
         retargeted="results/retarget/{actor}/{take}.parquet",
+        strengths="results/strengths/{actor}.json",
         gram="results/rig/{actor}/thinshell.npz",
         rig=RIG_FILES,
         marker_map=marker_map_path,
@@ -140,7 +178,8 @@ rule solve:
     shell:
         "{LSF} solve {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
-        " --marker-map {input.marker_map} --mode {params.mode} {params.args} --out {output} 2> {log}"
+        " --marker-map {input.marker_map} --mode {params.mode} {params.args}"
+        " --strengths {input.strengths} --out {output} 2> {log}"
 
 
 rule quality:

@@ -68,10 +68,33 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gram", required=True)
     _rig_args(p)
     p.add_argument("--marker-map", required=True)
-    p.add_argument("--mode", default="both", choices=["both", "bounds", "thinshell", "box", "none"])
+    p.add_argument("--mode", default=None, choices=SOLVE_MODES,
+                   help="solve mode (default: the SolveParams default, 'temporal'); 'both' is "
+                        "the former name of 'paper'")
     _solve_args(p)
+    p.add_argument("--strengths", default=None,
+                   help="the actor's strengths JSON (lsfcorpus strengths): its tikhonov, l1 "
+                        "and temporal_s are used unless given here")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("strengths",
+                       help="choose the solve strengths of one actor by leave-markers-out "
+                            "cross-validation")
+    p.add_argument("retargeted", nargs="+", help="the actor's retargeted take tables")
+    _rig_args(p)
+    p.add_argument("--marker-map", required=True)
+    p.add_argument("--mode", default=None, choices=SOLVE_MODES,
+                   help="solve mode; temporal_s is cross-validated only for 'temporal'")
+    _solve_args(p)
+    p.add_argument("--folds", type=int, default=5, help="marker (and frame) folds")
+    p.add_argument("--frames", type=int, default=600,
+                   help="frames of the per-frame search (a regular subsample of the takes)")
+    p.add_argument("--temporal-frames", type=int, default=1000,
+                   help="consecutive frames of the temporal_s search")
+    p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
+    p.add_argument("--out", required=True, help="strengths JSON to write")
+    p.set_defaults(func=cmd_strengths)
 
     p = sub.add_parser("quality", help="solve one take in every mode and measure each")
     p.add_argument("retargeted")
@@ -157,7 +180,13 @@ def _rig_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", default="results/cache/rig")
 
 
+#: The solve modes (lsfcorpus.synthesis.solve.MODES, not imported here: it loads numba).
+SOLVE_MODES = ["sparse", "temporal", "paper", "bounds", "thinshell", "box", "none", "both"]
+
 _SOLVE_OPTIONS = {
+    "tikhonov": "Tikhonov strength of sparse/temporal, or 'auto' (strengths file / CV)",
+    "l1": "l1 sparsity strength of sparse/temporal, or 'auto'",
+    "temporal_s": "roughness time constant of temporal, s, or 'auto'",
     "l_inf": "lower coefficient bound of eq. 4",
     "l_sup": "upper coefficient bound of eq. 4",
     "s": "softness of the bounds energy, coefficient units",
@@ -221,17 +250,53 @@ def _solve_args(p: argparse.ArgumentParser) -> None:
     for name, what in _SOLVE_OPTIONS.items():
         p.add_argument(
             f"--{name.replace('_', '-')}",
-            type=float,
+            type=_number_or_auto if name in _STRENGTHS else float,
             default=None,
             help=f"{what} (default: the SolveParams value)",
         )
 
 
-def _solve_params(args: argparse.Namespace, mode: str):
+_STRENGTHS = ("tikhonov", "l1", "temporal_s")
+
+
+def _number_or_auto(text: str) -> float | None:
+    """A strength on the command line: a number, or 'auto' (None: chosen elsewhere)."""
+    if text == "auto":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number nor 'auto'") from None
+
+
+def _solve_params(args: argparse.Namespace, mode: str | None, strengths: dict | None = None):
+    """SolveParams from the command line; strengths not given there come from ``strengths``
+    (an actor's strengths JSON), else the SolveParams defaults."""
     from lsfcorpus.synthesis.solve import SolveParams
 
     given = {k: getattr(args, k) for k in _SOLVE_OPTIONS if getattr(args, k) is not None}
-    return SolveParams(mode=mode, **given)
+    for k in _STRENGTHS:
+        if k not in given and strengths and strengths.get(k) is not None:
+            given[k] = float(strengths[k])
+    if mode is not None:
+        given["mode"] = mode
+    return SolveParams(**given)
+
+
+def _read_strengths(path: str | None) -> dict | None:
+    """An actor's strengths JSON (lsfcorpus strengths), checked."""
+    if path is None:
+        return None
+    try:
+        doc = json.loads(Path(path).read_text())
+        for k in _STRENGTHS:
+            float(doc[k])
+    except FileNotFoundError:
+        raise InputError(path, None, "file not found", "run 'lsfcorpus strengths' first") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(path, "tikhonov/l1/temporal_s", f"not a strengths file ({exc})",
+                         "write it again with 'lsfcorpus strengths'") from None
+    return doc
 
 
 def _load_rig(args: argparse.Namespace):
@@ -551,7 +616,8 @@ def cmd_solve(args: argparse.Namespace) -> None:
     G = np.load(args.gram)["G"]
     targets = frame_to_markers(df, list(mm.markers))
     rest, basis = _rig_basis(rig, mm)
-    params = _solve_params(args, args.mode)
+    strengths = _read_strengths(args.strengths)
+    params = _solve_params(args, args.mode, strengths)
     if G.shape != (len(rig.shape_names),) * 2:
         raise InputError(
             args.gram,
@@ -559,7 +625,8 @@ def cmd_solve(args: argparse.Namespace) -> None:
             f"thin-shell matrix is {G.shape} for a rig of {len(rig.shape_names)} shapes",
             "rerun 'thinshell' with this rig",
         )
-    res = solve_frames(targets, rest, basis, G, params)
+    with naming(args.retargeted):
+        res = solve_frames(targets, rest, basis, G, params, rate=meta["rate"])
     cols = {"frame": df["frame"].to_numpy(), "time_s": df["time_s"].to_numpy()}
     for j, name in enumerate(rig.shape_names):
         cols[f"bs_{name}"] = res.X[:, j].astype(np.float32)
@@ -574,16 +641,64 @@ def cmd_solve(args: argparse.Namespace) -> None:
         "units": "mm",
         "params": {k: getattr(params, k) for k in params.__dataclass_fields__},
         "n_markers": len(mm.markers),
+        "strengths": _strengths_record(params, strengths, args),
+        "converged_fraction": float(res.converged[res.valid].mean()) if res.valid.any() else 0.0,
     }
     write_table(args.out, pd.DataFrame(cols), out_meta)
     n_invalid = int((~res.valid).sum())
     progress(
         "solve",
-        f"{args.retargeted}: mode {args.mode}, median residual "
+        f"{args.retargeted}: mode {params.mode}, median residual "
         f"{_nanmedian(res.residual_mm):.2f} mm, {n_invalid} frames flagged invalid",
         len(df),
         time.perf_counter() - t0,
     )
+
+
+def _strengths_record(params, strengths: dict | None, args: argparse.Namespace) -> dict:
+    """What the solve output records of its strengths: the values used, where they came from
+    and the cross-validated marker error of the actor's strengths file."""
+    rec = {k: getattr(params, k) for k in _STRENGTHS}
+    src = strengths or {}
+    rec["chosen_by"] = "command line" if any(getattr(args, k) is not None for k in _STRENGTHS) \
+        else src.get("chosen_by", "defaults")
+    for k in ("cv_error_mm", "cv_error_temporal_mm", "n_folds", "n_frames"):
+        rec[k] = src.get(k, float("nan") if k.startswith("cv") else None)
+    if args.strengths:
+        rec["file"] = str(args.strengths)
+    return rec
+
+
+def cmd_strengths(args: argparse.Namespace) -> None:
+    """Cross-validate the solve strengths of one actor over its retargeted takes."""
+    from lsfcorpus.io.tables import frame_to_markers, read_table
+    from lsfcorpus.synthesis.strengths import choose_strengths
+
+    t0 = time.perf_counter()
+    rig = _load_rig(args)
+    mm = _face_map(args.marker_map, rig=rig).face()
+    rest, basis = _rig_basis(rig, mm)
+    takes, rates = [], []
+    for path in args.retargeted:
+        df, meta = read_table(path)
+        takes.append(frame_to_markers(df, list(mm.markers)))
+        rates.append(float(meta["rate"]))
+    params = _solve_params(args, args.mode)
+    with naming(str(Path(args.retargeted[0]).parent)):
+        try:
+            choice = choose_strengths(
+                takes, rates, rest, basis, params, tikhonov=args.tikhonov, l1=args.l1,
+                temporal_s=args.temporal_s, n_folds=args.folds, max_frames=args.frames,
+                temporal_frames=args.temporal_frames, seed=args.seed,
+                progress=lambda line: progress("strengths", line))
+        except ValueError as exc:
+            raise InputError(None, "face markers", str(exc),
+                             "check the marker map and the captures' gaps") from None
+    doc = {"mode": params.mode, "takes": [str(p) for p in args.retargeted], **choice.to_dict()}
+    atomic_write_text(args.out, json.dumps(doc, indent=1, allow_nan=True))
+    progress("strengths", f"{args.out}: tikhonov {choice.tikhonov:g}, l1 {choice.l1:g}, "
+             f"temporal_s {choice.temporal_s:g} ({choice.chosen_by}); held-out marker error "
+             f"{choice.cv_error_mm:.3f} mm", choice.n_frames, time.perf_counter() - t0)
 
 
 def cmd_quality(args: argparse.Namespace) -> None:

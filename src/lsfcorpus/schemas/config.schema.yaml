@@ -85,9 +85,24 @@ properties:
     type: object
     additionalProperties: false
     default: {}
-    description: Blendshape solve (eqs. 2-6).
+    description: "Blendshape solve. Modes: temporal (default: hard bounds, l1 sparsity, Tikhonov toward 0 and a second-difference roughness over the take), sparse (the same frame by frame), paper (eq. 6 with eq. 4 exactly as written; 'both' is its former name), bounds and thinshell (its two halves), box (bounded least squares), none (plain least squares). See lsfcorpus.synthesis.solve."
     properties:
-      mode: {type: string, enum: [both, bounds, thinshell, box, none], default: both, description: Regularisation energies used.}
+      mode: {type: string, enum: [temporal, sparse, paper, both, bounds, thinshell, box, none], default: temporal, description: "Solve mode (regularisation energies used); the report compares every mode on every take."}
+      tikhonov:
+        oneOf: [{type: number, minimum: 0}, {type: string, enum: [auto]}]
+        default: auto
+        description: "Tikhonov strength toward 0 (sparse, temporal), in units of the data term. auto: chosen per actor by leave-markers-out cross-validation (results/strengths/<actor>.json)."
+      l1:
+        oneOf: [{type: number, minimum: 0}, {type: string, enum: [auto]}]
+        default: auto
+        description: "l1 sparsity strength (sparse, temporal), in units of the data term. auto: cross-validated with tikhonov."
+      temporal_s:
+        oneOf: [{type: number, minimum: 0}, {type: string, enum: [auto]}]
+        default: auto
+        description: "Roughness time constant tau of the temporal mode, s (penalty (tau*rate)^4 on second differences: a cut-off near 1/(2 pi tau) Hz). auto: chosen per actor by held-out-frame cross-validation."
+      cv_folds: {type: integer, minimum: 2, default: 5, description: "Marker (and frame) folds of the strengths cross-validation."}
+      cv_frames: {type: integer, minimum: 50, default: 600, description: "Frames of the per-frame strengths search: a regular subsample of the actor's takes."}
+      cv_temporal_frames: {type: integer, minimum: 50, default: 1000, description: "Consecutive frames (of the actor's longest take) of the temporal_s search."}
       l_inf: {type: number, default: 0.0, description: Lower coefficient bound of eq. 4.}
       l_sup: {type: number, default: 1.0, description: Upper coefficient bound of eq. 4.}
       s: {type: number, exclusiveMinimum: 0, default: 0.05, description: Softness of the bounds energy (eq. 4).}

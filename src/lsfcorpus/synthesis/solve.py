@@ -88,10 +88,10 @@ sparse true coefficients in [0, 1], markers from a basis perturbed by 10 % per m
 (actor/avatar mismatch) plus 0.3 mm noise, 3 % missing. Coefficient RMSE / marker
 residual / fraction outside [0, 1]: ``none`` 5.0 / 0.45 mm / 55 %, ``box`` 0.29 / 0.50 mm
 / 0 %, ``thinshell`` (α 0.1) 0.28 / 0.52 mm / 50 %, ``bounds`` (s 0.05, α 0.01) 0.28 /
-0.70 mm / 0 %, ``paper`` (then called ``both``) at the defaults 0.20 / 0.72 mm / 0.2 %. Along α_thinShell, in
-``paper``, RMSE falls (0.24, 0.22, 0.20, 0.18 for 0.01, 0.03, 0.1, 0.3) while the residual
-grows (0.70, 0.70, 0.72, 0.78 mm): 0.1 is the knee, not the minimum. Smaller α_bounds or s
-lower the RMSE of this synthetic truth (which lives in [0, 1] by construction) further;
+0.70 mm / 0 %, ``paper`` (then called ``both``) at the defaults 0.20 / 0.72 mm / 0.2 %.
+Along α_thinShell, in ``paper``, RMSE falls (0.24, 0.22, 0.20, 0.18 for 0.01, 0.03, 0.1,
+0.3) while the residual grows (0.70, 0.70, 0.72, 0.78 mm): 0.1 is the knee, not the minimum.
+Smaller α_bounds or s lower the RMSE of this synthetic truth (which lives in [0, 1] by construction) further;
 s = 0.05 and α_bounds = 0.01 keep the bounds soft (0.2 % outside) without tuning to it.
 """
 
@@ -185,7 +185,7 @@ class SolveParams:
         ill-conditioned; a solution of another frame of the take is a better guess).
     """
 
-    mode: str = "sparse"
+    mode: str = "temporal"
     l_inf: float = 0.0
     l_sup: float = 1.0
     s: float = 0.05
@@ -196,7 +196,7 @@ class SolveParams:
     min_visible: float = 0.5
     ridge: float = 1e-9
     warm_start: bool = True
-    tikhonov: float = 0.1
+    tikhonov: float = 0.03
     l1: float = 0.001
     temporal_s: float = 0.02
     temporal_gap_s: float = 0.25
@@ -1154,7 +1154,7 @@ def solve_frames(
     n_chunks = int(min(f, 16 * nb.get_num_threads()))
     _ensure_disk_cache()
     lo, hi = float(params.l_inf), float(params.l_sup)
-    if params.mode in ("box",) + SPARSE_MODES:
+    if params.mode in ("box", *SPARSE_MODES):
         _solve_box(Dm, Cm, vis_c, valid, D, QD, P, kappa, lo, hi, 0.5 * float(l1),
                    int(max(params.max_iter, 4 * b)), n_chunks, params.warm_start, X, resid,
                    iters, conv)
@@ -1193,7 +1193,7 @@ def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, tau, rate, params, n_
     three (f, b) × (b, b) products and banded solves. The semi-proximal ADMM converges for
     any such M ⪰ the Hessian (Fazel, Pong, Sun, Tseng 2013).
     """
-    f, b = X.shape
+    b = X.shape[1]
     m = vis.shape[1]
     rho = float(params.admm_rho)
     starts, ends = temporal_chains(valid, rate, params.temporal_gap_s)

@@ -23,9 +23,9 @@ import pandas as pd
 from lsfcorpus.synthesis.solve import SolveParams, solve_frames
 
 __all__ = [
-    "TIKHONOV_GRID",
     "L1_GRID",
     "TEMPORAL_GRID",
+    "TIKHONOV_GRID",
     "StrengthChoice",
     "choose_strengths",
     "held_out_error_mm",
@@ -263,5 +263,5 @@ def choose_strengths(
     return StrengthChoice(
         tikhonov=t_best, l1=l_best, temporal_s=tau if params.mode == "temporal" else 0.0,
         cv_error_mm=e_best, cv_error_temporal_mm=e_tau, chosen_by=chosen_by,
-        n_folds=len(folds), n_frames=int(len(frames)), table=table,
+        n_folds=len(folds), n_frames=len(frames), table=table,
     )
