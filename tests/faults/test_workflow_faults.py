@@ -44,11 +44,14 @@ def _plant(work: Path) -> dict[str, dict]:
     good_eaf = caps / "actor01" / "SE_joy.eaf"
     cases: dict[str, dict] = {}
     for kind, (field, text) in MARKER_FILE_CASES.items():
-        bad = write_bad_marker_file(kind, good, caps / "badfiles")
+        # One actor per bad file: the actor's head-frame job reads all its captures and
+        # stops at the first bad one, naming it.
+        actor = f"badfile_{kind}"
+        bad = write_bad_marker_file(kind, good, caps / actor)
         rel = bad.relative_to(work).as_posix()
         cases[f"marker_file-{kind}"] = {
-            "actor": "badfiles", "log": f"logs/stabilise/badfiles/{bad.stem}.log",
-            "target": f"results/stabilise/badfiles/{bad.stem}.parquet",
+            "actor": actor, "log": f"logs/headframe/{actor}.log",
+            "target": f"results/stabilise/{actor}/{bad.stem}.parquet",
             "path": rel, "field": field, "text": text,
         }
     for kind in ("absent", "duplicate", "vertex_range"):
@@ -141,10 +144,11 @@ def test_replaced_capture_plain_run(study, tmp_path):
     assert proc.returncode != 0
     changed, removed, added = changes(before, snapshot(work / "results"))
     failed = failed_outputs(proc.stderr + proc.stdout)
-    assert failed == {"results/stabilise/actor01/IE_joy.parquet"}, failed
+    # The actor's head frame reads every take of the actor: it is the job that fails.
+    assert failed == {"results/headframe/actor01.json"}, failed
     assert not changed and not added
-    assert removed == {"stabilise/actor01/IE_joy.parquet"}  # out of date, deleted by snakemake
-    line = error_lines(work)["logs/stabilise/actor01/IE_joy.log"]
+    assert removed == {"headframe/actor01.json"}  # out of date, deleted by snakemake
+    line = error_lines(work)["logs/headframe/actor01.log"]
     assert_names(line, f"{CAPTURES}/actor01/IE_joy.c3d", "data", "truncated")
 
 

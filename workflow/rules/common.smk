@@ -47,6 +47,11 @@ def capture_path(wildcards):
     return str(TAKES[(wildcards.actor, wildcards.take)].path)
 
 
+def actor_captures(wildcards):
+    """Marker files of every take of one actor (its head frame is built from all of them)."""
+    return [str(t.path) for t in takes_of(wildcards.actor)]
+
+
 def annotation_path(wildcards):
     """Manual annotation of one take, or nothing."""
     ann = TAKES[(wildcards.actor, wildcards.take)].annotation

@@ -1,10 +1,36 @@
-# Synthesis (paper 2.2): read -> stabilise -> neutral per actor -> retarget (eq. 1) -> solve (eqs. 2-6).
+# Synthesis (paper 2.2): read -> head frame per actor -> stabilise -> neutral per actor
+# -> retarget (eq. 1) -> solve (eqs. 2-6).
+
+
+rule head_frame:
+    input:
+        captures=actor_captures,
+        marker_map=marker_map_path,
+    output:
+        "results/headframe/{actor}.json",
+    params:
+        n_rigid=config["stabilise"]["n_rigid"],
+        spread=config["stabilise"]["rigid_spread_mm"],
+        frames=config["stabilise"]["head_frame_frames"],
+        csv_units=config["markers"]["csv_units"],
+    log:
+        "logs/headframe/{actor}.log",
+    benchmark:
+        "logs/benchmarks/headframe/{actor}.tsv"
+    resources:
+        mem_mb=2000,
+    threads: 1
+    shell:
+        "{LSF} head-frame {input.captures} --marker-map {input.marker_map} --out {output}"
+        " --n-rigid {params.n_rigid} --rigid-spread-mm {params.spread}"
+        " --max-frames {params.frames} --csv-units {params.csv_units} 2> {log}"
 
 
 rule stabilise:
     input:
         capture=capture_path,
         marker_map=marker_map_path,
+        head_frame="results/headframe/{actor}.json",
     output:
         "results/stabilise/{actor}/{take}.parquet",
     params:
@@ -22,7 +48,7 @@ rule stabilise:
     threads: 1
     shell:
         "{LSF} stabilise {input.capture} --marker-map {input.marker_map} --out {output}"
-        " --max-gap-s {params.max_gap_s} --lowpass-hz {params.lowpass_hz}"
+        " --head-frame {input.head_frame} --max-gap-s {params.max_gap_s} --lowpass-hz {params.lowpass_hz}"
         " --filter-order {params.order} --n-rigid {params.n_rigid} --csv-units {params.csv_units}"
         " 2> {log}"
 

@@ -1,4 +1,5 @@
-"""Synthesis stages: demo, stabilise, neutral, thinshell, retarget, solve, quality, map-markers."""
+"""Synthesis stages: demo, head-frame, stabilise, neutral, thinshell, retarget, solve, quality,
+map-markers."""
 
 from __future__ import annotations
 
@@ -32,8 +33,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
     p.add_argument("--filter-order", type=int, default=4)
     p.add_argument("--n-rigid", type=int, default=6)
+    _rigid_spread_arg(p)
+    p.add_argument(
+        "--head-frame",
+        default=None,
+        help="the actor's head-frame JSON (from 'head-frame'); default: this take's own",
+    )
     p.add_argument("--csv-units", default="mm")
     p.set_defaults(func=cmd_stabilise)
+
+    p = sub.add_parser(
+        "head-frame", help="one rigid marker set and reference shape for all takes of an actor"
+    )
+    p.add_argument("captures", nargs="+", help="marker files of every take of one actor")
+    p.add_argument("--marker-map", required=True)
+    p.add_argument(
+        "--n-rigid", type=int, default=6, help="markers chosen when there are < 3 head markers"
+    )
+    _rigid_spread_arg(p)
+    p.add_argument("--max-frames", type=int, default=2000, help="frames used per take")
+    p.add_argument("--csv-units", default="mm")
+    p.add_argument("--out", required=True, help="head-frame JSON to write")
+    p.set_defaults(func=cmd_head_frame)
 
     p = sub.add_parser("neutral", help="choose an actor's neutral reference pose")
     p.add_argument("takes", nargs="+", help="stabilised take tables of one actor")
@@ -108,6 +129,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="drop marker slots visible in fewer than this fraction of frames",
     )
     p.add_argument("--n-rigid", type=int, default=6, help="rigid markers when --head is not given")
+    _rigid_spread_arg(p)
     p.add_argument(
         "--marker-offset-mm",
         type=float,
@@ -124,6 +146,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv-units", default="mm")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_map_markers)
+
+
+def _rigid_spread_arg(p: argparse.ArgumentParser) -> None:
+    # 2.5 = lsfcorpus.synthesis.headframe.RIGID_SPREAD_MM (not imported at parser build).
+    p.add_argument(
+        "--rigid-spread-mm",
+        type=float,
+        default=2.5,
+        help="largest spread (p95-p5 of distances to the other head markers, mm) of a rigid "
+        "head marker; less rigid ones are left out of stabilisation",
+    )
 
 
 def _rig_args(p: argparse.ArgumentParser) -> None:
@@ -217,41 +250,80 @@ def cmd_demo(args: argparse.Namespace) -> None:
     progress("demo", f"written to {out}", seconds=time.perf_counter() - t0)
 
 
+def _read_head_frame(path: str):
+    """An actor's head frame written by ``head-frame``."""
+    from lsfcorpus.synthesis.headframe import HeadFrame
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputError(path, None, "no such file", "run 'lsfcorpus head-frame' first") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(
+            path, None, f"not JSON ({exc})", "rebuild it with 'lsfcorpus head-frame'"
+        ) from None
+    return HeadFrame.from_dict(doc, path)
+
+
+def _head_frame_warnings(stage: str, where: str, hf) -> None:
+    for w in hf.warnings:
+        progress(stage, f"{where}: warning: {w}")
+
+
 def cmd_stabilise(args: argparse.Namespace) -> None:
-    """Read a take, keep the mapped markers, stabilise, fill short gaps, filter."""
+    """Read a take, keep the mapped markers, stabilise, fill short gaps, filter.
+
+    With ``--head-frame`` the take is aligned to the actor's shared reference shape with the
+    actor's rigid markers; without it, the take is its own head frame (single-take use)."""
     from lsfcorpus.io.markers import read_markers
     from lsfcorpus.io.tables import markers_to_frame, write_table
-    from lsfcorpus.synthesis.stabilise import (
-        choose_rigid_markers,
-        fill_gaps,
-        lowpass,
-        stabilise,
-    )
+    from lsfcorpus.synthesis.headframe import head_frame
+    from lsfcorpus.synthesis.stabilise import fill_gaps, lowpass, stabilise
 
     t0 = time.perf_counter()
     take = read_markers(args.capture, csv_units=args.csv_units)
     mm = _face_map(args.marker_map, labels=take.labels)
     take = take.select(mm.markers)
     pos = take.positions
-    head = np.flatnonzero(np.asarray(mm.roles) == "head")
+    labels = list(take.labels)
     with naming(args.capture):
-        if len(head) >= 3:
-            rigid, how = head, "head markers"
-        else:
-            face = np.flatnonzero(np.asarray(mm.roles) == "face")
-            rigid = face[choose_rigid_markers(pos[:, face], n=args.n_rigid)]
-            how = "least-moving face markers"
         try:
-            st = stabilise(pos, rigid)
+            if args.head_frame:
+                hf = _read_head_frame(args.head_frame)
+                absent = [lab for lab in hf.rigid if lab not in labels]
+                if absent:
+                    raise InputError(
+                        args.head_frame,
+                        "rigid_markers",
+                        f"rigid markers {absent} are not in {args.marker_map}",
+                        "rebuild the head frame with this marker map",
+                    )
+            else:
+                hf = head_frame(
+                    [pos],
+                    labels,
+                    mm.roles,
+                    rigid_spread_mm=args.rigid_spread_mm,
+                    n_rigid=args.n_rigid,
+                    max_frames=max(take.n_frames, 1),
+                )
+                _head_frame_warnings("stabilise", args.capture, hf)
+            rigid = np.array([labels.index(lab) for lab in hf.rigid], dtype=np.int64)
+            how = hf.rigid_from
+            st = stabilise(pos, rigid, reference=hf.reference_mm)
         except InputError as exc:
-            seen = 1.0 - np.isnan(pos[:, rigid, 0]).mean(axis=0)
-            shown = ", ".join(f"{take.labels[i]} {f:.0%}" for i, f in zip(rigid, seen, strict=True))
+            if exc.field != "rigid markers":
+                raise
+            cand = np.flatnonzero(np.asarray(mm.roles) == "head")
+            cand = cand if cand.size >= 3 else np.arange(len(labels))
+            seen = 1.0 - np.isnan(pos[:, cand, 0]).mean(axis=0)
+            shown = ", ".join(f"{labels[i]} {f:.0%}" for i, f in zip(cand, seen, strict=True))
             raise InputError(
                 args.capture,
                 exc.field,
-                f"{exc.problem} ({how}, seen in this fraction of frames: {shown})",
+                f"{exc.problem} (seen in this fraction of frames: {shown})",
                 f"{exc.fix}; if they were not captured, remove them from {args.marker_map} "
-                "(the least-moving face markers then stabilise the take)",
+                "(the least-moving markers then stabilise the take)",
             ) from None
         out = fill_gaps(st.positions, take.rate, args.max_gap_s)
         if args.lowpass_hz > 0:
@@ -264,11 +336,14 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
         "stage": "stabilise",
         "source": str(args.capture),
         "rate": take.rate,
-        "labels": list(take.labels),
+        "labels": labels,
         "roles": list(mm.roles),
         "units": "mm",
-        "rigid_markers": [take.labels[i] for i in rigid],
+        "rigid_markers": list(hf.rigid),
         "rigid_from": how,
+        "rigid_dropped": list(hf.dropped),
+        "rigid_spread_mm": {k: (v if np.isfinite(v) else None) for k, v in hf.spread_mm.items()},
+        "head_frame": str(args.head_frame) if args.head_frame else "this take",
         "max_gap_s": args.max_gap_s,
         "lowpass_hz": args.lowpass_hz,
         "missing_fraction_raw": missing_before,
@@ -279,9 +354,52 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
     progress(
         "stabilise",
         f"{args.capture}: rigid residual median "
-        f"{meta['rigid_residual_mm_median']:.2f} mm ({how}), missing "
+        f"{meta['rigid_residual_mm_median']:.2f} mm ({how}: {', '.join(hf.rigid)}; head frame "
+        f"{meta['head_frame']}), missing "
         f"{100 * missing_before:.1f}% -> {100 * missing_after:.1f}%",
         take.n_frames,
+        time.perf_counter() - t0,
+    )
+
+
+def cmd_head_frame(args: argparse.Namespace) -> None:
+    """One rigid marker set and one reference shape for every take of an actor."""
+    from lsfcorpus.io.markers import read_markers
+    from lsfcorpus.synthesis.headframe import head_frame, pool_frames
+
+    t0 = time.perf_counter()
+    takes, n_total, mm = [], 0, None
+    for path in args.captures:
+        take = read_markers(path, csv_units=args.csv_units)
+        mm = _face_map(args.marker_map, labels=take.labels)
+        # Keep only the frames used: the full take is dropped before the next is read.
+        takes.append(pool_frames([take.select(mm.markers).positions], args.max_frames))
+        n_total += take.n_frames
+    actor = str(Path(args.captures[0]).parent)
+    with naming(actor):
+        hf = head_frame(
+            takes,
+            mm.markers,
+            mm.roles,
+            rigid_spread_mm=args.rigid_spread_mm,
+            n_rigid=args.n_rigid,
+            max_frames=args.max_frames,
+        )
+    doc = {
+        "stage": "head-frame",
+        "captures": [str(p) for p in args.captures],
+        "marker_map": str(args.marker_map),
+        "labels": list(mm.markers),
+        "units": "mm",
+        **hf.to_dict(),
+    }
+    atomic_write_text(args.out, json.dumps(doc, indent=1))
+    _head_frame_warnings("head-frame", actor, hf)
+    progress(
+        "head-frame",
+        f"{args.out}: {len(hf.rigid)} rigid markers ({hf.rigid_from}: {', '.join(hf.rigid)}), "
+        f"dropped {list(hf.dropped) or 'none'}, {len(takes)} takes",
+        n_total,
         time.perf_counter() - t0,
     )
 
@@ -623,6 +741,7 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
 def cmd_map_markers(args: argparse.Namespace) -> None:
     """Propose a marker map: stabilise the take, take its neutral pose, align it to the rig."""
     from lsfcorpus.io.markers import read_markers
+    from lsfcorpus.synthesis.headframe import rigidity_check
     from lsfcorpus.synthesis.mapping import propose_marker_map
     from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
     from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
@@ -648,7 +767,27 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
         head = [take.labels.index(lab) for lab in args.head if lab in take.labels]
     else:
         head = choose_rigid_markers(take.positions, n=args.n_rigid)
-    st = stabilise(take.positions, head)
+    head = np.asarray(head, dtype=np.int64)
+    # Rigidity of the head markers over the take (the check 'head-frame' repeats per actor):
+    # non-rigid ones keep the role 'head' but are named, and left out of stabilisation here.
+    rigid, spread = np.ones(head.size, dtype=bool), np.full(head.size, np.nan)
+    if head.size >= 3:
+        with naming(args.capture):
+            rigid, spread = rigidity_check(
+                take.positions, head, rigid_spread_mm=args.rigid_spread_mm
+            )
+    non_rigid = []
+    for i, s, k in zip(head, spread, rigid, strict=True):
+        if k:
+            continue
+        non_rigid.append(f"{take.labels[i]} {s:.2f} mm")
+        progress(
+            "map-markers",
+            f"{args.capture}: warning: head marker {take.labels[i]} is not rigid: its distances "
+            f"to the other head markers spread {s:.2f} mm (p95-p5) > {args.rigid_spread_mm:g} "
+            "mm; stabilisation leaves it out (column rigid_spread_mm of the map)",
+        )
+    st = stabilise(take.positions, head[rigid])
     pos = fill_gaps(st.positions, take.rate, 0.1)
     if args.frame is not None:
         pose, how = pos[args.frame], f"frame {args.frame}"
@@ -666,6 +805,8 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
         head_labels=head_labels,
         marker_offset_mm=args.marker_offset_mm,
     )
+    spread_of = {take.labels[i]: s for i, s in zip(head, spread, strict=True)}
+    rows["rigid_spread_mm"] = [spread_of.get(lab, np.nan) for lab in rows["marker"]]
     with atomic_path(args.out) as tmp:
         rows.to_csv(tmp, index=False, float_format="%.3f")
     summary = {k: report[k] for k in ("method", "median_mm", "max_mm") if k in report}
@@ -673,5 +814,5 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
         "map-markers",
         f"{args.out}: {len(rows)} markers from the {how}; "
         f"dropped (seen in < {args.min_seen:.0%} of frames): {dropped or 'none'}; "
-        f"head: {head_labels}; {summary}. Check it before use.",
+        f"head: {head_labels} (not rigid: {non_rigid or 'none'}); {summary}. Check it before use.",
     )

@@ -350,6 +350,7 @@ def stabilise(
     n_rigid: int = 6,
     robust: bool = True,
     n_iter: int = 10,
+    reference: np.ndarray | None = None,
 ) -> Stabilised:
     """Remove rigid head motion frame by frame (issue 3 §1).
 
@@ -367,6 +368,10 @@ def stabilise(
         mislabelled rigid marker does not tilt the head. Exact data is unaffected.
     n_iter : int
         Maximum generalised-Procrustes alternations for the reference shape.
+    reference : ndarray, shape (k, 3), optional
+        Reference shape of the rigid markers in its canonical frame, mm: the actor's head
+        frame (:func:`lsfcorpus.synthesis.headframe.head_frame`), so that every take of the
+        actor lands in the same frame. Default: the take's own :func:`rigid_reference`.
 
     Returns
     -------
@@ -385,7 +390,16 @@ def stabilise(
         if idx.min() < 0 or idx.max() >= pos.shape[1] or np.unique(idx).size != idx.size:
             raise ValueError(f"rigid_idx must be distinct indices in 0..{pos.shape[1] - 1}")
     rig = pos[:, idx]
-    ref, margins = rigid_reference(rig, n_iter=n_iter)
+    if (~_missing(rig)).sum(axis=1).max(initial=0) < 3:
+        raise InputError(None, "rigid markers", "no frame shows 3 or more rigid markers",
+                         "choose rigid (head) markers that are visible in the take")
+    if reference is None:
+        ref, margins = rigid_reference(rig, n_iter=n_iter)
+    else:
+        ref = np.asarray(reference, dtype=np.float64)
+        if ref.shape != (idx.size, 3):
+            raise ValueError(f"reference must be ({idx.size}, 3), got {ref.shape}")
+        margins = canonical_frame(ref)[2]
     R, t = kabsch(rig, ref)
     if robust:
         for _ in range(2):
