@@ -15,20 +15,29 @@ from lsfcorpus.io.tables import read_table
 pytestmark = pytest.mark.shared
 
 
-def test_facial_sing_onto_ict_through_the_cli(shared_dir, tmp_path):
+def test_facial_sing_onto_ict_through_the_cli(shared_dir, tmp_path, capsys):
     capture = shared_dir / "data" / "real-captures" / "Facial-Sing.c3d"
     rig = ["--rig", str(shared_dir / "data" / "ict-facekit"), "--rig-neutral",
            "generic_neutral_mesh.obj", "--rig-units", "cm", "--cache-dir", str(tmp_path / "cache")]
     mmap = tmp_path / "marker_map.csv"
     assert main(["map-markers", str(capture), *rig, "--out", str(mmap)]) == 0
     lines = mmap.read_text().splitlines()
-    assert lines[0] == "marker,vertex,role,distance_mm" and len(lines) == 38  # 37 kept slots
-    assert sum(",head," in line for line in lines) == 6
+    assert lines[0] == "marker,vertex,role,distance_mm,rigid_spread_mm" and len(lines) == 38
+    assert sum(",head," in line for line in lines) == 6  # 37 kept slots, 6 on the head
+    # Issue 10 §4: root-5/6 follow the mouth; map-markers says so and marks them.
+    err = capsys.readouterr().err
+    assert "head marker root-5 is not rigid" in err and "head marker root-6 is not rigid" in err
+    assert sum("is not rigid" in line for line in err.splitlines()) == 2
+    spread = {ln.split(",")[0]: ln.split(",")[4] for ln in lines[1:] if ",head," in ln}
+    assert all(float(spread[f"root-{k}"]) > 2.5 for k in (5, 6))
+    assert all(float(spread[f"root-{k}"]) < 2.5 for k in (1, 2, 3, 4))
     st, neutral = tmp_path / "st.parquet", tmp_path / "neutral.json"
     assert main(["stabilise", str(capture), "--marker-map", str(mmap), "--out", str(st)]) == 0
     df, meta = read_table(st)
     assert meta["rigid_from"] == "head markers" and len(df) == 3000
-    assert np.nanmedian(df["rigid_residual_mm"]) < 1.0  # from ~130 mm of head motion
+    assert meta["rigid_markers"] == [f"root-{k}" for k in range(1, 5)]
+    assert meta["rigid_dropped"] == ["root-5", "root-6"]
+    assert np.nanmedian(df["rigid_residual_mm"]) < 0.5  # from ~130 mm of head motion
     assert main(["neutral", str(st), "--specs", "Facial-Sing:other:", "--out", str(neutral)]) == 0
     gram, rt, coef = tmp_path / "g.npz", tmp_path / "rt.parquet", tmp_path / "coef.parquet"
     assert main(["thinshell", *rig, "--marker-map", str(mmap), "--out", str(gram)]) == 0

@@ -13,6 +13,7 @@ import pytest
 
 from lsfcorpus.io.markers import read_c3d
 from lsfcorpus.io.rig import load_rig
+from lsfcorpus.synthesis.headframe import head_frame
 from lsfcorpus.synthesis.mapping import propose_marker_map
 from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
 from lsfcorpus.synthesis.retarget import fit_retarget
@@ -39,6 +40,27 @@ def capture():
 def test_head_markers_are_found_without_names(capture):
     idx = choose_rigid_markers(capture.positions, n=6)
     assert sorted(capture.labels[i] for i in idx) == [f"root-{k}" for k in range(1, 7)]
+
+
+def test_root_5_and_6_are_not_rigid_and_dropping_them_restores_stabilisation(capture):
+    """Issue 10 §4: root-5/6 follow the mouth; the head frame drops them with a warning."""
+    m = capture
+    roles = ["head" if lab.startswith("root-") else "face" for lab in m.labels]
+    hf = head_frame([m.positions], m.labels, roles, max_frames=m.n_frames)
+    print("spreads (mm):", {k: round(v, 2) for k, v in hf.spread_mm.items()})
+    assert hf.dropped == ("root-5", "root-6")
+    assert hf.rigid == ("root-1", "root-2", "root-3", "root-4")
+    assert min(hf.spread_mm["root-5"], hf.spread_mm["root-6"]) > 4.0  # measured 4.55, 5.17
+    assert max(hf.spread_mm[k] for k in hf.rigid) < 2.0  # measured 1.21-1.76
+    assert sum("is not rigid" in w for w in hf.warnings) == 2
+    rigid = [m.labels.index(lab) for lab in hf.rigid]
+    good = stabilise(m.positions, rigid, reference=hf.reference_mm)
+    all6 = stabilise(m.positions, [i for i, r in enumerate(roles) if r == "head"])
+    med, p95 = np.median(good.residual_mm), np.percentile(good.residual_mm, 95)
+    print(f"rigid residual: 4 rigid markers median {med:.2f} / p95 {p95:.2f} mm; all 6 "
+          f"{np.median(all6.residual_mm):.2f} / {np.percentile(all6.residual_mm, 95):.2f} mm")
+    assert 0.2 < med < 0.5 and p95 < 1.0  # measured 0.35 / 0.70
+    assert np.percentile(all6.residual_mm, 95) > 2.5  # measured 3.00
 
 
 def test_facial_sing_through_the_whole_synthesis(capture, tmp_path):

@@ -283,7 +283,8 @@ def head_frame(
     roles = [str(r) for r in roles]
     if len(labels) != len(roles):
         raise ValueError(f"{len(labels)} labels for {len(roles)} roles")
-    pool = pool_frames(takes, max_frames)
+    sampled = [pool_frames([t], max_frames) for t in takes]
+    pool = np.concatenate(sampled, axis=0)
     if pool.shape[1] != len(labels):
         raise ValueError(f"takes have {pool.shape[1]} markers, {len(labels)} labels given")
     head = np.flatnonzero(np.asarray(roles) == "head")
@@ -308,7 +309,8 @@ def head_frame(
                          f" > {rigid_spread_mm:g} mm): check the head markers")
         how = FROM_HEAD
     else:
-        rigid = choose_rigid_markers(pool, n=min(n_rigid, pool.shape[1]))
+        rigid = choose_rigid_markers(sampled, n=min(n_rigid, pool.shape[1]),
+                                     quantiles=(5.0, 95.0))
         pair = distance_spreads(pool, rigid)
         spread = _marker_spread(pair, np.ones(rigid.size, dtype=bool))
         spreads = {labels[i]: float(s) for i, s in zip(rigid, spread, strict=True)}

@@ -29,6 +29,7 @@ margins (``frame_margins``) so a caller can check them.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -151,11 +152,12 @@ def _apply(R: np.ndarray, t: np.ndarray, positions: np.ndarray) -> np.ndarray:
 
 
 def choose_rigid_markers(
-    positions: np.ndarray,
+    positions: np.ndarray | Sequence[np.ndarray],
     n: int = 6,
     *,
     min_visible: float = 0.9,
     max_frames: int = 2000,
+    quantiles: tuple[float, float] = (25.0, 75.0),
 ) -> np.ndarray:
     """Pick the subset of markers that move least relative to each other.
 
@@ -168,28 +170,42 @@ def choose_rigid_markers(
     are left (deterministic). On Facial-Sing.c3d, from all 37 markers, this picks exactly
     the six ``root-*`` head markers.
 
+    Several takes of one actor (a sequence of arrays, same markers) give one subset for all
+    of them: a pair's strain is then its largest strain over the takes, so a marker that
+    moves in any take is not rigid; visibility is counted over all takes.
+
     Parameters
     ----------
-    positions : ndarray, shape (n_frames, n_markers, 3)
+    positions : ndarray, shape (n_frames, n_markers, 3), or a sequence of them
         mm, NaN where occluded (any head-motion state: distances are pose-invariant).
     n : int
         Number of markers to keep (at least 3).
     min_visible : float
         Minimum fraction of frames a candidate marker must be visible in.
     max_frames : int
-        At most this many evenly spaced frames are used for the statistics.
+        At most this many evenly spaced frames are used for the statistics (shared by the
+        takes, at least 200 per take).
+    quantiles : (float, float)
+        Percentiles whose range is the robust spread of a distance. The default
+        inter-quartile range ignores motion in fewer than ~25 % of the frames; frames pooled
+        from many takes (one head frame per actor) use (5, 95), so that a marker moving in
+        one take only is not called rigid.
 
     Returns
     -------
     idx : ndarray of int64, shape (n,)
         Marker indices, ascending.
     """
-    pos = _check_positions(positions)
+    takes = [positions] if isinstance(positions, np.ndarray) else list(positions)
+    takes = [_check_positions(t) for t in takes]
     if n < 3:
         raise ValueError(f"need at least 3 rigid markers, got n={n}")
-    if pos.shape[0] > max_frames:
-        pos = pos[np.linspace(0, pos.shape[0] - 1, max_frames).round().astype(np.int64)]
-    vis = (~_missing(pos)).mean(axis=0)
+    if not takes or any(t.shape[1] != takes[0].shape[1] for t in takes):
+        raise ValueError("give one or more takes with the same markers")
+    per_take = max(max_frames // len(takes), 200)
+    takes = [t[np.linspace(0, t.shape[0] - 1, per_take).round().astype(np.int64)]
+             if t.shape[0] > per_take else t for t in takes]
+    vis = (~_missing(np.concatenate(takes))).mean(axis=0)
     cand = np.nonzero(vis >= min_visible)[0]
     if cand.size < n:
         raise InputError(
@@ -199,11 +215,18 @@ def choose_rigid_markers(
             "name head markers in the marker map (role 'head') or lower the number of rigid "
             "markers",
         )
-    p = pos[:, cand]
-    d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)  # (f, c, c)
-    q75, q25 = np.nanpercentile(d, [75, 25], axis=0)
-    med = _nanmedian(d, axis=0)
-    spread = (q75 - q25) / np.maximum(med, 1e-9)
+    strain = []
+    for pos in takes:
+        p = pos[:, cand]
+        d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)  # (f, c, c)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            hi, lo = np.nanpercentile(d, [quantiles[1], quantiles[0]], axis=0)
+        strain.append((hi - lo) / np.maximum(_nanmedian(d, axis=0), 1e-9))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        spread = np.nanmax(np.stack(strain), axis=0)
+    spread = np.where(np.isnan(spread), np.inf, spread)  # a pair never seen together
     keep = np.ones(cand.size, dtype=bool)
     while keep.sum() > n:
         sub = spread[np.ix_(keep, keep)]
