@@ -344,6 +344,47 @@ def test_check_annotations(emotion):
     assert exc.value.path == "a.eaf"
 
 
+def test_annotation_ending_at_the_media_end_is_clipped_to_the_take(tmp_path):
+    """Issue 10 §7: ELAN ends the last annotation at n / fps rounded to ms (1001 frames at
+    120 Hz: 8342 ms > 8.3417 s); up to one frame period past the take is clipped, further out
+    is refused."""
+    n, rate = 1001, 120.0
+    duration = n / rate
+    eaf = tmp_path / "take.eaf"
+    write_eaf(eaf, {"emotion": seg([(0.0, 4.0, "neutral"), (4.0, 8.342, "joy")])})
+    got = read_annotations(eaf)
+    assert got["end_s"].iloc[-1] == pytest.approx(8.342)
+    with pytest.raises(InputError, match="run past the end"):
+        check_annotations(got, duration, eaf)  # without the frame rate: no grace
+    clipped = check_annotations(got, duration, eaf, rate=rate)
+    assert clipped["end_s"].iloc[-1] == duration and clipped["end_s"].iloc[0] == 4.0
+    assert clipped["label"].tolist() == ["neutral", "joy"]
+    assert got["end_s"].iloc[-1] == pytest.approx(8.342)  # the input is not modified
+    frames = segments_to_frames(clipped, n, rate)
+    assert frames[-1] == "joy" and (frames != None).all()  # noqa: E711
+    # Within one frame period after the take: accepted; a segment left empty is dropped.
+    late = seg([(0.0, 5.0, "neutral"), (5.0, duration + 0.9 / rate, "joy")])
+    assert check_annotations(late, duration, rate=rate)["end_s"].iloc[-1] == duration
+    tail = seg([(0.0, duration, "neutral"), (duration, duration + 0.5 / rate, "joy")])
+    assert check_annotations(tail, duration, rate=rate)["label"].tolist() == ["neutral"]
+    # Further out: still the error, which names the allowance.
+    far = seg([(0.0, 5.0, "neutral"), (5.0, duration + 1.5 / rate, "joy")])
+    with pytest.raises(InputError, match=r"run past the end of the take \(8.342 s \+ one frame"):
+        check_annotations(far, duration, "a.eaf", rate=rate)
+
+
+def test_manual_labels_accept_the_media_end(tmp_path):
+    from lsfcorpus.cli.annotation import manual_labels
+
+    path = tmp_path / "take.csv"
+    path.write_text("start_s,end_s,label\n0,0.5,neutral\n0.5,1.01,joy\n")  # 100 frames at 100 Hz
+    labels = manual_labels(str(path), "emotion", 100, 100.0)
+    assert labels[-1] == "joy" and (labels[:50] == "neutral").all()
+    path.write_text("start_s,end_s,label\n0,0.5,neutral\n0.5,1.02,joy\n")
+    with pytest.raises(InputError, match="run past the end"):
+        manual_labels(str(path), "emotion", 100, 100.0)
+
+
 # ---- frames <-> segments ----------------------------------------------------------------
 
 def test_segments_to_frames_known_answer():

@@ -156,7 +156,8 @@ def manual_labels(
     """Manual label of every frame, shape (n_frames,) object, None where unannotated.
 
     The annotation is checked: tier present, labels in ``labels`` (when given), no overlap,
-    nothing past the end of the take (``n_frames / rate`` s). A pre-filled, uncorrected
+    nothing past the end of the take (``n_frames / rate`` s) by more than one frame (such an
+    end, where ELAN puts the media's end, is clipped to the take). A pre-filled, uncorrected
     lsfcorpus ELAN file counts as no annotation (:func:`manual_annotation`).
     """
     from lsfcorpus.io.annotations import check_annotations, read_annotations, segments_to_frames
@@ -165,7 +166,7 @@ def manual_labels(
     if not path:
         return np.full(n_frames, None, dtype=object)
     seg = read_annotations(path, tier=tier, labels=labels)
-    check_annotations(seg, n_frames / rate, path)
+    seg = check_annotations(seg, n_frames / rate, path, rate=rate)
     return segments_to_frames(seg, n_frames, rate)
 
 

@@ -142,8 +142,14 @@ def validate_segments(
 
 
 def check_annotations(segments: pd.DataFrame, duration_s: float,
-                      path: str | Path | None = None, *, tol_s: float = 1e-6) -> None:
-    """Flag annotations that run past the end of the take.
+                      path: str | Path | None = None, *, tol_s: float = 1e-6,
+                      rate: float | None = None) -> pd.DataFrame:
+    """Flag annotations that run past the end of the take; clip those within a frame of it.
+
+    ELAN ends the last annotation at the media's end (``n / fps``, rounded to its whole
+    milliseconds), and tools that count frames from 1 put it one frame later. So with
+    ``rate`` given, an end within one frame period (``1 / rate``) after ``duration_s`` is
+    accepted and clipped to ``duration_s``; further out is still an error.
 
     Parameters
     ----------
@@ -155,23 +161,41 @@ def check_annotations(segments: pd.DataFrame, duration_s: float,
         The annotation file, for the message.
     tol_s : float
         Tolerance in s.
+    rate : float, optional
+        Frame rate of the take, Hz: allows the one-frame grace described above.
+
+    Returns
+    -------
+    DataFrame
+        The segments, with ends in the grace interval clipped to ``duration_s`` (and a
+        segment that would then be empty dropped).
 
     Raises
     ------
     InputError
-        Listing every annotation whose end lies after ``duration_s + tol_s``.
+        Listing every annotation whose end lies after ``duration_s + tol_s`` (plus one
+        frame period with ``rate``).
     """
+    duration_s = float(duration_s)
+    grace = tol_s + (1.0 / float(rate) if rate else 0.0)
     end = segments["end_s"].to_numpy(dtype=np.float64)
-    bad = np.nonzero(end > float(duration_s) + tol_s)[0]
+    bad = np.nonzero(end > duration_s + grace)[0]
     if bad.size:
         items = [f"{segments['label'].iloc[i]!r} {_fmt(segments['start_s'].iloc[i])}–"
                  f"{_fmt(end[i])}" for i in bad[:10]]
         more = f" and {bad.size - 10} more" if bad.size > 10 else ""
+        within = f" + one frame ({_fmt(1.0 / float(rate))})" if rate else ""
         raise InputError(path, "annotations",
                          f"{bad.size} annotation(s) run past the end of the take "
-                         f"({_fmt(float(duration_s))}): {', '.join(items)}{more}",
+                         f"({_fmt(duration_s)}{within}): {', '.join(items)}{more}",
                          "trim them to the take's duration, or check the annotation file "
                          "belongs to this take")
+    if not (end > duration_s).any():
+        return segments
+    out = segments.copy()
+    out["end_s"] = np.minimum(end, duration_s)
+    keep = out["end_s"].to_numpy() > out["start_s"].to_numpy(dtype=np.float64)
+    return out[keep].reset_index(drop=True)
 
 
 # --------------------------------------------------------------------------------------
