@@ -10,7 +10,8 @@ its mode) in three arms:
 * ``head``: the demo's C3D takes with their 4 head markers (one head frame per actor);
 * ``no-head``: the same takes without head markers, written as TRC and read back, one head
   frame per actor from its least-moving markers (this change);
-* ``no-head-per-take``: the same, but each take its own head frame (the behaviour before).
+* ``no-head-per-take``: the same, but each take its own least-moving markers and reference
+  (the behaviour before: ``choose_rigid_markers`` per take, its inter-quartile strain).
 
 It prints the median marker residual (mm, over all solved frames of the actor) of each arm
 and the ratio no-head / head; the target is a ratio <= 1.5. Exit 1 when it is missed.
@@ -33,7 +34,7 @@ from lsfcorpus.synthesis.headframe import head_frame
 from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
 from lsfcorpus.synthesis.retarget import fit_retarget
 from lsfcorpus.synthesis.solve import SolveParams, solve_frames
-from lsfcorpus.synthesis.stabilise import fill_gaps, stabilise
+from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
 from lsfcorpus.synthesis.thinshell import thinshell_gram
 
 
@@ -43,17 +44,15 @@ def synthesis_residual(
     """Median marker residual (mm) of one actor's takes through the library's synthesis."""
     labels = list(mm.markers)
     pos = {name: t.select(labels).positions for name, t in takes.items()}
-    if shared:
-        hf = head_frame(list(pos.values()), labels, mm.roles)
-        frames = {name: hf for name in pos}
-    else:
-        frames = {name: head_frame([p], labels, mm.roles, max_frames=len(p))
-                  for name, p in pos.items()}
-    filled = {}
+    filled, rigid = {}, set()
+    hf = head_frame(list(pos.values()), labels, mm.roles) if shared else None
     for name, p in pos.items():
-        hf = frames[name]
-        idx = [labels.index(lab) for lab in hf.rigid]
-        st = stabilise(p, idx, reference=hf.reference_mm)
+        if hf is not None:
+            idx = [labels.index(lab) for lab in hf.rigid]
+            st = stabilise(p, idx, reference=hf.reference_mm)
+        else:  # before: each take its own least-moving markers and reference
+            st = stabilise(p, choose_rigid_markers(p, n=6))
+        rigid |= {labels[i] for i in st.rigid_idx}
         filled[name] = fill_gaps(st.positions, takes[name].rate, 0.1)
     ref = neutral_reference([NeutralTake(n, n.split("_")[0], p) for n, p in filled.items()])
     face = [i for i, r in enumerate(mm.roles) if r == "face"]
@@ -64,8 +63,7 @@ def synthesis_residual(
     for p in filled.values():
         out = solve_frames(rt(p[:, face]), rig.neutral[vf], rig.deltas[:, vf], G, SolveParams())
         res.append(out.residual_mm[out.valid])
-    rigid = sorted({lab for hf in frames.values() for lab in hf.rigid})
-    return {"median_mm": float(np.nanmedian(np.concatenate(res))), "rigid": rigid,
+    return {"median_mm": float(np.nanmedian(np.concatenate(res))), "rigid": sorted(rigid),
             "mode": SolveParams().mode}
 
 

@@ -270,6 +270,23 @@ def _head_frame_warnings(stage: str, where: str, hf) -> None:
         progress(stage, f"{where}: warning: {w}")
 
 
+def _rigid_error(exc: InputError, where: str, labels, roles, takes, marker_map: str):
+    """A 'rigid markers' error with how often each head marker was seen; others unchanged."""
+    if exc.field != "rigid markers":
+        return exc
+    cand = np.flatnonzero(np.asarray(roles) == "head")
+    cand = cand if cand.size >= 3 else np.arange(len(labels))
+    seen = 1.0 - np.concatenate([np.isnan(t[:, cand, 0]) for t in takes]).mean(axis=0)
+    shown = ", ".join(f"{labels[i]} {f:.0%}" for i, f in zip(cand, seen, strict=True))
+    return InputError(
+        where,
+        exc.field,
+        f"{exc.problem} (seen in this fraction of frames: {shown})",
+        f"{exc.fix}; if they were not captured, remove them from {marker_map} "
+        "(the least-moving markers then stabilise the takes)",
+    )
+
+
 def cmd_stabilise(args: argparse.Namespace) -> None:
     """Read a take, keep the mapped markers, stabilise, fill short gaps, filter.
 
@@ -312,19 +329,8 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
             how = hf.rigid_from
             st = stabilise(pos, rigid, reference=hf.reference_mm)
         except InputError as exc:
-            if exc.field != "rigid markers":
-                raise
-            cand = np.flatnonzero(np.asarray(mm.roles) == "head")
-            cand = cand if cand.size >= 3 else np.arange(len(labels))
-            seen = 1.0 - np.isnan(pos[:, cand, 0]).mean(axis=0)
-            shown = ", ".join(f"{labels[i]} {f:.0%}" for i, f in zip(cand, seen, strict=True))
-            raise InputError(
-                args.capture,
-                exc.field,
-                f"{exc.problem} (seen in this fraction of frames: {shown})",
-                f"{exc.fix}; if they were not captured, remove them from {args.marker_map} "
-                "(the least-moving markers then stabilise the take)",
-            ) from None
+            mmap = args.marker_map
+            raise _rigid_error(exc, args.capture, labels, mm.roles, [pos], mmap) from None
         out = fill_gaps(st.positions, take.rate, args.max_gap_s)
         if args.lowpass_hz > 0:
             out = lowpass(out, take.rate, args.lowpass_hz, order=args.filter_order)
@@ -377,14 +383,17 @@ def cmd_head_frame(args: argparse.Namespace) -> None:
         n_total += take.n_frames
     actor = str(Path(args.captures[0]).parent)
     with naming(actor):
-        hf = head_frame(
-            takes,
-            mm.markers,
-            mm.roles,
-            rigid_spread_mm=args.rigid_spread_mm,
-            n_rigid=args.n_rigid,
-            max_frames=args.max_frames,
-        )
+        try:
+            hf = head_frame(
+                takes,
+                mm.markers,
+                mm.roles,
+                rigid_spread_mm=args.rigid_spread_mm,
+                n_rigid=args.n_rigid,
+                max_frames=args.max_frames,
+            )
+        except InputError as exc:
+            raise _rigid_error(exc, actor, mm.markers, mm.roles, takes, args.marker_map) from None
     doc = {
         "stage": "head-frame",
         "captures": [str(p) for p in args.captures],
