@@ -12,7 +12,8 @@ HEAVY = ("sklearn", "hmmlearn.hmm", "hmmlearn.base", "numba", "scipy.stats")
 
 #: What each kind of stage imports to do its work, beside the CLI itself.
 STAGES = {
-    "stabilise": ["lsfcorpus.io.markers", "lsfcorpus.synthesis.stabilise", "lsfcorpus.io.tables"],
+    "stabilise": ["lsfcorpus.io.markers", "lsfcorpus.synthesis.stabilise", "lsfcorpus.io.tables",
+                  "lsfcorpus.synthesis.headframe"],
     "corpus": ["lsfcorpus.corpus.dataset", "lsfcorpus.corpus.elan", "lsfcorpus.corpus.manifest"],
 }  # annotate: tests/annotation/test_persist.py runs a real annotation in a fresh process
 

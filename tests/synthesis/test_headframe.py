@@ -104,13 +104,6 @@ def test_three_head_markers_are_kept_even_when_one_is_not_rigid(rng):
     assert "kept although not rigid" in hf.warnings[-1]
 
 
-def _faceonly_take(rng, moving, n=400, noise=0.1):
-    """18 face markers, no head markers: S = 0..5 barely move in any take; ``moving`` (a
-    range) moves 8-15 mm with the expression; the rest stay still in this take only."""
-    base = rng.normal(size=(18, 3)) * [40, 40, 20] + [0, 0, 80]
-    return base, n, noise, moving
-
-
 def _actor(rng):
     """Two takes of one actor without head markers: take A moves markers 6..11 (mouth),
     take B markers 12..17 (brows); 0..5 move 0.3 mm in both. Both start neutral."""
