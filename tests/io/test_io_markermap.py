@@ -60,6 +60,17 @@ def test_read_tolerates_blanks_and_case(tmp_path):
     np.testing.assert_array_equal(m.vertices, [3])
 
 
+def test_read_ignores_the_extra_columns_map_markers_writes(tmp_path):
+    """map-markers adds distance_mm and rigid_spread_mm (empty for face markers)."""
+    path = tmp_path / "m.csv"
+    path.write_text("marker,vertex,role,distance_mm,rigid_spread_mm\n"
+                    "root-1,10746,head,54.429,1.567\nroot-5,748,head,4.580,4.553\n"
+                    "lip,120,face,0.812,\n")
+    m = read_marker_map(path)
+    assert m.markers == ("root-1", "root-5", "lip") and m.roles == ("head", "head", "face")
+    np.testing.assert_array_equal(m.vertices, [10746, 748, 120])
+
+
 @pytest.mark.parametrize(
     ("text", "match"),
     [
