@@ -50,8 +50,8 @@ def test_root_5_and_6_are_not_rigid_and_dropping_them_restores_stabilisation(cap
     print("spreads (mm):", {k: round(v, 2) for k, v in hf.spread_mm.items()})
     assert hf.dropped == ("root-5", "root-6")
     assert hf.rigid == ("root-1", "root-2", "root-3", "root-4")
-    assert min(hf.spread_mm["root-5"], hf.spread_mm["root-6"]) > 4.0  # measured 4.55, 5.17
-    assert max(hf.spread_mm[k] for k in hf.rigid) < 2.0  # measured 1.21-1.76
+    assert min(hf.spread_mm["root-5"], hf.spread_mm["root-6"]) > 4.0  # measured 4.52, 5.15
+    assert max(hf.spread_mm[k] for k in hf.rigid) < 2.0  # measured 1.20-1.75
     assert sum("is not rigid" in w for w in hf.warnings) == 2
     rigid = [m.labels.index(lab) for lab in hf.rigid]
     good = stabilise(m.positions, rigid, reference=hf.reference_mm)

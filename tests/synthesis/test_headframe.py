@@ -75,6 +75,16 @@ def test_rigidity_check_finds_the_marker_that_moves(rng):
     assert rigidity_check(pos, [0, 1, 5], rigid_spread_mm=0.01)[0].all()
 
 
+def test_marker_noise_alone_is_not_called_non_rigid(rng):
+    """The demo's 0.5 mm noise per coordinate gives raw distance ranges (p95 - p5) of 2.3 mm;
+    the 5-frame moving mean takes them to ~1 mm, well under the 2.5 mm default."""
+    pos = _head_take(rng, n=2000, noise=0.5, moving_mm=0.0)
+    keep, spread = rigidity_check(pos, np.arange(6))
+    assert keep.all() and spread.max() < 1.5
+    raw = np.nanmedian(distance_spreads(pos, np.arange(6), smooth=1), axis=1)
+    assert raw.min() > 2.0
+
+
 def test_head_frame_drops_the_non_rigid_head_marker_with_a_warning(rng):
     takes = [_head_take(rng) for _ in range(3)]
     hf = head_frame(takes, LABELS, ROLES, rigid_spread_mm=2.5)

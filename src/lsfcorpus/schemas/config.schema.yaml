@@ -73,7 +73,7 @@ properties:
       lowpass_hz: {type: number, minimum: 0, default: 0, description: Zero-phase low-pass cutoff in Hz; 0 switches the filter off.}
       filter_order: {type: integer, minimum: 1, maximum: 8, default: 4, description: Butterworth order of the low-pass filter.}
       n_rigid: {type: integer, minimum: 3, default: 6, description: "Markers chosen, once per actor from all its takes (the least-moving ones), as the rigid set when the marker map has fewer than 3 head markers."}
-      rigid_spread_mm: {type: number, exclusiveMinimum: 0, default: 2.5, description: "Largest spread of a rigid head marker, mm: p95-p5 over the actor's frames of its distances to the other head markers (median over them). Less rigid head markers are dropped from stabilisation with a warning; at least 3 are kept."}
+      rigid_spread_mm: {type: number, exclusiveMinimum: 0, default: 2.5, description: "Largest spread of a rigid head marker, mm: p95-p5 over the actor's frames of its distances to the other head markers (5-frame moving mean against marker noise; median over the other markers). Less rigid head markers are dropped from stabilisation with a warning; at least 3 are kept."}
       head_frame_frames: {type: integer, minimum: 100, default: 2000, description: "Frames per take (evenly spaced) used to check rigidity and build the actor's reference head shape (results/headframe/{actor}.json)."}
   neutral:
     type: object

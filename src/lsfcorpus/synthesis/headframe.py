@@ -12,8 +12,9 @@ reference shape of rigid markers. Chosen per take, two things go wrong on real d
 :func:`head_frame` therefore works on *all* takes of one actor at once:
 
 1. With ≥ 3 head markers (role ``head``), each one's rigidity is its *spread*: for every
-   pair of head markers the p95 − p5 range of their distance over the frames (mm), and per
-   marker the median of its pair ranges to the other kept head markers. The least rigid
+   pair of head markers the p95 − p5 range of their distance over the frames (mm, after a
+   5-frame moving mean against marker noise), and per marker the median of its pair ranges
+   to the other kept head markers. The least rigid
    marker is dropped while its spread exceeds ``rigid_spread_mm`` and more than
    ``min_rigid`` remain (:func:`rigidity_check`).
 2. With fewer than 3 head markers, one subset of ``n_rigid`` markers whose mutual
@@ -48,9 +49,10 @@ __all__ = [
     "rigidity_check",
 ]
 
-#: Default largest spread (mm, p95 − p5 of distances) of a marker counted as rigid. On
-#: Facial-Sing.c3d the four rigid root markers score 1.2–1.8 mm (noise and soft tissue),
-#: root-5/6, which follow the mouth, 4.6 and 5.2 mm.
+#: Default largest spread (mm, p95 − p5 of smoothed distances) of a marker counted as rigid.
+#: On Facial-Sing.c3d the four rigid root markers score 1.2–1.8 mm (slow wobble of the
+#: head rig), root-5/6, which follow the mouth, 4.5 and 5.1 mm; the demo's rigid head
+#: markers with 0.5 mm noise score 1.0 mm.
 RIGID_SPREAD_MM = 2.5
 
 #: How the rigid set was chosen, as recorded in the JSON and the stabilised metadata.
@@ -86,25 +88,61 @@ def pool_frames(takes: Sequence[np.ndarray], max_frames: int = 2000) -> np.ndarr
     return np.concatenate(out, axis=0)
 
 
-def distance_spreads(positions: np.ndarray, idx: Sequence[int] | np.ndarray) -> np.ndarray:
+def _moving_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Centred moving mean along axis 0 ignoring NaN; NaN where the sample is NaN or fewer
+    than half the window is valid. Vectorised with cumulative sums."""
+    if window <= 1 or x.shape[0] == 0:
+        return x
+    ok = np.isfinite(x)
+    zero = np.zeros((1, *x.shape[1:]))
+    csum = np.concatenate([zero, np.cumsum(np.where(ok, x, 0.0), axis=0)])
+    cnt = np.concatenate([zero, np.cumsum(ok, axis=0)])
+    f, h = x.shape[0], window // 2
+    lo = np.clip(np.arange(f) - h, 0, f)
+    hi = np.clip(np.arange(f) + h + 1, 0, f)
+    n = cnt[hi] - cnt[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (csum[hi] - csum[lo]) / n
+    return np.where(ok & (n >= (window + 1) // 2), mean, np.nan)
+
+
+def distance_spreads(
+    takes: np.ndarray | Sequence[np.ndarray],
+    idx: Sequence[int] | np.ndarray,
+    *,
+    smooth: int = 5,
+) -> np.ndarray:
     """Pairwise distance spreads of markers ``idx``: p95 − p5 of each distance over frames.
+
+    Each take's distance series is first smoothed by a centred moving mean over ``smooth``
+    consecutive frames, so that white marker noise (the demo's 0.5 mm per coordinate alone
+    gives a p95 − p5 of 2.3 mm) does not count as motion, while a marker that slides with
+    the mouth over tenths of a second keeps its full range. Frames of all takes are then
+    pooled (distances are pose-invariant).
 
     Parameters
     ----------
-    positions : ndarray, shape (n_frames, n_markers, 3)
+    takes : ndarray (n_frames, n_markers, 3), or a sequence of them (same markers)
         mm, NaN where occluded (a frame missing either marker does not count for the pair).
     idx : sequence of int, length k
+    smooth : int
+        Moving-mean window in frames (1: none).
 
     Returns
     -------
     ndarray, shape (k, k)
         mm; NaN on the diagonal and for pairs never seen together.
     """
-    p = np.asarray(positions, dtype=np.float64)[:, np.asarray(idx, dtype=np.int64)]
-    d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)  # (f, k, k)
+    takes = [takes] if isinstance(takes, np.ndarray) else list(takes)
+    idx = np.asarray(idx, dtype=np.int64)
+    d = []
+    for t in takes:
+        p = np.asarray(t, dtype=np.float64)[:, idx]
+        d.append(_moving_mean(np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1),
+                              smooth))  # (f, k, k)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        lo, hi = np.nanpercentile(d, [5, 95], axis=0)
+        lo, hi = np.nanpercentile(np.concatenate(d), [5, 95], axis=0)
     spread = hi - lo
     np.fill_diagonal(spread, np.nan)
     return spread
@@ -119,7 +157,7 @@ def _marker_spread(pair: np.ndarray, keep: np.ndarray) -> np.ndarray:
 
 
 def rigidity_check(
-    positions: np.ndarray,
+    positions: np.ndarray | Sequence[np.ndarray],
     idx: Sequence[int] | np.ndarray,
     *,
     rigid_spread_mm: float = RIGID_SPREAD_MM,
@@ -135,7 +173,7 @@ def rigidity_check(
 
     Parameters
     ----------
-    positions : ndarray, shape (n_frames, n_markers, 3)
+    positions : ndarray, shape (n_frames, n_markers, 3), or a sequence of them (takes)
         mm, NaN where occluded; any head pose (distances are pose-invariant).
     idx : sequence of int, length k >= min_rigid
         The candidate rigid markers (columns of ``positions``).
@@ -291,7 +329,7 @@ def head_frame(
     notes: list[str] = []
     dropped: list[str] = []
     if head.size >= 3:
-        keep, spread = rigidity_check(pool, head, rigid_spread_mm=rigid_spread_mm)
+        keep, spread = rigidity_check(sampled, head, rigid_spread_mm=rigid_spread_mm)
         rigid = head[keep]
         spreads = {labels[i]: float(s) for i, s in zip(head, spread, strict=True)}
         for i, s, k in zip(head, spread, keep, strict=True):
@@ -311,7 +349,7 @@ def head_frame(
     else:
         rigid = choose_rigid_markers(sampled, n=min(n_rigid, pool.shape[1]),
                                      quantiles=(5.0, 95.0))
-        pair = distance_spreads(pool, rigid)
+        pair = distance_spreads(sampled, rigid)
         spread = _marker_spread(pair, np.ones(rigid.size, dtype=bool))
         spreads = {labels[i]: float(s) for i, s in zip(rigid, spread, strict=True)}
         notes.append(
