@@ -219,3 +219,16 @@ def test_cli_stabilise_refuses_a_bad_head_frame(rng, tmp_path, capsys, text, pro
                  str(bad), "--out", str(tmp_path / "x.parquet")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(bad) in err[0] and problem in err[0]
+
+
+def test_nanpercentiles_equals_numpy(rng):
+    from lsfcorpus.synthesis.stabilise import nanpercentiles
+
+    x = rng.normal(size=(301, 7, 5))
+    x[rng.random(x.shape) < 0.3] = np.nan
+    x[:, 0, 0] = np.nan  # an all-NaN column
+    x[:-1, 1, 1] = np.nan  # a single value
+    with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+        ref = np.nanpercentile(x, [5, 25, 50, 95], axis=0)
+    np.testing.assert_allclose(nanpercentiles(x, [5, 25, 50, 95]), ref, rtol=1e-12,
+                               equal_nan=True)

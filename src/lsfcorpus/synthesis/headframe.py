@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lsfcorpus.errors import InputError
-from lsfcorpus.synthesis.stabilise import choose_rigid_markers, rigid_reference
+from lsfcorpus.synthesis.stabilise import choose_rigid_markers, nanpercentiles, rigid_reference
 
 __all__ = [
     "RIGID_SPREAD_MM",
@@ -140,9 +140,7 @@ def distance_spreads(
         p = np.asarray(t, dtype=np.float64)[:, idx]
         d.append(_moving_mean(np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1),
                               smooth))  # (f, k, k)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        lo, hi = np.nanpercentile(np.concatenate(d), [5, 95], axis=0)
+    lo, hi = nanpercentiles(np.concatenate(d), [5.0, 95.0])
     spread = hi - lo
     np.fill_diagonal(spread, np.nan)
     return spread

@@ -62,6 +62,24 @@ def _nanmedian(x: np.ndarray, axis: int | None = None) -> np.ndarray:
         return np.nanmedian(x, axis=axis)
 
 
+def nanpercentiles(x: np.ndarray, q: Sequence[float]) -> np.ndarray:
+    """Percentiles along axis 0 ignoring NaN, as ``np.nanpercentile(x, q, axis=0)`` (linear
+    interpolation) but vectorised: numpy loops over the columns in Python when NaN are
+    present. Returns shape ``(len(q), *x.shape[1:])``, NaN for an all-NaN column."""
+    x = np.asarray(x, dtype=np.float64)
+    srt = np.sort(x, axis=0)  # NaN sort last
+    n = (~np.isnan(x)).sum(axis=0)
+    out = np.empty((len(q), *x.shape[1:]))
+    for j, qj in enumerate(q):
+        pos = np.maximum(n - 1, 0) * (float(qj) / 100.0)
+        lo = np.floor(pos).astype(np.int64)
+        hi = np.minimum(lo + 1, np.maximum(n - 1, 0))
+        vlo = np.take_along_axis(srt, lo[None], axis=0)[0]
+        vhi = np.take_along_axis(srt, hi[None], axis=0)[0]
+        out[j] = np.where(n > 0, vlo + (vhi - vlo) * (pos - lo), np.nan)
+    return out
+
+
 def _missing(pos: np.ndarray) -> np.ndarray:
     """(f, m) bool: marker missing in frame (any coordinate NaN)."""
     return np.isnan(pos).any(axis=-1)
@@ -219,10 +237,8 @@ def choose_rigid_markers(
     for pos in takes:
         p = pos[:, cand]
         d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)  # (f, c, c)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            hi, lo = np.nanpercentile(d, [quantiles[1], quantiles[0]], axis=0)
-        strain.append((hi - lo) / np.maximum(_nanmedian(d, axis=0), 1e-9))
+        lo, hi, med = nanpercentiles(d, [quantiles[0], quantiles[1], 50.0])
+        strain.append((hi - lo) / np.maximum(med, 1e-9))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         spread = np.nanmax(np.stack(strain), axis=0)
