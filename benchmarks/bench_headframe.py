@@ -15,11 +15,19 @@ its mode) in three arms:
 
 It prints the median marker residual (mm, over all solved frames of the actor) of each arm
 and the ratio no-head / head; the target is a ratio <= 1.5. Exit 1 when it is missed.
+
+With ``--workflow DIR`` it instead builds two small studies in DIR (2 actors, joy and
+anger, ``duration_scale`` 0.15): ``head`` (the demo as written) and ``nohead`` (its takes
+as TRC without head markers, a marker map without them), runs the whole workflow on each
+(``snakemake --cores 2``, a few minutes each) and prints the median marker residual of the
+solve outputs and the frame accuracies of ``reports/metrics.json``; targets: residual within
+1.5x, leave-one-actor-out (SE takes) HMM accuracy within 0.03.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
 import tempfile
 import time
@@ -98,13 +106,91 @@ def measure(demo: Path, work: Path) -> list[dict]:
     return rows
 
 
+#: The small study of ``--workflow`` (the test suite's TINY config).
+STUDY = {
+    "captures": "demo/captures", "rig": "demo/rig", "marker_map": "demo/marker_map.csv",
+    "emotions": ["joy", "anger"], "seed": 11,
+    "demo": {"out": "demo", "n_actors": 2, "duration_scale": 0.15},
+    "segment": {"n_mix": 3, "n_iter": 15}, "train": {"n_mix": 3, "n_seeds": 1, "n_iter": 15},
+}
+
+
+def workflow_study(work: Path) -> dict:
+    """Run the workflow on ``work`` (holding my.yaml and demo/); residual and accuracies."""
+    import json
+
+    from lsfcorpus.io.tables import read_table
+
+    bin_dir = Path(sys.executable).parent
+    repo = Path(__file__).resolve().parents[1]
+    t0 = time.perf_counter()
+    proc = subprocess.run([str(bin_dir / "snakemake"), "--snakefile", str(repo / "Snakefile"),
+                           "--directory", str(work), "--configfile", str(work / "my.yaml"),
+                           "--cores", "2"], capture_output=True, text=True)
+    if proc.returncode:
+        raise SystemExit(f"workflow failed in {work}:\n{proc.stderr[-3000:]}")
+    res, mode = [], None
+    for f in sorted((work / "results/solve").rglob("*.parquet")):
+        df, meta = read_table(f)
+        res.append(df["marker_rmse_mm"].to_numpy()[df["valid"].to_numpy(bool)])
+        mode = meta["params"].get("mode")
+    metrics = json.loads((work / "reports/metrics.json").read_text())["results"]
+    acc = {k: {a: v[a]["frame"]["accuracy"] for a in ("hmm", "discriminative") if a in v}
+           for k, v in metrics.items()}
+    rigid = sorted({tuple(json.loads(h.read_text())["rigid_markers"])
+                    for h in (work / "results/headframe").glob("*.json")})
+    return {"median_mm": float(np.nanmedian(np.concatenate(res))), "accuracy": acc,
+            "mode": mode, "rigid": rigid, "seconds": time.perf_counter() - t0}
+
+
+def run_workflows(root: Path) -> int:
+    """The ``--workflow`` comparison (module docstring)."""
+    import shutil
+
+    import yaml
+
+    from lsfcorpus.demo.captures import generate_demo
+    from lsfcorpus.io.markermap import write_marker_map
+
+    head, nohead = root / "head", root / "nohead"
+    for p in (head, nohead):
+        shutil.rmtree(p, ignore_errors=True)
+    head.mkdir(parents=True)
+    (head / "my.yaml").write_text(yaml.safe_dump(STUDY))
+    d = STUDY["demo"]
+    generate_demo(head / "demo", seed=STUDY["seed"], n_actors=d["n_actors"],
+                  emotions=tuple(STUDY["emotions"]), duration_scale=d["duration_scale"],
+                  progress=False)
+    shutil.copytree(head, nohead)
+    mm = read_marker_map(nohead / "demo/marker_map.csv")
+    write_marker_map(nohead / "demo/marker_map.csv", mm.face())
+    for c3d in sorted((nohead / "demo/captures").rglob("*.c3d")):
+        write_trc(c3d.with_suffix(".trc"), read_c3d(c3d).select(list(mm.face().markers)))
+        c3d.unlink()
+    a, b = workflow_study(head), workflow_study(nohead)
+    for name, r in (("head markers (C3D)", a), ("no head markers (TRC)", b)):
+        print(f"{name}: solve mode {r['mode']}, median marker residual {r['median_mm']:.3f} mm, "
+              f"frame accuracy {r['accuracy']}, rigid sets {r['rigid']}, {r['seconds']:.0f} s")
+    ratio = b["median_mm"] / a["median_mm"]
+    loao = "leave_one_actor_out"
+    gap = abs(b["accuracy"][loao]["hmm"] - a["accuracy"][loao]["hmm"])
+    ok = ratio <= 1.5 and gap <= 0.03
+    print(f"residual ratio {ratio:.2f} (target <= 1.5), SE (leave-one-actor-out) HMM accuracy "
+          f"gap {gap:.3f} (target <= 0.03): {'PASS' if ok else 'FAIL'}")
+    return 0 if ok else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None, help="work folder (default: a temporary one)")
+    ap.add_argument("--workflow", default=None, metavar="DIR",
+                    help="compare full workflow runs in DIR instead (minutes)")
     ap.add_argument("--n-actors", type=int, default=1)
     ap.add_argument("--scale", type=float, default=0.15, help="demo duration_scale")
     ap.add_argument("--seed", type=int, default=11)
     args = ap.parse_args(argv)
+    if args.workflow:
+        return run_workflows(Path(args.workflow))
     from lsfcorpus.demo.captures import generate_demo
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -7,9 +7,10 @@ Stabilisation (issue 3 §1) removes the rigid head motion frame by frame with a 
 least-squares rigid fit (:func:`kabsch`) of a rigid marker subset (the marker map's
 ``head`` markers, or :func:`choose_rigid_markers`) to a *reference pose*.
 
-The reference pose is a property of the rigid marker set, not of the take, so that every
-take of one actor lands in the same head-fixed frame although each take is processed
-alone (no cross-take pass):
+The reference pose is a property of the rigid marker set, not of the take. In the workflow
+it is built once per actor from all its takes, with one rigidity-checked rigid set
+(:mod:`lsfcorpus.synthesis.headframe`, passed as ``stabilise(..., reference=...)``); a take
+stabilised alone builds it from its own frames, the same way:
 
 1. *Shape*: the generalised-Procrustes mean shape of the rigid markers over the take's
    frames (alternate: fit every frame to the current mean; take the per-coordinate median
