@@ -7,9 +7,10 @@ Stabilisation (issue 3 §1) removes the rigid head motion frame by frame with a 
 least-squares rigid fit (:func:`kabsch`) of a rigid marker subset (the marker map's
 ``head`` markers, or :func:`choose_rigid_markers`) to a *reference pose*.
 
-The reference pose is a property of the rigid marker set, not of the take, so that every
-take of one actor lands in the same head-fixed frame although each take is processed
-alone (no cross-take pass):
+The reference pose is a property of the rigid marker set, not of the take. In the workflow
+it is built once per actor from all its takes, with one rigidity-checked rigid set
+(:mod:`lsfcorpus.synthesis.headframe`, passed as ``stabilise(..., reference=...)``); a take
+stabilised alone builds it from its own frames, the same way:
 
 1. *Shape*: the generalised-Procrustes mean shape of the rigid markers over the take's
    frames (alternate: fit every frame to the current mean; take the per-coordinate median
@@ -29,6 +30,7 @@ margins (``frame_margins``) so a caller can check them.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +61,24 @@ def _nanmedian(x: np.ndarray, axis: int | None = None) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         return np.nanmedian(x, axis=axis)
+
+
+def nanpercentiles(x: np.ndarray, q: Sequence[float]) -> np.ndarray:
+    """Percentiles along axis 0 ignoring NaN, as ``np.nanpercentile(x, q, axis=0)`` (linear
+    interpolation) but vectorised: numpy loops over the columns in Python when NaN are
+    present. Returns shape ``(len(q), *x.shape[1:])``, NaN for an all-NaN column."""
+    x = np.asarray(x, dtype=np.float64)
+    srt = np.sort(x, axis=0)  # NaN sort last
+    n = (~np.isnan(x)).sum(axis=0)
+    out = np.empty((len(q), *x.shape[1:]))
+    for j, qj in enumerate(q):
+        pos = np.maximum(n - 1, 0) * (float(qj) / 100.0)
+        lo = np.floor(pos).astype(np.int64)
+        hi = np.minimum(lo + 1, np.maximum(n - 1, 0))
+        vlo = np.take_along_axis(srt, lo[None], axis=0)[0]
+        vhi = np.take_along_axis(srt, hi[None], axis=0)[0]
+        out[j] = np.where(n > 0, vlo + (vhi - vlo) * (pos - lo), np.nan)
+    return out
 
 
 def _missing(pos: np.ndarray) -> np.ndarray:
@@ -151,11 +171,12 @@ def _apply(R: np.ndarray, t: np.ndarray, positions: np.ndarray) -> np.ndarray:
 
 
 def choose_rigid_markers(
-    positions: np.ndarray,
+    positions: np.ndarray | Sequence[np.ndarray],
     n: int = 6,
     *,
     min_visible: float = 0.9,
     max_frames: int = 2000,
+    quantiles: tuple[float, float] = (25.0, 75.0),
 ) -> np.ndarray:
     """Pick the subset of markers that move least relative to each other.
 
@@ -168,28 +189,42 @@ def choose_rigid_markers(
     are left (deterministic). On Facial-Sing.c3d, from all 37 markers, this picks exactly
     the six ``root-*`` head markers.
 
+    Several takes of one actor (a sequence of arrays, same markers) give one subset for all
+    of them: a pair's strain is then its largest strain over the takes, so a marker that
+    moves in any take is not rigid; visibility is counted over all takes.
+
     Parameters
     ----------
-    positions : ndarray, shape (n_frames, n_markers, 3)
+    positions : ndarray, shape (n_frames, n_markers, 3), or a sequence of them
         mm, NaN where occluded (any head-motion state: distances are pose-invariant).
     n : int
         Number of markers to keep (at least 3).
     min_visible : float
         Minimum fraction of frames a candidate marker must be visible in.
     max_frames : int
-        At most this many evenly spaced frames are used for the statistics.
+        At most this many evenly spaced frames are used for the statistics (shared by the
+        takes, at least 200 per take).
+    quantiles : (float, float)
+        Percentiles whose range is the robust spread of a distance. The default
+        inter-quartile range ignores motion in fewer than ~25 % of the frames; frames pooled
+        from many takes (one head frame per actor) use (5, 95), so that a marker moving in
+        one take only is not called rigid.
 
     Returns
     -------
     idx : ndarray of int64, shape (n,)
         Marker indices, ascending.
     """
-    pos = _check_positions(positions)
+    takes = [positions] if isinstance(positions, np.ndarray) else list(positions)
+    takes = [_check_positions(t) for t in takes]
     if n < 3:
         raise ValueError(f"need at least 3 rigid markers, got n={n}")
-    if pos.shape[0] > max_frames:
-        pos = pos[np.linspace(0, pos.shape[0] - 1, max_frames).round().astype(np.int64)]
-    vis = (~_missing(pos)).mean(axis=0)
+    if not takes or any(t.shape[1] != takes[0].shape[1] for t in takes):
+        raise ValueError("give one or more takes with the same markers")
+    per_take = max(max_frames // len(takes), 200)
+    takes = [t[np.linspace(0, t.shape[0] - 1, per_take).round().astype(np.int64)]
+             if t.shape[0] > per_take else t for t in takes]
+    vis = (~_missing(np.concatenate(takes))).mean(axis=0)
     cand = np.nonzero(vis >= min_visible)[0]
     if cand.size < n:
         raise InputError(
@@ -199,11 +234,16 @@ def choose_rigid_markers(
             "name head markers in the marker map (role 'head') or lower the number of rigid "
             "markers",
         )
-    p = pos[:, cand]
-    d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)  # (f, c, c)
-    q75, q25 = np.nanpercentile(d, [75, 25], axis=0)
-    med = _nanmedian(d, axis=0)
-    spread = (q75 - q25) / np.maximum(med, 1e-9)
+    strain = []
+    for pos in takes:
+        p = pos[:, cand]
+        d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)  # (f, c, c)
+        lo, hi, med = nanpercentiles(d, [quantiles[0], quantiles[1], 50.0])
+        strain.append((hi - lo) / np.maximum(med, 1e-9))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        spread = np.nanmax(np.stack(strain), axis=0)
+    spread = np.where(np.isnan(spread), np.inf, spread)  # a pair never seen together
     keep = np.ones(cand.size, dtype=bool)
     while keep.sum() > n:
         sub = spread[np.ix_(keep, keep)]
@@ -350,6 +390,7 @@ def stabilise(
     n_rigid: int = 6,
     robust: bool = True,
     n_iter: int = 10,
+    reference: np.ndarray | None = None,
 ) -> Stabilised:
     """Remove rigid head motion frame by frame (issue 3 §1).
 
@@ -367,6 +408,10 @@ def stabilise(
         mislabelled rigid marker does not tilt the head. Exact data is unaffected.
     n_iter : int
         Maximum generalised-Procrustes alternations for the reference shape.
+    reference : ndarray, shape (k, 3), optional
+        Reference shape of the rigid markers in its canonical frame, mm: the actor's head
+        frame (:func:`lsfcorpus.synthesis.headframe.head_frame`), so that every take of the
+        actor lands in the same frame. Default: the take's own :func:`rigid_reference`.
 
     Returns
     -------
@@ -385,7 +430,16 @@ def stabilise(
         if idx.min() < 0 or idx.max() >= pos.shape[1] or np.unique(idx).size != idx.size:
             raise ValueError(f"rigid_idx must be distinct indices in 0..{pos.shape[1] - 1}")
     rig = pos[:, idx]
-    ref, margins = rigid_reference(rig, n_iter=n_iter)
+    if (~_missing(rig)).sum(axis=1).max(initial=0) < 3:
+        raise InputError(None, "rigid markers", "no frame shows 3 or more rigid markers",
+                         "choose rigid (head) markers that are visible in the take")
+    if reference is None:
+        ref, margins = rigid_reference(rig, n_iter=n_iter)
+    else:
+        ref = np.asarray(reference, dtype=np.float64)
+        if ref.shape != (idx.size, 3):
+            raise ValueError(f"reference must be ({idx.size}, 3), got {ref.shape}")
+        margins = canonical_frame(ref)[2]
     R, t = kabsch(rig, ref)
     if robust:
         for _ in range(2):
