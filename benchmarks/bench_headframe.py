@@ -68,8 +68,9 @@ def synthesis_residual(
     rt = fit_retarget(ref.pose[face], rig.neutral[vf])
     G = thinshell_gram(rig.neutral, rig.faces, rig.deltas, vf, 1.0, 1.0)
     res = []
-    for p in filled.values():
-        out = solve_frames(rt(p[:, face]), rig.neutral[vf], rig.deltas[:, vf], G, SolveParams())
+    for name, p in filled.items():
+        out = solve_frames(rt(p[:, face]), rig.neutral[vf], rig.deltas[:, vf], G, SolveParams(),
+                           rate=takes[name].rate)
         res.append(out.residual_mm[out.valid])
     return {"median_mm": float(np.nanmedian(np.concatenate(res))), "rigid": sorted(rigid),
             "mode": SolveParams().mode}

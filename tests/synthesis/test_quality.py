@@ -57,14 +57,16 @@ def test_compare_modes_table(take, toy):
 
     G = thinshell_gram(v, f, deltas, markers)
     df, results = compare_modes("t1", targets, rest, basis, G, SolveParams(), X_true=X,
-                                return_results=True)
+                                return_results=True, rate=100.0)
     assert list(df["mode"]) == list(MODES) and set(results) == set(MODES)
+    # Without a frame rate the temporal mode cannot run and is left out, not failed.
+    assert "temporal" not in set(compare_modes("t1", targets, rest, basis, G, SolveParams())["mode"])
     assert {"take", "coef_rmse", "marker_residual_mm", "fraction_outside",
             "thinshell_energy", "solve_s", "iterations_mean"} <= set(df.columns)
     none = df.set_index("mode").loc["none"]
     assert none["coef_rmse"] < 1e-6  # noiseless: plain least squares is exact
-    no_g = compare_modes("t1", targets, rest, basis, None, SolveParams())
-    assert list(no_g["mode"]) == ["bounds", "box", "none"]
+    no_g = compare_modes("t1", targets, rest, basis, None, SolveParams(), rate=100.0)
+    assert list(no_g["mode"]) == ["sparse", "temporal", "bounds", "box", "none"]
     assert peak_frame(X) == int(np.argmax(X.sum(axis=1)))
 
 

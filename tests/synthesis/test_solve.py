@@ -11,10 +11,15 @@ from scipy.optimize import lsq_linear, minimize
 
 from lsfcorpus.errors import InputError
 from lsfcorpus.synthesis.solve import (
+    MODES,
     SolveParams,
     bounds_energy,
+    frame_objective,
     objective_scales,
+    roughness_energy,
     solve_frames,
+    take_objective,
+    temporal_chains,
 )
 from lsfcorpus.synthesis.thinshell import thinshell_gram
 
@@ -69,7 +74,9 @@ def test_noiseless_markers_give_back_known_coefficients(problem, rng):
     targets = rest + np.einsum("fb,bmc->fmc", X, basis)
     targets[rng.random(targets.shape[:2]) < 0.1] = np.nan
     for p in (SolveParams(mode="none"),
-              SolveParams(mode="both", alpha_bounds=0.0, alpha_thinshell=0.0, ridge=0.0)):
+              SolveParams(mode="paper", alpha_bounds=0.0, alpha_thinshell=0.0, ridge=0.0),
+              SolveParams(mode="sparse", tikhonov=0.0, l1=0.0, ridge=0.0, l_inf=-1.0,
+                          l_sup=2.0)):
         res = solve_frames(targets, rest, basis, G, p)
         assert res.valid.all() and res.converged.all()
         assert np.abs(res.X - X).max() < 1e-6, p.mode
@@ -106,7 +113,7 @@ def test_box_matches_lsq_linear(problem):
     assert ((res.X == 0.0) | (res.X == 1.0)).mean() > 0.1
 
 
-@pytest.mark.parametrize("mode", ["bounds", "thinshell", "both"])
+@pytest.mark.parametrize("mode", ["bounds", "thinshell", "paper"])
 def test_smooth_modes_match_a_tightly_converged_scipy_minimum(problem, mode):
     rest, basis, G, _, targets = problem
     p = SolveParams(mode=mode, s=0.05, alpha_bounds=0.05, alpha_thinshell=0.1)
@@ -128,10 +135,10 @@ def test_modes_behave_as_the_paper_says(problem):
     """Bounds keep coefficients near [0, 1]; thin-shell only does not."""
     rest, basis, G, _, targets = problem
     frac = {}
-    for mode in ("none", "bounds", "thinshell", "both"):
+    for mode in ("none", "bounds", "thinshell", "paper"):
         X = solve_frames(targets, rest, basis, G, SolveParams(mode=mode)).X
         frac[mode] = np.mean((X < -0.05) | (X > 1.05))
-    assert frac["bounds"] < frac["thinshell"] and frac["both"] < frac["thinshell"]
+    assert frac["bounds"] < frac["thinshell"] and frac["paper"] < frac["thinshell"]
     assert frac["none"] > 0.05
 
 
@@ -151,7 +158,7 @@ def test_too_few_markers_gives_nan_not_invented_values(problem):
     t = targets.copy()
     t[3, :-2] = np.nan  # 2 markers left
     t[4] = np.nan
-    res = solve_frames(t, rest, basis, G, SolveParams())
+    res = solve_frames(t, rest, basis, G, SolveParams(), rate=100.0)
     for i in (3, 4):
         assert not res.valid[i] and np.isnan(res.X[i]).all() and np.isnan(res.residual_mm[i])
         assert res.iterations[i] == 0 and not res.converged[i]
@@ -159,20 +166,21 @@ def test_too_few_markers_gives_nan_not_invented_values(problem):
     m = rest.shape[0]
     assert SolveParams(min_visible=0.5).min_markers(m) == int(np.ceil(0.5 * m))
     assert SolveParams(min_visible=2).min_markers(m) == 2
-    assert solve_frames(t, rest, basis, G, SolveParams(min_visible=2)).valid[3]
+    assert solve_frames(t, rest, basis, G, SolveParams(min_visible=2), rate=100.0).valid[3]
 
 
 def test_residual_is_the_rms_marker_distance(problem):
     rest, basis, G, _, targets = problem
-    res = solve_frames(targets, rest, basis, G, SolveParams())
+    res = solve_frames(targets, rest, basis, G, SolveParams(), rate=100.0)
     pred = rest + np.einsum("fb,bmc->fmc", res.X, basis)
     d = np.linalg.norm(targets - pred, axis=-1)
     np.testing.assert_allclose(res.residual_mm, np.sqrt(np.nanmean(d**2, axis=1)), rtol=1e-9)
 
 
-def test_warm_start_and_thread_count_do_not_change_the_optimum(problem):
+@pytest.mark.parametrize("mode", ["paper", "sparse"])
+def test_warm_start_and_thread_count_do_not_change_the_optimum(problem, mode):
     rest, basis, G, _, targets = problem
-    p = SolveParams(tol=1e-9)
+    p = SolveParams(mode=mode, tol=1e-9)
     a = solve_frames(targets, rest, basis, G, p).X
     b = solve_frames(targets, rest, basis, G, replace(p, warm_start=False)).X
     n = numba.get_num_threads()
@@ -198,7 +206,12 @@ def test_parameters_are_validated(problem):
     with pytest.raises(InputError, match="thin-shell"):
         solve_frames(targets, rest, basis, None, SolveParams(mode="thinshell"))
     with pytest.raises(ValueError, match="basis"):
-        solve_frames(targets, rest, basis[:, :3], G, SolveParams())
+        solve_frames(targets, rest, basis[:, :3], G, SolveParams(mode="sparse"))
+    with pytest.raises(InputError, match="frame rate"):
+        solve_frames(targets, rest, basis, G, SolveParams(mode="temporal"))
+    with pytest.raises(InputError, match="l1"):
+        SolveParams(mode="sparse", l1=0.1, l_inf=-0.5)
+    assert SolveParams(mode="both").mode == "paper"  # the former name still works
     assert bounds_energy(np.zeros(2), 0.0, 1.0, 0.5) == pytest.approx(2 * (1 + np.exp(-2)))
 
 
@@ -213,8 +226,8 @@ T = rest + (X @ basis.reshape(45, -1)).reshape(4000, 55, 3) + rng.normal(0, 0.5,
 T[rng.random((4000, 55)) < 0.03] = np.nan
 A = rng.normal(size=(45, 45))
 h = hashlib.sha256()
-for mode in ("both", "box"):
-    r = solve_frames(T, rest, basis, A @ A.T / 45, SolveParams(mode=mode))
+for mode in ("paper", "box", "sparse", "temporal"):
+    r = solve_frames(T, rest, basis, A @ A.T / 45, SolveParams(mode=mode), rate=200.0)
     h.update(r.X.tobytes() + r.residual_mm.tobytes())
 print(h.hexdigest())
 """
@@ -237,3 +250,86 @@ def test_results_do_not_depend_on_whether_numbas_cache_existed(tmp_path):
         for _ in range(2)
     )
     assert first == second
+
+
+def _projected_gradient(x, g, lo, hi, eps=1e-10):
+    """The KKT residual of min J under lo <= x <= hi: the gradient with the components that
+    push against an active bound removed."""
+    return np.where(x <= lo + eps, np.minimum(g, 0.0), np.where(x >= hi - eps,
+                                                                  np.maximum(g, 0.0), g))
+
+
+@pytest.mark.parametrize("mode", [m for m in MODES if m not in ("none", "temporal")])
+def test_kernels_minimise_the_named_frame_objective(problem, mode):
+    """The compiled kernels' solutions satisfy the optimality conditions of
+    :func:`frame_objective` (the numpy statement of each mode's energy) on random frames."""
+    rest, basis, G, _, targets = problem
+    p = SolveParams(mode=mode, tikhonov=0.05, l1=0.01, s=0.05, alpha_bounds=0.05)
+    res = solve_frames(targets, rest, basis, G, p)
+    assert res.converged.all()
+    kappa, g_scale = objective_scales(basis, G)
+    hard = mode in ("box", "sparse")
+    for i in range(targets.shape[0]):
+        dm, Dv = _rows(targets[i], rest, basis)
+        _, grad, _ = frame_objective(res.X[i], dm, Dv, G, p, kappa, g_scale)
+        if hard:
+            grad = _projected_gradient(res.X[i], grad, p.l_inf, p.l_sup)
+            assert res.X[i].min() >= p.l_inf and res.X[i].max() <= p.l_sup
+        assert np.abs(grad).max() < 1e-6, (mode, i)
+
+
+def test_temporal_reaches_the_optimum_of_the_take_objective(problem):
+    """ADMM over the take against the KKT conditions of :func:`take_objective` and against
+    scipy's L-BFGS-B on the same objective; gaps and invalid frames do not break it."""
+    rest, basis, _, _, targets = problem
+    t = targets.copy()
+    t[10:13] = np.nan  # a short invalid run: bridged by the chain
+    p = SolveParams(mode="temporal", tikhonov=0.05, l1=0.01, temporal_s=0.03, admm_tol=1e-8,
+                    admm_iter=20000)
+    res = solve_frames(t, rest, basis, None, p, rate=100.0)
+    assert res.converged[res.valid].all() and np.isnan(res.X[10:13]).all()
+    assert not res.valid[10:13].any() and res.valid.sum() == len(t) - 3
+    # The optimum over every frame, the invalid ones being free (no data term).
+    bridged = solve_frames(t, rest, basis, None, replace(p, bridge_invalid=True), rate=100.0)
+    X = bridged.X
+    assert np.isfinite(X).all()
+    J, grad = take_objective(X, t, rest, basis, None, p, 100.0)
+    assert np.abs(_projected_gradient(X, grad, 0.0, 1.0)).max() < 1e-5
+    b = basis.shape[0]
+
+    def fun(z):
+        J, g = take_objective(z.reshape(-1, b), t, rest, basis, None, p, 100.0)
+        return J, g.ravel()
+
+    ref = minimize(fun, np.clip(X, 0, 1).ravel() * 0.5, jac=True, method="L-BFGS-B",
+                   bounds=[(0.0, 1.0)] * X.size,
+                   options={"maxiter": 50000, "ftol": 1e-16, "gtol": 1e-12, "maxcor": 30})
+    assert J <= ref.fun + 1e-7 * abs(ref.fun)
+    np.testing.assert_allclose(X, ref.x.reshape(-1, b), atol=2e-4)
+    # Smoother than the per-frame solve of the same frames, by a wide margin.
+    sparse = solve_frames(t, rest, basis, None, replace(p, mode="sparse"), rate=100.0).X
+    ok = slice(13, None)
+    assert roughness_energy(res.X[ok], 0.03, 100.0) < 0.2 * roughness_energy(sparse[ok], 0.03,
+                                                                           100.0)
+
+
+def test_temporal_chains_cut_only_at_long_gaps():
+    valid = np.ones(100, bool)
+    valid[[0, 1]] = False
+    valid[20:23] = False      # 3 frames: bridged at 100 Hz with a 0.25 s limit
+    valid[50:80] = False      # 30 frames = 0.3 s: cut
+    starts, ends = temporal_chains(valid, 100.0, 0.25)
+    assert starts.tolist() == [2, 80] and ends.tolist() == [50, 100]
+
+
+def test_default_is_neutral_at_rest_and_the_paper_mode_is_not(rng):
+    """Markers at the rest pose plus 0.5 mm noise: the default solve stays at rest (sum of
+    coefficients well below 0.5); eq. 4 as written pushes every coefficient off zero."""
+    v = rng.normal(size=(55, 3)) * np.array([60.0, 80.0, 30.0])
+    basis = rng.normal(size=(30, 55, 3)) * np.exp(-rng.uniform(0, 3, (30, 55, 1))) * 5.0
+    T = v + rng.normal(scale=0.5, size=(400, 55, 3))
+    default = solve_frames(T, v, basis, None, SolveParams(), rate=200.0).X
+    paper = solve_frames(T, v, basis, np.eye(30), SolveParams(mode="paper"), rate=200.0).X
+    rest_default, rest_paper = default.sum(axis=1).mean(), paper.sum(axis=1).mean()
+    assert rest_default < 0.5 and rest_paper > 1.0 and rest_paper > 5 * rest_default
+    assert (default > 0.02).sum(axis=1).mean() < 5 < 20 < (paper > 0.02).sum(axis=1).mean()

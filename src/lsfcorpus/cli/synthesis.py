@@ -108,7 +108,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
                    help="solve mode; temporal_s is cross-validated only for 'temporal'")
     _solve_args(p)
-    p.add_argument("--folds", type=int, default=5, help="marker (and frame) folds")
+    p.add_argument("--folds", type=int, default=10, help="marker (and frame) folds")
     p.add_argument("--frames", type=int, default=600,
                    help="frames of the per-frame search (a regular subsample of the takes)")
     p.add_argument("--temporal-frames", type=int, default=1000,

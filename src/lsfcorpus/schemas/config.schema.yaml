@@ -91,18 +91,21 @@ properties:
     properties:
       mode: {type: string, enum: [temporal, sparse, paper, both, bounds, thinshell, box, none], default: temporal, description: "Solve mode (regularisation energies used); the report compares every mode on every take."}
       tikhonov:
+        type: [number, string]
         oneOf: [{type: number, minimum: 0}, {type: string, enum: [auto]}]
         default: auto
         description: "Tikhonov strength toward 0 (sparse, temporal), in units of the data term. auto: chosen per actor by leave-markers-out cross-validation (results/strengths/<actor>.json)."
       l1:
+        type: [number, string]
         oneOf: [{type: number, minimum: 0}, {type: string, enum: [auto]}]
         default: auto
         description: "l1 sparsity strength (sparse, temporal), in units of the data term. auto: cross-validated with tikhonov."
       temporal_s:
+        type: [number, string]
         oneOf: [{type: number, minimum: 0}, {type: string, enum: [auto]}]
         default: auto
         description: "Roughness time constant tau of the temporal mode, s (penalty (tau*rate)^4 on second differences: a cut-off near 1/(2 pi tau) Hz). auto: chosen per actor by held-out-frame cross-validation."
-      cv_folds: {type: integer, minimum: 2, default: 5, description: "Marker (and frame) folds of the strengths cross-validation."}
+      cv_folds: {type: integer, minimum: 2, default: 10, description: "Marker (and frame) folds of the strengths cross-validation (10: close to leaving one marker out; 5 biases the choice toward stronger priors, measured on Facial-Sing: median residual 1.72 mm against 1.57 mm)."}
       cv_frames: {type: integer, minimum: 50, default: 600, description: "Frames of the per-frame strengths search: a regular subsample of the actor's takes."}
       cv_temporal_frames: {type: integer, minimum: 50, default: 1000, description: "Consecutive frames (of the actor's longest take) of the temporal_s search."}
       l_inf: {type: number, default: 0.0, description: Lower coefficient bound of eq. 4.}

@@ -12,7 +12,6 @@ table (:func:`mark_default`).
 
 from __future__ import annotations
 
-import inspect
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
@@ -135,10 +134,8 @@ def solve_quality(
 
 
 def _solve(targets, rest, basis, G, p: SolveParams, rate: float | None) -> SolveResult:
-    """``solve_frames``, passing the frame rate to a solver that takes one (temporal modes)."""
-    if rate is not None and "rate" in inspect.signature(solve_frames).parameters:
-        return solve_frames(targets, rest, basis, G, p, rate=rate)
-    return solve_frames(targets, rest, basis, G, p)
+    """``solve_frames`` with the take's frame rate (the temporal mode needs it)."""
+    return solve_frames(targets, rest, basis, G, p, rate=rate)
 
 
 def compare_modes(
@@ -175,7 +172,7 @@ def compare_modes(
     neutral : ndarray of bool, shape (n_frames,), optional
         Neutral frames, for ``rest_coef_sum``.
     rate : float, optional
-        Frame rate (Hz), passed to the solver when it takes one.
+        Frame rate (Hz); without it the ``temporal`` mode is skipped.
 
     Returns
     -------
@@ -187,7 +184,7 @@ def compare_modes(
     results: dict[str, SolveResult] = {}
     for mode in modes:
         p = replace(params, mode=mode)
-        if p.effective_alphas[1] > 0 and G is None:
+        if (p.effective_alphas[1] > 0 and G is None) or (mode == "temporal" and rate is None):
             continue
         t0 = time.perf_counter()
         res = _solve(targets, rest, basis, G, p, rate)

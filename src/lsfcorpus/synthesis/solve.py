@@ -90,9 +90,10 @@ residual / fraction outside [0, 1]: ``none`` 5.0 / 0.45 mm / 55 %, ``box`` 0.29 
 / 0 %, ``thinshell`` (α 0.1) 0.28 / 0.52 mm / 50 %, ``bounds`` (s 0.05, α 0.01) 0.28 /
 0.70 mm / 0 %, ``paper`` (then called ``both``) at the defaults 0.20 / 0.72 mm / 0.2 %.
 Along α_thinShell, in ``paper``, RMSE falls (0.24, 0.22, 0.20, 0.18 for 0.01, 0.03, 0.1,
-0.3) while the residual grows (0.70, 0.70, 0.72, 0.78 mm): 0.1 is the knee, not the minimum.
-Smaller α_bounds or s lower the RMSE of this synthetic truth (which lives in [0, 1] by construction) further;
-s = 0.05 and α_bounds = 0.01 keep the bounds soft (0.2 % outside) without tuning to it.
+0.3) while the residual grows (0.70, 0.70, 0.72, 0.78 mm): 0.1 is the knee, not the
+minimum. Smaller α_bounds or s lower the RMSE of this synthetic truth (which lives in [0, 1]
+by construction) further; s = 0.05 and α_bounds = 0.01 keep the bounds soft (0.2 % outside)
+without tuning to it.
 """
 
 from __future__ import annotations
@@ -1155,9 +1156,10 @@ def solve_frames(
     _ensure_disk_cache()
     lo, hi = float(params.l_inf), float(params.l_sup)
     if params.mode in ("box", *SPARSE_MODES):
+        # Warm starts do not pay in the active-set kernel (benchmarks/bench_solve.py, ICT:
+        # 19.9 iterations per frame warm, 14.8 cold), so only the smooth modes use them.
         _solve_box(Dm, Cm, vis_c, valid, D, QD, P, kappa, lo, hi, 0.5 * float(l1),
-                   int(max(params.max_iter, 4 * b)), n_chunks, params.warm_start, X, resid,
-                   iters, conv)
+                   int(max(params.max_iter, 4 * b)), n_chunks, False, X, resid, iters, conv)
         if params.mode == "temporal" and valid.sum() >= 3:
             _temporal(Dm, Cm, vis_c, valid, D, QD, kappa, params.ridge + tik, l1, tau,
                       float(rate), params, n_chunks, X, resid, iters, conv)
@@ -1178,6 +1180,40 @@ def temporal_chains(valid: np.ndarray, rate: float, gap_s: float) -> tuple[np.nd
     starts = np.concatenate([idx[:1], idx[cut + 1]]).astype(np.int64)
     ends = np.concatenate([idx[cut], idx[-1:]]).astype(np.int64) + 1
     return starts, ends
+
+
+def _admm_loop(Xs, W, U, QD, V, C, vis_s, has, D, w, p_reg, wr, same, rho, base, chains, bands,
+               n_blocks, nch, params) -> int:
+    """The ADMM iterations of :func:`_temporal` (arrays updated in place); returns the
+    iterations used, ``admm_iter + 1`` if the tolerance was not met."""
+    c0, c1 = chains
+    L0, L1, L2 = bands
+    n = Xs.shape[0]
+    grad = np.empty_like(Xs)
+    prim, dual = np.zeros(nch), np.zeros(nch)
+    lo, hi = float(params.l_inf), float(params.l_sup)
+    for it in range(1, params.admm_iter + 1):
+        _frame_grad(Xs, Xs @ QD, C, vis_s, has, D, w, float(p_reg), nch, grad)
+        if n >= 3:
+            d2 = (Xs[:-2] - 2.0 * Xs[1:-1] + Xs[2:]) * (2.0 * wr * same[:, None])
+            grad[:-2] += d2
+            grad[1:-1] -= 2.0 * d2
+            grad[2:] += d2
+        grad += rho * (Xs - W + U)
+        R = np.ascontiguousarray(grad @ V)
+        _band_solve(c0, c1, L0, L1, L2, n_blocks, R)
+        Xs -= R @ V.T
+        _box_step(Xs, W, U, lo, hi, _ADMM_RELAX, nch, prim, dual)
+        r_p, r_d = prim.max(), dual.max()
+        if max(r_p, r_d) <= params.admm_tol:
+            return it
+        # Residual balancing (Boyd et al. 2011, §3.4.1): refactoring costs O(f·b) here.
+        if it % 5 == 0 and (r_p > 5 * r_d or r_d > 5 * r_p):
+            new = float(np.clip(rho * np.sqrt(r_p / max(r_d, 1e-300)), rho / 10, rho * 10))
+            U *= rho / new
+            rho = new
+            _band_factor(c0, c1, base + rho, wr, L0, L1, L2)
+    return params.admm_iter + 1
 
 
 def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, tau, rate, params, n_chunks, X,
@@ -1225,36 +1261,15 @@ def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, tau, rate, params, n_
     Xs = np.ascontiguousarray(Xs)
     W = Xs.copy()
     U = np.zeros_like(Xs)
-    grad = np.empty_like(Xs)
     n = Xs.shape[0]
     nch = int(min(n, n_chunks))
-    prim, dual = np.zeros(nch), np.zeros(nch)
     n_blocks = int(min(b, nb.get_num_threads()))
     same = chain[:-2] == chain[2:] if n >= 3 else np.zeros(0, bool)  # triples inside a chain
-    used = params.admm_iter + 1
-    for it in range(1, params.admm_iter + 1):
-        _frame_grad(Xs, Xs @ QD, C, vis_s, has, D, w, float(p_reg), nch, grad)
-        if n >= 3:
-            d2 = (Xs[:-2] - 2.0 * Xs[1:-1] + Xs[2:]) * (2.0 * wr * same[:, None])
-            grad[:-2] += d2
-            grad[1:-1] -= 2.0 * d2
-            grad[2:] += d2
-        grad += rho * (Xs - W + U)
-        R = np.ascontiguousarray(grad @ V)
-        _band_solve(c0, c1, L0, L1, L2, n_blocks, R)
-        Xs -= R @ V.T
-        _box_step(Xs, W, U, float(params.l_inf), float(params.l_sup), _ADMM_RELAX, nch, prim,
-                  dual)
-        r_p, r_d = prim.max(), dual.max()
-        if max(r_p, r_d) <= params.admm_tol:
-            used = it
-            break
-        # Residual balancing (Boyd et al. 2011, §3.4.1): refactoring costs O(f·b) here.
-        if it % 5 == 0 and (r_p > 5 * r_d or r_d > 5 * r_p):
-            new = float(np.clip(rho * np.sqrt(r_p / max(r_d, 1e-300)), rho / 10, rho * 10))
-            U *= rho / new
-            rho = new
-            _band_factor(c0, c1, base + rho, wr, L0, L1, L2)
+    # (f, b) × (b, b) products are small: a threaded BLAS beside numba's threads only spins
+    # and contends (measured: 23 ms per iteration on 1,000 frames, against 4 ms without).
+    with threadpool_limits(limits=1, user_api="blas"):
+        used = _admm_loop(Xs, W, U, QD, V, C, vis_s, has, D, w, p_reg, wr, same, rho, base,
+                          (c0, c1), (L0, L1, L2), n_blocks, nch, params)
     keep = np.ones_like(has) if params.bridge_invalid else has
     X[sel[keep]] = W[keep]
     _residuals(Dm, vis, valid, D, X, resid)

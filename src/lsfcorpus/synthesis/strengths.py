@@ -37,7 +37,7 @@ __all__ = [
 TIKHONOV_GRID = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0)
 L1_GRID = (0.0, 1e-4, 1e-3, 1e-2)
 #: Candidate roughness time constants τ (s) of the ``temporal`` mode.
-TEMPORAL_GRID = (0.0025, 0.005, 0.01, 0.02, 0.04)
+TEMPORAL_GRID = (0.005, 0.01, 0.02, 0.04, 0.08)
 
 
 @dataclass(frozen=True)
@@ -182,7 +182,7 @@ def choose_strengths(
     tikhonov: float | None = None,
     l1: float | None = None,
     temporal_s: float | None = None,
-    n_folds: int = 5,
+    n_folds: int = 10,
     max_frames: int = 600,
     temporal_frames: int = 1000,
     seed: int = 0,
