@@ -28,7 +28,7 @@ rule segment:
     resources:
         mem_mb=2000,
     shell:
-        "{LSF} segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
+        "{LSF} --threads {threads} segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
         " --tier {params.tier} --n-states {params.n_states} --n-mix {params.n_mix}"
         " --n-iter {params.n_iter} --seed {params.seed} {params.extra} --labels {params.labels}"
         " --out {output} 2> {log}"
@@ -61,7 +61,7 @@ rule features:
     resources:
         mem_mb=1000,
     shell:
-        "{LSF} features --coefficients {input} --out {output} 2> {log}"
+        "{LSF} --threads {threads} features --coefficients {input} --out {output} 2> {log}"
 
 
 def class_train_inputs(wildcards):
@@ -89,6 +89,7 @@ rule train:
         n_iter=config["train"]["n_iter"],
         frame_step=config["train"]["frame_step"],
         smooth_s=config["train"]["smooth_s"],
+        covar_floor=config["train"]["covar_floor"],
         seed=config["seed"],
     log:
         "logs/train/{model_set}/{emotion}.log",
@@ -98,11 +99,11 @@ rule train:
         mem_mb=3000,
     threads: 1
     shell:
-        "{LSF} train --class {wildcards.emotion} neutral_{wildcards.emotion}"
+        "{LSF} --threads {threads} train --class {wildcards.emotion} neutral_{wildcards.emotion}"
         " --scaler {input.scaler} --coefficients {input.coefficients}"
         " --segments {input.segments} --n-states {params.n_states} --n-mix {params.n_mix}"
         " --n-seeds {params.n_seeds} --n-iter {params.n_iter} --frame-step {params.frame_step}"
-        " --smooth-s {params.smooth_s}"
+        " --smooth-s {params.smooth_s} --covar-floor {params.covar_floor}"
         " --seed {params.seed} --out {output.peak} {output.neutral} 2> {log}"
 
 
@@ -123,7 +124,7 @@ rule composite:
     resources:
         mem_mb=2000,
     shell:
-        "{LSF} composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
+        "{LSF} --threads {threads} composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
         " --frame-step {params.frame_step} --out {output} 2> {log}"
 
 
@@ -145,7 +146,7 @@ rule discriminative:
     resources:
         mem_mb=3000,
     shell:
-        "{LSF} train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
+        "{LSF} --threads {threads} train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
         " --segments {input.segments} --prob-out {params.prob_out}"
         " --frame-step {params.frame_step} --smooth-s {params.smooth_s} --seed {params.seed}"
         " --out {output} 2> {log}"
@@ -172,7 +173,7 @@ rule annotate:
     resources:
         mem_mb=2000,
     shell:
-        "{LSF} annotate {input.coefficients} --composite {input.composite}"
+        "{LSF} --threads {threads} annotate {input.coefficients} --composite {input.composite}"
         " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
         " --labels {params.labels} --smooth-s {params.smooth_s} --out {output} 2> {log}"
 
@@ -203,6 +204,6 @@ rule evaluate:
     resources:
         mem_mb=2000,
     shell:
-        "{LSF} evaluate {input.annotations} --segments {input.segments}"
+        "{LSF} --threads {threads} evaluate {input.annotations} --segments {input.segments}"
         " --emotions {params.emotions}"
         " --out-dir {output.folder} --metrics {output.metrics} 2> {log}"

@@ -31,7 +31,7 @@ rule corpus:
         mem_mb=4000,
     threads: 1
     shell:
-        "{LSF} corpus --coefficients {input.coefficients} --annotations {input.annotations}"
+        "{LSF} --threads {threads} corpus --coefficients {input.coefficients} --annotations {input.annotations}"
         " --gates {input.gates} --specs {params.specs} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --frames {output.frames} --segments {output.segments}"
         " 2> {log}"
@@ -61,7 +61,7 @@ rule elan:
     resources:
         mem_mb=1000,
     shell:
-        "{LSF} elan {input.annotations} {params.segments} --capture {input.capture}"
+        "{LSF} --threads {threads} elan {input.annotations} {params.segments} --capture {input.capture}"
         " --tier {params.tier} --labels {params.labels} --review-below {params.review}"
         " --participant {wildcards.actor} --out {output} 2> {log}"
 
@@ -85,7 +85,7 @@ rule export:
     resources:
         mem_mb=2000,
     shell:
-        "{LSF} export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
+        "{LSF} --threads {threads} export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --glb {output.glb} --csv {output.csv} 2> {log}"
 
 
@@ -113,7 +113,7 @@ rule quality_table:
     resources:
         mem_mb=3000,
     shell:
-        "{LSF} quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
+        "{LSF} --threads {threads} quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
         " --out {output.table} --figure {output.figure} 2> {log}"
 
@@ -136,7 +136,7 @@ rule report:
     resources:
         mem_mb=2000,
     shell:
-        "{LSF} report --results results --out {output} 2> {log}"
+        "{LSF} --threads {threads} report --results results --out {output} 2> {log}"
 
 
 rule manifest:
@@ -162,7 +162,7 @@ rule manifest:
     resources:
         mem_mb=1000,
     shell:
-        "{LSF} manifest --corpus results/corpus"
+        "{LSF} --threads {threads} manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"
         " --outputs {input.metrics} {input.quality} {input.gates} {input.elan} {input.animation}"
         " --gates {input.gates} --config-json {params.config_json}"

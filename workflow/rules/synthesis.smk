@@ -21,7 +21,7 @@ rule head_frame:
         mem_mb=2000,
     threads: 1
     shell:
-        "{LSF} head-frame {input.captures} --marker-map {input.marker_map} --out {output}"
+        "{LSF} --threads {threads} head-frame {input.captures} --marker-map {input.marker_map} --out {output}"
         " --n-rigid {params.n_rigid} --rigid-spread-mm {params.spread}"
         " --max-frames {params.frames} --csv-units {params.csv_units} 2> {log}"
 
@@ -47,7 +47,7 @@ rule stabilise:
         mem_mb=2000,
     threads: 1
     shell:
-        "{LSF} stabilise {input.capture} --marker-map {input.marker_map} --out {output}"
+        "{LSF} --threads {threads} stabilise {input.capture} --marker-map {input.marker_map} --out {output}"
         " --head-frame {input.head_frame} --max-gap-s {params.max_gap_s} --lowpass-hz {params.lowpass_hz}"
         " --filter-order {params.order} --n-rigid {params.n_rigid} --csv-units {params.csv_units}"
         " 2> {log}"
@@ -81,7 +81,7 @@ rule neutral:
     resources:
         mem_mb=2000,
     shell:
-        "{LSF} neutral {input.takes} --specs {params.specs} --neutral-take {params.take}"
+        "{LSF} --threads {threads} neutral {input.takes} --specs {params.specs} --neutral-take {params.take}"
         " --quiet-fraction {params.quiet} --tier {params.tier} --labels {params.labels}"
         " --out {output} 2> {log}"
 
@@ -106,7 +106,7 @@ rule thinshell:
         mem_mb=4000,
     threads: 1
     shell:
-        "{LSF} thinshell --rig {params.rig} --rig-neutral {params.neutral}"
+        "{LSF} --threads {threads} thinshell --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --marker-map {input.marker_map} --k-s {params.k_s}"
         " --k-b {params.k_b} --out {output} 2> {log}"
 
@@ -131,7 +131,7 @@ rule retarget:
     resources:
         mem_mb=2000,
     shell:
-        "{LSF} retarget {input.stabilised} --neutral {input.neutral} --rig {params.rig}"
+        "{LSF} --threads {threads} retarget {input.stabilised} --neutral {input.neutral} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
         " --marker-map {input.marker_map} --out {output} 2> {log}"
 
@@ -173,7 +173,7 @@ rule strengths:
         mem_mb=3000,
     threads: 2
     shell:
-        "{LSF} strengths {input.takes} --rig {params.rig} --rig-neutral {params.neutral}"
+        "{LSF} --threads {threads} strengths {input.takes} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --marker-map {input.marker_map} --mode {params.mode}"
         " {params.args} --folds {params.folds} --frames {params.frames}"
         " --temporal-frames {params.tframes} --seed {params.seed} --out {output} 2> {log}"
@@ -202,7 +202,7 @@ rule solve:
         mem_mb=2000,
     threads: 1
     shell:
-        "{LSF} solve {input.retargeted} --gram {input.gram} --rig {params.rig}"
+        "{LSF} --threads {threads} solve {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
         " --marker-map {input.marker_map} --mode {params.mode} {params.args}"
         " --strengths {input.strengths} --out {output} 2> {log}"
@@ -238,7 +238,7 @@ rule quality:
     resources:
         mem_mb=2000,
     shell:
-        "{LSF} quality {input.retargeted} --gram {input.gram} --rig {params.rig}"
+        "{LSF} --threads {threads} quality {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units} --marker-map {input.marker_map}"
         " {params.truth} --solve {input.solve} {params.annotation} --tier {params.tier}"
         " --labels {params.labels} --neutral-take {params.neutral_take}"
@@ -271,6 +271,6 @@ rule gate:
     resources:
         mem_mb=1000,
     shell:
-        "{LSF} gate {input.coefficients} --specs {params.specs} --actor {wildcards.actor}"
+        "{LSF} --threads {threads} gate {input.coefficients} --specs {params.specs} --actor {wildcards.actor}"
         " --neutral-take {params.neutral_take} --tier {params.tier} --labels {params.labels}"
         " {params.args} --out {output} 2> {log}"

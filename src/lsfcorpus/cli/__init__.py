@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -29,14 +30,35 @@ def build_parser() -> argparse.ArgumentParser:
         description="Annotated corpora of facial animation from marker captures.",
     )
     parser.add_argument("--version", action="version", version=f"lsfcorpus {__version__}")
+    parser.add_argument(
+        "--threads", type=int, default=None, metavar="N",
+        help="threads of the numerical libraries (numba, BLAS); the workflow passes each "
+             "rule's declared threads, so jobs running side by side do not oversubscribe "
+             "the cores (default: all cores)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="<stage>")
     for wing in (synthesis, annotation, corpus):
         wing.register(sub)
     return parser
 
 
+def _limit_threads(argv: Sequence[str]) -> None:
+    """Apply ``--threads N`` before numpy or numba are imported (they read it at import)."""
+    argv = list(argv)
+    for i, a in enumerate(argv):
+        value = argv[i + 1] if a == "--threads" and i + 1 < len(argv) else (
+            a.split("=", 1)[1] if a.startswith("--threads=") else None)
+        if value is not None and value.isdigit() and int(value) > 0:
+            for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                        "MKL_NUM_THREADS"):
+                os.environ[var] = value
+            return
+        if not a.startswith("-"):
+            return  # the stage name: options after it are the stage's
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``lsfcorpus`` command."""
+    _limit_threads(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:
         args.func(args)

@@ -60,6 +60,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-mix", type=int, default=20)
     p.add_argument("--n-seeds", type=int, default=3)
     p.add_argument("--n-iter", type=int, default=30)
+    p.add_argument("--covar-floor", type=float, default=1e-2,
+                   help="variance floor of the class models, in standardised feature units")
     p.add_argument("--out", nargs="+", required=True, help="one model file per --class, in order")
     p.set_defaults(func=cmd_train)
 
@@ -363,6 +365,7 @@ def _train_class(
             seeds=seeds,
             n_iter=args.n_iter,
             class_name=cls,
+            covar_floor=args.covar_floor,
         )
     for w in res.warnings:
         progress("train", f"{cls}: warning: {w}")

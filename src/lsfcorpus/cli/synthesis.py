@@ -770,6 +770,7 @@ def cmd_solve(args: argparse.Namespace) -> None:
         "n_markers": len(mm.markers),
         "strengths": _strengths_record(params, strengths, args),
         "converged_fraction": float(res.converged[res.valid].mean()) if res.valid.any() else 0.0,
+        "iterations_mean": float(res.iterations[res.valid].mean()) if res.valid.any() else 0.0,
     }
     write_table(args.out, pd.DataFrame(cols), out_meta)
     n_invalid = int((~res.valid).sum())
@@ -780,6 +781,23 @@ def cmd_solve(args: argparse.Namespace) -> None:
         len(df),
         time.perf_counter() - t0,
     )
+
+
+def _solved_table(path: str | None, rig, meta: dict):
+    """The corpus solve of a take as ``{mode: SolveResult}`` (the quality stage measures it
+    as it is instead of solving the default mode a second time); empty without a table."""
+    if not path or not meta.get("params"):
+        return {}
+    from lsfcorpus.io.tables import read_table
+    from lsfcorpus.synthesis.solve import SolveParams, SolveResult
+
+    df, _ = read_table(path)
+    X = df[[f"bs_{n}" for n in rig.shape_names]].to_numpy(dtype=np.float64)
+    valid = df["valid"].to_numpy(bool)
+    iters = np.where(valid, round(float(meta.get("iterations_mean", 0.0))), 0).astype(np.int64)
+    res = SolveResult(X, df["marker_rmse_mm"].to_numpy(float), df["n_visible"].to_numpy(np.int64),
+                      valid, iters, valid.copy())
+    return {SolveParams(mode=meta["params"]["mode"]).mode: res}
 
 
 def _strengths_record(params, strengths: dict | None, args: argparse.Namespace) -> dict:
@@ -872,7 +890,7 @@ def cmd_quality(args: argparse.Namespace) -> None:
     )
     table, results = compare_modes(
         take, targets, rest, basis, G, base, X_true=truth, return_results=True,
-        neutral=neutral, rate=meta["rate"],
+        neutral=neutral, rate=meta["rate"], solved=_solved_table(args.solve, rig, solve_meta),
     )
     table = mark_default(table, default_mode, solve_meta.get("strengths"))
     table.insert(0, "actor", actor)

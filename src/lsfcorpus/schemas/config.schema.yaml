@@ -153,6 +153,7 @@ properties:
       n_mix: {type: integer, minimum: 1, default: 20, description: Mixture components per state.}
       n_seeds: {type: integer, minimum: 1, default: 3, description: Random restarts; the best likelihood is kept.}
       n_iter: {type: integer, minimum: 1, default: 30, description: EM iterations per restart.}
+      covar_floor: {type: number, exclusiveMinimum: 0, default: 0.01, description: "Variance floor of the class models' Gaussians, in standardised feature units (1 = the pooled training variance of a shape): a shape that never moves inside a class would otherwise make any later movement of it infinitely unlikely. The sparse and temporal solves put exact zeros where the paper's solve put noise, so the floor is what keeps the models from over-confidence: measured on the demo with the temporal solve, SE frame accuracy of the HMM 0.838 at 0.001 and 0.927 at 0.01 (pooled), 0.891 and 0.912 (leave one actor out)."}
       frame_step: {type: integer, minimum: 1, default: 4, description: Train and decode on every n-th frame (200 Hz captures are highly redundant); labels are held over the skipped frames.}
       smooth_s: {type: number, minimum: 0, default: 0.02, description: "Gaussian temporal smoothing (s.d. in s) of the coefficients seen by the class models, the composite decoding and the discriminative annotator (the same for all). 0 = off."}
   composite:

@@ -151,6 +151,7 @@ def compare_modes(
     return_results: bool = False,
     neutral: np.ndarray | None = None,
     rate: float | None = None,
+    solved: Mapping[str, SolveResult] | None = None,
 ) -> pd.DataFrame | tuple[pd.DataFrame, dict[str, SolveResult]]:
     """Solve one take in every mode and tabulate :func:`solve_quality`.
 
@@ -173,6 +174,9 @@ def compare_modes(
         Neutral frames, for ``rest_coef_sum``.
     rate : float, optional
         Frame rate (Hz); without it the ``temporal`` mode is skipped.
+    solved : mapping, optional
+        Results already solved with ``params`` (e.g. the corpus solve of the default
+        mode): used as they are instead of solving that mode again.
 
     Returns
     -------
@@ -187,7 +191,8 @@ def compare_modes(
         if (p.effective_alphas[1] > 0 and G is None) or (mode == "temporal" and rate is None):
             continue
         t0 = time.perf_counter()
-        res = _solve(targets, rest, basis, G, p, rate)
+        res = solved[mode] if solved and mode in solved else _solve(targets, rest, basis, G, p,
+                                                                      rate)
         dt = time.perf_counter() - t0
         q = solve_quality(res.X, X_true, targets, rest, basis, G, p, neutral=neutral)
         q["solve_s"] = dt

@@ -183,7 +183,8 @@ class SolveParams:
         within ``tol``. Measured on synthetic ICT takes (benchmarks/bench_solve.py): 6.1
         Newton iterations per frame in take order, 9.3 with the frames shuffled, 12.0
         without warm start (the clipped least-squares start is poor when the basis is
-        ill-conditioned; a solution of another frame of the take is a better guess).
+        ill-conditioned; a solution of another frame of the take is a better guess). The
+        active-set kernel (box, sparse) starts cold: there a warm start costs iterations.
     """
 
     mode: str = "temporal"
