@@ -60,7 +60,8 @@ def test_compare_modes_table(take, toy):
                                 return_results=True, rate=100.0)
     assert list(df["mode"]) == list(MODES) and set(results) == set(MODES)
     # Without a frame rate the temporal mode cannot run and is left out, not failed.
-    assert "temporal" not in set(compare_modes("t1", targets, rest, basis, G, SolveParams())["mode"])
+    no_rate = compare_modes("t1", targets, rest, basis, G, SolveParams())
+    assert "temporal" not in set(no_rate["mode"])
     assert {"take", "coef_rmse", "marker_residual_mm", "fraction_outside",
             "thinshell_energy", "solve_s", "iterations_mean"} <= set(df.columns)
     none = df.set_index("mode").loc["none"]
