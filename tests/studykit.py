@@ -21,7 +21,10 @@ TINY = {
     "seed": 11,
     "demo": {"out": "demo", "n_actors": 2, "duration_scale": 0.15},
     "segment": {"n_mix": 3, "n_iter": 15},
-    "train": {"n_mix": 3, "n_seeds": 1, "n_iter": 15},
+    # Every 2nd frame: with the temporal solve, the IE segmentation of these very short takes
+    # (0.15 x the demo) left 'joy' of a leave-one-actor-out set 9 training frames at the
+    # default step of 4, below the 10 a class needs (a clear TrainingError, measured).
+    "train": {"n_mix": 3, "n_seeds": 1, "n_iter": 15, "frame_step": 2},
 }
 CAPTURES = "demo/captures"
 
