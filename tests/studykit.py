@@ -25,6 +25,8 @@ TINY = {
     # (0.15 x the demo) left 'joy' of a leave-one-actor-out set 9 training frames at the
     # default step of 4, below the 10 a class needs (a clear TrainingError, measured).
     "train": {"n_mix": 3, "n_seeds": 1, "n_iter": 15, "frame_step": 2},
+    # A smaller strengths search (the product default is 10 folds, 600 + 1000 frames).
+    "solve": {"cv_folds": 5, "cv_frames": 200, "cv_temporal_frames": 300},
 }
 CAPTURES = "demo/captures"
 
