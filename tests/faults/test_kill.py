@@ -12,6 +12,7 @@ plain command resume: without it Snakemake stops on the killed run's lock and on
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import time
 from pathlib import Path
@@ -49,7 +50,9 @@ def _remove(work: Path, rels: list[str]) -> None:
 
 
 def _running(proc, stage: str) -> bool:
-    return any(f"lsfcorpus {stage} " in cmd for cmd in group_commands(proc.pid))
+    """A job of ``stage`` runs (rules call 'python -m lsfcorpus --threads N <stage> …')."""
+    pattern = re.compile(rf"lsfcorpus (--threads \d+ )?{re.escape(stage)} ")
+    return any(pattern.search(cmd) for cmd in group_commands(proc.pid))
 
 
 def _temporaries(folder: Path) -> list[Path]:
