@@ -121,6 +121,7 @@ __all__ = [
     "roughness_weight",
     "solve_frames",
     "take_objective",
+    "temporal_chains",
 ]
 
 MODES = ("sparse", "temporal", "paper", "bounds", "thinshell", "box", "none")
