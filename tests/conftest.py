@@ -32,6 +32,18 @@ def shared_dir() -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def study(tmp_path_factory) -> Path:
+    """The tiny demo study built once per test session by the README's own-captures command,
+    typed as a user would (no venv on PATH). Shared read-only by the workflow and fault
+    tests: each test copies what it changes (one build instead of one per module)."""
+    import studykit
+
+    work = studykit.make_study(tmp_path_factory.mktemp("study") / "study")
+    studykit.snakemake_as_readme(work)
+    return work
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     """A freshly seeded random generator."""

@@ -1,8 +1,8 @@
-"""The Snakemake workflow end to end on a small demo, run with --directory elsewhere.
+"""The Snakemake workflow end to end on the tiny demo, run with --directory elsewhere.
 
-One module-scoped run is shared by the checks: the output contract, a dry run that finds
-nothing to do, a second clean build giving the same corpus version, and a new actor that
-rebuilds only what depends on it.
+The session's study (tests/conftest.py, built by the README's command) is shared by the
+checks: the output contract, a dry run that finds nothing to do, a second clean build giving
+the same corpus version, and a new actor that rebuilds only what depends on it.
 """
 
 from __future__ import annotations
@@ -21,26 +21,14 @@ from studykit import TINY
 
 pytestmark = pytest.mark.slow
 
-#: A little longer takes than the fault tests' TINY study: label agreement is asserted below.
-SMALL = {**TINY, "demo": {**TINY["demo"], "duration_scale": 0.3}}
-
-
 def snakemake(work: Path, *extra: str) -> subprocess.CompletedProcess:
     """Run the repository's workflow in ``work``; a failure raises with its output."""
     return studykit.snakemake(work, *extra, check=True)
 
 
-def make_study(work: Path, config: dict = SMALL) -> Path:
+def make_study(work: Path, config: dict = TINY) -> Path:
     """A study folder with a small demo corpus and its config."""
     return studykit.make_study(work, config)
-
-
-@pytest.fixture(scope="module")
-def study(tmp_path_factory) -> Path:
-    work = make_study(tmp_path_factory.mktemp("wf") / "study")
-    # Built by the README's documented command, as a user types it (no venv on PATH).
-    studykit.snakemake_as_readme(work)
-    return work
 
 
 def test_outputs_follow_the_contract(study):
@@ -98,7 +86,7 @@ def test_new_actor_rebuilds_only_what_depends_on_it(study, tmp_path):
     and the report are rebuilt; no synthesis or segmentation of the first two actors is."""
     work = tmp_path / "grow"
     shutil.copytree(study, work, symlinks=True)
-    bigger = make_study(tmp_path / "three", {**SMALL, "demo": {**SMALL["demo"], "n_actors": 3}})
+    bigger = make_study(tmp_path / "three", {**TINY, "demo": {**TINY["demo"], "n_actors": 3}})
     shutil.copytree(bigger / "demo/captures/actor03", work / "demo/captures/actor03")
     proc = snakemake(work, "-n", "--quiet", "rules")
     plan = proc.stdout + proc.stderr

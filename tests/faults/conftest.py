@@ -1,7 +1,6 @@
-"""Fixtures of the fault tests: one tiny study built by the workflow, shared by every module.
-
-The full workflow run (about a minute on 2 cores) is the expensive part, so it is done once
-per test session; each test copies what it needs and never writes into it.
+"""Fixtures of the fault tests. The tiny study itself (``study``, one workflow run per test
+session, read only) is in tests/conftest.py, shared with tests/test_workflow.py; each test
+copies what it needs and never writes into it.
 """
 
 from __future__ import annotations
@@ -14,17 +13,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from faultkit import make_study, snakemake
-
 from lsfcorpus.cli import main
-
-
-@pytest.fixture(scope="session")
-def study(tmp_path_factory) -> Path:
-    """The tiny demo study after one uninterrupted ``snakemake --cores 2`` (read only)."""
-    work = make_study(tmp_path_factory.mktemp("faults") / "study")
-    snakemake(work, check=True)
-    return work
 
 
 @pytest.fixture(scope="session")
