@@ -160,6 +160,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--figure", required=True)
     p.set_defaults(func=cmd_quality_table)
 
+    p = sub.add_parser(
+        "synthesise",
+        help="one take through the whole synthesis chain, for a quick look: coefficients, "
+        ".glb, ARKit CSV and a contact sheet",
+    )
+    p.add_argument("capture", help="marker file of the take (.c3d, .trc or .csv)")
+    _rig_args(p)
+    p.add_argument("--marker-map", required=True, help="marker map CSV (lsfcorpus map-markers)")
+    p.add_argument("--out", required=True, help="folder to write <take>.parquet, .glb, "
+                   ".arkit.csv and .contact.png into")
+    p.add_argument("--csv-units", default="mm")
+    p.add_argument("--max-gap-s", type=float, default=0.1)
+    p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
+    p.add_argument("--filter-order", type=int, default=4)
+    p.add_argument("--n-rigid", type=int, default=6)
+    _rigid_spread_arg(p)
+    p.add_argument("--mode", default=None, choices=SOLVE_MODES,
+                   help="solve mode (default: the SolveParams default, 'temporal')")
+    _solve_args(p)
+    # A quick look: half the workflow's strengths search (solve.cv_folds 10,
+    # cv_temporal_frames 1000); the temporal_s search dominates the run time.
+    p.add_argument("--folds", type=int, default=5, help="marker folds of the strengths search")
+    p.add_argument("--frames", type=int, default=600, help="frames of the per-frame search")
+    p.add_argument("--temporal-frames", type=int, default=500,
+                   help="consecutive frames of the temporal_s search")
+    p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
+    p.add_argument("--k-s", type=float, default=1.0, help="thin-shell stretching (paper modes)")
+    p.add_argument("--k-b", type=float, default=1.0, help="thin-shell bending (paper modes)")
+    for name, what in _GATE_OPTIONS.items():
+        p.add_argument(
+            f"--{name.replace('_', '-')}", type=_limit, default=argparse.SUPPRESS,
+            help=f"{what} ('off' disables; default: the GateThresholds value)",
+        )
+    p.add_argument("--contact-frames", type=int, default=6,
+                   help="frames on the contact sheet (0: no sheet)")
+    p.set_defaults(func=cmd_synthesise)
+
     p = sub.add_parser("map-markers", help="propose a marker map for a capture and a rig")
     p.add_argument("capture")
     _rig_args(p)
@@ -191,7 +228,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="labels of head markers (default: the least-moving markers)",
     )
     p.add_argument("--csv-units", default="mm")
-    p.add_argument("--out", required=True)
+    p.add_argument(
+        "--far-mm", type=float, default=10.0,
+        help="face markers farther than this from their vertex are marked to check",
+    )
+    p.add_argument("--out", required=True, help="marker map CSV to write")
+    p.add_argument("--report", default=None,
+                   help="per-marker check table (default: beside --out, <stem>.report.csv)")
+    p.add_argument("--no-report", action="store_true", help="do not write the check table")
+    p.add_argument("--picture", default=None,
+                   help="front and side picture of the map on the rig (default: beside --out, "
+                        "<stem>.png)")
+    p.add_argument("--no-picture", action="store_true", help="do not draw the picture")
     p.set_defaults(func=cmd_map_markers)
 
 
@@ -257,6 +305,20 @@ def _neutral_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tier", default="emotion")
     p.add_argument("--labels", nargs="+", default=None, help="allowed manual labels")
     p.add_argument("--neutral-take", default="neutral", help="stem of the actor's neutral take")
+
+
+def take_spec(spec: str) -> tuple[str, str, str]:
+    """``take:type:annotation`` (``--specs`` of ``neutral`` and ``gate``) as a triple; type
+    and annotation may be left out (``singing_01``, ``IE_joy:IE``): type ``other``, none."""
+    take, _, rest = spec.partition(":")
+    take_type, _, annotation = rest.partition(":")
+    if not take.strip():
+        raise InputError(
+            None, "--specs", f"'{spec}' names no take",
+            "give take:type:annotation per table, e.g. IE_joy:IE:captures/alice/IE_joy.eaf, "
+            "singing_01:other: or just singing_01",
+        )
+    return take, take_type or "other", annotation
 
 
 def _neutral_mask(
@@ -570,7 +632,7 @@ def cmd_neutral(args: argparse.Namespace) -> None:
         )
     takes, labels, sources = [], None, []
     for path, spec in zip(args.takes, args.specs, strict=True):
-        name, take_type, ann = spec.split(":", 2)
+        name, take_type, ann = take_spec(spec)
         df, meta = read_table(path)
         labels = labels or meta["labels"]
         if meta["labels"] != labels:
@@ -649,7 +711,7 @@ def cmd_thinshell(args: argparse.Namespace) -> None:
 def cmd_retarget(args: argparse.Namespace) -> None:
     """RBF from the actor's neutral markers to their avatar vertices, applied to every frame."""
     from lsfcorpus.io.tables import frame_to_markers, markers_to_frame, read_table, write_table
-    from lsfcorpus.synthesis.retarget import fit_retarget
+    from lsfcorpus.synthesis.retarget import check_scale, fit_retarget
 
     t0 = time.perf_counter()
     df, meta = read_table(args.stabilised)
@@ -669,7 +731,7 @@ def cmd_retarget(args: argparse.Namespace) -> None:
             "marker map or record a neutral take",
         )
     target = rig.neutral[mm.vertices]
-    _check_scale(source, target, args, meta.get("source") or args.stabilised)
+    check_scale(source, target, args.rig_units, args.rig, meta.get("source") or args.stabilised)
     with naming(args.neutral):
         rbf = fit_retarget(source, target)
     pos = frame_to_markers(df, face_labels)
@@ -687,54 +749,14 @@ def cmd_retarget(args: argparse.Namespace) -> None:
     progress("retarget", str(args.stabilised), len(df), time.perf_counter() - t0)
 
 
-def _check_scale(
-    source: np.ndarray, target: np.ndarray, args: argparse.Namespace, capture: str
-) -> None:
-    """Refuse a face 10x too large or too small for the rig: almost always a units mistake.
-
-    ``source`` (m, 3) is the actor's neutral pose and ``target`` (m, 3) the rig's marker
-    vertices, both in mm; their RMS spread about the centroid is compared.
-    """
-    from lsfcorpus.io.rig import RIG_UNITS
-
-    def spread(x: np.ndarray) -> float:
-        return float(np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean()))
-
-    ratio = spread(source) / max(spread(target), 1e-12)
-    if 0.2 < ratio < 5.0:
-        return
-    step = 10.0 ** round(float(np.log10(ratio))) if ratio > 0 else float("inf")
-    size = "large" if ratio > 1 else "small"
-    times = f"{step:g}" if ratio > 1 else f"{1 / step:g}"
-    # The rig unit that would make the sizes agree, if there is one.
-    factor = RIG_UNITS.get(args.rig_units, 1.0) * ratio
-    rig_fix = [u for u, f in RIG_UNITS.items() if u != args.rig_units and 0.5 < factor / f < 2]
-    hint = (
-        f"if the rig's OBJ files are in {rig_fix[0]}, set rig_units: {rig_fix[0]}; otherwise "
-        if rig_fix
-        else ""
-    )
-    raise InputError(
-        capture,
-        "units",
-        f"the face is {ratio:.3g}x the size of the rig at the marker-map vertices (about "
-        f"{times}x too {size}; capture converted to mm from its own units, rig {args.rig} "
-        f"read as '{args.rig_units}')",
-        f"{hint}check the capture's units (C3D POINT:UNITS, TRC Units, markers.csv_units for "
-        "CSV) and rig_units in the config (ICT-FaceKit is cm)",
-    )
-
-
 def _rig_basis(rig, mm) -> tuple[np.ndarray, np.ndarray]:
     return rig.neutral[mm.vertices], rig.deltas[:, mm.vertices, :]
 
 
 def cmd_solve(args: argparse.Namespace) -> None:
     """Per-frame coefficients for one retargeted take."""
-    import pandas as pd
-
     from lsfcorpus.io.tables import frame_to_markers, read_table, write_table
-    from lsfcorpus.synthesis.solve import solve_frames
+    from lsfcorpus.synthesis.solve import solve_frames, solve_table
 
     t0 = time.perf_counter()
     df, meta = read_table(args.retargeted)
@@ -754,12 +776,6 @@ def cmd_solve(args: argparse.Namespace) -> None:
         )
     with naming(args.retargeted):
         res = solve_frames(targets, rest, basis, G, params, rate=meta["rate"])
-    cols = {"frame": df["frame"].to_numpy(), "time_s": df["time_s"].to_numpy()}
-    for j, name in enumerate(rig.shape_names):
-        cols[f"bs_{name}"] = res.X[:, j].astype(np.float32)
-    cols["marker_rmse_mm"] = res.residual_mm
-    cols["n_visible"] = res.n_visible.astype(np.int32)
-    cols["valid"] = res.valid
     out_meta = {
         "stage": "solve",
         "rate": meta["rate"],
@@ -772,7 +788,7 @@ def cmd_solve(args: argparse.Namespace) -> None:
         "converged_fraction": float(res.converged[res.valid].mean()) if res.valid.any() else 0.0,
         "iterations_mean": float(res.iterations[res.valid].mean()) if res.valid.any() else 0.0,
     }
-    write_table(args.out, pd.DataFrame(cols), out_meta)
+    write_table(args.out, solve_table(res, rig.shape_names, df["time_s"].to_numpy()), out_meta)
     n_invalid = int((~res.valid).sum())
     progress(
         "solve",
@@ -1008,7 +1024,7 @@ def cmd_gate(args: argparse.Namespace) -> None:
     thresholds = GateThresholds(on_fail=args.on_fail, **given)
     stats, paths = [], {}
     for path, spec in zip(args.coefficients, args.specs, strict=True):
-        take, _take_type, ann = spec.split(":", 2)
+        take, _take_type, ann = take_spec(spec)
         actor = args.actor or Path(path).parent.name
         df, meta = read_table(path)
         X = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(np.float64)
@@ -1057,20 +1073,18 @@ def cmd_gate(args: argparse.Namespace) -> None:
     )
 
 
+def _beside(out: str, suffix: str) -> str:
+    """``marker_map.csv`` -> ``marker_map<suffix>`` (the map's companion files)."""
+    p = Path(out)
+    return str(p.with_name(p.stem + suffix))
+
+
 def cmd_map_markers(args: argparse.Namespace) -> None:
-    """Propose a marker map: stabilise the take, take its neutral pose, align it to the rig."""
+    """Propose a marker map for a take and a rig; write the map, its check table and picture."""
     from lsfcorpus.io.markers import read_markers
-    from lsfcorpus.synthesis.headframe import rigidity_check
-    from lsfcorpus.synthesis.mapping import propose_marker_map
-    from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
-    from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
+    from lsfcorpus.synthesis.mapping import map_take
 
     take = read_markers(args.capture, csv_units=args.csv_units)
-    seen = 1.0 - np.isnan(take.positions[..., 0]).mean(axis=0)
-    dropped = [lab for lab, f in zip(take.labels, seen, strict=True) if f < args.min_seen]
-    take = take.select(
-        [lab for lab, f in zip(take.labels, seen, strict=True) if f >= args.min_seen]
-    )
     corr = {}
     for item in args.correspondence:
         label, _, vertex = item.partition("=")
@@ -1082,56 +1096,144 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
                 f"write e.g. --correspondence {take.labels[0]}=8123",
             )
         corr[label] = int(vertex)
-    if args.head:
-        head = [take.labels.index(lab) for lab in args.head if lab in take.labels]
-    else:
-        head = choose_rigid_markers(take.positions, n=args.n_rigid)
-    head = np.asarray(head, dtype=np.int64)
-    # Rigidity of the head markers over the take (the check 'head-frame' repeats per actor):
-    # non-rigid ones keep the role 'head' but are named, and left out of stabilisation here.
-    rigid, spread = np.ones(head.size, dtype=bool), np.full(head.size, np.nan)
-    if head.size >= 3:
-        with naming(args.capture):
-            rigid, spread = rigidity_check(
-                take.positions, head, rigid_spread_mm=args.rigid_spread_mm
-            )
-    non_rigid = []
-    for i, s, k in zip(head, spread, rigid, strict=True):
-        if k:
-            continue
-        non_rigid.append(f"{take.labels[i]} {s:.2f} mm")
+    rig = _load_rig(args)
+    with naming(args.capture):
+        tm = map_take(
+            take, rig.neutral, rig.faces, frame=args.frame, min_seen=args.min_seen,
+            head_labels=args.head or None, n_rigid=args.n_rigid,
+            rigid_spread_mm=args.rigid_spread_mm, correspondences=corr or None,
+            marker_offset_mm=args.marker_offset_mm, far_mm=args.far_mm,
+        )
+    for label, s in tm.non_rigid:
         progress(
             "map-markers",
-            f"{args.capture}: warning: head marker {take.labels[i]} is not rigid: its distances "
+            f"{args.capture}: warning: head marker {label} is not rigid: its distances "
             f"to the other head markers spread {s:.2f} mm (p95-p5) > {args.rigid_spread_mm:g} "
             "mm; stabilisation leaves it out (column rigid_spread_mm of the map)",
         )
-    st = stabilise(take.positions, head[rigid])
-    pos = fill_gaps(st.positions, take.rate, 0.1)
-    if args.frame is not None:
-        pose, how = pos[args.frame], f"frame {args.frame}"
-    else:
-        ref = neutral_reference([NeutralTake(Path(args.capture).stem, "other", pos)])
-        pose, how = ref.pose, f"neutral pose ({ref.method}, {ref.n_frames} frames)"
-    rig = _load_rig(args)
-    head_labels = args.head or [take.labels[i] for i in head]
-    rows, report = propose_marker_map(
-        pose,
-        list(take.labels),
-        rig.neutral,
-        rig.faces,
-        correspondences=corr or None,
-        head_labels=head_labels,
-        marker_offset_mm=args.marker_offset_mm,
-    )
-    spread_of = {take.labels[i]: s for i, s in zip(head, spread, strict=True)}
-    rows["rigid_spread_mm"] = [spread_of.get(lab, np.nan) for lab in rows["marker"]]
     with atomic_path(args.out) as tmp:
-        rows.to_csv(tmp, index=False, float_format="%.3f")
-    summary = {k: report[k] for k in ("method", "median_mm", "max_mm") if k in report}
+        tm.rows.to_csv(tmp, index=False, float_format="%.3f")
+    written = [args.out]
+    if not args.no_report:
+        table = args.report or _beside(args.out, ".report.csv")
+        with atomic_path(table) as tmp:
+            tm.table.to_csv(tmp, index=False, float_format="%.3f")
+        written.append(table)
+    if not args.no_picture:
+        from lsfcorpus.report.meshrender import render_marker_map
+
+        picture = args.picture or _beside(args.out, ".png")
+        checks = dict(zip(tm.table["marker"], tm.table["check"], strict=True))
+        rep = tm.report
+        render_marker_map(
+            rig.neutral, rig.faces, tm.aligned_mm, tm.rows["vertex"].to_numpy(),
+            list(tm.rows["marker"]), list(tm.rows["role"]),
+            [checks[m] != "ok" for m in tm.rows["marker"]], picture,
+            title=f"{Path(args.capture).name} on {Path(args.rig).name}: {len(tm.rows)} markers "
+                  f"({rep['method']} alignment of the {tm.pose_from}); face markers to their "
+                  f"vertex: median {rep['median_mm']:.1f} mm, max {rep['max_mm']:.1f} mm",
+        )
+        written.append(picture)
+    to_check = [f"{m} ({c})" for m, c in zip(tm.table["marker"], tm.table["check"], strict=True)
+                if c != "ok"]
+    summary = {k: tm.report[k] for k in ("method", "median_mm", "max_mm") if k in tm.report}
     progress(
         "map-markers",
-        f"{args.out}: {len(rows)} markers from the {how}; "
-        f"dropped (seen in < {args.min_seen:.0%} of frames): {dropped or 'none'}; "
-        f"head: {head_labels} (not rigid: {non_rigid or 'none'}); {summary}. Check it before use.",
+        f"{args.out}: {len(tm.rows)} markers from the {tm.pose_from}; "
+        f"dropped (seen in < {args.min_seen:.0%} of frames): "
+        f"{[lab for lab, _ in tm.dropped] or 'none'}; "
+        f"head: {tm.head} (not rigid: {[f'{m} {s:.2f} mm' for m, s in tm.non_rigid] or 'none'}); "
+        f"{summary}. Check it before use.",
     )
+    if to_check:
+        progress("map-markers", f"{len(to_check)} markers to check: " + "; ".join(to_check))
+    progress("map-markers", "wrote " + ", ".join(written))
+
+
+def cmd_synthesise(args: argparse.Namespace) -> None:
+    """One take through head frame, stabilise, neutral, retarget, strengths, solve and the
+    gates (lsfcorpus.synthesis.chain); writes the solve table, .glb, ARKit CSV and a
+    contact sheet into --out."""
+    from lsfcorpus.corpus.gltf import write_arkit_csv, write_glb
+    from lsfcorpus.io.markers import read_markers
+    from lsfcorpus.io.tables import write_table
+    from lsfcorpus.report.meshrender import render_contact_sheet
+    from lsfcorpus.synthesis.chain import synthesise_take
+    from lsfcorpus.synthesis.gates import GateThresholds, failure_message
+    from lsfcorpus.synthesis.solve import solve_table
+    from lsfcorpus.synthesis.thinshell import thinshell_gram_cached
+
+    t0 = time.perf_counter()
+    take = read_markers(args.capture, csv_units=args.csv_units)
+    rig = _load_rig(args)
+    mm = _face_map(args.marker_map, rig=rig, labels=take.labels)
+    name = Path(args.capture).stem
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, None, "not a folder", "give --out a folder (it is created)")
+    out.mkdir(parents=True, exist_ok=True)
+    progress("synthesise", f"{args.capture}: {take.n_frames:,} frames at {take.rate:g} Hz, "
+             f"{len(mm.markers)} mapped markers ({len(mm.face().markers)} face); rig "
+             f"{len(rig.shape_names)} shapes")
+    given = {k: getattr(args, k) for k in _GATE_OPTIONS if hasattr(args, k)}
+    thresholds = GateThresholds(on_fail="flag", **given)
+    with naming(args.capture):
+        syn = synthesise_take(
+            take, mm, rig, name=name, max_gap_s=args.max_gap_s, lowpass_hz=args.lowpass_hz,
+            filter_order=args.filter_order, n_rigid=args.n_rigid,
+            rigid_spread_mm=args.rigid_spread_mm, params=_solve_params(args, args.mode),
+            tikhonov=args.tikhonov, l1=args.l1, temporal_s=args.temporal_s,
+            n_folds=args.folds, cv_frames=args.frames, cv_temporal_frames=args.temporal_frames,
+            seed=args.seed, thresholds=thresholds,
+            gram=lambda v: thinshell_gram_cached(rig.neutral, rig.faces, rig.deltas, v,
+                                                 args.k_s, args.k_b, cache_dir=args.cache_dir),
+            progress=lambda line: progress("synthesise", line),
+        )
+    res, params = syn.result, syn.params
+    meta = {
+        "stage": "solve",
+        "rate": syn.rate,
+        "source": str(args.capture),
+        "shapes": list(rig.shape_names),
+        "units": "mm",
+        "params": {k: getattr(params, k) for k in params.__dataclass_fields__},
+        "n_markers": len(mm.face().markers),
+        "strengths": syn.strengths_record(),
+        "converged_fraction": float(res.converged[res.valid].mean()) if res.valid.any() else 0.0,
+        "iterations_mean": float(res.iterations[res.valid].mean()) if res.valid.any() else 0.0,
+        "chain": {
+            "command": "synthesise",
+            "marker_map": str(args.marker_map),
+            "rigid_markers": list(syn.head_frame.rigid),
+            "rigid_from": syn.head_frame.rigid_from,
+            "rigid_dropped": list(syn.head_frame.dropped),
+            "neutral": syn.neutral.method,
+            "gates": syn.gates.iloc[0].to_dict(),
+        },
+    }
+    table = solve_table(res, rig.shape_names, take.time_s)
+    paths = {k: out / f"{name}{k}" for k in (".parquet", ".glb", ".arkit.csv", ".contact.png")}
+    write_table(paths[".parquet"], table, meta)
+    weights = res.X
+    info = write_glb(paths[".glb"], rig.neutral, rig.faces, rig.deltas, rig.shape_names,
+                     weights, syn.rate, name=name)
+    write_arkit_csv(paths[".arkit.csv"], take.time_s, weights, rig.shape_names, syn.rate)
+    written = [str(paths[k]) for k in (".parquet", ".glb", ".arkit.csv")]
+    if args.contact_frames > 0 and res.valid.any():
+        frames = render_contact_sheet(
+            rig.neutral, rig.faces, rig.deltas, rig.shape_names, res.X, syn.rate,
+            paths[".contact.png"], n_frames=args.contact_frames,
+            title=f"{name} ({args.capture}): mode {params.mode}")
+        written.append(f"{paths['.contact.png']} (frames {', '.join(map(str, frames))})")
+    g = syn.gates.iloc[0]
+    progress(
+        "synthesise",
+        f"gates: median residual {g['median_residual_mm']:.2f} mm, p95 "
+        f"{g['p95_residual_mm']:.2f} mm, invalid {100 * g['invalid_fraction']:.1f}% of frames, "
+        f"mean coefficient at rest {g['neutral_coef_mean']:.3f} ({g['n_neutral_frames']} "
+        f"neutral frames): {'pass' if g['passed'] else 'FAIL'}",
+    )
+    if not g["passed"]:
+        progress("synthesise", f"warning: {failure_message(g, thresholds)}")
+    progress("synthesise", f"{info['held_frames']} invalid frames held in the animation; wrote "
+             + ", ".join(written), take.n_frames, time.perf_counter() - t0)

@@ -16,7 +16,14 @@ from matplotlib.figure import Figure
 
 from lsfcorpus.io.atomic import atomic_path
 
-__all__ = ["posed_vertices", "render_modes", "view_rotation"]
+__all__ = [
+    "contact_frames",
+    "posed_vertices",
+    "render_contact_sheet",
+    "render_marker_map",
+    "render_modes",
+    "view_rotation",
+]
 
 _SKIN = np.array([0.86, 0.72, 0.62])
 
@@ -152,3 +159,164 @@ def render_modes(
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     return path
+
+
+#: Colours of the marker-map picture: face markers, head markers, markers to check.
+_ROLE_COLOURS = {"face": "#1f5fbf", "head": "#d07000"}
+_CHECK_COLOUR = "#d01010"
+
+
+def render_marker_map(
+    neutral: np.ndarray,
+    faces: np.ndarray,
+    markers_mm: np.ndarray,
+    vertices: np.ndarray,
+    labels: Sequence[str],
+    roles: Sequence[str],
+    flagged: Sequence[bool],
+    path: str | Path,
+    *,
+    title: str | None = None,
+    margin_mm: float = 25.0,
+    panel_size_in: float = 7.0,
+    dpi: int = 130,
+) -> Path:
+    """Draw a marker map on the rig, front and side views, to a PNG (issue 11 §6).
+
+    Each marker (its aligned position, ``markers_mm``) is a dot coloured by role (blue face,
+    orange head; red when ``flagged``), joined by a line to a cross on its chosen vertex,
+    and labelled. The side view labels only the markers on the near half of the head.
+
+    Parameters
+    ----------
+    neutral : ndarray, shape (n, 3)
+        Rig neutral, mm (Y up, facing +Z).
+    faces : ndarray of int, shape (k, 3)
+        Triangles.
+    markers_mm : ndarray, shape (m, 3)
+        Markers aligned onto the rig, mm.
+    vertices : ndarray of int, shape (m,)
+        The chosen vertex of each marker.
+    labels, roles, flagged : sequences of length m
+        Marker labels, ``face``/``head``, and whether the marker needs checking.
+    path : str or Path
+        Output PNG, written atomically.
+    title : str, optional
+    margin_mm : float
+        Room around the markers shown in each view, mm.
+    panel_size_in, dpi
+        Height of each panel in inches, and resolution.
+    """
+    v0 = np.asarray(neutral, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    P = np.asarray(markers_mm, dtype=np.float64)
+    vtx = np.asarray(vertices, dtype=np.int64)
+    flagged = np.asarray(flagged, dtype=bool)
+    sign = _orientation(v0, f)
+    light = np.array([-0.35, 0.45, 1.0])
+    light /= np.linalg.norm(light)
+    views = [("front", (0.0, 0.0)), ("side (from the actor's right)", (0.0, 90.0))]
+    pts = np.vstack([P, v0[vtx]])
+    spans = []
+    for _, view in views:
+        q = pts @ view_rotation(*view).T
+        spans.append((q.min(axis=0) - margin_mm, q.max(axis=0) + margin_mm))
+    widths = [float(hi[0] - lo[0]) / float(hi[1] - lo[1]) for lo, hi in spans]
+    fig = Figure(figsize=(panel_size_in * sum(widths) + 0.4, panel_size_in + 0.9), dpi=dpi)
+    axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": widths})
+    for ax, (name, view), (lo, hi) in zip(axes, views, spans, strict=True):
+        R = view_rotation(*view)
+        vr = v0 @ R.T
+        # Only the triangles in view: a legible close-up, and fewer polygons to draw.
+        inside = np.all((vr[f, :2] >= lo[:2]) & (vr[f, :2] <= hi[:2]), axis=2).any(axis=1)
+        _draw(ax, vr, f[inside] if inside.any() else f, sign, light)
+        q, w = P @ R.T, v0[vtx] @ R.T
+        centre = 0.5 * (lo + hi)
+        near_half = (q[:, 2] >= np.median(q[:, 2]) - 5.0 if name != "front"
+                     else np.ones(len(q), dtype=bool))
+        for i, lab in enumerate(labels):
+            colour = _CHECK_COLOUR if flagged[i] else _ROLE_COLOURS.get(str(roles[i]), "k")
+            alpha = 1.0 if near_half[i] else 0.35
+            ax.plot([q[i, 0], w[i, 0]], [q[i, 1], w[i, 1]], color=colour, lw=0.8, alpha=alpha)
+            ax.plot(w[i, 0], w[i, 1], marker="x", color="k", ms=4, mew=0.9, alpha=alpha)
+            ax.plot(q[i, 0], q[i, 1], marker="o", color=colour, ms=5, mec="white", mew=0.6,
+                    alpha=alpha)
+            if not near_half[i]:
+                continue
+            # Labels point away from the centre of the markers, so neighbours part.
+            d = q[i, :2] - centre[:2]
+            d = d / max(float(np.linalg.norm(d)), 1e-9)
+            ax.annotate(str(lab), (q[i, 0], q[i, 1]), xytext=(7 * d[0], 7 * d[1]),
+                        textcoords="offset points", fontsize=6.5, color=colour,
+                        ha="left" if d[0] >= 0 else "right", va="bottom" if d[1] >= 0 else "top",
+                        bbox={"boxstyle": "round,pad=0.12", "fc": "white", "ec": "none",
+                              "alpha": 0.75})
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal")
+        ax.set_autoscale_on(False)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        for spine in ax.spines.values():
+            spine.set_visible(False)
+        ax.set_title(name, fontsize=9)
+    from matplotlib.lines import Line2D
+
+    legend = [Line2D([], [], marker="o", ls="", color=_ROLE_COLOURS["face"], label="face marker"),
+              Line2D([], [], marker="o", ls="", color=_ROLE_COLOURS["head"], label="head marker"),
+              Line2D([], [], marker="o", ls="", color=_CHECK_COLOUR,
+                     label="to check (see the report table)"),
+              Line2D([], [], marker="x", ls="", color="k", label="its vertex on the rig")]
+    fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=7.5, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return path
+
+
+def contact_frames(X: np.ndarray, n: int = 6) -> np.ndarray:
+    """``n`` frames for a contact sheet: evenly spaced over the solved frames, the most
+    expressive one (largest coefficient sum) replacing its nearest; sorted, unique."""
+    X = np.asarray(X, dtype=np.float64)
+    ok = np.flatnonzero(np.isfinite(X).all(axis=1))
+    if ok.size == 0:
+        return ok
+    picks = ok[np.linspace(0, ok.size - 1, min(n, ok.size)).round().astype(np.int64)]
+    peak = ok[int(np.argmax(np.abs(X[ok]).sum(axis=1)))]
+    picks[int(np.argmin(np.abs(picks - peak)))] = peak
+    return np.unique(picks)
+
+
+def render_contact_sheet(
+    neutral: np.ndarray,
+    faces: np.ndarray,
+    deltas: np.ndarray,
+    shape_names: Sequence[str],
+    X: np.ndarray,
+    rate: float,
+    path: str | Path,
+    *,
+    n_frames: int = 6,
+    title: str | None = None,
+) -> np.ndarray:
+    """The avatar at a few frames of a solved take, side by side (:func:`contact_frames`),
+    each captioned with its frame, time and strongest shapes; returns the frames drawn.
+
+    ``X`` (n_frames, b) are the take's coefficients (NaN rows: unsolved, never drawn).
+    """
+    frames = contact_frames(X, n_frames)
+    if frames.size == 0:
+        raise ValueError("no solved frame to draw")
+    coeffs, captions = {}, {}
+    for k in frames:
+        key = f"frame {k}"
+        coeffs[key] = np.asarray(X[k], dtype=np.float64)
+        top = np.argsort(-coeffs[key], kind="stable")[:2]
+        captions[key] = f"frame {k}, {k / rate:.2f} s\n" + "\n".join(
+            f"{shape_names[j]} {coeffs[key][j]:.2f}" for j in top if coeffs[key][j] > 0.01)
+    render_modes(neutral, faces, deltas, coeffs, captions, path, title=title,
+                 panel_size_in=2.6)
+    return frames

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import re
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -36,10 +38,17 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from lsfcorpus.errors import InputError
+from lsfcorpus.io.markers import Markers
+from lsfcorpus.synthesis.headframe import RIGID_SPREAD_MM, rigidity_check
+from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
+from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
 
 __all__ = [
     "HEAD_PATTERN",
+    "REPORT_COLUMNS",
+    "TakeMap",
     "largest_component",
+    "map_take",
     "propose_marker_map",
     "umeyama",
     "vertex_normals",
@@ -429,3 +438,158 @@ def propose_marker_map(
         inside_mm=float(np.sqrt(np.mean(np.minimum(signed[face], 0.0) ** 2))),
     )
     return rows, report
+
+
+#: Columns of the per-marker check table (:func:`map_take`, README "Marker map").
+REPORT_COLUMNS = [
+    "marker", "vertex", "role", "distance_mm", "height_mm", "seen_fraction",
+    "rigid_spread_mm", "rigid", "check",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class TakeMap:
+    """A proposed marker map for one take, with what is needed to check it.
+
+    Attributes
+    ----------
+    rows : DataFrame
+        The marker-map CSV: ``marker, vertex, role, distance_mm, rigid_spread_mm``.
+    table : DataFrame
+        One row per capture marker (dropped ones included), columns :data:`REPORT_COLUMNS`:
+        ``distance_mm`` from the aligned marker centre to its vertex, ``height_mm`` the same
+        along the vertex normal (negative: inside the skin), ``seen_fraction`` of the take's
+        frames, ``rigid_spread_mm`` and ``rigid`` (head markers, over the take), ``check``
+        (``ok`` or what to look at).
+    report : dict
+        :func:`propose_marker_map`'s report.
+    aligned_mm : ndarray, shape (m, 3)
+        The mapped markers brought onto the rig (its frame, mm), rows of ``rows``.
+    head : list of str
+        Head markers.
+    non_rigid : list of (str, float)
+        Head markers whose spread exceeds ``rigid_spread_mm`` (left out of stabilisation).
+    dropped : list of (str, float)
+        Markers seen in fewer than ``min_seen`` of the frames, with their seen fraction.
+    pose_from : str
+        Which frames gave the pose that was aligned.
+    """
+
+    rows: pd.DataFrame
+    table: pd.DataFrame
+    report: dict[str, Any]
+    aligned_mm: np.ndarray
+    head: list[str]
+    non_rigid: list[tuple[str, float]]
+    dropped: list[tuple[str, float]]
+    pose_from: str
+
+
+def map_take(
+    take: Markers,
+    rig_neutral: np.ndarray,
+    rig_faces: np.ndarray,
+    *,
+    frame: int | None = None,
+    min_seen: float = 0.5,
+    head_labels: Sequence[str] | None = None,
+    n_rigid: int = 6,
+    rigid_spread_mm: float | None = None,
+    correspondences: Mapping[str, int] | None = None,
+    marker_offset_mm: float = 3.0,
+    far_mm: float = 10.0,
+) -> TakeMap:
+    """Propose a marker map from a take: drop rarely seen markers, check the head markers'
+    rigidity over the take, stabilise on the rigid ones, take the neutral pose (or
+    ``frame``) and align it to the rig (:func:`propose_marker_map`).
+
+    ``head_labels`` default: the ``n_rigid`` least-moving markers
+    (:func:`~lsfcorpus.synthesis.stabilise.choose_rigid_markers`). ``rigid_spread_mm``
+    default :data:`lsfcorpus.synthesis.headframe.RIGID_SPREAD_MM`. Markers farther than
+    ``far_mm`` from their vertex are flagged in ``table.check``.
+    """
+    limit = RIGID_SPREAD_MM if rigid_spread_mm is None else float(rigid_spread_mm)
+    seen_all = 1.0 - np.isnan(take.positions[..., 0]).mean(axis=0)
+    seen_of = dict(zip(take.labels, seen_all.tolist(), strict=True))
+    dropped = [(lab, f) for lab, f in seen_of.items() if f < min_seen]
+    take = take.select([lab for lab, f in seen_of.items() if f >= min_seen])
+    labels = list(take.labels)
+    if head_labels:
+        head = np.array([labels.index(lab) for lab in head_labels if lab in labels], np.int64)
+    else:
+        head = np.asarray(choose_rigid_markers(take.positions, n=n_rigid), dtype=np.int64)
+    rigid, spread = np.ones(head.size, dtype=bool), np.full(head.size, np.nan)
+    if head.size >= 3:
+        rigid, spread = rigidity_check(take.positions, head, rigid_spread_mm=limit)
+    non_rigid = [(labels[i], float(s)) for i, s, k in zip(head, spread, rigid, strict=True)
+                 if not k]
+    st = stabilise(take.positions, head[rigid] if head.size else None)
+    pos = fill_gaps(st.positions, take.rate, 0.1)
+    if frame is not None:
+        if not 0 <= frame < take.n_frames:
+            raise InputError(None, "--frame", f"frame {frame} is outside 0..{take.n_frames - 1}",
+                             "give a frame of the take, or leave --frame out")
+        pose, how = pos[frame], f"frame {frame}"
+    else:
+        ref = neutral_reference([NeutralTake(Path(take.path or "take").stem, "other", pos)])
+        pose, how = ref.pose, f"neutral pose ({ref.method}, {ref.n_frames} frames)"
+    head_names = list(head_labels) if head_labels else [labels[i] for i in head]
+    rows, report = propose_marker_map(
+        pose, labels, rig_neutral, rig_faces, correspondences=correspondences or None,
+        head_labels=head_names, marker_offset_mm=marker_offset_mm, far_mm=far_mm)
+    spread_of = {labels[i]: float(s) for i, s in zip(head, spread, strict=True)}
+    rigid_of = {labels[i]: bool(k) for i, k in zip(head, rigid, strict=True)}
+    rows["rigid_spread_mm"] = [spread_of.get(lab, np.nan) for lab in rows["marker"]]
+    R, t = np.asarray(report["rotation"]), np.asarray(report["translation"])
+    aligned = report["scale"] * np.asarray(pose, dtype=np.float64) @ R.T + t
+    V = np.asarray(rig_neutral, dtype=np.float64)
+    vtx = rows["vertex"].to_numpy(np.int64)
+    height = np.sum((aligned - V[vtx]) * vertex_normals(V, np.asarray(rig_faces))[vtx], axis=1)
+    table = _check_table(rows, height, seen_of, rigid_of, dropped, report, limit, far_mm,
+                         marker_offset_mm, min_seen)
+    return TakeMap(rows=rows, table=table, report=report, aligned_mm=aligned, head=head_names,
+                   non_rigid=non_rigid, dropped=dropped, pose_from=how)
+
+
+def _check_table(rows: pd.DataFrame, height: np.ndarray, seen_of: dict[str, float],
+                 rigid_of: dict[str, bool], dropped: list[tuple[str, float]], report: dict,
+                 limit: float, far_mm: float, offset_mm: float, min_seen: float) -> pd.DataFrame:
+    """The per-marker check table of :class:`TakeMap` (``check``: what to look at)."""
+    shared = {lab: [o for o in labs if o != lab]
+              for labs in report.get("duplicates", {}).values() for lab in labs}
+    checks = []
+    for row, h in zip(rows.itertuples(index=False), height, strict=True):
+        notes = []
+        if row.role == "head":
+            if not rigid_of.get(row.marker, True):
+                notes.append(f"not rigid (spread > {limit:g} mm): left out of stabilisation")
+        else:
+            if row.distance_mm > far_mm:
+                notes.append(f"far from the skin (> {far_mm:g} mm): check its vertex")
+            if h < -offset_mm:
+                notes.append(f"inside the skin (> {offset_mm:g} mm): check the alignment")
+            if row.marker in shared:
+                notes.append(f"shares its vertex with {', '.join(shared[row.marker])}")
+        checks.append("; ".join(notes) or "ok")
+    table = pd.DataFrame({
+        "marker": rows["marker"],
+        "vertex": rows["vertex"].astype("Int64"),
+        "role": rows["role"],
+        "distance_mm": rows["distance_mm"],
+        "height_mm": height,
+        "seen_fraction": [seen_of[lab] for lab in rows["marker"]],
+        "rigid_spread_mm": rows["rigid_spread_mm"],
+        "rigid": pd.array([rigid_of.get(lab) for lab in rows["marker"]], dtype="boolean"),
+        "check": checks,
+    })
+    if dropped:
+        gone = pd.DataFrame({
+            "marker": [lab for lab, _ in dropped],
+            "vertex": pd.array([None] * len(dropped), dtype="Int64"),
+            "role": "",
+            "seen_fraction": [f for _, f in dropped],
+            "check": [f"dropped: seen in {f:.0%} of frames (< {min_seen:.0%}, --min-seen)"
+                      for _, f in dropped],
+        })
+        table = pd.concat([table, gone], ignore_index=True)
+    return table[REPORT_COLUMNS]

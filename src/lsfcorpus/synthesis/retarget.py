@@ -14,8 +14,9 @@ import numpy as np
 from scipy.interpolate import RBFInterpolator
 
 from lsfcorpus.errors import InputError
+from lsfcorpus.io.rig import RIG_UNITS
 
-__all__ = ["Retargeter", "fit_retarget", "retarget"]
+__all__ = ["Retargeter", "check_scale", "fit_retarget", "retarget"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,3 +124,41 @@ def fit_retarget(
 def retarget(positions: np.ndarray, source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Fit eq. 1 on (source, target) and apply it to ``positions`` (..., 3), mm."""
     return fit_retarget(source, target)(positions)
+
+
+def check_scale(
+    source: np.ndarray, target: np.ndarray, rig_units: str, rig: str, capture: str
+) -> None:
+    """Refuse a face 10x too large or too small for the rig: almost always a units mistake.
+
+    ``source`` (m, 3) is the actor's neutral pose and ``target`` (m, 3) the rig's marker
+    vertices, both in mm; their RMS spread about the centroid is compared. ``rig_units``,
+    ``rig`` (the rig folder) and ``capture`` name the suspects in the error.
+    """
+
+    def spread(x: np.ndarray) -> float:
+        return float(np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean()))
+
+    ratio = spread(source) / max(spread(target), 1e-12)
+    if 0.2 < ratio < 5.0:
+        return
+    step = 10.0 ** round(float(np.log10(ratio))) if ratio > 0 else float("inf")
+    size = "large" if ratio > 1 else "small"
+    times = f"{step:g}" if ratio > 1 else f"{1 / step:g}"
+    # The rig unit that would make the sizes agree, if there is one.
+    factor = RIG_UNITS.get(rig_units, 1.0) * ratio
+    rig_fix = [u for u, f in RIG_UNITS.items() if u != rig_units and 0.5 < factor / f < 2]
+    hint = (
+        f"if the rig's OBJ files are in {rig_fix[0]}, set rig_units: {rig_fix[0]}; otherwise "
+        if rig_fix
+        else ""
+    )
+    raise InputError(
+        capture,
+        "units",
+        f"the face is {ratio:.3g}x the size of the rig at the marker-map vertices (about "
+        f"{times}x too {size}; capture converted to mm from its own units, rig {rig} "
+        f"read as '{rig_units}')",
+        f"{hint}check the capture's units (C3D POINT:UNITS, TRC Units, markers.csv_units for "
+        "CSV) and rig_units in the config (ICT-FaceKit is cm)",
+    )

@@ -103,12 +103,16 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from lsfcorpus.errors import InputError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = [
     "MODES",
@@ -294,6 +298,24 @@ class SolveResult:
     valid: np.ndarray
     iterations: np.ndarray
     converged: np.ndarray
+
+
+def solve_table(result: SolveResult, shape_names, time_s: np.ndarray) -> pd.DataFrame:
+    """The solve table: ``frame, time_s, bs_<shape>`` (float32), ``marker_rmse_mm,
+    n_visible`` (int32), ``valid``, one row per frame of ``result``."""
+    import pandas as pd
+
+    n = result.X.shape[0]
+    cols: dict[str, np.ndarray] = {
+        "frame": np.arange(n, dtype=np.int64),
+        "time_s": np.asarray(time_s, dtype=np.float64),
+    }
+    for j, name in enumerate(shape_names):
+        cols[f"bs_{name}"] = result.X[:, j].astype(np.float32)
+    cols["marker_rmse_mm"] = result.residual_mm
+    cols["n_visible"] = result.n_visible.astype(np.int32)
+    cols["valid"] = result.valid
+    return pd.DataFrame(cols)
 
 
 def bounds_energy(X: np.ndarray, l_inf: float, l_sup: float, s: float) -> np.ndarray:
