@@ -51,3 +51,47 @@ def test_facial_sing_onto_ict_through_the_cli(shared_dir, tmp_path, capsys):
     assert out["valid"].all() and np.isfinite(X).all()
     assert np.median(out["marker_rmse_mm"]) < 5.0
     assert Path(coef).stat().st_size > 0
+
+
+def test_facial_sing_map_check_and_one_take_synthesis(shared_dir, tmp_path):
+    """Issue 11 §5-6 on the real capture: map-markers' check table and picture, then
+    ``lsfcorpus synthesise`` in a subprocess writes the coefficients, .glb, ARKit CSV and
+    contact sheet of all 3,000 frames."""
+    import subprocess
+    import sys
+
+    import pandas as pd
+
+    capture = shared_dir / "data" / "real-captures" / "Facial-Sing.c3d"
+    rig = ["--rig", str(shared_dir / "data" / "ict-facekit"), "--rig-neutral",
+           "generic_neutral_mesh.obj", "--rig-units", "cm", "--cache-dir", str(tmp_path / "cache")]
+    mmap = tmp_path / "marker_map.csv"
+    lsf = [sys.executable, "-m", "lsfcorpus"]
+    proc = subprocess.run([*lsf, "map-markers", str(capture), *rig, "--out", str(mmap)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    table = pd.read_csv(tmp_path / "marker_map.report.csv")
+    assert len(table) == 38  # 37 mapped, Unlabeled1 dropped (seen in 1% of frames)
+    assert table.iloc[-1]["marker"] == "Unlabeled1" and "dropped" in table.iloc[-1]["check"]
+    head = table[table["role"] == "head"].set_index("marker")
+    assert head.loc[["root-5", "root-6"], "rigid"].eq(False).all()
+    assert head.loc[[f"root-{k}" for k in range(1, 5)], "rigid"].all()
+    assert (tmp_path / "marker_map.png").stat().st_size > 50_000
+
+    out = tmp_path / "quick"
+    proc = subprocess.run([*lsf, "synthesise", str(capture), *rig, "--marker-map", str(mmap),
+                           "--out", str(out), "--folds", "3", "--frames", "300",
+                           "--temporal-frames", "300"],
+                          capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr
+    assert "[synthesise] gates: median residual" in proc.stderr
+    assert "head-frame: 4 rigid markers (head markers: root-1, root-2, root-3, root-4)" \
+        in proc.stderr
+    df, meta = read_table(out / "Facial-Sing.parquet")
+    X = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy()
+    assert X.shape == (3000, 53) and df["valid"].all() and np.isfinite(X).all()
+    assert np.median(df["marker_rmse_mm"]) < 5.0
+    assert meta["chain"]["rigid_dropped"] == ["root-5", "root-6"]
+    assert len(pd.read_csv(out / "Facial-Sing.arkit.csv")) == 3000
+    assert (out / "Facial-Sing.glb").stat().st_size > 1_000_000
+    assert (out / "Facial-Sing.contact.png").read_bytes()[:4] == b"\x89PNG"

@@ -1130,7 +1130,7 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
             list(tm.rows["marker"]), list(tm.rows["role"]),
             [checks[m] != "ok" for m in tm.rows["marker"]], picture,
             title=f"{Path(args.capture).name} on {Path(args.rig).name}: {len(tm.rows)} markers "
-                  f"({rep['method']} alignment of the {tm.pose_from}); face markers to their "
+                  f"({rep['method']} alignment of the {tm.pose_from})\nface markers to their "
                   f"vertex: median {rep['median_mm']:.1f} mm, max {rep['max_mm']:.1f} mm",
         )
         written.append(picture)
@@ -1147,6 +1147,15 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
     )
     if to_check:
         progress("map-markers", f"{len(to_check)} markers to check: " + "; ".join(to_check))
+    inside = [m for m, c in zip(tm.table["marker"], tm.table["check"], strict=True)
+              if "inside the avatar" in c]
+    if inside:
+        progress(
+            "map-markers",
+            f"{args.capture}: warning: head markers {inside} lie inside the avatar: the "
+            "automatic alignment is likely upside down or turned. Look at the picture; give "
+            "3 or more --correspondence MARKER=VERTEX pairs (README, Marker map)",
+        )
     progress("map-markers", "wrote " + ", ".join(written))
 
 

@@ -166,6 +166,37 @@ _ROLE_COLOURS = {"face": "#1f5fbf", "head": "#d07000"}
 _CHECK_COLOUR = "#d01010"
 
 
+_FONT_PT = 6.5  # label size of the marker-map picture
+
+
+def _place_labels(anchor: np.ndarray, size: np.ndarray, centre: np.ndarray,
+                  n_iter: int = 200) -> np.ndarray:
+    """Label centres (k, 2) near their anchors (k, 2) whose boxes (k, 2: width, height, data
+    units) do not overlap: start a little outwards from ``centre``, then push overlapping
+    pairs apart along their smaller overlap while a weak spring pulls each back."""
+    k = len(anchor)
+    if k == 0:
+        return np.zeros((0, 2))
+    out = anchor - centre
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
+    home = anchor + out * (0.5 * size + 0.6 * size[:, 1:2])
+    pos = home.copy()
+    for _ in range(n_iter):
+        d = pos[:, None, :] - pos[None, :, :]  # (k, k, 2)
+        need = 0.5 * (size[:, None, :] + size[None, :, :]) - np.abs(d)
+        overlap = (need > 0).all(axis=2) & ~np.eye(k, dtype=bool)
+        if not overlap.any():
+            break
+        axis = np.argmin(need, axis=2)  # push along the axis that frees the pair soonest
+        push = np.zeros_like(d)
+        sgn = np.where(d >= 0, 1.0, -1.0)
+        for a in (0, 1):
+            sel = overlap & (axis == a)
+            push[..., a] = np.where(sel, 0.5 * (need[..., a] + 1e-3) * sgn[..., a], 0.0)
+        pos += 0.5 * push.sum(axis=1) + 0.05 * (home - pos)
+    return pos
+
+
 def render_marker_map(
     neutral: np.ndarray,
     faces: np.ndarray,
@@ -234,23 +265,25 @@ def render_marker_map(
         centre = 0.5 * (lo + hi)
         near_half = (q[:, 2] >= np.median(q[:, 2]) - 5.0 if name != "front"
                      else np.ones(len(q), dtype=bool))
-        for i, lab in enumerate(labels):
+        mm_per_pt = float(hi[1] - lo[1]) / (panel_size_in * 72.0)
+        shown = np.flatnonzero(near_half)
+        size = np.array([[0.62 * len(str(labels[i])) + 0.8, 1.6] for i in shown])
+        spot = _place_labels(q[shown, :2], size * _FONT_PT * mm_per_pt, centre[:2])
+        for i in range(len(labels)):
             colour = _CHECK_COLOUR if flagged[i] else _ROLE_COLOURS.get(str(roles[i]), "k")
             alpha = 1.0 if near_half[i] else 0.35
             ax.plot([q[i, 0], w[i, 0]], [q[i, 1], w[i, 1]], color=colour, lw=0.8, alpha=alpha)
             ax.plot(w[i, 0], w[i, 1], marker="x", color="k", ms=4, mew=0.9, alpha=alpha)
             ax.plot(q[i, 0], q[i, 1], marker="o", color=colour, ms=5, mec="white", mew=0.6,
                     alpha=alpha)
-            if not near_half[i]:
-                continue
-            # Labels point away from the centre of the markers, so neighbours part.
-            d = q[i, :2] - centre[:2]
-            d = d / max(float(np.linalg.norm(d)), 1e-9)
-            ax.annotate(str(lab), (q[i, 0], q[i, 1]), xytext=(7 * d[0], 7 * d[1]),
-                        textcoords="offset points", fontsize=6.5, color=colour,
-                        ha="left" if d[0] >= 0 else "right", va="bottom" if d[1] >= 0 else "top",
+        for k, i in enumerate(shown):
+            colour = _CHECK_COLOUR if flagged[i] else _ROLE_COLOURS.get(str(roles[i]), "k")
+            ax.annotate(str(labels[i]), (q[i, 0], q[i, 1]), xytext=tuple(spot[k]),
+                        textcoords="data", fontsize=_FONT_PT, color=colour, ha="center",
+                        va="center", arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.5,
+                                                 "shrinkA": 0, "shrinkB": 2},
                         bbox={"boxstyle": "round,pad=0.12", "fc": "white", "ec": "none",
-                              "alpha": 0.75})
+                              "alpha": 0.8})
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_aspect("equal")
@@ -270,7 +303,8 @@ def render_marker_map(
     fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=7.5, frameon=False)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    fig.tight_layout(rect=(0, 0.05, 1, 1 - (0.035 * (str(title).count("\n") + 1) if title
+                                             else 0.0)))
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")

@@ -44,6 +44,7 @@ from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
 from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
 
 __all__ = [
+    "HEAD_INSIDE_MM",
     "HEAD_PATTERN",
     "REPORT_COLUMNS",
     "TakeMap",
@@ -440,6 +441,10 @@ def propose_marker_map(
     return rows, report
 
 
+#: A head marker (on a headband or the skull, never under the skin) this far inside the
+#: avatar (mm, along the vertex normal) means the whole fit is wrong, not the marker.
+HEAD_INSIDE_MM = 10.0
+
 #: Columns of the per-marker check table (:func:`map_take`, README "Marker map").
 REPORT_COLUMNS = [
     "marker", "vertex", "role", "distance_mm", "height_mm", "seen_fraction",
@@ -563,6 +568,9 @@ def _check_table(rows: pd.DataFrame, height: np.ndarray, seen_of: dict[str, floa
         if row.role == "head":
             if not rigid_of.get(row.marker, True):
                 notes.append(f"not rigid (spread > {limit:g} mm): left out of stabilisation")
+            if h < -HEAD_INSIDE_MM:
+                notes.append(f"{-h:.0f} mm inside the avatar: the alignment is likely wrong "
+                             "(upside down or turned)")
         else:
             if row.distance_mm > far_mm:
                 notes.append(f"far from the skin (> {far_mm:g} mm): check its vertex")
