@@ -123,6 +123,12 @@ def test_synthesise_fixed_strengths_and_bad_input(demo, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("lsfcorpus synthesise: error: ")
     assert "forehead_X" in err[0] and "Fix:" in err[0]
+    # The rig read in the wrong units: the retarget stage's units check, one line, exit 2.
+    assert main([*args, "--rig-units", "mm"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()  # progress lines, then the error
+    assert sum("error" in line for line in err) == 1 and "Traceback" not in "".join(err)
+    assert err[-1].startswith(f"lsfcorpus synthesise: error: {take}: units: the face is")
+    assert "about 10x too large" in err[-1] and "set rig_units: cm" in err[-1]
 
 
 def test_neutral_specs_take_without_type(demo, tmp_path, capsys):
