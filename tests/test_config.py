@@ -63,5 +63,11 @@ def test_check_config_cli_exit_code(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "captres" in err and "captures" in err
     path.write_text("captures: demo/captures\n")
-    assert main(["check-config", str(path)]) == 0
+    assert main(["check-config", str(path)]) == 2  # no such folder here
+    assert "captures: folder demo/captures (in " in capsys.readouterr().err
+    for folder in ("demo/captures/alice", "demo/rig"):
+        (tmp_path / folder).mkdir(parents=True)
+    (tmp_path / "demo/rig/neutral.obj").write_text("v 0 0 0\n")
+    (tmp_path / "demo/marker_map.csv").write_text("marker,vertex,role\n")
+    assert main(["check-config", str(path), "--directory", str(tmp_path)]) == 0
     assert "prob_out: 0.01" in capsys.readouterr().out

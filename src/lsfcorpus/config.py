@@ -62,3 +62,54 @@ def load_config(path: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise InputError(path, None, "the config must be a mapping of keys", "see config.yaml")
     return validate_config(data, path)
+
+
+def _where(value: str, root: Path) -> str:
+    """A config path as the user wrote it, with the folder it is read from when relative."""
+    if Path(value).is_absolute():
+        return value
+    return f"{value} (in {Path.cwd() if root == Path('.') else root})"
+
+
+def check_config_paths(
+    config: dict[str, Any], path: str | Path | None = None, root: str | Path = "."
+) -> None:
+    """Check that every path of a validated config exists: ``captures`` and ``rig`` folders,
+    ``rig_neutral`` inside the rig, ``marker_map`` (unless every actor folder has its own).
+
+    Relative paths are read from ``root``, the study folder (``snakemake --directory``).
+
+    Raises
+    ------
+    InputError
+        Naming the config file and the key of the first missing path.
+    """
+    root = Path(root)
+    captures = root / config["captures"]
+    if not captures.is_dir():
+        raise InputError(
+            path, "captures", f"folder {_where(config['captures'], root)} not found",
+            "set captures to the folder holding one sub-folder per actor",
+        )
+    rig = root / config["rig"]
+    if not rig.is_dir():
+        raise InputError(
+            path, "rig", f"folder {_where(config['rig'], root)} not found",
+            "set rig to the folder holding the neutral OBJ and one OBJ per blendshape",
+        )
+    if not (rig / config["rig_neutral"]).is_file():
+        objs = sorted(p.name for p in rig.glob("*.obj"))
+        raise InputError(
+            path, "rig_neutral",
+            f"{config['rig_neutral']!r} is not in the rig folder {config['rig']} "
+            f"({len(objs)} OBJ files there: {objs[:5]}{' ...' if len(objs) > 5 else ''})",
+            "set rig_neutral to the file name of the neutral mesh inside the rig folder",
+        )
+    if not (root / config["marker_map"]).is_file():
+        actors = [p for p in captures.iterdir() if p.is_dir() and not p.name.startswith(".")]
+        if not actors or not all((a / "marker_map.csv").is_file() for a in actors):
+            raise InputError(
+                path, "marker_map", f"file {_where(config['marker_map'], root)} not found",
+                "set marker_map to your marker map CSV (start one with 'lsfcorpus "
+                "map-markers'), or give every actor folder its own marker_map.csv",
+            )

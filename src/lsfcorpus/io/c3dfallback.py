@@ -399,8 +399,11 @@ class C3DLayout:
     strict_ok: bool = False
 
 
-def c3d_layout(buf: bytes, path: str | Path | None = None) -> C3DLayout:
+def c3d_layout(buf: bytes, path: str | Path | None = None, size: int | None = None) -> C3DLayout:
     """Decode a C3D file's header and parameters and check that its data is all there.
+
+    ``buf`` is the file, or (with ``size``, the file's length in bytes) its first blocks up to
+    the end of the parameter section: enough to read the layout without the samples.
 
     Raises
     ------
@@ -445,7 +448,7 @@ def c3d_layout(buf: bytes, path: str | Path | None = None) -> C3DLayout:
 
     word = 4 if is_float else 2
     point_bytes = n_points * 4 * word
-    available = max(len(buf) - offset, 0)
+    available = max((len(buf) if size is None else size) - offset, 0)
 
     n_frames = h["last_frame"] - h["first_frame"] + 1
     frames_param = _as_int(p.get("POINT", "FRAMES"), None)

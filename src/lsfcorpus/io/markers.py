@@ -23,9 +23,11 @@ from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 
 __all__ = [
     "UNIT_TO_MM",
+    "MarkerHeader",
     "Markers",
     "read_c3d",
     "read_marker_csv",
+    "read_marker_header",
     "read_markers",
     "read_trc",
     "unit_factor",
@@ -612,3 +614,107 @@ def read_markers(path: str | Path, *, csv_units: str = "mm") -> Markers:
         return read_marker_csv(path, units=csv_units)
     raise InputError(path, None, f"unknown marker file type {path.suffix!r}",
                      "give a .c3d, .trc or .csv file")
+
+
+# --------------------------------------------------------------------------------------
+# Headers only (the study check: labels, rate and length of every take, without the data)
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class MarkerHeader:
+    """What a marker file says about itself, read without decoding its samples.
+
+    Attributes
+    ----------
+    labels : tuple of str
+        Marker labels, in column order.
+    rate : float
+        Frame rate, Hz.
+    n_frames : int
+        Number of frames.
+    path : str
+    """
+
+    labels: tuple[str, ...]
+    rate: float
+    n_frames: int
+    path: str
+
+    @property
+    def duration_s(self) -> float:
+        """Length of the take in seconds (``n_frames / rate``)."""
+        return self.n_frames / self.rate
+
+
+def read_marker_header(path: str | Path) -> MarkerHeader:
+    """Labels, frame rate and frame count of a marker take, without decoding its samples.
+
+    C3D: header and parameter blocks only (:func:`lsfcorpus.io.c3dfallback.c3d_layout`,
+    which also refuses a file shorter than the frames it announces); TRC: the five header
+    lines and a count of the data rows; CSV: the header row and the ``time_s`` column. Much
+    cheaper than :func:`read_markers`.
+
+    Raises
+    ------
+    InputError
+        Unknown suffix, or a header the full reader would refuse.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".c3d":
+            from lsfcorpus.io.c3dfallback import c3d_layout
+
+            with open(path, "rb") as fh:
+                head = fh.read(512)
+                # The parameter section starts at block head[0] and spans at most 255 blocks.
+                head += fh.read(max(head[0] if head else 0, 1) * 512 + 255 * 512 - len(head))
+            layout = c3d_layout(head, path, size=path.stat().st_size)
+            labels, rate, n_frames = layout.labels, layout.rate, layout.n_frames
+        elif suffix == ".trc":
+            labels, rate, n_frames = _trc_header(path)
+        elif suffix == ".csv":
+            labels, rate, n_frames = _csv_header(path)
+        else:
+            raise InputError(path, None, f"unknown marker file type {path.suffix!r}",
+                             "give a .c3d, .trc or .csv file")
+    except FileNotFoundError:
+        raise InputError(path, None, "no such file", "check the capture path") from None
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read the file ({exc.strerror})",
+                         "check the path and permissions") from None
+    return MarkerHeader(tuple(str(lab) for lab in labels), float(rate), int(n_frames), str(path))
+
+
+def _trc_header(path: Path) -> tuple[list[str], float, int]:
+    """(labels, rate, n_frames) from a TRC's header lines, as :func:`read_trc` reads them."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        head = [fh.readline() for _ in range(5)]
+        n_rows = sum(1 for line in fh if line.strip())
+    if not head[-1]:
+        raise InputError(path, "header", "fewer than 5 lines; a TRC has 5 header lines",
+                         "export a complete TRC file")
+    header = dict(zip(_split_header(head[1]), _split_header(head[2]), strict=False))
+    try:
+        rate = float(header.get("DataRate") or "nan")
+    except ValueError:
+        rate = float("nan")
+    if not (math.isfinite(rate) and rate > 0):
+        raise InputError(path, "DataRate", f"must be > 0 Hz, got {header.get('DataRate')!r}",
+                         "write the capture rate in Hz")
+    labels = [n for n in _split_header(head[3])[2:] if n]
+    if not n_rows:
+        raise InputError(path, "data", "no data rows", "export the take with its frames")
+    return labels, rate, n_rows
+
+
+def _csv_header(path: Path) -> tuple[list[str], float, int]:
+    """(labels, rate, n_frames) from a marker CSV's header row and ``time_s`` column."""
+    cols = [str(c).strip() for c in pd.read_csv(path, nrows=0).columns]
+    if "time_s" not in cols:
+        raise InputError(path, "time_s", f"no time_s column (columns: {cols[:8]}...)",
+                         "put the frame times in seconds in a column named time_s")
+    labels = list(dict.fromkeys(c[:-2] for c in cols if c != "time_s" and len(c) > 2))
+    time = pd.read_csv(path, usecols=lambda c: str(c).strip() == "time_s").iloc[:, 0]
+    time = pd.to_numeric(time, errors="coerce").to_numpy(np.float64)
+    return labels, _rate_from_time(time, path), len(time)
