@@ -1,4 +1,5 @@
-"""Corpus stages: corpus, manifest, verify, diff, report, check-config."""
+"""Corpus stages: corpus, manifest, verify, diff, report, elan, export, check-config,
+check-study."""
 
 from __future__ import annotations
 
@@ -16,7 +17,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the corpus sub-commands."""
     p = sub.add_parser("corpus", help="write the frame and segment corpora (Parquet)")
     p.add_argument("--coefficients", nargs="+", required=True, help="solve tables, one per take")
-    p.add_argument("--annotations", nargs="+", required=True, help="annotate tables, same order")
+    p.add_argument(
+        "--annotations", nargs="*", default=[],
+        help="annotate tables, same order; none (with --annotation-skipped) for a "
+             "synthesis-only corpus, whose label columns are null")
+    p.add_argument(
+        "--annotation-skipped", default=None, metavar="WHY",
+        help="the study is not annotated, because WHY: recorded in the corpus metadata "
+             "(annotation_skipped) and shown in the report")
     p.add_argument(
         "--gates", nargs="*", default=[], help="gate tables (lsfcorpus gate): flags takes"
     )
@@ -75,17 +83,39 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv", required=True)
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("check-config", help="validate a config file against the schema")
+    p = sub.add_parser(
+        "check-config", help="validate a config file against the schema; check its paths exist")
     p.add_argument("config")
+    p.add_argument("--directory", default=".", metavar="DIR",
+                   help="study folder the config's relative paths are read from, as "
+                        "snakemake --directory (default: the current folder)")
     p.set_defaults(func=cmd_check_config)
+
+    p = sub.add_parser(
+        "check-study",
+        help="list a study's actors, takes, annotations, frame rates and mapped markers, and "
+             "stop on what the workflow cannot build (the workflow runs the same check)")
+    p.add_argument("config")
+    p.add_argument("--directory", default=".", metavar="DIR",
+                   help="study folder the config's relative paths are read from, as "
+                        "snakemake --directory (default: the current folder)")
+    p.set_defaults(func=cmd_check_study)
 
 
 def cmd_corpus(args: argparse.Namespace) -> None:
     """Gather every take's coefficients and labels into the corpus."""
-    from lsfcorpus.corpus.dataset import TakeFrames, corpus_metadata, write_corpus
+    from lsfcorpus.corpus.dataset import TakeFrames, corpus_metadata, unlabelled, write_corpus
     from lsfcorpus.io.tables import read_table
 
-    if not len(args.coefficients) == len(args.annotations) == len(args.specs):
+    if bool(args.annotations) == bool(args.annotation_skipped):
+        raise InputError(
+            None,
+            "--annotations/--annotation-skipped",
+            "give the annotate tables, or (a synthesis-only corpus) why there are none",
+            "pass --annotations or --annotation-skipped, not both",
+        )
+    annotations = args.annotations or [None] * len(args.coefficients)
+    if not len(args.coefficients) == len(annotations) == len(args.specs):
         raise InputError(
             None,
             "--coefficients/--annotations/--specs",
@@ -95,7 +125,7 @@ def cmd_corpus(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     flags = _gate_flags(args.gates)
     takes, shapes, rates = [], None, {}
-    for coef, ann, spec in zip(args.coefficients, args.annotations, args.specs, strict=True):
+    for coef, ann, spec in zip(args.coefficients, annotations, args.specs, strict=True):
         actor, take, take_type, emotion = spec.split(":")
         if args.gates and (actor, take) not in flags:
             raise InputError(
@@ -105,7 +135,7 @@ def cmd_corpus(args: argparse.Namespace) -> None:
                 "rerun 'gate' for the actor's current takes",
             )
         c, meta = read_table(coef)
-        a, _ = read_table(ann)
+        a = unlabelled(len(c)) if ann is None else read_table(ann)[0]
         shapes = shapes or meta["shapes"]
         if meta["shapes"] != shapes:
             raise InputError(
@@ -129,10 +159,13 @@ def cmd_corpus(args: argparse.Namespace) -> None:
         rig_units=args.rig_units,
         rig_neutral=args.rig_neutral,
         quality_flags=dict(sorted(flagged.items())),
+        **({"annotation_skipped": args.annotation_skipped} if args.annotation_skipped else {}),
     )
     counts = write_corpus(args.frames, args.segments, takes, shapes, meta)
     n = sum(counts.values())
     note = f", {len(flagged)} flagged by the quality gates: {sorted(flagged)}" if flagged else ""
+    if args.annotation_skipped:
+        note += f"; not labelled: annotation skipped: {args.annotation_skipped}"
     progress(
         "corpus", f"{len(takes)} takes of {len(counts)} actors{note}", n, time.perf_counter() - t0
     )
@@ -273,9 +306,22 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 
 def cmd_check_config(args: argparse.Namespace) -> None:
-    """Validate a config and print it with defaults filled in."""
+    """Validate a config, check that its paths exist, and print it with defaults filled in."""
     import yaml
 
-    from lsfcorpus.config import load_config
+    from lsfcorpus.config import check_config_paths, load_config
 
-    print(yaml.safe_dump(load_config(args.config), sort_keys=False), end="")
+    config = load_config(args.config)
+    check_config_paths(config, args.config, args.directory)
+    print(yaml.safe_dump(config, sort_keys=False), end="")
+
+
+def cmd_check_study(args: argparse.Namespace) -> None:
+    """Print the study check; the first problem found is the error (exit 2)."""
+    from lsfcorpus.config import load_config
+    from lsfcorpus.io.study import check_study
+
+    result = check_study(load_config(args.config), args.config, args.directory)
+    print("\n".join(result.summary()))
+    if result.problems:
+        raise result.problems[0]

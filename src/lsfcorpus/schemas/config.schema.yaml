@@ -7,7 +7,7 @@ additionalProperties: false
 properties:
   captures:
     type: string
-    description: Folder with one sub-folder per actor holding <IE|SE>_<emotion>.<c3d|trc|csv> takes.
+    description: "Folder with one sub-folder per actor holding its takes (.c3d, .trc or marker .csv). <IE|SE>_<emotion> takes train (IE) and score (SE) the annotators; any other take (neutral, reading_01, singing_01, ...) is synthesised, and labelled when the study is annotated (annotate.enabled). A take's manual annotation sits beside it (<stem>.eaf or <stem>.labels.csv); 'lsfcorpus check-study' lists what it finds."
     default: demo/captures
   rig:
     type: string
@@ -169,4 +169,8 @@ properties:
     default: {}
     description: Frame labelling.
     properties:
+      enabled:
+        enum: [auto, true, false]
+        default: auto
+        description: "Label the frames with emotions (segment, train, composite, annotate, evaluate, ELAN files). auto: when at least one IE take has a manual annotation; every emotion then needs an annotated IE take and at least one SE take must be annotated (to score). false: a synthesis-only corpus (coefficients, glTF/CSV, quality, report; label columns empty)."
       review_confidence: {type: number, minimum: 0, maximum: 1, default: 0.6, description: Spans whose confidence falls below this are marked for review in ELAN.}
