@@ -1,6 +1,10 @@
 """Bad input through the Snakemake workflow (issue 6): marker files, marker maps, rig, units,
 EAF and config, planted in a copy of a built study.
 
+The study check (the workflow's first step) names a bad capture, marker map or EAF before any
+job runs and stops a plain run; with ``--keep-going`` it only lists them, and each bad file
+fails in the first rule that reads it, as below.
+
 Most cases come in as new actors (what a user does when a new messy capture arrives): one
 ``snakemake --keep-going`` run over all of them, each failing at the first stage that reads
 its bad file. There nothing already in ``results/`` may change at all. A replaced capture and
@@ -134,22 +138,23 @@ def test_case_message_in_its_rule_log(batch, case):
 
 
 def test_replaced_capture_plain_run(study, tmp_path):
-    """A take's capture overwritten by a truncated copy, then the plain command."""
+    """A take's capture overwritten by a truncated copy, then the plain command: the study
+    check stops the run before any job, with one line naming the file; nothing in results/
+    changes (not even the outputs a re-run job would have had deleted)."""
     work = copy_study(study, tmp_path / "study")
     cap = work / CAPTURES / "actor01" / "IE_joy.c3d"
     bad = write_bad_marker_file("truncated", cap, tmp_path / "in")
     shutil.copy(bad, cap)  # a new mtime: the take must be re-read
     before = snapshot(work / "results")
     proc = snakemake(work)
-    assert proc.returncode != 0
-    changed, removed, added = changes(before, snapshot(work / "results"))
-    failed = failed_outputs(proc.stderr + proc.stdout)
-    # The actor's head frame reads every take of the actor: it is the job that fails.
-    assert failed == {"results/headframe/actor01.json"}, failed
-    assert not changed and not added
-    assert removed == {"headframe/actor01.json"}  # out of date, deleted by snakemake
-    line = error_lines(work)["logs/headframe/actor01.log"]
+    assert proc.returncode == 2
+    assert snapshot(work / "results") == before
+    assert not failed_outputs(proc.stderr + proc.stdout)  # no job ran
+    (line,) = [ln for ln in proc.stderr.splitlines() if ln.startswith("lsfcorpus ")]
+    assert line.startswith("lsfcorpus check-study: error: ")
     assert_names(line, f"{CAPTURES}/actor01/IE_joy.c3d", "data", "truncated")
+    assert f"[check-study] error: {CAPTURES}/actor01/IE_joy.c3d: data: truncated" in proc.stderr
+    assert "Traceback" not in proc.stderr and "usage:" not in proc.stderr
 
 
 @pytest.mark.parametrize("kind", ["vertex_count", "no_vertices", "name_clash"])

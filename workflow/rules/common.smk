@@ -5,7 +5,8 @@ from pathlib import Path
 
 from snakemake.utils import validate
 
-from lsfcorpus.io.captures import discover_takes
+from lsfcorpus.errors import InputError
+from lsfcorpus.io.study import check_study, marker_map_for, plan_study
 
 
 validate(config, schema="../schemas/config.schema.yaml", set_default=True)
@@ -14,12 +15,45 @@ validate(config, schema="../schemas/config.schema.yaml", set_default=True)
 # depends on PATH (no venv activation needed; cluster jobs run the same interpreter).
 LSF = f"{shlex.quote(sys.executable)} -m lsfcorpus"
 
+
+def keep_going_asked(argv):
+    """Whether the command line asks for --keep-going (-k): then single bad files do not stop
+    the run before it starts; their takes' jobs fail and the others are built."""
+    return any(a == "--keep-going" or (a[:1] == "-" and a[1:2].isalpha() and "k" in a[1:]
+                                       and a[1:].isalpha()) for a in argv)
+
+
+def study_plan():
+    """The study check, the workflow's first step (the same as 'lsfcorpus check-study').
+
+    The main process reads every take's header, marker map and annotation, prints the summary
+    once on stderr and stops with one line on what cannot work; cluster and sub-job processes
+    only plan from the file listing (the same plan, no output)."""
+    try:
+        if not workflow.is_main_process:
+            return plan_study(config)
+        config_path = workflow.configfiles[-1] if workflow.configfiles else None
+        result = check_study(config, config_path)
+    except InputError as exc:
+        print(f"lsfcorpus check-study: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    print("\n".join(f"[check-study] {line}" for line in result.summary()), file=sys.stderr)
+    if result.problems and not keep_going_asked(sys.argv):
+        print(f"lsfcorpus check-study: error: {result.problems[0]}", file=sys.stderr)
+        sys.exit(2)
+    return result.plan
+
+
+PLAN = study_plan()
 EMOTIONS = list(config["emotions"])
 CLASSES = EMOTIONS + [f"neutral_{e}" for e in EMOTIONS]
-TAKES = {(t.actor, t.take): t for t in discover_takes(config["captures"], EMOTIONS)}
-ACTORS = sorted({a for a, _ in TAKES})
+TAKES = {(t.actor, t.take): t for t in PLAN.takes}
+ACTORS = PLAN.actors
+# Frames are labelled (segment, train, annotate, evaluate, ELAN) only in an annotated study;
+# PLAN.reason says why (or why not), in the summary, the corpus metadata and the report.
+ANNOTATE = PLAN.annotate
 # Model sets: 'pooled' trains on every actor's IE takes; 'loao-<actor>' leaves that actor out.
-MODEL_SETS = ["pooled"] + ([f"loao-{a}" for a in ACTORS] if len(ACTORS) > 1 else [])
+MODEL_SETS = list(PLAN.model_sets) or ["pooled"]
 RIG = Path(config["rig"])
 RIG_FILES = sorted(str(p) for p in RIG.glob("*.obj")) if RIG.is_dir() else []
 
@@ -66,8 +100,7 @@ def truth_path(wildcards):
 
 def marker_map_path(wildcards):
     """An actor's own marker_map.csv if present, else the config's."""
-    own = Path(config["captures"]) / wildcards.actor / "marker_map.csv"
-    return str(own) if own.is_file() else config["marker_map"]
+    return marker_map_for(config["captures"], wildcards.actor, config["marker_map"])
 
 
 def neutral_specs(wildcards):
@@ -145,11 +178,19 @@ def config_json(wildcards):
 
 def get_final_output():
     """Everything 'rule all' builds."""
-    out = [
-        "results/corpus/MANIFEST.json",
-        "reports/evaluation.html",
-        "reports/metrics.json",
-    ]
+    out = ["results/corpus/MANIFEST.json", "reports/evaluation.html"]
+    out += ["reports/metrics.json"] if ANNOTATE else []
     for t in takes_of():
-        out += [f"results/elan/{t.actor}/{t.take}.eaf", f"results/animation/{t.actor}/{t.take}.glb"]
+        out += [f"results/animation/{t.actor}/{t.take}.glb"]
+        out += [f"results/elan/{t.actor}/{t.take}.eaf"] if ANNOTATE else []
     return out
+
+
+def annotated(*paths):
+    """``paths`` in an annotated study, nothing in a synthesis-only one."""
+    return list(paths) if ANNOTATE else []
+
+
+def annotation_skipped():
+    """'--annotation-skipped <why>' for the corpus of a synthesis-only study."""
+    return "" if ANNOTATE else f"--annotation-skipped {shlex.quote(PLAN.reason)}"

@@ -6,7 +6,9 @@ def corpus_inputs(wildcards):
     takes = takes_of()
     return {
         "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
-        "annotations": [f"results/annotate/pooled/{t.actor}/{t.take}.parquet" for t in takes],
+        "annotations": annotated(
+            *(f"results/annotate/pooled/{t.actor}/{t.take}.parquet" for t in takes)
+        ),
         "gates": [f"results/gates/{a}.csv" for a in ACTORS],
     }
 
@@ -23,6 +25,7 @@ rule corpus:
         neutral=config["rig_neutral"],
         units=config["rig_units"],
         specs=corpus_specs,
+        skipped=annotation_skipped(),
     log:
         "logs/corpus.log",
     benchmark:
@@ -33,8 +36,8 @@ rule corpus:
     shell:
         "{LSF} --threads {threads} corpus --coefficients {input.coefficients} --annotations {input.annotations}"
         " --gates {input.gates} --specs {params.specs} --rig {params.rig} --rig-neutral {params.neutral}"
-        " --rig-units {params.units} --frames {output.frames} --segments {output.segments}"
-        " 2> {log}"
+        " --rig-units {params.units} {params.skipped} --frames {output.frames}"
+        " --segments {output.segments} 2> {log}"
 
 
 def segment_of(wildcards):
@@ -122,8 +125,8 @@ rule report:
     input:
         frames="results/corpus/frames",
         segments="results/corpus/segments.parquet",
-        metrics="reports/metrics.json",
-        evaluation="results/evaluation",
+        metrics=annotated("reports/metrics.json"),
+        evaluation=annotated("results/evaluation"),
         quality="results/quality/synthesis_quality.csv",
         modes="results/quality/modes.png",
         gates=[f"results/gates/{a}.csv" for a in ACTORS],
@@ -143,14 +146,14 @@ rule manifest:
     input:
         frames="results/corpus/frames",
         segments="results/corpus/segments.parquet",
-        metrics="reports/metrics.json",
+        metrics=annotated("reports/metrics.json"),
         quality="results/quality/synthesis_quality.csv",
         gates=[f"results/gates/{a}.csv" for a in ACTORS],
         captures=[str(t.path) for t in TAKES.values()],
         annotations=[str(t.annotation) for t in TAKES.values() if t.annotation],
         marker_maps=sorted({marker_map_path(t) for t in TAKES.values()}),
         rig=RIG_FILES,
-        elan=[f"results/elan/{t.actor}/{t.take}.eaf" for t in TAKES.values()],
+        elan=annotated(*(f"results/elan/{t.actor}/{t.take}.eaf" for t in TAKES.values())),
         animation=[f"results/animation/{t.actor}/{t.take}.glb" for t in TAKES.values()],
     output:
         "results/corpus/MANIFEST.json",

@@ -80,6 +80,15 @@ class TakeFrames:
     quality_flag: str | None = None  # failed quality gates ("a;b"), None when it passed
 
 
+def unlabelled(n_frames: int) -> pd.DataFrame:
+    """The annotation table of a take nobody labelled (a synthesis-only study): every label
+    and confidence null, ``n_frames`` rows."""
+    none = np.full(n_frames, None, dtype=object)
+    nan = np.full(n_frames, np.nan)
+    return pd.DataFrame({"label_hmm": none, "confidence_hmm": nan, "label_disc": none,
+                         "confidence_disc": nan, "label_manual": none})
+
+
 def take_frame_table(t: TakeFrames, shapes: Sequence[str]) -> pd.DataFrame:
     """The corpus rows of one take, columns in contract order (``actor`` included)."""
     c, a = t.coefficients, t.annotations

@@ -100,6 +100,7 @@ def _summary(results: Path) -> tuple[str, dict]:
         "duration_s": float(per_take.duration_s.sum()),
         "shapes": len(meta.get("shapes", [])),
         "valid": float(frames.valid.mean()),
+        "annotation_skipped": meta.get("annotation_skipped"),
     }
     body = (
         f"<p>Corpus version <b>{html.escape(version)}</b> (schema "
@@ -110,6 +111,8 @@ def _summary(results: Path) -> tuple[str, dict]:
         f"{100 * facts['valid']:.2f}% of frames solved (the rest are flagged invalid).</p>"
         + _table(per_actor, "{:.1f}")
     )
+    if facts["annotation_skipped"]:
+        body += f"<p><b>Synthesis only</b>: {_skipped(facts['annotation_skipped'])}</p>"
     flagged = meta.get("quality_flags") or {}
     if flagged:
         body += (
@@ -118,6 +121,13 @@ def _summary(results: Path) -> tuple[str, dict]:
             '<a href="#synthesis">Synthesis quality</a>.</p>'
         )
     return body, facts
+
+
+def _skipped(reason: str) -> str:
+    """The one line saying why a synthesis-only corpus has no labels."""
+    return (f"annotation was skipped: {html.escape(reason)}. The corpus holds the "
+            "coefficients, animation and quality of every take; its label columns are empty. "
+            "Annotate IE takes for every emotion (and an SE take to score on) to label it.")
 
 
 #: Per-mode columns of the synthesis table, in order (those present are shown).
@@ -352,13 +362,16 @@ def write_report(results: str | Path, metrics_path: str | Path, out: str | Path)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         summary, facts = _summary(results)
-        parts = {
-            "summary": summary,
-            "synthesis": _synthesis(results),
-            "segmentation": _segmentation(results, tmp),
-            "timelines": _timelines(results, tmp, labels),
-            "evaluation": _evaluation(results, metrics),
-        }
+        parts = {"summary": summary, "synthesis": _synthesis(results)}
+        if facts["annotation_skipped"]:
+            skipped = f"<p>Not annotated: {_skipped(facts['annotation_skipped'])}</p>"
+            parts |= dict.fromkeys(("segmentation", "timelines", "evaluation"), skipped)
+        else:
+            parts |= {
+                "segmentation": _segmentation(results, tmp),
+                "timelines": _timelines(results, tmp, labels),
+                "evaluation": _evaluation(results, metrics),
+            }
     nav = "".join(f'<a href="#{k}">{t}</a>' for k, t in SECTIONS)
     body = "".join(f'<section id="{k}"><h2>{t}</h2>\n{parts[k]}\n</section>' for k, t in SECTIONS)
     page = (
