@@ -157,3 +157,17 @@ def test_annotated_neutral_frames(tmp_path, capsys):
     row = pd.read_csv(out).iloc[0]
     assert row["n_neutral_frames"] == 50
     assert 0.04 < row["neutral_coef_sum"] < 0.15
+
+
+def test_no_neutral_frames_is_said_and_that_gate_passes(actor, capsys):
+    """A synthesis-only study (no annotation, no neutral take): the neutral-coefficient gate
+    has no frames; the table says 0 and the log says why it passed."""
+    tmp, tables, specs = actor
+    out = tmp / "results/gates/alice.csv"
+    code, err = run_gate(capsys, tables[:3], specs[:3], out, "--actor", "alice")
+    assert code == 0, err
+    table = pd.read_csv(out)
+    assert (table["n_neutral_frames"] == 0).all() and table["neutral_coef_sum"].isna().all()
+    assert table["passed"].all()
+    assert "[gate] warning: alice: no neutral frames (no take named 'neutral', no frame " \
+           "annotated 'neutral')" in err

@@ -1046,6 +1046,10 @@ def cmd_gate(args: argparse.Namespace) -> None:
             "fix the cause and run again; to keep going with the take flagged in the corpus "
             "and the report, set quality_gates: {on_fail: flag}",
         )
+    if thresholds.max_neutral_coef_mean is not None and not table["n_neutral_frames"].any():
+        progress("gate", f"warning: {args.actor or 'actor'}: no neutral frames (no take named "
+                 f"'{args.neutral_take}', no frame annotated 'neutral'): the neutral-coefficient "
+                 "gate (max_neutral_coef_mean) has nothing to measure and passes")
     with atomic_path(args.out) as tmp:
         table.to_csv(tmp, index=False, float_format="%.6g")
     for line in messages:
