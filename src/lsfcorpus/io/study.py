@@ -226,8 +226,9 @@ class StudyCheck:
         rates = sorted({t.header.rate for t in takes if t.header is not None})
         n_ann = sum(t.take.annotation is not None for t in takes)
         lines = [
-            f"study {self.config_path or '<config>'}: {len(self.plan.actors)} actors, "
-            f"{len(takes)} takes (IE {types['IE']}, SE {types['SE']}, other {types['other']}), "
+            f"study {self.config_path or '<config>'}: {_n(len(self.plan.actors), 'actor')}, "
+            f"{_n(len(takes), 'take')} (IE {types['IE']}, SE {types['SE']}, "
+            f"other {types['other']}), "
             f"{n_ann} annotated (tier {self.tier!r}), frame rates "
             f"{', '.join(f'{r:g} Hz' for r in rates) or '?'}; checked in {self.seconds:.2f} s"
         ]
@@ -237,7 +238,7 @@ class StudyCheck:
             rows = [t for t in takes if t.take.actor == actor]
             mpath = rows[0].marker_map
             n, face, headm = self.maps.get(mpath, (0, 0, 0))
-            lines.append(f"{actor}: {len(rows)} takes; marker map {mpath} ({n} markers: "
+            lines.append(f"{actor}: {_n(len(rows), 'take')}; marker map {mpath} ({n} markers: "
                          f"{face} face, {headm} head)")
             lines.append(head)
             for t in rows:
@@ -265,6 +266,11 @@ class StudyCheck:
         lines += [f"note: {n}" for n in self.plan.notes]
         lines += [f"error: {p}" for p in self.problems]
         return lines
+
+
+def _n(count: int, noun: str) -> str:
+    """'1 take', '2 takes'."""
+    return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
 def require_one_rate(checks: Sequence[TakeCheck], captures: str | Path) -> None:
