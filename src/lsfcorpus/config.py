@@ -52,13 +52,22 @@ def load_config(path: str | Path) -> dict[str, Any]:
     """Read a YAML config file and validate it."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     except FileNotFoundError:
         raise InputError(
             path, None, "config file not found", "give the path of a YAML config"
         ) from None
     except yaml.YAMLError as exc:
         raise InputError(path, None, f"not valid YAML ({exc})", "fix the YAML syntax") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(path, None, f"not UTF-8 text (byte {exc.start})",
+                         "save the config as UTF-8 text") from None
+    except RecursionError:
+        raise InputError(path, None, "nested too deeply to read",
+                         "write the config as in config.yaml (keys, values, short lists)") from None
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read the file ({exc.strerror})",
+                         "check the path and permissions") from None
     if not isinstance(data, dict):
         raise InputError(path, None, "the config must be a mapping of keys", "see config.yaml")
     return validate_config(data, path)

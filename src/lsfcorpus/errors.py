@@ -5,7 +5,68 @@ without importing the heavy numerical stack of every stage."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+
+#: Longest message field (file, field, problem, fix) in characters: a 5 MB label quoted
+#: in a problem must not become a 10 MB line on stderr.
+FIELD_LIMIT = 500
+
+_CONTROL = {c: f"\\x{c:02x}" for c in range(32)} | {0x7F: "\\x7f"}
+
+
+def cap(text: str, limit: int = FIELD_LIMIT) -> str:
+    """``text`` on one line and at most ``limit`` characters: control characters escaped,
+    the middle of a longer text replaced by an ellipsis that says how long it was.
+
+    Examples
+    --------
+    >>> cap("a\\nb")
+    'a\\\\x0ab'
+    >>> cap("x" * 5_000_000, 60)
+    'xxxxxxxxxxxxxxxxxxxxx … (5,000,000 characters) … xxxxxxxxxxx'
+    """
+    text = str(text)
+    if len(text) <= limit and text.isprintable():
+        return text
+    escaped = text[: 2 * limit].translate(_CONTROL)  # escaping only lengthens
+    if len(text) <= 2 * limit and len(escaped) <= limit:
+        return escaped
+    note = f" … ({len(text):,} characters) … "
+    room = max(limit - len(note), 2)
+    head = escaped[: room * 2 // 3]
+    tail = text[-limit:].translate(_CONTROL)[-(room - len(head)):]
+    return head + note + tail
+
+
+def parse_number(text: object, path: str | Path | None, field: str, *,
+                 integer: bool = False, fix: str | None = None) -> float | int:
+    """Parse a header number; anything that is not a finite number (garbage, ``inf``,
+    ``nan``, a value beyond float64 or a 400-digit integer) is an :class:`InputError`.
+
+    Examples
+    --------
+    >>> parse_number(" 120 ", None, "DataRate")
+    120.0
+    >>> try:
+    ...     parse_number("1e400", None, "NumFrames", integer=True)
+    ... except InputError as exc:
+    ...     print(exc)
+    <input>: NumFrames: non-finite value '1e400'. Fix: write a plain decimal number
+    """
+    fix = fix or "write a plain decimal number"
+    try:
+        value = float(text)  # type: ignore[arg-type]
+    except (ValueError, TypeError, OverflowError):
+        raise InputError(path, field, f"non-numeric value {cap(repr(text), 60)}", fix) from None
+    if not math.isfinite(value):
+        raise InputError(path, field, f"non-finite value {cap(repr(text), 60)}", fix)
+    if integer:
+        if value != int(value) or abs(value) > 2**53:
+            raise InputError(path, field, f"value {cap(repr(text), 60)} is not an integer "
+                             "below 2^53", fix)
+        return int(value)
+    return value
 
 
 class InputError(ValueError):
@@ -15,14 +76,14 @@ class InputError(ValueError):
     """
 
     def __init__(self, path: str | Path | None, field: str | None, problem: str, fix: str):
-        self.path = None if path is None else str(path)
-        self.field = field
-        self.problem = problem
-        self.fix = fix
+        self.path = None if path is None else cap(str(path), 2 * FIELD_LIMIT)
+        self.field = None if field is None else cap(field)
+        self.problem = cap(problem)
+        self.fix = cap(fix)
         where = self.path or "<input>"
-        if field:
-            where = f"{where}: {field}"
-        super().__init__(f"{where}: {problem}. Fix: {fix}")
+        if self.field:
+            where = f"{where}: {self.field}"
+        super().__init__(f"{where}: {self.problem}. Fix: {self.fix}")
 
 
 class TrainingError(ValueError):

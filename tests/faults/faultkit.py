@@ -167,6 +167,20 @@ def write_bad_marker_file(kind: str, good: Path, out_dir: Path) -> Path:
         lines = path.read_text().splitlines()
         lines[12] = "\t".join(lines[12].split("\t")[:-3])  # the last marker's x y z gone
         path.write_text("\n".join(lines) + "\n")
+    elif kind in ("trc_numframes_inf", "trc_joined_rows"):
+        path = out_dir / f"{kind}.trc"
+        write_trc(path, take)
+        lines = path.read_text().splitlines()
+        if kind == "trc_numframes_inf":
+            values = lines[2].split("\t")
+            values[2] = "inf"
+            lines[2] = "\t".join(values)
+        else:  # 100 rows from line 21 lost their line breaks
+            lines[20:120] = ["".join(lines[20:120])]
+        path.write_text("\n".join(lines) + "\n")
+    elif kind.startswith("c3d_"):
+        path = out_dir / f"{kind}.c3d"
+        path.write_bytes(edit_c3d(data, kind))
     elif kind == "csv_missing_column":
         path = out_dir / "missing_column.csv"
         write_marker_csv(path, take)
@@ -187,7 +201,53 @@ MARKER_FILE_CASES = {
     "all_inf": ("data", "every marker sample is missing"),
     "trc_ragged": ("line 13", "ragged row"),
     "csv_missing_column": ("columns", "missing coordinate columns"),
+    "trc_numframes_inf": ("NumFrames", "non-finite value 'inf'"),
+    "trc_joined_rows": ("line 21", "row longer than"),
+    "c3d_rate_huge": ("POINT:RATE", "frame rate 2e+09 Hz is outside 1-10,000 Hz"),
+    "c3d_rate_tiny": ("POINT:RATE", "e-41 Hz is outside 1-10,000 Hz"),
+    "c3d_scale_huge": ("data", "beyond ±10 m"),
+    "c3d_frames_disagree": ("POINT:FRAMES", "but the header's first and last frame (1, 1)"),
+    "c3d_points_disagree": ("POINT:USED", "but the header says 2"),
 }
+
+
+def edit_c3d(data: bytes, kind: str) -> bytes:
+    """The C3D file ``data`` edited in place the way the fuzz suite found it accepted
+    (issue 13 §3): ``c3d_rate_huge`` / ``c3d_rate_tiny`` (POINT:RATE and the header rate
+    2e9 / 1e-40 Hz), ``c3d_scale_huge`` (coordinates times 1e30), ``c3d_frames_disagree``
+    (header last frame 1), ``c3d_points_disagree`` (header point count 2),
+    ``c3d_analog_rate`` (ANALOG:RATE = 2^31 with ANALOG:USED = 0)."""
+    from lsfcorpus.io.c3dfallback import read_c3d_parameters
+
+    buf = bytearray(data)
+    where = read_c3d_parameters(data).locations
+
+    def put_float(offset: int, value: float) -> None:
+        buf[offset:offset + 4] = np.array([value], dtype="<f4").tobytes()
+
+    if kind in ("c3d_rate_huge", "c3d_rate_tiny"):
+        rate = 2e9 if kind == "c3d_rate_huge" else 1e-40
+        put_float(where[("POINT", "RATE")][0], rate)
+        put_float(20, rate)
+    elif kind == "c3d_scale_huge":
+        layout_start = (int.from_bytes(data[16:18], "little") - 1) * 512
+        floats = np.frombuffer(data, dtype="<f4", offset=layout_start,
+                               count=(len(data) - layout_start) // 4).copy()
+        n_points = int.from_bytes(data[2:4], "little")
+        n_frames = int.from_bytes(data[8:10], "little")
+        xyz = floats[: n_points * n_frames * 4].reshape(-1, 4)
+        xyz[:, :3] *= 1e30
+        floats[: xyz.size] = xyz.ravel()
+        buf[layout_start:layout_start + floats.nbytes] = floats.tobytes()
+    elif kind == "c3d_frames_disagree":
+        buf[8:10] = (1).to_bytes(2, "little")
+    elif kind == "c3d_points_disagree":
+        buf[2:4] = (2).to_bytes(2, "little")
+    elif kind == "c3d_analog_rate":
+        put_float(where[("ANALOG", "RATE")][0], 2.0**31)
+    else:
+        raise ValueError(kind)
+    return bytes(buf)
 
 
 def write_bad_marker_map(kind: str, good: Path, path: Path) -> tuple[str, str]:
@@ -281,6 +341,11 @@ def write_bad_eaf(kind: str, good: Path, path: Path) -> tuple[str, str]:
     elif kind == "external_entity":
         text = _XXE
         expect = ("XML", "refused unsafe XML")
+    elif kind == "time_overflow":  # 1 followed by 400 zeros: a valid int, no float
+        last = ends[-1]
+        text = text.replace(f'"{last}" TIME_VALUE="{slots[last]}"',
+                            f'"{last}" TIME_VALUE="1{"0" * 400}"')
+        expect = ("tier 'emotion'", "time slot beyond any take")
     else:
         raise ValueError(kind)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -289,7 +354,7 @@ def write_bad_eaf(kind: str, good: Path, path: Path) -> tuple[str, str]:
 
 
 EAF_CASES = ("unknown_label", "overlap", "missing_tier", "past_end", "malformed",
-             "entity_bomb", "external_entity")
+             "entity_bomb", "external_entity", "time_overflow")
 
 
 def write_scaled_take(good: Path, path: Path, factor: float) -> None:

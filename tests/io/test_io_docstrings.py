@@ -14,6 +14,7 @@ MODULES = [
     "lsfcorpus.io.markermap",
     "lsfcorpus.io.annotations",
     "lsfcorpus.io.atomic",
+    "lsfcorpus.errors",
 ]
 
 

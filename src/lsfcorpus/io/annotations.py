@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lsfcorpus.errors import InputError
+from lsfcorpus.errors import InputError, cap
 from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 from lsfcorpus.io.xmlsafe import parse_xml_safely
 
@@ -234,7 +234,13 @@ def _read_eaf(path: Path, tier: str) -> pd.DataFrame:
             raise InputError(path, f"tier {tier!r}",
                              f"annotation {aid} ({value!r}) has an unaligned time slot",
                              "align the annotation's boundaries in ELAN")
-        rows.append((t1 / 1000.0, t2 / 1000.0, value))
+        try:
+            rows.append((t1 / 1000.0, t2 / 1000.0, value))
+        except (OverflowError, TypeError):  # a 400-digit TIME_VALUE is a valid int
+            raise InputError(path, f"tier {tier!r}",
+                             f"annotation {aid} ({value!r}) has a time slot beyond any take "
+                             f"({cap(str(t1), 40)} / {cap(str(t2), 40)} ms)",
+                             "fix the annotation's TIME_VALUE in ELAN (milliseconds)") from None
     if not rows:
         return empty_segments()
     start, end, values = zip(*rows, strict=True)

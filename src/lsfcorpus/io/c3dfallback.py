@@ -41,6 +41,8 @@ __all__ = [
 ]
 
 INTEL, DEC, MIPS = 84, 85, 86
+#: Most analog samples per point frame a strict reader is given (e.g. 100 kHz at 100 Hz).
+MAX_ANALOG_PER_FRAME = 1000
 _BLOCK = 512
 _NAME = re.compile(r"^[A-Z0-9_]+$")
 
@@ -139,6 +141,9 @@ class C3DParameters:
         handed to strict readers (ezc3d crashes or loops on some corrupt ones).
     irregular : list of str
         Deviations from the format that were tolerated (they make ``clean`` False).
+    locations : dict
+        ``locations[(GROUP, PARAM)]`` -> ``(offset, type, dims)``: where each decoded
+        parameter's data starts in the file (for tools that edit a file in place).
     """
 
     processor: int
@@ -147,6 +152,7 @@ class C3DParameters:
     skipped: list = field(default_factory=list)
     clean: bool = False
     irregular: list = field(default_factory=list)
+    locations: dict = field(default_factory=dict)
 
     def get(self, group: str, name: str, default=None):
         """Return ``groups[group][name]`` or ``default``."""
@@ -244,6 +250,7 @@ def read_c3d_parameters(buf: bytes, path: str | Path | None = None) -> C3DParame
 
     names: dict[int, str] = {}
     params: dict[int, dict] = {}
+    where: dict[tuple[int, str], tuple] = {}
     pos = pstart + 4
     guard = 0
     ended = False
@@ -293,6 +300,7 @@ def read_c3d_parameters(buf: bytes, path: str | Path | None = None) -> C3DParame
                 if name in group:
                     irregular.append(f"parameter {name} defined twice")
                 group[name] = _decode_value(ptype, dims, raw, processor)
+                where[(gid, name)] = (off_pos + 4 + ndims, ptype, dims)
                 used = 2 + ndims + size
                 if used < len(body):
                     if body[used] > 127:
@@ -321,6 +329,7 @@ def read_c3d_parameters(buf: bytes, path: str | Path | None = None) -> C3DParame
     for gid, plist in params.items():
         gname = names.get(gid, f"GROUP{gid}")
         out.groups.setdefault(gname, {}).update(plist)
+    out.locations = {(names.get(g, f"GROUP{g}"), n): loc for (g, n), loc in where.items()}
     return out
 
 
@@ -408,7 +417,7 @@ def c3d_layout(buf: bytes, path: str | Path | None = None) -> C3DLayout:
         Not a C3D, no points, zero frames, no valid rate, unknown units, or a data
         section shorter than the frames it announces (truncated file).
     """
-    from lsfcorpus.io.markers import unit_factor
+    from lsfcorpus.io.markers import MAX_RATE_HZ, MIN_RATE_HZ, unit_factor
 
     p = read_c3d_parameters(buf, path)
     h = p.header
@@ -429,6 +438,16 @@ def c3d_layout(buf: bytes, path: str | Path | None = None) -> C3DLayout:
     if not (np.isfinite(rate) and rate > 0):
         raise InputError(path, "POINT:RATE", f"no valid frame rate ({rate!r})",
                          "set POINT:RATE in the capture software's export")
+    if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+        raise InputError(path, "POINT:RATE",
+                         f"frame rate {rate:.6g} Hz is outside {MIN_RATE_HZ:g}-"
+                         f"{MAX_RATE_HZ:,.0f} Hz",
+                         "set POINT:RATE in the capture software's export (the file may be "
+                         "corrupt)")
+    if h["n_points"] and h["n_points"] != n_points:
+        raise InputError(path, "POINT:USED",
+                         f"{n_points} points, but the header says {h['n_points']}",
+                         "re-export the C3D (its header and parameters disagree)")
     units = p.get("POINT", "UNITS")
     if isinstance(units, list):
         units = units[0] if units else "mm"
@@ -452,7 +471,12 @@ def c3d_layout(buf: bytes, path: str | Path | None = None) -> C3DLayout:
     if frames_param is not None and frames_param < 0:
         frames_param += 1 << 16  # stored as signed int16, meant unsigned
     if (n_frames <= 0 or h["last_frame"] == 0xFFFF) and frames_param:
-        n_frames = frames_param
+        n_frames = frames_param  # long takes: the 16-bit header frame number saturates
+    elif frames_param and frames_param != n_frames:
+        raise InputError(path, "POINT:FRAMES",
+                         f"{frames_param} frames, but the header's first and last frame "
+                         f"({h['first_frame']}, {h['last_frame']}) make {n_frames}",
+                         "re-export the C3D (its header and parameters disagree)")
     if n_frames <= 0:
         raise InputError(path, "header", "the file holds zero frames",
                          "export the take with its frames")
@@ -504,6 +528,10 @@ def c3d_layout(buf: bytes, path: str | Path | None = None) -> C3DLayout:
         analog_ok = (all(scalar("ANALOG", n, True) for n in ("USED", "RATE", "GEN_SCALE"))
                      and n_analog is not None and n_analog >= 0
                      and all(has("ANALOG", n, n_analog) for n in ("SCALE", "OFFSET", "LABELS")))
+        # A sample rate no analog device has makes ezc3d loop over billions of empty
+        # subframes (ANALOG:RATE = 2^31 with no channel: 10-14 s instead of 0.15 s).
+        a_ratio = (_as_float(p.get("ANALOG", "RATE"), -1.0) or 0.0) / rate
+        analog_ok = analog_ok and 0 <= a_ratio <= MAX_ANALOG_PER_FRAME
     others_ok = all(_as_int(p.get(g, "USED"), 0) == 0 and scalar(g, "USED", False)
                     for g in ("ROTATION", "FORCE_PLATFORM"))
     strict_ok = bool(
@@ -592,4 +620,5 @@ def read_c3d_fallback(path: str | Path, buf: bytes | None = None):
             raise InputError(path, None, f"cannot read the file ({exc.strerror})",
                              "check the path and permissions") from None
     layout = c3d_layout(buf, path)
-    return _finish(decode_points(buf, layout), layout.labels, layout.rate, path)
+    return _finish(decode_points(buf, layout), layout.labels, layout.rate, path,
+                   rate_field="POINT:RATE", units_hint="POINT:UNITS and POINT:SCALE")

@@ -168,6 +168,10 @@ def check_marker_map(
                          "use 0-based vertex indices of the rig's neutral OBJ")
 
 
+#: Largest vertex index a marker map may hold (no rig mesh has 2^31 vertices).
+_MAX_VERTEX = 2**31 - 1
+
+
 def read_marker_map(path: str | Path) -> MarkerMap:
     """Read a ``marker,vertex,role`` CSV.
 
@@ -196,14 +200,23 @@ def read_marker_map(path: str | Path) -> MarkerMap:
         if empty.size:
             raise InputError(path, col, f"empty value on line {int(empty[0]) + 2}",
                              f"fill the {col} column on every line")
-    vert = pd.to_numeric(df["vertex"], errors="coerce")
-    bad = np.nonzero((vert.isna() | (vert != vert.round())).to_numpy())[0]
-    if bad.size:
-        i = int(bad[0])
-        raise InputError(path, "vertex",
-                         f"line {i + 2}: {df['vertex'].iloc[i]!r} is not an integer",
-                         "write 0-based integer vertex indices")
-    mm = MarkerMap(tuple(df["marker"]), vert.to_numpy(dtype=np.int64),
+    # As float64: a huge or infinite value stays what it is (a cast would wrap to INT64_MIN).
+    vert = pd.to_numeric(df["vertex"], errors="coerce").astype(np.float64).to_numpy()
+    with np.errstate(invalid="ignore"):
+        huge = np.abs(vert) > _MAX_VERTEX  # inf included
+        not_int = ~huge & (np.isnan(vert) | (vert != np.round(vert)))
+    for bad, what in ((not_int, "is not an integer"),
+                      (huge, "is not a valid vertex index (beyond 2^31 - 1)")):
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(path, "vertex", f"line {i + 2}: {df['vertex'].iloc[i]!r} {what}",
+                             "write 0-based integer vertex indices of the rig's neutral OBJ")
+    negative = np.flatnonzero(vert < 0)
+    if negative.size:
+        rows = [f"{df['marker'].iloc[i]}->{int(vert[i])}" for i in negative[:10]]
+        raise InputError(path, "vertex", f"negative vertex indices: {rows}",
+                         "write 0-based integer vertex indices of the rig's neutral OBJ")
+    mm = MarkerMap(tuple(df["marker"]), vert.astype(np.int64),
                    tuple(df["role"].str.lower()), str(path))
     _check_structure(mm, path)
     return mm

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lsfcorpus.errors import InputError
+from lsfcorpus.errors import InputError, parse_number
 from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 
 __all__ = [
@@ -197,9 +197,26 @@ class Markers:
         return Markers(self.positions[:, idx, :], tuple(wanted), self.rate, self.path)
 
 
+#: Highest frame rate a reader accepts (Hz): facial capture runs at 60-360 Hz, the fastest
+#: optical systems at a few kHz; a larger rate is a corrupt or misread header.
+MAX_RATE_HZ = 10_000.0
+#: Lowest frame rate a reader accepts (Hz): below it a "take" is a few stills.
+MIN_RATE_HZ = 1.0
+#: Largest coordinate a reader accepts, after units (mm): a capture volume is a few metres.
+MAX_ABS_MM = 10_000.0
+
+
 def _finish(positions: np.ndarray, labels: Sequence[str], rate: float, path: Path,
-            field: str = "data") -> Markers:
-    """Common checks of every reader: non-empty, some finite data; Inf becomes NaN."""
+            field: str = "data", rate_field: str = "rate",
+            units_hint: str = "the file's units") -> Markers:
+    """Common checks of every reader: non-empty, some finite data, a plausible rate and
+    coordinates within ±10 m; Inf becomes NaN."""
+    rate = float(rate)
+    if math.isfinite(rate) and not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+        raise InputError(path, rate_field,
+                         f"frame rate {rate:.6g} Hz is outside {MIN_RATE_HZ:g}-"
+                         f"{MAX_RATE_HZ:,.0f} Hz",
+                         "set the capture's frame rate in Hz (the header may be corrupt)")
     positions = np.asarray(positions, dtype=np.float64)
     if positions.ndim != 3 or positions.shape[0] == 0:
         raise InputError(path, field, "the file holds no frames", "export the take with its frames")
@@ -215,6 +232,16 @@ def _finish(positions: np.ndarray, labels: Sequence[str], rate: float, path: Pat
     if not whole.any():
         raise InputError(path, field, "every marker sample is missing (NaN or Inf)",
                          "check that the export contains the labelled trajectories")
+    with np.errstate(invalid="ignore"):
+        far = np.abs(positions) > MAX_ABS_MM
+    if far.any():
+        i, j, _ = (int(v) for v in np.argwhere(far)[0])
+        label = labels[j] if j < len(labels) else f"#{j + 1}"
+        raise InputError(
+            path, field,
+            f"marker {label!r} at frame {i + 1} is at {np.abs(positions[i, j]).max():.3g} mm, "
+            f"beyond ±{MAX_ABS_MM / 1000:.0f} m ({int(far.any(axis=2).sum()):,} such samples)",
+            f"check {units_hint}, or re-export the take (the file may be corrupt)")
     return Markers(positions, tuple(labels), rate, str(path))
 
 
@@ -259,7 +286,8 @@ def _read_c3d_ezc3d(path: Path) -> Markers:
     if resid.shape == (1, n_points, pts.shape[2]):
         invalid = (resid[0] < 0).T  # (n_frames, n_points)
         positions[invalid] = np.nan
-    return _finish(positions, labels, rate, path)
+    return _finish(positions, labels, rate, path, rate_field="POINT:RATE",
+                   units_hint=_C3D_UNITS)
 
 
 def read_c3d(path: str | Path) -> Markers:
@@ -311,7 +339,11 @@ def read_c3d(path: str | Path) -> Markers:
                 return _read_c3d_ezc3d(path)
         except Exception:  # ezc3d raises OSError, RuntimeError, ...; InputError: unusable
             pass
-    return _finish(decode_points(buf, layout), layout.labels, layout.rate, path)
+    return _finish(decode_points(buf, layout), layout.labels, layout.rate, path,
+                   rate_field="POINT:RATE", units_hint=_C3D_UNITS)
+
+
+_C3D_UNITS = "POINT:UNITS and POINT:SCALE"
 
 
 def write_c3d(path: str | Path, markers: Markers) -> None:
@@ -342,8 +374,75 @@ def write_c3d(path: str | Path, markers: Markers) -> None:
 # TRC
 # --------------------------------------------------------------------------------------
 
+#: Longest TRC header line read (bytes): the name row of a few thousand markers fits.
+_TRC_HEADER_LINE_MAX = 1 << 20
+#: Longest data field, on average, that a TRC row may use (bytes): a row longer than
+#: ``width * _TRC_FIELD_MAX`` is refused at once (rows joined by lost newlines), so memory
+#: stays bounded by the file size however the rows are broken.
+_TRC_FIELD_MAX = 48
+
+
 def _split_header(line: str) -> list[str]:
     return [f.strip() for f in line.rstrip("\r\n").split("\t")]
+
+
+def _trc_header(f, path: Path) -> list[str]:
+    """The five header lines of an open TRC file (bytes mode), decoded; bounded."""
+    lines = []
+    for i in range(5):
+        raw = f.readline(_TRC_HEADER_LINE_MAX + 1)
+        if len(raw) > _TRC_HEADER_LINE_MAX:
+            raise InputError(path, f"line {i + 1}",
+                             f"header line longer than {_TRC_HEADER_LINE_MAX:,} bytes",
+                             "export a TRC file (tab-separated, one header item a line)")
+        if not raw:
+            raise InputError(path, "header", f"only {i} lines; a TRC has 5 header lines",
+                             "export a complete TRC file")
+        lines.append(raw.decode("utf-8", errors="replace"))
+    return lines
+
+
+def _trc_rows(f, path: Path, width: int, n_markers: int, first_line: int) -> bytes:
+    """The data rows after the header, checked one at a time and joined (blank lines
+    dropped). A row that is longer than any plausible row, or whose field count is not
+    ``width`` (trailing empty fields aside), is an :class:`InputError` naming its line."""
+    limit = width * _TRC_FIELD_MAX + 256
+    rows: list[bytes] = []
+    first_bad = None
+    n_bad = 0
+    line = first_line - 1
+    while True:
+        raw = f.readline(limit + 1)
+        if not raw:
+            break
+        line += 1
+        if len(raw) > limit and not raw.endswith(b"\n"):
+            raise InputError(
+                path, f"line {line}",
+                f"row longer than {limit:,} bytes, where {width} fields are expected "
+                "(rows joined by lost line breaks?)",
+                "re-export the TRC file, one frame per line")
+        body = raw.rstrip(b"\r\n")
+        if not body.strip():
+            continue
+        total = body.count(b"\t") + 1
+        if total != width and (total < width or body.rstrip(b"\t \r").count(b"\t") + 1 > width):
+            n_bad += 1
+            if first_bad is None:
+                first_bad = (line, total)
+            continue
+        rows.append(body)
+    if first_bad is not None:
+        raise InputError(
+            path, f"line {first_bad[0]}",
+            f"ragged row: {first_bad[1]} fields where {width} are expected "
+            f"(Frame#, Time, x y z for {n_markers} markers); {n_bad} such rows",
+            "give every data row Frame#, Time and three (possibly empty) fields per marker",
+        )
+    if not rows:
+        raise InputError(path, "data", "no data rows", "export the take with its frames")
+    rows.append(b"")
+    return b"\n".join(rows)
 
 
 def read_trc(path: str | Path) -> Markers:
@@ -354,6 +453,10 @@ def read_trc(path: str | Path) -> Markers:
     the marker-name row, the ``X1 Y1 Z1`` row, then tab-separated data rows
     ``Frame# Time x y z …``; empty fields are missing samples (NaN).
 
+    The file is read line by line with a bound on each line's length, so a damaged
+    file (rows joined by lost line breaks) is refused quickly with memory of the
+    order of its size.
+
     Returns
     -------
     Markers
@@ -362,65 +465,47 @@ def read_trc(path: str | Path) -> Markers:
     Raises
     ------
     InputError
-        Missing header keys, unknown units, ragged rows, non-numeric values, or a
-        frame count that disagrees with ``NumFrames``.
+        Missing header keys, unknown units, non-finite header numbers, ragged or
+        overlong rows, non-numeric values, or a frame count that disagrees with
+        ``NumFrames``.
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        f = open(path, "rb")
     except OSError as exc:
         raise InputError(path, None, f"cannot read the file ({exc.strerror})",
                          "check the path and permissions") from None
-    lines = text.splitlines()
-    if len(lines) < 5:
-        raise InputError(path, "header", f"only {len(lines)} lines; a TRC has 5 header lines",
-                         "export a complete TRC file")
-    keys = _split_header(lines[1])
-    values = _split_header(lines[2])
-    header = dict(zip(keys, values, strict=False))
-    for key in ("DataRate", "NumMarkers", "Units"):
-        if key not in header or not header[key]:
-            raise InputError(path, key, "missing from the TRC header (line 2-3)",
-                             "write the DataRate, NumFrames, NumMarkers and Units header")
-    try:
-        rate = float(header["DataRate"])
-        n_markers = int(float(header["NumMarkers"]))
-        n_frames_hdr = int(float(header["NumFrames"])) if header.get("NumFrames") else None
-    except ValueError:
-        raise InputError(path, "header", f"non-numeric header values {values}",
-                         "DataRate, NumFrames and NumMarkers must be numbers") from None
-    if not (math.isfinite(rate) and rate > 0):
-        raise InputError(path, "DataRate", f"must be > 0 Hz, got {header['DataRate']!r}",
-                         "write the capture rate in Hz")
-    factor = unit_factor(header["Units"], path, "Units")
-    names = _split_header(lines[3])[2:]
-    labels = [n for n in names if n]
-    if len(labels) != n_markers:
-        raise InputError(path, "NumMarkers",
-                         f"header says {n_markers} markers but the name row has {len(labels)}",
-                         "make NumMarkers match the marker name row (line 4)")
-    width = 2 + 3 * n_markers
-    line_no = [i + 1 for i in range(5, len(lines)) if lines[i].strip()]  # 1-based
-    data_lines = [lines[i - 1] for i in line_no]
-    if not data_lines:
-        raise InputError(path, "data", "no data rows", "export the take with its frames")
-    arr = np.array(data_lines, dtype=object).astype(str)
-    n_fields = np.char.count(np.char.rstrip(arr, "\t \r"), "\t") + 1
-    total_fields = np.char.count(arr, "\t") + 1
-    # A row may carry trailing empty fields (trailing tabs) but not fewer or more values.
-    bad = np.nonzero((n_fields > width) | (total_fields < width))[0]
-    if bad.size:
-        row = int(bad[0])
-        raise InputError(
-            path,
-            f"line {line_no[row]}",
-            f"ragged row: {int(total_fields[row])} fields where {width} are expected "
-            f"(Frame#, Time, x y z for {n_markers} markers); {bad.size} such rows",
-            "give every data row Frame#, Time and three (possibly empty) fields per marker",
-        )
+    with f:
+        lines = _trc_header(f, path)
+        keys = _split_header(lines[1])
+        values = _split_header(lines[2])
+        header = dict(zip(keys, values, strict=False))
+        for key in ("DataRate", "NumMarkers", "Units"):
+            if key not in header or not header[key]:
+                raise InputError(path, key, "missing from the TRC header (line 2-3)",
+                                 "write the DataRate, NumFrames, NumMarkers and Units header")
+        fix = "DataRate, NumFrames and NumMarkers must be plain numbers"
+        rate = float(parse_number(header["DataRate"], path, "DataRate", fix=fix))
+        n_markers = int(parse_number(header["NumMarkers"], path, "NumMarkers", integer=True,
+                                     fix=fix))
+        n_frames_hdr = (int(parse_number(header["NumFrames"], path, "NumFrames", integer=True,
+                                         fix=fix)) if header.get("NumFrames") else None)
+        if not rate > 0:
+            raise InputError(path, "DataRate", f"must be > 0 Hz, got {header['DataRate']!r}",
+                             "write the capture rate in Hz")
+        factor = unit_factor(header["Units"], path, "Units")
+        names = _split_header(lines[3])[2:]
+        labels = [n for n in names if n]
+        if len(labels) != n_markers:
+            raise InputError(path, "NumMarkers",
+                             f"header says {n_markers} markers but the name row has "
+                             f"{len(labels)}",
+                             "make NumMarkers match the marker name row (line 4)")
+        width = 2 + 3 * n_markers
+        data = _trc_rows(f, path, width, n_markers, first_line=6)
     try:
         df = pd.read_csv(
-            io.StringIO("\n".join(data_lines)),
+            io.BytesIO(data),
             sep="\t",
             header=None,
             usecols=range(width),
@@ -428,10 +513,12 @@ def read_trc(path: str | Path) -> Markers:
             dtype=np.float64,
             skip_blank_lines=False,
             engine="c",
+            encoding_errors="replace",
         )
     except (ValueError, pd.errors.ParserError) as exc:
         raise InputError(path, "data", f"non-numeric value in the data rows ({exc})",
                          "data fields must be numbers or empty") from None
+    del data
     values_arr = df.to_numpy(dtype=np.float64)
     if n_frames_hdr is not None and n_frames_hdr != values_arr.shape[0]:
         raise InputError(path, "NumFrames",
@@ -439,7 +526,8 @@ def read_trc(path: str | Path) -> Markers:
                          f"{values_arr.shape[0]} data rows",
                          "re-export the file (it may be truncated) or fix NumFrames")
     positions = values_arr[:, 2:].reshape(-1, n_markers, 3) * factor
-    return _finish(positions, labels, rate, path)
+    return _finish(positions, labels, rate, path, rate_field="DataRate",
+                   units_hint="the Units header")
 
 
 def _fmt_matrix(values: np.ndarray, fmt: str) -> list[str]:
@@ -538,7 +626,8 @@ def read_marker_csv(path: str | Path, units: str = "mm") -> Markers:
                          "coordinates and time_s must be numbers (empty = missing)") from None
     rate = _rate_from_time(time, path)
     positions = coords.reshape(len(df), len(labels), 3) * factor
-    return _finish(positions, labels, rate, path)
+    return _finish(positions, labels, rate, path, rate_field="time_s",
+                   units_hint=f"the coordinate units (read as {units!r}: csv_units)")
 
 
 def _rate_from_time(time: np.ndarray, path: Path) -> float:
