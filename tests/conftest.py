@@ -32,6 +32,14 @@ def shared_dir() -> Path:
     return path
 
 
+@pytest.fixture(autouse=True)
+def _own_working_folder(tmp_path_factory, monkeypatch) -> None:
+    """Every test runs in a fresh folder of its own (issue 13 §8): a command's default
+    outputs and caches (``results/cache/rig`` …) never land in the repository, where a
+    study may be running beside the tests. Tests name repository files by absolute path."""
+    monkeypatch.chdir(tmp_path_factory.mktemp("cwd"))
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     """A freshly seeded random generator."""

@@ -5,7 +5,9 @@ without importing the heavy numerical stack of every stage."""
 
 from __future__ import annotations
 
+import errno
 import math
+import os
 from pathlib import Path
 
 #: Longest message field (file, field, problem, fix) in characters: a 5 MB label quoted
@@ -91,3 +93,53 @@ class TrainingError(ValueError):
 
     The CLI turns it into one line on stderr and exit code 3.
     """
+
+
+#: What to do when an output cannot be written, by errno name.
+_OUTPUT_FIXES = {
+    "ENOSPC": "free space on that disk, or put the study (results/) on one with room",
+    "EDQUOT": "free space within your disk quota, or put the study on another disk",
+    "EFBIG": "put the study on a file system that allows larger files",
+    "EROFS": "the file system is read-only: run the study from a writable folder",
+    "EACCES": "give yourself write permission on that folder (or run the study elsewhere)",
+    "EPERM": "give yourself write permission on that folder (or run the study elsewhere)",
+    "EIO": "check the disk (input/output error), then run again",
+}
+#: The errno values an output write is reported for (other OSErrors stay what they are).
+OUTPUT_ERRNOS = frozenset(getattr(errno, name) for name in _OUTPUT_FIXES
+                          if hasattr(errno, name))
+
+
+class OutputError(OSError):
+    """An output could not be written (disk full, read-only, no permission).
+
+    The message names the file and what to do; the CLI prints it on one line and exits 4.
+    Nothing half-written is left: :func:`lsfcorpus.io.atomic.atomic_path` removes its
+    temporary.
+    """
+
+    def __init__(self, path: str | Path, code: int | None, detail: str = ""):
+        name = errno.errorcode.get(code, "") if code else ""
+        reason = os.strerror(code) if code else detail or "unknown error"
+        self.path = cap(str(path), 2 * FIELD_LIMIT)
+        self.field = "output"
+        self.problem = cap(f"cannot write the file ({reason})")
+        self.fix = _OUTPUT_FIXES.get(name, "check the folder and the disk, then run again")
+        super().__init__(code, f"{self.path}: output: {self.problem}. Fix: {self.fix}")
+
+    def __str__(self) -> str:
+        return str(self.args[1])
+
+
+def output_errno(error: BaseException) -> int | None:
+    """The errno of an OSError raised while writing, also when a library (pyarrow) puts it
+    only in the message ("[errno 28] ..."); None when it is no output failure."""
+    if not isinstance(error, OSError) or isinstance(error, OutputError):
+        return None
+    code = error.errno
+    if code is None:
+        import re
+
+        found = re.search(r"\[errno (\d+)\]", str(error), re.I)
+        code = int(found.group(1)) if found else None
+    return code if code in OUTPUT_ERRNOS else None

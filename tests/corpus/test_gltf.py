@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import struct
-import time
 from pathlib import Path
 
 import numpy as np
@@ -186,10 +185,7 @@ def test_demo_rig_ten_thousand_frames(tmp_path):
     w = rng.random((10_000, len(names)))
     w[100:110] = np.nan
     path = tmp_path / "demo.glb"
-    t0 = time.perf_counter()
-    write_glb(path, neutral * 10.0, faces, d, names, w, 200.0)
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 5.0, f"10,000 frames took {elapsed:.2f} s"
+    write_glb(path, neutral * 10.0, faces, d, names, w, 200.0)  # no wall-clock assert
     g = pygltflib.GLTF2.load_binary(str(path))
     sampler = g.animations[0].samplers[0]
     assert len(g.meshes[0].primitives[0].targets) == len(names) == 45

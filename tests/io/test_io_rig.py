@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import stat
-import time
 
 import numpy as np
 import pytest
@@ -220,12 +219,10 @@ def test_load_rig_never_writes_into_a_read_only_rig_folder(tmp_path, rng):
 
 @pytest.mark.shared
 def test_ict_neutral_keeps_file_vertex_order(shared_dir):
-    t0 = time.perf_counter()
+    # No wall-clock assert: it failed beside a running workflow on 2 cores (issue 13 §8).
     v, f = read_obj(shared_dir / ICT / ICT_NEUTRAL)
-    elapsed = time.perf_counter() - t0
     assert v.shape == (26_719, 3)
     assert f.min() == 0 and f.max() == 26_718
-    assert elapsed < 1.0, f"read_obj took {elapsed:.2f} s"
     with open(shared_dir / ICT / ICT_NEUTRAL) as fh:
         lines = fh.readlines()
     # first and last 'v' lines of the file, verbatim

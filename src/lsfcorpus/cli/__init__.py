@@ -2,8 +2,10 @@
 
 Each command parses its arguments, reads its inputs, calls one library function and
 writes its output atomically. Bad input exits 2 with one line naming the file, the
-field and the fix; a training failure exits 3. Heavy modules are imported inside the
-commands so that ``lsfcorpus --help`` and short stages start fast.
+field and the fix; a training failure exits 3; an output the disk refused (full,
+read-only, no permission) exits 4 with one line naming the file and the fix. Heavy
+modules are imported inside the commands so that ``lsfcorpus --help`` and short stages
+start fast.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from lsfcorpus import __version__
-from lsfcorpus.errors import InputError, TrainingError
+from lsfcorpus.errors import InputError, OutputError, TrainingError, output_errno
 
 Command = Callable[[argparse.Namespace], None]
 
@@ -68,6 +70,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except TrainingError as exc:
         print(f"lsfcorpus {args.command}: training failed: {exc}", file=sys.stderr)
         return 3
+    except OutputError as exc:
+        print(f"lsfcorpus {args.command}: error: {exc}", file=sys.stderr)
+        return 4
+    except OSError as exc:
+        code = output_errno(exc)
+        if code is None:
+            raise
+        where = exc.filename if getattr(exc, "filename", None) else "<output>"
+        print(f"lsfcorpus {args.command}: error: {OutputError(where, code, str(exc))}",
+              file=sys.stderr)
+        return 4
     return 0
 
 

@@ -24,6 +24,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from lsfcorpus.errors import OutputError, output_errno
+
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "stale_temporaries"]
 
 _HOST = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:24] or "host"
@@ -87,6 +89,14 @@ def stale_temporaries(target: str | Path) -> list[Path]:
     return sorted(out)
 
 
+def _raise_output_error(target: Path, exc: BaseException) -> None:
+    """Raise :class:`OutputError` naming ``target`` when ``exc`` is a failed write (disk
+    full, read-only file system, no permission); otherwise return (the caller re-raises)."""
+    code = output_errno(exc)
+    if code is not None:
+        raise OutputError(target, code, str(exc)) from None
+
+
 def _remove(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path, ignore_errors=True)
@@ -126,7 +136,9 @@ def atomic_path(target: str | Path, suffix: str | None = None) -> Iterator[Path]
     The writer may create a file or a folder there. On success it is flushed to disk and
     renamed onto ``target`` (a folder target is replaced whole), then temporaries of the
     same target left by killed writers are removed. On any exception the temporary is
-    removed and the target is left as it was.
+    removed and the target is left as it was; an ``OSError`` that means the disk refused
+    the write (ENOSPC, EDQUOT, EROFS, EACCES, EPERM, EFBIG, EIO), from this function or from
+    the writer inside, becomes :class:`~lsfcorpus.errors.OutputError` naming ``target``.
 
     Examples
     --------
@@ -138,12 +150,16 @@ def atomic_path(target: str | Path, suffix: str | None = None) -> Iterator[Path]
     ('hello', ['x.txt'])
     """
     target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
     suffix = "".join(target.suffixes) if suffix is None else suffix
-    fd, name = tempfile.mkstemp(
-        prefix=f"{_prefix(target)}{_HOST}-{os.getpid()}-", suffix=suffix, dir=target.parent
-    )
-    os.close(fd)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(
+            prefix=f"{_prefix(target)}{_HOST}-{os.getpid()}-", suffix=suffix, dir=target.parent
+        )
+        os.close(fd)
+    except OSError as exc:
+        _raise_output_error(target, exc)
+        raise
     tmp = Path(name)
     tmp.unlink()
     try:
@@ -153,8 +169,9 @@ def atomic_path(target: str | Path, suffix: str | None = None) -> Iterator[Path]
             _remove(target)
         os.replace(tmp, target)
         _fsync(target.parent, recursive=False)
-    except BaseException:
+    except BaseException as exc:
         _remove(tmp)
+        _raise_output_error(target, exc)
         raise
     for leftover in stale_temporaries(target):
         _remove(leftover)
