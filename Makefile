@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | cksum |
 CORES ?= 2
 export PATH := $(abspath $(BIN)):$(PATH)
 
-.PHONY: run test bench lint clean setup
+.PHONY: run test bench fuzz lint clean setup
 
 setup: $(STAMP)
 
@@ -31,6 +31,11 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_hmm.py
 	$(BIN)/python benchmarks/bench_headframe.py
 	$(BIN)/python benchmarks/bench_workflow.py
+
+# 5,000 mutated user files through every reader, each in a child process under a 4 GiB
+# address-space limit and 20 s; prints the outcome table (tests/fuzz/fuzzkit.py).
+fuzz: $(STAMP)
+	$(BIN)/python tests/fuzz/run_fuzz.py --cases $(or $(FUZZ_CASES),5000) --jobs $(CORES)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

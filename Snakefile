@@ -14,6 +14,7 @@ include: "workflow/rules/common.smk"
 include: "workflow/rules/synthesis.smk"
 include: "workflow/rules/annotation.smk"
 include: "workflow/rules/corpus.smk"
+include: "workflow/rules/runlock.smk"
 
 
 rule all:

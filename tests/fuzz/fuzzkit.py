@@ -9,9 +9,9 @@ numbers, C3D header words and parameters, cut, joined or duplicated lines, numbe
 replaced by ``inf``/``nan``/400 digits, huge labels, XML and YAML bombs …), derived only from
 the seed and the index, so any case is reproduced by its number.
 
-Children (``python fuzzkit.py --worker``) run a batch of cases one after the other under
-``RLIMIT_AS``; the parent watches each case's time and restarts the child after a hang or a
-hard crash. Outcomes:
+Worker processes (``python fuzzkit.py --worker``) import the readers once and run a batch
+of cases, each in a forked child under ``RLIMIT_AS`` and a time limit, so one case cannot
+disturb the next; the parent restarts a worker that stops answering. Outcomes:
 
 ``ok``            the reader accepted the file and what it returned is plausible;
 ``clean error``   :class:`~lsfcorpus.errors.InputError` with a one-line, capped message;
@@ -341,13 +341,54 @@ def run_case(kind: str, path: Path, base) -> tuple[str, str]:
     return ("implausible", why) if why else ("ok", "")
 
 
-def worker(seeds: Path, seed: int, indices: list[int], out: Path, mem_mb: int) -> None:
-    """Run cases ``indices`` one after the other, one 'S i' and one 'R {json}' line each."""
+def _in_child(kind: str, path: Path, base, mem_mb: int, timeout_s: float) -> tuple[str, str]:
+    """Run one case in a forked child under ``RLIMIT_AS`` = ``mem_mb`` and a time limit;
+    a child killed by a signal is a hard crash, one that does not answer in time a hang."""
     import resource
+    import select
+    import signal
 
-    resource.setrlimit(resource.RLIMIT_AS, (mem_mb << 20, mem_mb << 20))
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: limits, the case, the answer, and out without clean-up
+        os.close(r)
+        try:
+            import faulthandler
+
+            faulthandler.disable()  # a crash is classified, not dumped on the terminal
+            resource.setrlimit(resource.RLIMIT_AS, (mem_mb << 20, mem_mb << 20))
+            outcome, detail = run_case(kind, path, base)
+            os.write(w, json.dumps([outcome, detail]).encode()[:60_000])
+        finally:
+            os._exit(0)
+    os.close(w)
+    ready, _, _ = select.select([r], [], [], timeout_s)
+    answer = b""
+    if ready:
+        while chunk := os.read(r, 65536):
+            answer += chunk
+    else:
+        os.kill(pid, signal.SIGKILL)
+    os.close(r)
+    _, status = os.waitpid(pid, 0)
+    if not ready:
+        return "hang", f"no result after {timeout_s:g} s"
+    if os.WIFSIGNALED(status):
+        return "hard crash", f"killed by signal {os.WTERMSIG(status)}"
+    if not answer:
+        return "hard crash", f"exit code {os.waitstatus_to_exitcode(status)} without a result"
+    outcome, detail = json.loads(answer)
+    return outcome, detail
+
+
+def worker(seeds: Path, seed: int, indices: list[int], out: Path, mem_mb: int,
+           timeout_s: float) -> None:
+    """Run cases ``indices`` one after the other, each in a forked child of this process
+    (start-up paid once per batch); one 'S i' and one 'R {json}' line each."""
     from lsfcorpus.io.markers import read_markers
 
+    for k in KINDS:  # import every reader before forking
+        _reader(k)
     kinds = json.loads((seeds / "kinds.json").read_text())
     bases = {k: (seeds / f"{k}{SUFFIX[k]}").read_bytes() for k in kinds}
     takes = {k: read_markers(seeds / f"{k}{SUFFIX[k]}") for k in kinds
@@ -361,7 +402,7 @@ def worker(seeds: Path, seed: int, indices: list[int], out: Path, mem_mb: int) -
                 path = tmp / f"case{i}{SUFFIX[kind]}"
                 path.write_bytes(data)
                 log.write(f"S {i}\n")
-                outcome, detail = run_case(kind, path, takes.get(kind))
+                outcome, detail = _in_child(kind, path, takes.get(kind), mem_mb, timeout_s)
                 path.unlink(missing_ok=True)
                 log.write("R " + json.dumps({"i": i, "kind": kind, "mutation": what,
                                              "outcome": outcome, "detail": detail}) + "\n")
@@ -401,9 +442,11 @@ def run(n_cases: int, seed: int = 1, *, batch: int = 200, timeout_s: float = 20.
         out = work / f"batch{n_started}.log"
         out.write_text("")
         cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(seeds),
-               str(seed), str(out), str(mem_mb), ",".join(map(str, indices))]
+               str(seed), str(out), str(mem_mb), str(timeout_s), ",".join(map(str, indices))]
+        one_thread = {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                       "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                start_new_session=True)
+                                start_new_session=True, env={**os.environ, **one_thread})
         running.append((proc, out, indices, [None, time.monotonic(), 0]))
 
     while pending or running:
@@ -424,7 +467,8 @@ def run(n_cases: int, seed: int = 1, *, batch: int = 200, timeout_s: float = 20.
             state[2] = len(lines)
             current = state[0]
             code = proc.poll()
-            hung = current is not None and time.monotonic() - state[1] > timeout_s
+            # The worker times its cases; this catches a worker that itself stops answering.
+            hung = current is not None and time.monotonic() - state[1] > timeout_s + 60
             if code is None and not hung:
                 continue
             if hung:
@@ -476,6 +520,6 @@ def reproduce(seed: int, index: int, out: Path, kinds: list[str] | None = None) 
 
 
 if __name__ == "__main__" and len(sys.argv) > 1 and sys.argv[1] == "--worker":
-    _, _, seeds_dir, seed_arg, out_path, mem, idx = sys.argv
+    _, _, seeds_dir, seed_arg, out_path, mem, limit, idx = sys.argv
     worker(Path(seeds_dir), int(seed_arg), [int(x) for x in idx.split(",")], Path(out_path),
-           int(mem))
+           int(mem), float(limit))
