@@ -10,8 +10,9 @@
 #   that exists is never half-written, but a killed job may have written only some of its
 #   outputs: re-running it is always correct.
 # - nolock: a killed run leaves its lock in .snakemake/locks and the next run would stop
-#   with LockException until `snakemake --unlock`. Without the lock nothing stops two runs
-#   on the same study folder at once: do not start a second run while one is going (with
-#   atomic writes the worst outcome is a failed job, never a half-written file).
+#   with LockException until `snakemake --unlock`. In its place workflow/rules/runlock.smk
+#   takes lsfcorpus's own lock (an flock on .snakemake/lsfcorpus-run.lock, held by the
+#   Snakemake process, so the kernel drops it when a run dies): a second run on the same
+#   study folder stops at once and names the first (pid, host, start time).
 rerun-incomplete: true
 nolock: true
