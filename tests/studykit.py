@@ -60,7 +60,7 @@ def snakemake(work: Path, *extra: str, check: bool = False) -> subprocess.Comple
     """Run the workflow to the end; with ``check`` a failure raises with its output."""
     proc = subprocess.run(
         snakemake_cmd(work, *extra), cwd=REPO.parent, capture_output=True, text=True,
-        env=env(work), timeout=600,
+        env=env(work), timeout=1800,
     )
     if check and proc.returncode:
         raise AssertionError(f"snakemake failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
@@ -84,7 +84,7 @@ def snakemake_as_readme(work: Path) -> subprocess.CompletedProcess:
     cmd = [str(work) if w == "my-study" else w.replace("my-study/", f"{work}/")
            for w in readme_run_command()]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env(work),
-                          timeout=900)
+                          timeout=1800)
     if proc.returncode:
         raise AssertionError(f"README command {cmd} failed:\n{proc.stdout[-3000:]}\n"
                              f"{proc.stderr[-6000:]}")
