@@ -15,7 +15,7 @@ import time
 
 import pytest
 from faultkit import copy_study, kill_group, snakemake, start_snakemake, wait_for
-from test_kill import SOLVE_AND_AFTER, _remove, _resume_and_check, _running
+from test_kill import SOLVE_AND_AFTER, _remove, _running
 
 from lsfcorpus.errors import InputError
 from lsfcorpus.io import runlock
@@ -117,4 +117,8 @@ def test_second_workflow_run_stops_at_once_and_the_first_completes(study, corpus
         if first.poll() is None:
             kill_group(first)
     print(f"second run refused after {took:.1f} s")
-    _resume_and_check(work, study, corpus_version)
+    # The first run was not disturbed: the corpus of an uninterrupted build, nothing hidden.
+    man = json.loads((work / "results/corpus/MANIFEST.json").read_text())
+    assert man["corpus_version"] == corpus_version
+    assert not list((work / "results").rglob(".*.part-*"))
+    assert run_lock_holder(work) is None  # released by onsuccess
