@@ -404,6 +404,36 @@ def _trc_header(f, path: Path) -> list[str]:
     return lines
 
 
+def _trc_meta(lines: list[str], path: Path) -> tuple[float, int, int | None, float, list[str]]:
+    """``(rate, n_markers, NumFrames or None, unit factor to mm, labels)`` from the five
+    header lines of a TRC file; every check :func:`read_trc` makes of its header."""
+    keys = _split_header(lines[1])
+    values = _split_header(lines[2])
+    header = dict(zip(keys, values, strict=False))
+    for key in ("DataRate", "NumMarkers", "Units"):
+        if key not in header or not header[key]:
+            raise InputError(path, key, "missing from the TRC header (line 2-3)",
+                             "write the DataRate, NumFrames, NumMarkers and Units header")
+    fix = "DataRate, NumFrames and NumMarkers must be plain numbers"
+    rate = float(parse_number(header["DataRate"], path, "DataRate", fix=fix))
+    n_markers = int(parse_number(header["NumMarkers"], path, "NumMarkers", integer=True,
+                                 fix=fix))
+    n_frames_hdr = (int(parse_number(header["NumFrames"], path, "NumFrames", integer=True,
+                                     fix=fix)) if header.get("NumFrames") else None)
+    if not rate > 0:
+        raise InputError(path, "DataRate", f"must be > 0 Hz, got {header['DataRate']!r}",
+                         "write the capture rate in Hz")
+    factor = unit_factor(header["Units"], path, "Units")
+    names = _split_header(lines[3])[2:]
+    labels = [n for n in names if n]
+    if len(labels) != n_markers:
+        raise InputError(path, "NumMarkers",
+                         f"header says {n_markers} markers but the name row has "
+                         f"{len(labels)}",
+                         "make NumMarkers match the marker name row (line 4)")
+    return rate, n_markers, n_frames_hdr, factor, labels
+
+
 def _trc_rows(f, path: Path, width: int, n_markers: int, first_line: int) -> bytes:
     """The data rows after the header, checked one at a time and joined (blank lines
     dropped). A row that is longer than any plausible row, or whose field count is not
@@ -479,30 +509,7 @@ def read_trc(path: str | Path) -> Markers:
                          "check the path and permissions") from None
     with f:
         lines = _trc_header(f, path)
-        keys = _split_header(lines[1])
-        values = _split_header(lines[2])
-        header = dict(zip(keys, values, strict=False))
-        for key in ("DataRate", "NumMarkers", "Units"):
-            if key not in header or not header[key]:
-                raise InputError(path, key, "missing from the TRC header (line 2-3)",
-                                 "write the DataRate, NumFrames, NumMarkers and Units header")
-        fix = "DataRate, NumFrames and NumMarkers must be plain numbers"
-        rate = float(parse_number(header["DataRate"], path, "DataRate", fix=fix))
-        n_markers = int(parse_number(header["NumMarkers"], path, "NumMarkers", integer=True,
-                                     fix=fix))
-        n_frames_hdr = (int(parse_number(header["NumFrames"], path, "NumFrames", integer=True,
-                                         fix=fix)) if header.get("NumFrames") else None)
-        if not rate > 0:
-            raise InputError(path, "DataRate", f"must be > 0 Hz, got {header['DataRate']!r}",
-                             "write the capture rate in Hz")
-        factor = unit_factor(header["Units"], path, "Units")
-        names = _split_header(lines[3])[2:]
-        labels = [n for n in names if n]
-        if len(labels) != n_markers:
-            raise InputError(path, "NumMarkers",
-                             f"header says {n_markers} markers but the name row has "
-                             f"{len(labels)}",
-                             "make NumMarkers match the marker name row (line 4)")
+        rate, n_markers, n_frames_hdr, factor, labels = _trc_meta(lines, path)
         width = 2 + 3 * n_markers
         data = _trc_rows(f, path, width, n_markers, first_line=6)
     try:
@@ -761,7 +768,7 @@ def read_marker_header(path: str | Path) -> MarkerHeader:
             layout = c3d_layout(head, path, size=path.stat().st_size)
             labels, rate, n_frames = layout.labels, layout.rate, layout.n_frames
         elif suffix == ".trc":
-            labels, rate, n_frames = _trc_header(path)
+            labels, rate, n_frames = _trc_header_summary(path)
         elif suffix == ".csv":
             labels, rate, n_frames = _csv_header(path)
         else:
@@ -775,26 +782,16 @@ def read_marker_header(path: str | Path) -> MarkerHeader:
     return MarkerHeader(tuple(str(lab) for lab in labels), float(rate), int(n_frames), str(path))
 
 
-def _trc_header(path: Path) -> tuple[list[str], float, int]:
-    """(labels, rate, n_frames) from a TRC's header lines, as :func:`read_trc` reads them."""
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        head = [fh.readline() for _ in range(5)]
-        n_rows = sum(1 for line in fh if line.strip())
-    if not head[-1]:
-        raise InputError(path, "header", "fewer than 5 lines; a TRC has 5 header lines",
-                         "export a complete TRC file")
-    header = dict(zip(_split_header(head[1]), _split_header(head[2]), strict=False))
-    try:
-        rate = float(header.get("DataRate") or "nan")
-    except ValueError:
-        rate = float("nan")
-    if not (math.isfinite(rate) and rate > 0):
-        raise InputError(path, "DataRate", f"must be > 0 Hz, got {header.get('DataRate')!r}",
-                         "write the capture rate in Hz")
-    labels = [n for n in _split_header(head[3])[2:] if n]
-    if not n_rows:
+def _trc_header_summary(path: Path) -> tuple[list[str], float, int]:
+    """(labels, rate, n_frames) from a TRC's header lines, checked as :func:`read_trc` checks
+    them; the frame count is ``NumFrames``, or the data rows counted when it is absent."""
+    with open(path, "rb") as fh:
+        rate, _, n_frames, _, labels = _trc_meta(_trc_header(fh, path), path)
+        if n_frames is None:
+            n_frames = sum(1 for line in fh if line.strip())
+    if not n_frames:
         raise InputError(path, "data", "no data rows", "export the take with its frames")
-    return labels, rate, n_rows
+    return labels, rate, n_frames
 
 
 def _csv_header(path: Path) -> tuple[list[str], float, int]:
