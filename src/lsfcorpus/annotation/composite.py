@@ -31,11 +31,23 @@ from lsfcorpus.annotation.features import FeatureScaler
 if TYPE_CHECKING:  # hmmlearn's model classes import scikit-learn: only building needs them
     from hmmlearn.hmm import GMMHMM
 
+    from lsfcorpus.annotation.durations import DurationModel
     from lsfcorpus.annotation.emissions import MixtureChain
     from lsfcorpus.annotation.gmmhmm import FastGMMHMM
 
 NEUTRAL = "neutral"
 NEUTRAL_PREFIX = "neutral_"
+#: Decoding modes of both annotators: the paper's (sticky, per frame) or explicit durations.
+DECODINGS = ("paper", "duration")
+
+
+def check_decoding(decoding: str, durations: object) -> None:
+    """A known decoding mode, with durations when it needs them."""
+    if decoding not in DECODINGS:
+        raise ValueError(f"decoding must be one of {DECODINGS}, got {decoding!r}")
+    if decoding == "duration" and durations is None:
+        raise ValueError("decoding='duration' needs durations (learn_durations of the IE "
+                         "segmentation)")
 
 
 def class_label(name: str) -> str:
@@ -75,6 +87,12 @@ class Composite:
         Frame decimation the class models were trained with (decode uses the same).
     padded : dict of str to int
         Zero-weight mixture components added per class (0 when none).
+    decoding : {"paper", "duration"}
+        ``"paper"``: the Viterbi path of this model (eqs. 7-9). ``"duration"``: its label
+        posteriors decoded again under explicit label durations (``durations``;
+        :mod:`lsfcorpus.annotation.durations`).
+    durations : DurationModel or None
+        Needed for ``decoding="duration"``.
     """
 
     model: FastGMMHMM | MixtureChain
@@ -84,6 +102,11 @@ class Composite:
     scaler: FeatureScaler | None = None
     frame_step: int = 1
     padded: dict[str, int] = field(default_factory=dict)
+    decoding: str = "paper"
+    durations: DurationModel | None = None
+
+    def __post_init__(self) -> None:
+        check_decoding(self.decoding, self.durations)
 
     @property
     def state_label(self) -> np.ndarray:
@@ -237,6 +260,8 @@ def build_composite(
     *,
     scaler: FeatureScaler | None = None,
     frame_step: int = 1,
+    decoding: str = "paper",
+    durations: DurationModel | None = None,
 ) -> Composite:
     """Assemble the composite model of eqs. 7-9 from per-class models.
 
@@ -250,6 +275,8 @@ def build_composite(
         The scaler the class models' features were made with.
     frame_step : int
         The decimation the class models were trained with.
+    decoding, durations
+        See :class:`Composite`.
 
     Returns
     -------
@@ -288,4 +315,4 @@ def build_composite(
                                   for n, m in zip(names, ms, strict=True)])
     return Composite(model=model, state_class=state_class.astype(str), classes=names,
                      prob_out=float(prob_out), scaler=scaler, frame_step=int(frame_step),
-                     padded=padded)
+                     padded=padded, decoding=decoding, durations=durations)

@@ -13,6 +13,17 @@ split at every run of invalid frames (and at ``lengths`` boundaries); each run o
 frames is decoded as its own sequence, starting from the model's start probabilities, so no
 label is inferred across a gap.
 
+Features: ``annotate`` applies the feature definition stored with the model
+(:meth:`~lsfcorpus.annotation.features.FeatureScaler.features`: the actor's normalisation,
+temporal smoothing, then selection and standardisation), so raw coefficients decoded here
+give the features the model was trained on; pass the take's ``rate`` (and the actor's
+``actor`` normalisation when the model uses one).
+
+Decoding (``composite.decoding``): ``"paper"`` is the composite's Viterbi path (eqs. 7-9);
+``"duration"`` decodes the composite's label posteriors again under explicit label
+durations learned from the IE takes (:mod:`lsfcorpus.annotation.durations`), so no label
+run inside a take is shorter than its class's minimum duration.
+
 With ``frame_step > 1`` each run is decoded on every ``frame_step``-th frame (the rate the
 class models were trained at) and labels and confidences are held over the skipped frames.
 """
@@ -20,13 +31,23 @@ class models were trained at) and labels and confidences are held over the skipp
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from lsfcorpus.annotation.composite import Composite
+from lsfcorpus.annotation.durations import duration_decode, tempered
 from lsfcorpus.annotation.emissions import viterbi_with_posteriors
-from lsfcorpus.annotation.features import decimate, runs, undecimate, valid_frames
+from lsfcorpus.annotation.features import (
+    ActorNorm,
+    decimate,
+    runs,
+    undecimate,
+    valid_frames,
+)
+
+#: Floor of a label posterior used as a duration-decoding score (log 1e-6 = -13.8 nats).
+POSTERIOR_FLOOR = 1e-6
 
 
 @dataclass
@@ -48,6 +69,11 @@ class Annotation:
         Sum over the decoded runs of ``log p(run)`` under the model (NaN if none).
     n_runs : int
         Number of runs of valid frames decoded.
+    labels : list of str
+        Column labels of ``log_posterior``.
+    log_posterior : (n_frames, n_labels) float or None
+        Log posterior of every label, before any temperature (NaN rows on invalid frames):
+        what :func:`~lsfcorpus.annotation.durations.fit_temperature` calibrates.
     """
 
     label: np.ndarray
@@ -56,6 +82,8 @@ class Annotation:
     class_name: np.ndarray
     log_likelihood: float
     n_runs: int
+    labels: list[str] = field(default_factory=list)
+    log_posterior: np.ndarray | None = None
 
 
 def label_posteriors(post: np.ndarray, state_label_idx: np.ndarray, n_labels: int) -> np.ndarray:
@@ -77,6 +105,16 @@ def label_posteriors(post: np.ndarray, state_label_idx: np.ndarray, n_labels: in
     return post @ onehot
 
 
+def _state_of_label(
+    lab: np.ndarray, st: np.ndarray, state_label_idx: np.ndarray, post: np.ndarray
+) -> np.ndarray:
+    """A composite state reading each frame's label: the Viterbi state where it agrees, else
+    the most probable state of that label."""
+    masked = np.where(state_label_idx[None, :] == lab[:, None], post, -1.0)
+    best = np.argmax(masked, axis=1)
+    return np.where(state_label_idx[st] == lab, st, best)
+
+
 def annotate(
     composite: Composite,
     X: np.ndarray,
@@ -84,6 +122,10 @@ def annotate(
     lengths: Sequence[int] | None = None,
     frame_step: int | None = None,
     scaled: bool = False,
+    rate: float | None = None,
+    actor: ActorNorm | None = None,
+    decoding: str | None = None,
+    temperature: float = 1.0,
 ) -> Annotation:
     """Label every frame of a take with the composite model.
 
@@ -99,6 +141,15 @@ def annotate(
         Decode every ``frame_step``-th frame (default ``composite.frame_step``).
     scaled : bool
         ``X`` is already in the model's feature space.
+    rate : float, optional
+        Frame rate of ``X`` (Hz); needed when the model's features are smoothed.
+    actor : ActorNorm, optional
+        The actor's normalisation; needed when the model's features use one.
+    decoding : {"paper", "duration"}, optional
+        Override ``composite.decoding``.
+    temperature : float
+        Calibration of the confidence (:func:`~lsfcorpus.annotation.durations.tempered`);
+        the labels do not depend on it.
 
     Returns
     -------
@@ -106,7 +157,10 @@ def annotate(
     """
     X = np.asarray(X, dtype=float)
     valid = valid_frames(X)
-    F = X if (scaled or composite.scaler is None) else composite.scaler.transform(X)
+    F = X if (scaled or composite.scaler is None) else composite.scaler.features(X, rate, actor)
+    mode = composite.decoding if decoding is None else decoding
+    if mode == "duration" and composite.durations is None:
+        raise ValueError("this composite has no durations: decode it with decoding='paper'")
     model = composite.model
     if F.shape[1] != model.means_.shape[-1]:
         raise ValueError(f"features have {F.shape[1]} columns but the model expects "
@@ -116,8 +170,10 @@ def annotate(
     n = X.shape[0]
     labels_of_state = composite.state_label
     label_names, state_label_idx = np.unique(labels_of_state, return_inverse=True)
+    dur = None if mode != "duration" else composite.durations.reorder(list(label_names))
     state = np.full(n, -1, dtype=np.int64)
     confidence = np.full(n, np.nan)
+    log_post = np.full((n, label_names.size), np.nan)
     total_ll = 0.0
     spans = runs(valid, lengths)
     for a, b in spans:  # loop over runs of valid frames, not frames
@@ -125,7 +181,14 @@ def annotate(
         _, st, post, ll = viterbi_with_posteriors(model, part)
         total_ll += ll
         lp = label_posteriors(post, state_label_idx, label_names.size)
+        if dur is not None:
+            lab, log_lp, _ = duration_decode(dur, np.log(np.maximum(lp, POSTERIOR_FLOOR)))
+            st = _state_of_label(lab, st, state_label_idx, post)
+        else:
+            log_lp = np.log(np.maximum(lp, 1e-300))
+        lp = tempered(log_lp, temperature)
         conf = lp[np.arange(st.size), state_label_idx[st]]
+        log_post[a:b] = undecimate(log_lp, b - a, step)
         state[a:b] = undecimate(st, b - a, step)
         confidence[a:b] = undecimate(conf, b - a, step)
     label = np.full(n, None, dtype=object)
@@ -135,4 +198,5 @@ def annotate(
     class_name[ok] = composite.state_class.astype(object)[state[ok]]
     return Annotation(label=label, state=state, confidence=confidence, class_name=class_name,
                       log_likelihood=float(total_ll) if spans else float("nan"),
-                      n_runs=len(spans))
+                      n_runs=len(spans), labels=[str(v) for v in label_names],
+                      log_posterior=log_post)

@@ -32,10 +32,13 @@ from typing import Any
 import numpy as np
 from hmmlearn import _hmmc
 
+from lsfcorpus.annotation.composite import check_decoding
 from lsfcorpus.annotation.decode import Annotation
+from lsfcorpus.annotation.durations import DurationModel, duration_decode, tempered
 from lsfcorpus.annotation.emissions import logsumexp_axis
 from lsfcorpus.annotation.evaluate import known
 from lsfcorpus.annotation.features import (
+    ActorNorm,
     FeatureScaler,
     decimate,
     fit_feature_scaler,
@@ -69,6 +72,10 @@ class DiscriminativeModel:
         Decimation used in training and for smoothing.
     n_train : dict of str to int
         Training frames per class.
+    decoding : {"paper", "duration"}
+        ``"paper"``: the sticky smoothing above; ``"duration"``: explicit label durations
+        (:mod:`lsfcorpus.annotation.durations`).
+    durations : DurationModel or None
     """
 
     classes: list[str]
@@ -80,6 +87,11 @@ class DiscriminativeModel:
     method: str = "lda"
     frame_step: int = 1
     n_train: dict[str, int] = field(default_factory=dict)
+    decoding: str = "paper"
+    durations: DurationModel | None = None
+
+    def __post_init__(self) -> None:
+        check_decoding(self.decoding, self.durations)
 
     def log_proba(self, F: np.ndarray) -> np.ndarray:
         """Per-frame log posteriors ``log p(c | x)``.
@@ -128,6 +140,8 @@ def train_discriminative(
     max_iter: int = 1000,
     frame_step: int = 1,
     exclude: Sequence[str] = EXCLUDED_LABELS,
+    decoding: str = "paper",
+    durations: DurationModel | None = None,
 ) -> DiscriminativeModel:
     """Train the discriminative annotator.
 
@@ -153,6 +167,8 @@ def train_discriminative(
         Use every ``frame_step``-th labelled frame.
     exclude : sequence of str
         Labels left out of training.
+    decoding, durations
+        See :class:`DiscriminativeModel`.
 
     Returns
     -------
@@ -207,6 +223,8 @@ def train_discriminative(
         method=method,
         frame_step=int(frame_step),
         n_train={str(c): int(k) for c, k in zip(classes, counts, strict=True)},
+        decoding=decoding,
+        durations=durations,
     )
 
 
@@ -226,6 +244,10 @@ def annotate_discriminative(
     lengths: Sequence[int] | None = None,
     smooth: bool = True,
     frame_step: int | None = None,
+    rate: float | None = None,
+    actor: ActorNorm | None = None,
+    decoding: str | None = None,
+    temperature: float = 1.0,
 ) -> Annotation:
     """Label every frame of a take with the discriminative annotator.
 
@@ -233,7 +255,8 @@ def annotate_discriminative(
     ----------
     model : DiscriminativeModel
     X : (n_frames, n_shapes) float
-        Raw coefficients; NaN rows are invalid frames (label None, confidence NaN).
+        Raw coefficients; NaN rows are invalid frames (label None, confidence NaN). The
+        model's feature definition is applied (``model.scaler.features``).
     lengths : sequence of int, optional
         Lengths of concatenated takes.
     smooth : bool
@@ -241,39 +264,59 @@ def annotate_discriminative(
     frame_step : int, optional
         Smooth on every ``frame_step``-th frame (default ``model.frame_step``); labels are
         held over skipped frames.
+    rate : float, optional
+        Frame rate (Hz); needed when the model's features are smoothed.
+    actor : ActorNorm, optional
+        The actor's normalisation, when the model's features use one.
+    decoding : {"paper", "duration"}, optional
+        Override ``model.decoding``.
+    temperature : float
+        Calibration of the confidence; the labels do not depend on it.
 
     Returns
     -------
     Annotation
         ``state`` is the class index in ``model.classes``; ``class_name`` equals ``label``.
     """
-    X = np.asarray(X, dtype=float)
+    X = model.scaler.prepare(np.asarray(X, dtype=float), rate, actor)
     valid = valid_frames(X)
     n = X.shape[0]
     step = int(model.frame_step if frame_step is None else frame_step)
+    mode = model.decoding if decoding is None else decoding
+    if mode == "duration" and model.durations is None:
+        raise ValueError("this model has no durations: decode it with decoding='paper'")
+    dur = model.durations.reorder(model.classes) if mode == "duration" else None
     k = len(model.classes)
     A = sticky_transmat(k, model.prob_out)
     start = np.exp(model.log_prior)
     state = np.full(n, -1, dtype=np.int64)
     conf = np.full(n, np.nan)
+    log_post = np.full((n, k), np.nan)
     total = 0.0
     spans = runs(valid, lengths)
     for a, b in spans:  # loop over runs of valid frames, not frames
         F = model.scaler.transform(decimate(X[a:b], step))
         logp = model.log_proba(F)
-        if smooth:
+        if smooth and dur is not None:
+            st, log_lp, ll = duration_decode(dur, logp - model.log_prior, model.log_prior)
+            post = tempered(log_lp, temperature)
+            total += ll
+        elif smooth:
             emis = logp - model.log_prior
             _, st = _hmmc.viterbi(start, A, emis)
             ll, fwd = _hmmc.forward_log(start, A, emis)
             bwd = _hmmc.backward_log(start, A, emis)
             lg = fwd + bwd
-            post = np.exp(lg - logsumexp_axis(lg, axis=1)[:, None])
+            log_lp = lg - logsumexp_axis(lg, axis=1)[:, None]
+            post = tempered(log_lp, temperature)
             st = np.asarray(st, dtype=np.int64)
             total += float(ll)
         else:
             st = np.argmax(logp, axis=1)
-            post = np.exp(logp)
+            log_lp = logp
+            post = tempered(logp, temperature)
         c = post[np.arange(st.size), st]
+        log_post[a:b] = undecimate(log_lp, b - a, step)
         state[a:b] = undecimate(st, b - a, step)
         conf[a:b] = undecimate(c, b - a, step)
     label = np.full(n, None, dtype=object)
@@ -281,4 +324,4 @@ def annotate_discriminative(
     label[ok] = np.asarray(model.classes, dtype=object)[state[ok]]
     return Annotation(label=label, state=state, confidence=conf, class_name=label.copy(),
                       log_likelihood=total if (spans and smooth) else float("nan"),
-                      n_runs=len(spans))
+                      n_runs=len(spans), labels=list(model.classes), log_posterior=log_post)
