@@ -197,6 +197,62 @@ class FeatureScaler:
     standardise: bool = True
     min_std: float = 1e-3
     names: list[str] | None = None
+    smooth_s: float = 0.0
+    normalise: str = "none"
+    range_quantile: float = 95.0
+    range_floor: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.normalise not in NORMALISE:
+            raise ValueError(f"normalise must be one of {NORMALISE}, got {self.normalise!r}")
+
+    @property
+    def rule(self) -> dict[str, Any]:
+        """How an actor's normalisation is computed (:func:`fit_actor_norm`)."""
+        return {"normalise": self.normalise, "range_quantile": float(self.range_quantile),
+                "range_floor": float(self.range_floor)}
+
+    def prepare(
+        self, X: np.ndarray, rate: float | None = None, actor: ActorNorm | None = None
+    ) -> np.ndarray:
+        """Raw coefficients as the models see them before :meth:`transform`: normalised by
+        the actor's statistics, then smoothed in time (the definition stored with the model).
+
+        Raises
+        ------
+        ValueError
+            Smoothing without a frame rate, or actor normalisation without ``actor``, or
+            an ``actor`` made with another rule.
+        """
+        X = np.asarray(X, dtype=float)
+        if self.normalise != "none":
+            if actor is None:
+                raise ValueError(f"the model's features are normalised per actor "
+                                 f"('{self.normalise}'): pass actor= (fit_actor_norm of the "
+                                 "actor's IE takes, or scaler.actor_norm)")
+            if actor.rule != self.rule:
+                raise ValueError(f"actor normalisation made with {actor.rule}, the model "
+                                 f"expects {self.rule}: recompute it")
+            X = actor.apply(X)
+        if self.smooth_s > 0:
+            if rate is None:
+                raise ValueError(f"the model's features are smoothed ({self.smooth_s:g} s): "
+                                 "pass the take's frame rate, rate=")
+            X = smooth_features(X, rate, self.smooth_s)
+        return X
+
+    def features(
+        self, X: np.ndarray, rate: float | None = None, actor: ActorNorm | None = None
+    ) -> np.ndarray:
+        """The model's features of raw coefficients: :meth:`prepare`, then :meth:`transform`."""
+        return self.transform(self.prepare(X, rate, actor))
+
+    def actor_norm(
+        self, X_list: Sequence[np.ndarray], phase_list: Sequence[np.ndarray],
+        actor: str | None = None,
+    ) -> ActorNorm:
+        """An actor's normalisation by this model's rule (:func:`fit_actor_norm`)."""
+        return fit_actor_norm(X_list, phase_list, actor=actor, **self.rule)
 
     @property
     def n_features_in(self) -> int:
@@ -237,6 +293,8 @@ class FeatureScaler:
             "standardise": bool(self.standardise),
             "min_std": float(self.min_std),
             "names": None if self.names is None else list(self.names),
+            "smooth_s": float(self.smooth_s),
+            **self.rule,
         }
 
     @classmethod
@@ -249,6 +307,10 @@ class FeatureScaler:
             standardise=bool(d["standardise"]),
             min_std=float(d["min_std"]),
             names=None if d.get("names") is None else list(d["names"]),
+            smooth_s=float(d.get("smooth_s", 0.0)),
+            normalise=str(d.get("normalise", "none")),
+            range_quantile=float(d.get("range_quantile", 95.0)),
+            range_floor=float(d.get("range_floor", 0.05)),
         )
 
 
@@ -258,6 +320,10 @@ def fit_feature_scaler(
     *,
     min_std: float = 1e-3,
     names: Sequence[str] | None = None,
+    smooth_s: float = 0.0,
+    normalise: str = "none",
+    range_quantile: float = 95.0,
+    range_floor: float = 0.05,
 ) -> FeatureScaler:
     """Fit a :class:`FeatureScaler` on the valid frames of the training takes.
 
@@ -272,6 +338,9 @@ def fit_feature_scaler(
         coefficient units) are dropped.
     names : sequence of str, optional
         Shape names.
+    smooth_s, normalise, range_quantile, range_floor
+        The rest of the feature definition, stored in the scaler (:meth:`FeatureScaler.
+        prepare`); ``X_list`` must already be prepared that way.
 
     Returns
     -------
@@ -302,4 +371,93 @@ def fit_feature_scaler(
     if names is not None and len(names) != data.shape[1]:
         raise ValueError(f"{len(names)} names for {data.shape[1]} coefficients")
     return FeatureScaler(mean=mean, scale=scale, keep=keep, standardise=bool(standardise),
-                         min_std=float(min_std), names=None if names is None else list(names))
+                         min_std=float(min_std), names=None if names is None else list(names),
+                         smooth_s=float(smooth_s), normalise=normalise,
+                         range_quantile=float(range_quantile), range_floor=float(range_floor))
+
+
+#: Actor normalisations: none; subtract the actor's neutral pose; and divide by its range.
+NORMALISE = ("none", "neutral", "range")
+
+
+@dataclass
+class ActorNorm:
+    """One actor's coefficient normalisation: ``(X - offset) / scale`` per shape.
+
+    Attributes
+    ----------
+    offset : (n_shapes,) float
+        The actor's neutral pose (median over the neutral frames of its IE takes; 0 when
+        ``normalise`` is "none").
+    scale : (n_shapes,) float
+        The actor's expression range (``range_quantile``-th percentile of
+        ``|X - offset|`` over the peak frames of its IE takes, at least ``range_floor``; 1
+        unless ``normalise`` is "range").
+    normalise, range_quantile, range_floor
+        The rule it was made with (:attr:`FeatureScaler.rule`).
+    actor : str or None
+    n_neutral, n_peak : int
+        Frames the statistics come from.
+    """
+
+    offset: np.ndarray
+    scale: np.ndarray
+    normalise: str = "range"
+    range_quantile: float = 95.0
+    range_floor: float = 0.05
+    actor: str | None = None
+    n_neutral: int = 0
+    n_peak: int = 0
+
+    @property
+    def rule(self) -> dict[str, Any]:
+        """The rule it was made with."""
+        return {"normalise": self.normalise, "range_quantile": float(self.range_quantile),
+                "range_floor": float(self.range_floor)}
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """Normalised coefficients (a new array; NaN rows stay NaN)."""
+        X = np.asarray(X, dtype=float)
+        if X.ndim != 2 or X.shape[1] != self.offset.size:
+            raise ValueError(f"coefficients must be (n_frames, {self.offset.size}), "
+                             f"got shape {X.shape}")
+        return (X - self.offset) / self.scale
+
+
+def fit_actor_norm(
+    X_list: Sequence[np.ndarray],
+    phase_list: Sequence[np.ndarray],
+    *,
+    normalise: str = "range",
+    range_quantile: float = 95.0,
+    range_floor: float = 0.05,
+    actor: str | None = None,
+) -> ActorNorm:
+    """One actor's normalisation from its IE takes and their segmentation (phases).
+
+    The neutral pose is the per-shape median over the ``"neutral"`` frames, the range the
+    ``range_quantile``-th percentile of the distance to it over the ``"peak"`` frames
+    (floored at ``range_floor``). Without neutral frames the offset is 0; without peak
+    frames the scale is 1 (both noted in ``n_neutral`` / ``n_peak``).
+    """
+    if normalise not in NORMALISE:
+        raise ValueError(f"normalise must be one of {NORMALISE}, got {normalise!r}")
+    arrays = [np.asarray(x, dtype=float) for x in X_list]
+    if not arrays or len(arrays) != len(phase_list):
+        raise ValueError(f"{len(arrays)} coefficient arrays for {len(phase_list)} phase arrays")
+    X = np.concatenate(arrays)
+    ph = np.concatenate([np.asarray(p, dtype=object) for p in phase_list])
+    if ph.shape != (X.shape[0],):
+        raise ValueError(f"{ph.size} phases for {X.shape[0]} frames")
+    ok = valid_frames(X)
+    neutral, peak = ok & (ph == "neutral"), ok & (ph == "peak")
+    offset = np.zeros(X.shape[1])
+    scale = np.ones(X.shape[1])
+    if normalise != "none" and neutral.any():
+        offset = np.median(X[neutral], axis=0)
+    if normalise == "range" and peak.any():
+        spread = np.percentile(np.abs(X[peak] - offset), range_quantile, axis=0)
+        scale = np.maximum(spread, range_floor)
+    return ActorNorm(offset=offset, scale=scale, normalise=normalise,
+                     range_quantile=float(range_quantile), range_floor=float(range_floor),
+                     actor=actor, n_neutral=int(neutral.sum()), n_peak=int(peak.sum()))

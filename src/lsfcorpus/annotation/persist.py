@@ -8,7 +8,8 @@ NumPy that wrote it. Files are written atomically (:mod:`lsfcorpus.io.atomic`).
 Supported objects: :class:`~lsfcorpus.annotation.train.TrainResult`,
 :class:`~lsfcorpus.annotation.composite.Composite`,
 :class:`~lsfcorpus.annotation.features.FeatureScaler`,
-:class:`~lsfcorpus.annotation.discriminative.DiscriminativeModel`, and a bare
+:class:`~lsfcorpus.annotation.discriminative.DiscriminativeModel`,
+:class:`~lsfcorpus.annotation.features.ActorNorm`, and a bare
 ``GMMHMM``/``FastGMMHMM`` (loaded as ``FastGMMHMM``).
 
 ``load_model(path, inference=True)`` gives every HMM back as a
@@ -33,7 +34,7 @@ import lsfcorpus
 from lsfcorpus.annotation.composite import Composite
 from lsfcorpus.annotation.discriminative import DiscriminativeModel
 from lsfcorpus.annotation.emissions import MixtureChain
-from lsfcorpus.annotation.features import FeatureScaler
+from lsfcorpus.annotation.features import ActorNorm, FeatureScaler
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.atomic import atomic_path
 
@@ -112,7 +113,7 @@ def _scaler_to(prefix: str, scaler: FeatureScaler, arrays: dict[str, np.ndarray]
     arrays[f"{prefix}scale"] = scaler.scale
     arrays[f"{prefix}keep"] = scaler.keep.astype(bool)
     return {"standardise": bool(scaler.standardise), "min_std": float(scaler.min_std),
-            "names": scaler.names}
+            "names": scaler.names, "smooth_s": float(scaler.smooth_s), **scaler.rule}
 
 
 def _scaler_from(prefix: str, meta: dict[str, Any], arrays: Any) -> FeatureScaler:
@@ -120,7 +121,22 @@ def _scaler_from(prefix: str, meta: dict[str, Any], arrays: Any) -> FeatureScale
                          scale=np.asarray(arrays[f"{prefix}scale"], dtype=float),
                          keep=np.asarray(arrays[f"{prefix}keep"], dtype=bool),
                          standardise=bool(meta["standardise"]), min_std=float(meta["min_std"]),
-                         names=meta.get("names"))
+                         names=meta.get("names"), smooth_s=float(meta.get("smooth_s", 0.0)),
+                         normalise=str(meta.get("normalise", "none")),
+                         range_quantile=float(meta.get("range_quantile", 95.0)),
+                         range_floor=float(meta.get("range_floor", 0.05)))
+
+
+def _durations_to(obj: Any) -> dict[str, Any] | None:
+    d = getattr(obj, "durations", None)
+    return None if d is None else d.to_dict()
+
+
+def _durations_from(meta: dict[str, Any]) -> Any:
+    from lsfcorpus.annotation.durations import DurationModel
+
+    d = meta.get("durations")
+    return None if d is None else DurationModel.from_dict(d)
 
 
 def _encode(obj: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -148,6 +164,7 @@ def _encode(obj: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
             "classes": list(obj.classes), "prob_out": float(obj.prob_out),
             "frame_step": int(obj.frame_step), "padded": dict(obj.padded),
             "scaler": None if obj.scaler is None else _scaler_to("scaler/", obj.scaler, arrays),
+            "decoding": obj.decoding, "durations": _durations_to(obj),
         }
     elif isinstance(obj, FeatureScaler):
         meta = {"kind": "feature_scaler", "scaler": _scaler_to("scaler/", obj, arrays)}
@@ -158,12 +175,18 @@ def _encode(obj: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         meta = {"kind": "discriminative", "classes": list(obj.classes),
                 "prob_out": float(obj.prob_out), "method": obj.method,
                 "frame_step": int(obj.frame_step), "n_train": dict(obj.n_train),
-                "scaler": _scaler_to("scaler/", obj.scaler, arrays)}
+                "scaler": _scaler_to("scaler/", obj.scaler, arrays),
+                "decoding": obj.decoding, "durations": _durations_to(obj)}
+    elif isinstance(obj, ActorNorm):
+        arrays["offset"] = obj.offset
+        arrays["scale"] = obj.scale
+        meta = {"kind": "actor_norm", **obj.rule, "actor": obj.actor,
+                "n_neutral": int(obj.n_neutral), "n_peak": int(obj.n_peak)}
     elif isinstance(obj, GMMHMM):
         meta = {"kind": "gmmhmm", "model": _model_to("model/", obj, arrays)}
     else:
         raise TypeError(f"cannot save a {type(obj).__name__}; supported: TrainResult, "
-                        "Composite, FeatureScaler, DiscriminativeModel, GMMHMM")
+                        "Composite, FeatureScaler, DiscriminativeModel, ActorNorm, GMMHMM")
     meta.update(format=FORMAT, format_version=FORMAT_VERSION,
                 lsfcorpus_version=lsfcorpus.__version__, hmmlearn_version=hmmlearn.__version__,
                 numpy_version=np.__version__)
@@ -256,6 +279,7 @@ def load_model(path: str | Path, *, inference: bool = False) -> Any:
             classes=list(meta["classes"]), prob_out=float(meta["prob_out"]),
             scaler=None if sc is None else _scaler_from("scaler/", sc, arrays),
             frame_step=int(meta["frame_step"]), padded=dict(meta["padded"]),
+            decoding=meta.get("decoding", "paper"), durations=_durations_from(meta),
         )
     if kind == "feature_scaler":
         return _scaler_from("scaler/", meta["scaler"], arrays)
@@ -267,7 +291,15 @@ def load_model(path: str | Path, *, inference: bool = False) -> Any:
             scaler=_scaler_from("scaler/", meta["scaler"], arrays),
             prob_out=float(meta["prob_out"]), method=meta["method"],
             frame_step=int(meta["frame_step"]), n_train=dict(meta["n_train"]),
+            decoding=meta.get("decoding", "paper"), durations=_durations_from(meta),
         )
+    if kind == "actor_norm":
+        return ActorNorm(offset=np.asarray(arrays["offset"], dtype=float),
+                         scale=np.asarray(arrays["scale"], dtype=float),
+                         normalise=meta["normalise"],
+                         range_quantile=float(meta["range_quantile"]),
+                         range_floor=float(meta["range_floor"]), actor=meta.get("actor"),
+                         n_neutral=int(meta["n_neutral"]), n_peak=int(meta["n_peak"]))
     if kind == "gmmhmm":
         return _model_from("model/", meta["model"], arrays, inference)
     raise InputError(path, "kind", f"unknown model kind {kind!r}",
