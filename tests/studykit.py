@@ -20,7 +20,8 @@ TINY = {
     "emotions": ["joy", "anger"],
     "seed": 11,
     "demo": {"out": "demo", "n_actors": 2, "duration_scale": 0.15},
-    "segment": {"n_mix": 3, "n_iter": 15},
+    # The takes are 0.15 x the demo's: expression holds of 0.15-0.27 s, not 1-1.8 s.
+    "segment": {"n_mix": 3, "n_iter": 15, "peak_min_hold_s": 0.05},
     # Every 2nd frame: with the temporal solve, the IE segmentation of these very short takes
     # (0.15 x the demo) left 'joy' of a leave-one-actor-out set 9 training frames at the
     # default step of 4, below the 10 a class needs (a clear TrainingError, measured).

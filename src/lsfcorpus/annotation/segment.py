@@ -63,9 +63,9 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from hmmlearn import _hmmc
 from scipy.optimize import linear_sum_assignment
 
+from lsfcorpus.annotation.durations import min_duration_viterbi
 from lsfcorpus.annotation.evaluate import boundary_errors_ms, known, label_runs, segmental_f1
 from lsfcorpus.annotation.features import (
     decimate,
@@ -201,6 +201,68 @@ def map_states(state: np.ndarray, act: np.ndarray, n_states: int) -> tuple[dict[
     return mapping, {s: float(mean[s]) for s in range(n_states)}
 
 
+def find_peaks(
+    X: np.ndarray,
+    neutral: np.ndarray,
+    rate: float,
+    *,
+    smooth_s: float = 0.05,
+    peak_fraction: float = 0.5,
+    min_height: float = 0.1,
+    noise_k: float = 8.0,
+    min_peak_s: float = 0.4,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Neutral / transition / peak from the repetitions of an IE take, each on its own scale.
+
+    The displacement of each frame from the take's neutral pose (median of the ``neutral``
+    frames) along the take's expression axis (the first principal axis of the
+    displacements: other movements, e.g. blinks, project little on it), smoothed over
+    ``smooth_s``, rises once per repetition. A repetition is a run of frames where it
+    exceeds the neutral level (its median on neutral frames) by ``max(noise_k * noise,
+    min_height)`` (noise: its scaled MAD on neutral frames) and holds within
+    ``peak_fraction`` of its own height for at least ``min_peak_s`` (a blink does not); those
+    frames are ``"peak"``, its other frames ``"transition"``, every frame outside a repetition
+    ``"neutral"``. A weak repetition is a peak like a strong one; a take without a
+    repetition gets no peak frame.
+
+    Returns
+    -------
+    phase : (n_frames,) object
+        None on invalid frames.
+    info : dict
+        ``n_repetitions``, ``threshold``, ``neutral_level`` and ``noise`` (coefficient
+        units), ``heights`` (one per repetition).
+    """
+    X = np.asarray(X, dtype=float)
+    valid = valid_frames(X)
+    neutral = np.asarray(neutral, dtype=bool) & valid
+    phase = np.full(X.shape[0], None, dtype=object)
+    if not neutral.any():
+        neutral = valid
+    pose = np.median(X[neutral], axis=0)
+    D = X[valid] - pose
+    _, _, vt = np.linalg.svd(D, full_matrices=False)
+    u = vt[0] * (np.sign(vt[0] @ D.mean(axis=0)) or 1.0)
+    d = np.full(X.shape[0], np.nan)
+    d[valid] = D @ u
+    d = smooth_features(d[:, None], rate, smooth_s)[:, 0]
+    level = float(np.median(d[neutral]))
+    noise = 1.4826 * float(np.median(np.abs(d[neutral] - level)))
+    threshold = level + max(noise_k * noise, min_height)
+    phase[valid] = "neutral"
+    heights = []
+    for a, b in runs(valid & (d > threshold)):  # loop over repetitions, not frames
+        h = float(d[a:b].max()) - level
+        top = d[a:b] >= level + peak_fraction * h
+        if top.sum() < min_peak_s * rate:  # a blink, not a held expression
+            continue
+        heights.append(h)
+        phase[a:b] = np.where(top, "peak", "transition")
+    info = {"n_repetitions": len(heights), "threshold": threshold, "neutral_level": level,
+            "noise": noise, "heights": heights}
+    return phase, info
+
+
 def dwell_prior(n_states: int, dwell_frames: float, weight_frames: float) -> np.ndarray:
     """Dirichlet concentration of a sticky transition matrix (hmmlearn's ``transmat_prior``).
 
@@ -238,90 +300,6 @@ def dwell_prior(n_states: int, dwell_frames: float, weight_frames: float) -> np.
     return 1.0 + float(weight_frames) * mean
 
 
-def _expanded_chain(
-    startprob: np.ndarray, transmat: np.ndarray, min_frames: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Start vector, transition matrix and owner state of the minimum-duration chain."""
-    d = np.asarray(min_frames, dtype=np.int64)
-    n = d.size
-    first = np.concatenate([[0], np.cumsum(d)[:-1]])
-    last = first + d - 1
-    owner = np.repeat(np.arange(n), d)
-    size = int(d.sum())
-    A = np.zeros((size, size))
-    inner = np.flatnonzero(np.isin(np.arange(size), last, invert=True))
-    A[inner, inner + 1] = 1.0  # forced steps through the chain
-    A[np.ix_(last, first)] = transmat  # exits; the diagonal lands on ...
-    A[last, first] = 0.0
-    A[last, last] = np.diag(transmat)  # ... the last sub-state's self-loop
-    pi = (np.asarray(startprob, dtype=float) / d)[owner]
-    return pi, A, owner
-
-
-def min_duration_viterbi(
-    startprob: np.ndarray,
-    transmat: np.ndarray,
-    log_frameprob: np.ndarray,
-    min_frames: int | Sequence[int],
-) -> tuple[float, np.ndarray]:
-    """Viterbi path of an HMM whose state runs last at least ``min_frames`` frames.
-
-    Each state ``k`` becomes a chain of ``d_k`` sub-states sharing its emission: entering
-    ``k`` leads through ``d_k - 1`` forced steps to the chain's last sub-state, which keeps
-    ``transmat[k, k]`` as its self-loop and ``transmat[k, l]`` as its exits (a run of ``k``
-    lasts ``d_k - 1`` frames plus a geometric number of mean ``1 / (1 - transmat[k, k])``).
-    The first and last runs of the sequence may be shorter, since the sequence edges cut
-    them: the path may start in any sub-state (probability ``startprob[k] / d_k`` each) and
-    end in any. With every ``d_k = 1`` this is the plain Viterbi path.
-
-    Parameters
-    ----------
-    startprob : (n_states,) float
-    transmat : (n_states, n_states) float
-    log_frameprob : (n_frames, n_states) float
-        Emission log-likelihoods.
-    min_frames : int or (n_states,) int
-        Minimum run length per state, in frames (>= 1).
-
-    Returns
-    -------
-    log_prob : float
-        Log probability of the path in the expanded chain.
-    states : (n_frames,) int
-        State per frame.
-
-    Notes
-    -----
-    Runs hmmlearn's compiled Viterbi on the expanded chain: time
-    ``O(n_frames * (sum d_k)^2)``, memory ``O(n_frames * sum d_k)``.
-
-    Examples
-    --------
-    >>> p = np.array([[.99, .01], [.01, .99], [.99, .01], [.99, .01], [.01, .99], [.01, .99]])
-    >>> A = np.array([[.8, .2], [.2, .8]])
-    >>> min_duration_viterbi(np.array([.5, .5]), A, np.log(p), 1)[1].tolist()
-    [0, 1, 0, 0, 1, 1]
-
-    With runs of at least 3 frames the one-frame excursion goes; the last run, cut by the end
-    of the sequence, may be shorter:
-
-    >>> min_duration_viterbi(np.array([.5, .5]), A, np.log(p), 3)[1].tolist()
-    [0, 0, 0, 0, 1, 1]
-    """
-    lp = np.asarray(log_frameprob, dtype=float)
-    n_states = lp.shape[1]
-    d = np.broadcast_to(np.asarray(min_frames, dtype=np.int64), (n_states,))
-    if (d < 1).any():
-        raise ValueError(f"min_frames must be >= 1, got {d.tolist()}")
-    if (d == 1).all():
-        log_prob, states = _hmmc.viterbi(np.asarray(startprob, float),
-                                         np.asarray(transmat, float), lp)
-        return float(log_prob), np.asarray(states, dtype=np.int64)
-    pi, A, owner = _expanded_chain(np.asarray(startprob, float), np.asarray(transmat, float), d)
-    log_prob, path = _hmmc.viterbi(pi, A, np.ascontiguousarray(lp[:, owner]))
-    return float(log_prob), owner[np.asarray(path, dtype=np.int64)]
-
-
 def segment_take(
     X: np.ndarray,
     *,
@@ -341,6 +319,8 @@ def segment_take(
     min_duration_s: float = 0.1,
     dwell_s: float = 1.0,
     dwell_prior_s: float = 0.0,
+    peaks: str = "states",
+    peak_options: dict[str, float] | None = None,
 ) -> Segmentation:
     """Segment one IE take with a GMM-HMM (paper section 2.3; 3 states, 20 components).
 
@@ -387,6 +367,13 @@ def segment_take(
         Weight of a sticky Dirichlet prior on the transition matrix (:func:`dwell_prior`), in
         seconds of pseudo-observations per state: ``dwell_prior_s * rate / frame_step``
         pseudo-transitions per row. Default 0: no prior (maximum likelihood, as the paper).
+    peaks : {"states", "repetitions"}
+        ``"states"``: phases are the HMM states mapped by activation (:func:`map_states`).
+        ``"repetitions"``: the HMM's neutral state gives the take's neutral pose, and the
+        phases come from its repetitions (:func:`find_peaks`): weak repetitions are peaks,
+        and a take without one gets no peak frame (a warning says so).
+    peak_options : dict, optional
+        Keyword options of :func:`find_peaks`.
 
     Returns
     -------
@@ -474,13 +461,22 @@ def segment_take(
         state[a:b] = undecimate(st, b - a, frame_step)
     mapping, mean_act = map_states(state, activation(np.where(valid[:, None], X, 0.0)),
                                    n_states)
+    if peaks not in ("states", "repetitions"):
+        raise ValueError(f"peaks must be 'states' or 'repetitions', got {peaks!r}")
     phase = np.full(n_frames, None, dtype=object)
     lut = np.array([mapping[s] for s in range(n_states)], dtype=object)
     phase[valid] = lut[state[valid]]
     warn = list(notes)
+    if peaks == "repetitions":
+        phase, info = find_peaks(X, phase == "neutral", rate_hz, **(peak_options or {}))
+        settings["peaks"] = {"mode": peaks, **info}
+        if info["n_repetitions"] == 0:
+            warn.append("IE segmentation: no repetition rises above the take's neutral "
+                        f"level by {info['threshold'] - info['neutral_level']:.3g}: no peak "
+                        "found (every valid frame is neutral)")
     if best["status"] == "max_iter":
         warn.append(f"IE segmentation: {best['message']}")
-    if sum(v == "peak" for v in mapping.values()) == 0:
+    if peaks == "states" and sum(v == "peak" for v in mapping.values()) == 0:
         warn.append("IE segmentation: the Viterbi path visits a single state; no peak found")
     warn += [f"IE segmentation: hmmlearn: {m}" for m in best["logs"]]
     ll_hist = getattr(model, "log_likelihood_history_", None) or best["history"]
