@@ -321,11 +321,73 @@ def boundary_errors_ms(
 RECORD_KEYS = ("protocol", "annotator", "actor", "take", "true", "pred", "rate")
 
 
+def calibration(
+    true: Any, pred: Any, conf: Any, *, n_bins: int = 10, review_below: float = 0.6
+) -> dict[str, Any]:
+    """Reliability of per-frame confidences, and what the review tier catches.
+
+    On the scored frames (true label set, predicted label set, finite confidence):
+    ``ece`` (expected calibration error: the frame-weighted mean of ``|accuracy - mean
+    confidence|`` over ``n_bins`` equal-width confidence bins), ``bins`` (per bin:
+    ``lo``, ``hi``, ``n``, ``confidence``, ``accuracy``), and the review tier (frames with
+    confidence below ``review_below``): ``review_fraction`` of the frames flagged and
+    ``review_error_share`` of the wrong frames inside it.
+
+    Examples
+    --------
+    >>> c = calibration(["a", "a", "b", "b"], ["a", "b", "b", "b"], [0.9, 0.5, 0.9, 0.9])
+    >>> round(c["review_fraction"], 2), c["review_error_share"]
+    (0.25, 1.0)
+    """
+    t, p = _check_pair(true, pred)
+    c = np.asarray(conf, dtype=float)
+    if c.shape != t.shape:
+        raise ValueError(f"{c.size} confidences for {t.size} frames")
+    ok = known(t) & known(p) & np.isfinite(c)
+    right = (t[ok].astype(str) == p[ok].astype(str))
+    c = np.clip(c[ok], 0.0, 1.0)
+    n = int(ok.sum())
+    edges = np.linspace(0.0, 1.0, n_bins + 1)
+    idx = np.clip(np.searchsorted(edges, c, side="right") - 1, 0, n_bins - 1)
+    count = np.bincount(idx, minlength=n_bins).astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_c = np.bincount(idx, weights=c, minlength=n_bins) / count
+        acc = np.bincount(idx, weights=right.astype(float), minlength=n_bins) / count
+    filled = count > 0
+    ece = float(np.sum(count[filled] * np.abs(acc[filled] - mean_c[filled])) / n) if n else (
+        float("nan"))
+    low = c < float(review_below)
+    wrong = ~right
+    return {
+        "ece": ece,
+        "n_frames": n,
+        "mean_confidence": float(c.mean()) if n else float("nan"),
+        "accuracy": float(right.mean()) if n else float("nan"),
+        "bins": [{"lo": float(edges[i]), "hi": float(edges[i + 1]), "n": int(count[i]),
+                  "confidence": float(mean_c[i]), "accuracy": float(acc[i])}
+                 for i in range(n_bins)],
+        "review_below": float(review_below),
+        "review_fraction": float(low.mean()) if n else float("nan"),
+        "review_error_share": float((low & wrong).sum() / wrong.sum()) if wrong.any() else (
+            float("nan")),
+        "review_accuracy": float(right[low].mean()) if low.any() else float("nan"),
+    }
+
+
+def to_neutral(normalised: pd.DataFrame, neutral: str = "neutral") -> dict[str, float]:
+    """Fraction of each emotion's frames labelled ``neutral`` (a row-normalised confusion)."""
+    if neutral not in normalised.columns:
+        return {}
+    return {str(lab): float(normalised.loc[lab, neutral]) for lab in normalised.index
+            if lab != neutral}
+
+
 def evaluate(
     records: Iterable[Mapping[str, Any]] | pd.DataFrame,
     *,
     labels: Sequence[str] | None = None,
     iou: float = 0.5,
+    review_below: float = 0.6,
 ) -> dict[str, Any]:
     """Every metric, per protocol x annotator, pooled over takes.
 
@@ -339,6 +401,9 @@ def evaluate(
         Classes (default: every true label, ``neutral`` first).
     iou : float
         Segmental F1 threshold.
+    review_below : float
+        Confidence below which a frame is in the review tier (:func:`calibration`; records
+        with a ``conf`` entry, per-frame confidences).
 
     Returns
     -------
@@ -346,8 +411,9 @@ def evaluate(
         ``labels`` and ``results[protocol][annotator]`` with ``frame`` (:func:`frame_scores`
         on all frames pooled), ``segmental`` (counts summed over takes), ``boundary``
         (``median_ms``, ``n_boundaries``, ``n_without_prediction``), ``per_actor``
-        (accuracy, macro-F1, frames), ``n_takes``, and ``confusion`` (``counts`` and
-        ``normalised`` DataFrames).
+        (accuracy, macro-F1, frames), ``n_takes``, ``confusion`` (``counts`` and
+        ``normalised`` DataFrames), ``to_neutral`` (per emotion, fraction of its frames
+        labelled neutral) and, when records carry ``conf``, ``calibration``.
     """
     rows = records.to_dict("records") if isinstance(records, pd.DataFrame) else list(records)
     for i, r in enumerate(rows):
@@ -389,6 +455,10 @@ def evaluate(
                 actor_scores[actor] = {"accuracy": s["accuracy"], "macro_f1": s["macro_f1"],
                                        "n_frames": s["n_frames"]}
             finite = np.isfinite(err)
+            extra: dict[str, Any] = {}
+            if all("conf" in r for r in recs):
+                conf = np.concatenate([np.asarray(r["conf"], dtype=float) for r in recs])
+                extra["calibration"] = calibration(true, pred, conf, review_below=review_below)
             results[protocol][annotator] = {
                 "frame": frame_scores(true, pred, labels),
                 "segmental": {**_f1_from_counts(seg), "iou": iou},
@@ -400,6 +470,8 @@ def evaluate(
                 "per_actor": actor_scores,
                 "n_takes": len(recs),
                 "confusion": {"counts": counts, "normalised": normalised},
+                "to_neutral": to_neutral(normalised),
+                **extra,
             }
     return {"labels": labels, "results": results}
 
@@ -432,6 +504,13 @@ def summary_table(result: Mapping[str, Any]) -> pd.DataFrame:
                 "accuracy": r["frame"]["accuracy"],
                 "macro_f1": r["frame"]["macro_f1"],
                 "segmental_f1": r["segmental"]["f1"],
+                "n_pred_segments": r["segmental"]["n_pred"],
+                "n_true_segments": r["segmental"]["n_true"],
+                "max_to_neutral": max(r.get("to_neutral", {}).values(), default=float("nan")),
+                "ece": r.get("calibration", {}).get("ece", float("nan")),
+                "review_fraction": r.get("calibration", {}).get("review_fraction", float("nan")),
+                "review_error_share": r.get("calibration", {}).get("review_error_share",
+                                                                    float("nan")),
                 "median_boundary_error_ms": r["boundary"]["median_ms"],
                 "n_frames": r["frame"]["n_frames"],
                 "n_pred_none": r["frame"]["n_pred_none"],
@@ -472,6 +551,7 @@ def write_evaluation(
         out_dir/<protocol>/<annotator>/per_class.csv
         out_dir/<protocol>/<annotator>/per_class_f1.png
         out_dir/<protocol>/<annotator>/per_actor.csv
+        out_dir/<protocol>/<annotator>/reliability.png   (records with confidences)
         metrics_json   (everything in ``result``; NaN written as null)
 
     Parameters
@@ -486,7 +566,7 @@ def write_evaluation(
     list of Path
         Files written.
     """
-    from lsfcorpus.report.confusion import plot_confusion, plot_per_class_f1
+    from lsfcorpus.report.confusion import plot_confusion, plot_per_class_f1, plot_reliability
 
     out_dir = Path(out_dir)
     written = [_write_csv(summary_table(result), out_dir / "summary.csv", index=False)]
@@ -505,6 +585,10 @@ def write_evaluation(
             title = f"{protocol} / {annotator}"
             written.append(plot_confusion(counts, norm, d / "confusion.png", title=title))
             written.append(plot_per_class_f1(table, d / "per_class_f1.png", title=title))
+            cal = r.get("calibration")
+            if cal:
+                written.append(plot_reliability(cal["bins"], d / "reliability.png",
+                                                ece=cal["ece"], title=title))
     metrics_json = Path(metrics_json)
     atomic_write_text(metrics_json, json.dumps(_jsonable(result), indent=2, sort_keys=False)
                       + "\n")

@@ -119,3 +119,43 @@ def plot_per_class_f1(
     if title:
         ax.set_title(title)
     return _save(fig, path, dpi)
+
+
+def plot_reliability(
+    bins: list[dict], path: str | Path, *, ece: float | None = None, title: str | None = None,
+    dpi: int = 120,
+) -> Path:
+    """Reliability diagram: accuracy against mean confidence per confidence bin (bars, with
+    the frame count of each bin), the diagonal being perfect calibration.
+
+    Parameters
+    ----------
+    bins : list of dict
+        ``lo, hi, n, confidence, accuracy`` per bin
+        (:func:`lsfcorpus.annotation.evaluate.calibration`).
+    path : path
+        PNG to write.
+    ece : float, optional
+        Expected calibration error, shown in the title.
+    """
+    fig = Figure(figsize=(4.2, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    lo = np.array([b["lo"] for b in bins], dtype=float)
+    hi = np.array([b["hi"] for b in bins], dtype=float)
+    n = np.array([b["n"] for b in bins], dtype=float)
+    acc = np.array([np.nan if b["accuracy"] is None else b["accuracy"] for b in bins], float)
+    filled = n > 0
+    ax.bar(lo[filled], acc[filled], width=(hi - lo)[filled], align="edge", color="#4c72b0",
+           edgecolor="white", label="accuracy")
+    ax.plot([0, 1], [0, 1], color="0.4", lw=1, ls="--", label="calibrated")
+    for x, y, k in zip((lo + hi)[filled] / 2, acc[filled], n[filled], strict=True):
+        ax.text(x, min(y + 0.02, 0.97), f"{int(k)}", ha="center", fontsize=6)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("confidence")
+    ax.set_ylabel("frame accuracy")
+    head = title or "reliability"
+    ax.set_title(head if ece is None else f"{head}\nECE {ece:.3f}", fontsize=9)
+    ax.legend(loc="upper left", fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path, dpi)

@@ -299,6 +299,16 @@ def _evaluation(results: Path, metrics: dict) -> str:
                     "frame accuracy": r["frame"]["accuracy"],
                     "macro-F1": r["frame"]["macro_f1"],
                     "segmental F1 (IoU 0.5)": r["segmental"]["f1"],
+                    "predicted / true segments": f"{r['segmental']['n_pred']} / "
+                    f"{r['segmental']['n_true']}",
+                    "largest emotion→neutral": max(
+                        (v for v in r.get("to_neutral", {}).values() if v is not None),
+                        default=None),
+                    "ECE": r.get("calibration", {}).get("ece"),
+                    "review tier: frames flagged": r.get("calibration", {}).get(
+                        "review_fraction"),
+                    "review tier: share of wrong frames": r.get("calibration", {}).get(
+                        "review_error_share"),
                     "median boundary error (ms)": r["boundary"]["median_ms"],
                     "SE takes": r["n_takes"],
                     "frames": r["frame"]["n_frames"],
@@ -311,7 +321,10 @@ def _evaluation(results: Path, metrics: dict) -> str:
         "other actors' IE takes, scored on the held-out actor (tests the paper's claim that the "
         "coefficients do not depend on the actor's morphology). <b>hmm</b> is the paper's "
         "composite GMM-HMM (eqs. 7–9); <b>discriminative</b> the second annotator "
-        "(LDA on the coefficients smoothed by the same transition structure).</p>",
+        "(LDA on the coefficients smoothed by the same transition structure); both decode with "
+        "the label durations learned from the IE takes unless composite.decoding is paper. "
+        "<b>ECE</b>: expected calibration error of the frames' confidence (10 bins); the "
+        "<b>review tier</b> is the frames below annotate.review_confidence.</p>",
         _table(pd.DataFrame(rows)),
         "<h3>Per-class F1</h3>",
         _table(pd.DataFrame(f1).reset_index(names="label")),
@@ -325,6 +338,7 @@ def _evaluation(results: Path, metrics: dict) -> str:
             for name, what in (
                 ("confusion.png", "confusion matrix (row-normalised, counts)"),
                 ("per_class_f1.png", "per-class F1"),
+                ("reliability.png", "reliability diagram of label_confidence"),
             ):
                 if (folder / name).is_file():
                     out.append(
