@@ -166,6 +166,7 @@ def _stage_argv(stage: str, study: Path, eaf: Path) -> tuple[list, str]:
     return (["annotate", r / "solve/actor01/SE_joy.parquet",
              "--composite", r / "models/pooled/composite.npz",
              "--discriminative", r / "models/pooled/discriminative.npz",
+             "--actor-norm", r / "features/actor01.npz",
              "--annotation", eaf, "--labels", *LABELS], "annotate/pooled/actor01/SE_joy.parquet")
 
 
@@ -252,7 +253,8 @@ def test_mostly_missing_markers_solve_what_can_be_solved(cli, study, tmp_path):
     a_out = w / "annotate.parquet"
     rc, err = cli("annotate", w / "solve.parquet", "--composite", r / "models/pooled/composite.npz",
                   "--discriminative", r / "models/pooled/discriminative.npz", "--annotation",
-                  s / "captures/actor01/SE_joy.eaf", "--labels", *LABELS, "--out", a_out)
+                  s / "captures/actor01/SE_joy.eaf", "--labels", *LABELS, "--out", a_out,
+                  "--actor-norm", r / "features/actor01.npz")
     assert rc == 0, err
     ann, _ = read_table(a_out)
     assert ann["label_hmm"][~valid].isna().all() and ann["label_disc"][~valid].isna().all()
@@ -298,7 +300,8 @@ def _train_argv(study: Path, takes: list[tuple[str, Path]], cls: str = "joy", **
     opts = {"n-mix": 3, "n-seeds": 1, "n-iter": 15, "frame-step": 1, "seed": 11, **kw}
     return (["train", "--class", cls, "--scaler", r / "models/pooled/scaler.npz",
              "--coefficients", *[r / f"solve/{a}/IE_joy.parquet" for a, _ in takes],
-             "--segments", *[s for _, s in takes]]
+             "--segments", *[s for _, s in takes],
+             "--actor-norm", *[r / f"features/{a}.npz" for a, _ in takes]]
             + [x for k, v in opts.items() for x in (f"--{k}", v)])
 
 

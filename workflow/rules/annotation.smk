@@ -1,4 +1,5 @@
-# Annotation (paper 2.3): segment IE takes -> per-class GMM-HMMs -> composite (eqs. 7-9) -> labels.
+# Annotation (paper 2.3): segment IE takes -> actor normalisation -> per-class GMM-HMMs ->
+# composite (eqs. 7-9; decoded with label durations by default) -> labels.
 
 
 rule segment:
@@ -19,6 +20,8 @@ rule segment:
         extra=(
             "--smooth-s {smooth_s} --min-duration-s {min_duration_s} --dwell-s {dwell_s}"
             " --dwell-prior-s {dwell_prior_s} --boundary-tolerance-s {boundary_tolerance_s}"
+            " --peaks {peaks} --peak-fraction {peak_fraction} --peak-min-height {peak_min_height}"
+            " --peak-min-hold-s {peak_min_hold_s}"
         ).format(**config["segment"]),
     log:
         "logs/segment/{actor}/{take}.log",
@@ -34,34 +37,79 @@ rule segment:
         " --out {output} 2> {log}"
 
 
+NORMALISATION = (
+    "--normalise {normalise} --range-quantile {range_quantile} --range-floor {range_floor}"
+).format(**config["train"])
+DECODING = "--decoding {decoding} --min-duration-fraction {min_duration_fraction}".format(
+    **config["composite"]
+)
+
+
 def train_inputs(wildcards):
-    """Coefficients and IE segmentations of every take training a model set, and its scaler."""
+    """Coefficients, IE segmentations and actor normalisations of every take training a
+    model set, and its scaler."""
     takes = training_takes(wildcards.model_set)
     return {
         "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
         "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
+        "actor_norm": [f"results/features/{t.actor}.npz" for t in takes],
         "scaler": f"results/models/{wildcards.model_set}/scaler.npz",
     }
 
 
+def actor_norm_inputs(wildcards):
+    """An actor's IE takes and their segmentations (its normalisation needs no labels)."""
+    takes = takes_of(wildcards.actor, "IE")
+    return {
+        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
+        "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
+    }
+
+
+rule actor_norm:
+    input:
+        unpack(actor_norm_inputs),
+    output:
+        "results/features/{actor}.npz",
+    params:
+        normalisation=NORMALISATION,
+    log:
+        "logs/actor_norm/{actor}.log",
+    threads: 1
+    resources:
+        mem_mb=1000,
+    shell:
+        "{LSF} --threads {threads} actor-norm --coefficients {input.coefficients}"
+        " --segments {input.segments} --actor {wildcards.actor} {params.normalisation}"
+        " --out {output} 2> {log}"
+
+
 def scaler_inputs(wildcards):
-    """Coefficients of every IE take training a model set."""
+    """Coefficients and actor normalisations of every IE take training a model set."""
     takes = training_takes(wildcards.model_set)
-    return [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes]
+    return {
+        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
+        "actor_norm": [f"results/features/{t.actor}.npz" for t in takes],
+    }
 
 
 rule features:
     input:
-        scaler_inputs,
+        unpack(scaler_inputs),
     output:
         "results/models/{model_set}/scaler.npz",
+    params:
+        normalisation=NORMALISATION,
+        smooth_s=config["train"]["smooth_s"],
     log:
         "logs/features/{model_set}.log",
     threads: 1
     resources:
         mem_mb=1000,
     shell:
-        "{LSF} --threads {threads} features --coefficients {input} --out {output} 2> {log}"
+        "{LSF} --threads {threads} features --coefficients {input.coefficients}"
+        " --actor-norm {input.actor_norm} --smooth-s {params.smooth_s} {params.normalisation}"
+        " --out {output} 2> {log}"
 
 
 def class_train_inputs(wildcards):
@@ -71,6 +119,7 @@ def class_train_inputs(wildcards):
     return {
         "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
         "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
+        "actor_norm": [f"results/features/{t.actor}.npz" for t in takes],
         "scaler": f"results/models/{wildcards.model_set}/scaler.npz",
     }
 
@@ -88,7 +137,6 @@ rule train:
         n_seeds=config["train"]["n_seeds"],
         n_iter=config["train"]["n_iter"],
         frame_step=config["train"]["frame_step"],
-        smooth_s=config["train"]["smooth_s"],
         covar_floor=config["train"]["covar_floor"],
         seed=config["seed"],
     log:
@@ -101,21 +149,31 @@ rule train:
     shell:
         "{LSF} --threads {threads} train --class {wildcards.emotion} neutral_{wildcards.emotion}"
         " --scaler {input.scaler} --coefficients {input.coefficients}"
-        " --segments {input.segments} --n-states {params.n_states} --n-mix {params.n_mix}"
+        " --segments {input.segments} --actor-norm {input.actor_norm}"
+        " --n-states {params.n_states} --n-mix {params.n_mix}"
         " --n-seeds {params.n_seeds} --n-iter {params.n_iter} --frame-step {params.frame_step}"
-        " --smooth-s {params.smooth_s} --covar-floor {params.covar_floor}"
+        " --covar-floor {params.covar_floor}"
         " --seed {params.seed} --out {output.peak} {output.neutral} 2> {log}"
+
+
+def composite_inputs(wildcards):
+    """The class models, the scaler and the IE segmentations (label durations) of a set."""
+    return {
+        "models": expand(f"results/models/{wildcards.model_set}/{{cls}}.npz", cls=CLASSES),
+        "scaler": f"results/models/{wildcards.model_set}/scaler.npz",
+        "segments": train_inputs(wildcards)["segments"],
+    }
 
 
 rule composite:
     input:
-        models=expand("results/models/{{model_set}}/{cls}.npz", cls=CLASSES),
-        scaler="results/models/{model_set}/scaler.npz",
+        unpack(composite_inputs),
     output:
         "results/models/{model_set}/composite.npz",
     params:
         prob_out=config["composite"]["prob_out"],
         frame_step=config["train"]["frame_step"],
+        decoding=DECODING,
     log:
         "logs/composite/{model_set}.log",
     benchmark:
@@ -125,7 +183,8 @@ rule composite:
         mem_mb=2000,
     shell:
         "{LSF} --threads {threads} composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
-        " --frame-step {params.frame_step} --out {output} 2> {log}"
+        " --frame-step {params.frame_step} --segments {input.segments} {params.decoding}"
+        " --out {output} 2> {log}"
 
 
 rule discriminative:
@@ -136,7 +195,7 @@ rule discriminative:
     params:
         prob_out=config["composite"]["prob_out"],
         frame_step=config["train"]["frame_step"],
-        smooth_s=config["train"]["smooth_s"],
+        decoding=DECODING,
         seed=config["seed"],
     log:
         "logs/discriminative/{model_set}.log",
@@ -147,9 +206,53 @@ rule discriminative:
         mem_mb=3000,
     shell:
         "{LSF} --threads {threads} train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
-        " --segments {input.segments} --prob-out {params.prob_out}"
-        " --frame-step {params.frame_step} --smooth-s {params.smooth_s} --seed {params.seed}"
+        " --segments {input.segments} --actor-norm {input.actor_norm} --prob-out {params.prob_out}"
+        " --frame-step {params.frame_step} {params.decoding} --seed {params.seed}"
         " --out {output} 2> {log}"
+
+
+def calibrate_inputs(wildcards):
+    """A leave-one-actor-out set calibrates on its held-out actor's IE takes; the pooled set
+    (no held-out take) averages those calibrations."""
+    models = {
+        "composite": f"results/models/{wildcards.model_set}/composite.npz",
+        "discriminative": f"results/models/{wildcards.model_set}/discriminative.npz",
+    }
+    if wildcards.model_set == "pooled":
+        others = [f"results/models/{m}/calibration.json" for m in MODEL_SETS if m != "pooled"]
+        return {**models, "others": others}
+    takes = takes_of(wildcards.model_set.removeprefix("loao-"), "IE")
+    return {
+        **models,
+        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
+        "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
+        "actor_norm": [f"results/features/{t.actor}.npz" for t in takes],
+    }
+
+
+def calibrate_args(wildcards, input):
+    """The calibrate command's take arguments (held-out takes, or other sets' files)."""
+    if wildcards.model_set == "pooled":
+        return "--from " + " ".join(input.others) if input.others else ""
+    return (f"--coefficients {' '.join(input.coefficients)} --segments {' '.join(input.segments)}"
+            f" --actor-norm {' '.join(input.actor_norm)}")
+
+
+rule calibrate:
+    input:
+        unpack(calibrate_inputs),
+    output:
+        "results/models/{model_set}/calibration.json",
+    params:
+        takes=calibrate_args,
+    log:
+        "logs/calibrate/{model_set}.log",
+    threads: 1
+    resources:
+        mem_mb=2000,
+    shell:
+        "{LSF} --threads {threads} calibrate --composite {input.composite}"
+        " --discriminative {input.discriminative} {params.takes} --out {output} 2> {log}"
 
 
 rule annotate:
@@ -157,6 +260,8 @@ rule annotate:
         coefficients="results/solve/{actor}/{take}.parquet",
         composite="results/models/{model_set}/composite.npz",
         discriminative="results/models/{model_set}/discriminative.npz",
+        calibration="results/models/{model_set}/calibration.json",
+        actor_norm="results/features/{actor}.npz",
         annotation=annotation_path,
     output:
         "results/annotate/{model_set}/{actor}/{take}.parquet",
@@ -164,7 +269,6 @@ rule annotate:
         tier=config["annotation_tier"],
         labels=" ".join(EMOTIONS + ["neutral"]),
         annotation=optional_input("annotation", "annotation"),
-        smooth_s=config["train"]["smooth_s"],
     log:
         "logs/annotate/{model_set}/{actor}/{take}.log",
     benchmark:
@@ -175,7 +279,8 @@ rule annotate:
     shell:
         "{LSF} --threads {threads} annotate {input.coefficients} --composite {input.composite}"
         " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
-        " --labels {params.labels} --smooth-s {params.smooth_s} --out {output} 2> {log}"
+        " --labels {params.labels} --actor-norm {input.actor_norm}"
+        " --calibration {input.calibration} --out {output} 2> {log}"
 
 
 def evaluate_inputs(wildcards):
@@ -196,6 +301,7 @@ rule evaluate:
         folder=directory("results/evaluation"),
     params:
         emotions=" ".join(EMOTIONS),
+        review=config["annotate"]["review_confidence"],
     log:
         "logs/evaluate.log",
     benchmark:
@@ -205,5 +311,5 @@ rule evaluate:
         mem_mb=2000,
     shell:
         "{LSF} --threads {threads} evaluate {input.annotations} --segments {input.segments}"
-        " --emotions {params.emotions}"
+        " --emotions {params.emotions} --review-below {params.review}"
         " --out-dir {output.folder} --metrics {output.metrics} 2> {log}"

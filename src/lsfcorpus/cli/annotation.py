@@ -36,12 +36,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dwell-s", type=float, default=1.0)
     p.add_argument("--dwell-prior-s", type=float, default=0.0)
     p.add_argument("--boundary-tolerance-s", type=float, default=0.2)
+    p.add_argument("--peaks", choices=["states", "repetitions"], default="states",
+                   help="phases from the HMM states, or from each repetition's own height")
+    p.add_argument("--peak-fraction", type=float, default=0.5)
+    p.add_argument("--peak-min-height", type=float, default=0.1)
+    p.add_argument("--peak-min-hold-s", type=float, default=0.4)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_segment)
 
-    p = sub.add_parser("features", help="fit the feature scaler of a model set")
+    p = sub.add_parser("actor-norm", help="one actor's coefficient normalisation (IE takes)")
+    p.add_argument("--coefficients", nargs="+", required=True, help="the actor's IE solve tables")
+    p.add_argument("--segments", nargs="+", required=True, help="their segmentations, same order")
+    p.add_argument("--actor", default=None)
+    _normalisation(p)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_actor_norm)
+
+    p = sub.add_parser("features", help="fit the feature definition (scaler) of a model set")
     p.add_argument("--coefficients", nargs="+", required=True, help="solve tables of IE takes")
+    p.add_argument("--actor-norm", nargs="*", default=[],
+                   help="each take's actor normalisation, same order (when --normalise)")
     p.add_argument("--no-standardise", action="store_true")
+    _smoothing(p)
+    _normalisation(p)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_features)
 
@@ -70,12 +87,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scaler", required=True)
     p.add_argument("--prob-out", type=float, default=0.01)
     p.add_argument("--frame-step", type=int, default=1)
+    p.add_argument("--segments", nargs="*", default=[],
+                   help="IE segmentations the label durations are learned from")
+    _decoding(p)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_composite)
 
     p = sub.add_parser("train-discriminative", help="train the discriminative frame annotator")
     _training_inputs(p)
     p.add_argument("--prob-out", type=float, default=0.01)
+    _decoding(p)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_train_discriminative)
 
@@ -86,24 +107,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--annotation", default=None, help="manual annotation (.eaf or .csv)")
     p.add_argument("--tier", default="emotion")
     p.add_argument("--labels", nargs="+", required=True, help="allowed manual labels")
-    _smoothing(p)
+    p.add_argument("--actor-norm", default=None,
+                   help="the take's actor normalisation (when the models use one)")
+    p.add_argument("--calibration", default=None,
+                   help="confidence temperatures (lsfcorpus calibrate); none: uncalibrated")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_annotate)
+
+    p = sub.add_parser("calibrate", help="confidence temperatures of a model set's annotators")
+    p.add_argument("--composite", required=True)
+    p.add_argument("--discriminative", required=True)
+    p.add_argument("--coefficients", nargs="*", default=[],
+                   help="held-out IE takes (not trained on by these models)")
+    p.add_argument("--segments", nargs="*", default=[], help="their segmentations, same order")
+    p.add_argument("--actor-norm", nargs="*", default=[], help="their actor normalisations")
+    p.add_argument("--from", dest="others", nargs="*", default=[],
+                   help="calibrations of other model sets to average (no held-out takes)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("evaluate", help="score both annotators under both protocols")
     p.add_argument("annotations", nargs="+", help="results/annotate/<set>/<actor>/<take>.parquet")
     p.add_argument("--segments", nargs="*", default=[], help="IE segmentation tables")
     p.add_argument("--emotions", nargs="+", required=True)
+    p.add_argument("--review-below", type=float, default=0.6,
+                   help="confidence below which a frame is in the review tier")
     p.add_argument("--out-dir", required=True)
     p.add_argument("--metrics", required=True)
     p.set_defaults(func=cmd_evaluate)
 
 
 def _training_inputs(p: argparse.ArgumentParser) -> None:
-    _smoothing(p)
-    p.add_argument("--scaler", required=True, help="feature scaler of the model set")
+    p.add_argument("--scaler", required=True,
+                   help="feature definition of the model set (smoothing, normalisation, scale)")
     p.add_argument("--coefficients", nargs="+", required=True, help="solve tables of IE takes")
     p.add_argument("--segments", nargs="+", required=True, help="their segmentations, same order")
+    p.add_argument("--actor-norm", nargs="*", default=[],
+                   help="each take's actor normalisation, same order (when the scaler uses one)")
     p.add_argument("--frame-step", type=int, default=1)
     p.add_argument("--seed", type=int, default=2016)
 
@@ -117,11 +157,51 @@ def _smoothing(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _smoothed(X: np.ndarray, rate: float, smooth_s: float) -> np.ndarray:
-    """The coefficients as the class models and annotators see them."""
-    from lsfcorpus.annotation.features import smooth_features
+def _normalisation(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--normalise", choices=["none", "neutral", "range"], default="none",
+                   help="per-actor normalisation: none, its neutral pose, and its range")
+    p.add_argument("--range-quantile", type=float, default=95.0)
+    p.add_argument("--range-floor", type=float, default=0.05)
 
-    return smooth_features(X, rate, smooth_s) if smooth_s > 0 else X
+
+def _decoding(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--decoding", choices=["paper", "duration"], default="paper",
+                   help="paper: eqs. 7-9 / sticky; duration: label durations from IE takes")
+    p.add_argument("--min-duration-fraction", type=float, default=0.5,
+                   help="minimum label duration as a fraction of its short IE runs (p10)")
+
+
+def _actor_norms(paths: list[str], n: int, needed: bool):
+    """One actor normalisation per take (None each when not needed)."""
+    from lsfcorpus.annotation.persist import load_model
+
+    if not needed:
+        return [None] * n
+    if len(paths) != n:
+        raise InputError(None, "--actor-norm", f"{len(paths)} actor normalisations for {n} "
+                         "coefficient tables", "give one per take, in the same order")
+    loaded = {p: load_model(p) for p in dict.fromkeys(paths)}
+    return [loaded[p] for p in paths]
+
+
+def _durations(args: argparse.Namespace, segments: list[str], frame_step: int):
+    """Label durations learned from IE segmentations, or None for the paper decoding."""
+    from lsfcorpus.annotation.durations import learn_durations, phase_runs_s
+    from lsfcorpus.io.tables import read_table
+
+    if args.decoding != "duration":
+        return None
+    if not segments:
+        raise InputError(None, "--segments", "the duration decoding learns from the IE "
+                         "segmentations, none given", "pass --segments or --decoding paper")
+    phases, emotions, rate = [], [], None
+    for path in segments:
+        seg, meta = read_table(path)
+        phases.append(seg["phase"].to_numpy(object))
+        emotions.append(meta["emotion"])
+        rate = rate or float(meta["rate"])
+    runs_s = phase_runs_s(phases, emotions, rate)
+    return learn_durations(runs_s, rate / frame_step, min_fraction=args.min_duration_fraction)
 
 
 def _coefficients(path: str) -> tuple[np.ndarray, dict]:
@@ -195,6 +275,10 @@ def cmd_segment(args: argparse.Namespace) -> None:
             min_duration_s=args.min_duration_s,
             dwell_s=args.dwell_s,
             dwell_prior_s=args.dwell_prior_s,
+            peaks=args.peaks,
+            peak_options={"peak_fraction": args.peak_fraction,
+                          "min_height": args.peak_min_height,
+                          "min_peak_s": args.peak_min_hold_s},
         )
     for w in seg.warnings:
         progress("segment", f"{args.coefficients}: warning: {w}")
@@ -241,15 +325,22 @@ def cmd_segment(args: argparse.Namespace) -> None:
 
 def cmd_features(args: argparse.Namespace) -> None:
     """Fit the standardisation shared by every model of a set, on its IE takes' valid frames."""
-    from lsfcorpus.annotation.features import fit_feature_scaler
+    from lsfcorpus.annotation.features import FeatureScaler, fit_feature_scaler
     from lsfcorpus.annotation.persist import save_model
 
     frames, names = [], None
-    for path in args.coefficients:
+    rule = {"smooth_s": args.smooth_s, "normalise": args.normalise,
+            "range_quantile": args.range_quantile, "range_floor": args.range_floor}
+    norms = _actor_norms(args.actor_norm, len(args.coefficients), args.normalise != "none")
+    for path, norm in zip(args.coefficients, norms, strict=True):
         X, meta = _coefficients(path)
         names = names or meta["shapes"]
+        definition = FeatureScaler(np.zeros(X.shape[1]), np.ones(X.shape[1]),
+                                   np.ones(X.shape[1], bool), standardise=False, **rule)
+        X = definition.prepare(X, meta["rate"], norm)
         frames.append(X[np.isfinite(X).all(1)])
-    scaler = fit_feature_scaler(frames, standardise=not args.no_standardise, names=names)
+    scaler = fit_feature_scaler(frames, standardise=not args.no_standardise, names=names,
+                                **rule)
     save_model(args.out, scaler)
     progress(
         "features",
@@ -259,8 +350,40 @@ def cmd_features(args: argparse.Namespace) -> None:
     )
 
 
+def cmd_actor_norm(args: argparse.Namespace) -> None:
+    """An actor's neutral pose and expression range from its IE takes and their phases."""
+    from lsfcorpus.annotation.features import fit_actor_norm
+    from lsfcorpus.annotation.persist import save_model
+    from lsfcorpus.io.tables import read_table
+
+    if len(args.coefficients) != len(args.segments):
+        raise InputError(None, "--segments", f"{len(args.segments)} segmentations for "
+                         f"{len(args.coefficients)} coefficient tables", "give one per take")
+    Xs, phases = [], []
+    for coef, segp in zip(args.coefficients, args.segments, strict=True):
+        X, _ = _coefficients(coef)
+        seg, _ = read_table(segp)
+        if len(seg) != len(X):
+            raise InputError(segp, "frames", f"{len(seg)} rows for {len(X)} coefficient "
+                             "frames", "rerun 'segment' on the current coefficients")
+        Xs.append(X)
+        phases.append(seg["phase"].to_numpy(object))
+    norm = fit_actor_norm(Xs, phases, normalise=args.normalise,
+                          range_quantile=args.range_quantile, range_floor=args.range_floor,
+                          actor=args.actor)
+    if args.normalise != "none" and (norm.n_neutral == 0 or
+                                     (args.normalise == "range" and norm.n_peak == 0)):
+        progress("actor-norm", f"{args.actor}: warning: {norm.n_neutral} neutral and "
+                 f"{norm.n_peak} peak frames in the IE segmentation; the missing statistic "
+                 "is left at its identity (offset 0, scale 1)")
+    save_model(args.out, norm)
+    progress("actor-norm", f"{args.actor}: {norm.n_neutral} neutral, {norm.n_peak} peak "
+             f"frames, median range {float(np.median(norm.scale)):.3g}")
+
+
 def _training_data(args: argparse.Namespace):
-    """Per take: coefficients, phases, emotion; plus the model set's feature scaler."""
+    """Per take: prepared coefficients (the scaler's definition before scaling), phases,
+    emotion; plus the model set's feature scaler."""
     from lsfcorpus.annotation.persist import load_model
     from lsfcorpus.io.tables import read_table
 
@@ -271,10 +394,12 @@ def _training_data(args: argparse.Namespace):
             f"{len(args.segments)} segmentations for {len(args.coefficients)} coefficient tables",
             "give one per take",
         )
+    scaler = load_model(args.scaler)
+    norms = _actor_norms(args.actor_norm, len(args.coefficients), scaler.normalise != "none")
     takes = []
-    for coef, segp in zip(args.coefficients, args.segments, strict=True):
+    for coef, segp, norm in zip(args.coefficients, args.segments, norms, strict=True):
         X, meta = _coefficients(coef)
-        X = _smoothed(X, meta["rate"], args.smooth_s)
+        X = scaler.prepare(X, meta["rate"], norm)
         seg, smeta = read_table(segp)
         if len(seg) != len(X):
             raise InputError(
@@ -284,7 +409,7 @@ def _training_data(args: argparse.Namespace):
                 "rerun 'segment' on the current coefficients",
             )
         takes.append((X, seg["phase"].to_numpy(object), smeta["emotion"], segp))
-    return takes, load_model(args.scaler)
+    return takes, scaler
 
 
 def _runs(mask: np.ndarray) -> list[slice]:
@@ -390,13 +515,22 @@ def cmd_composite(args: argparse.Namespace) -> None:
         res = load_model(path)
         models[res.class_name or Path(path).stem] = res.model
     comp = build_composite(
-        models, prob_out=args.prob_out, scaler=load_model(args.scaler), frame_step=args.frame_step
+        models, prob_out=args.prob_out, scaler=load_model(args.scaler),
+        frame_step=args.frame_step, decoding=args.decoding,
+        durations=_durations(args, args.segments, args.frame_step),
     )
     save_model(args.out, comp)
     progress(
         "composite",
-        f"{len(models)} classes, {comp.model.n_components} states, probOut {args.prob_out}",
+        f"{len(models)} classes, {comp.model.n_components} states, probOut {args.prob_out}, "
+        f"decoding {comp.decoding}" + _duration_note(comp.durations),
     )
+
+
+def _duration_note(d) -> str:
+    if d is None:
+        return ""
+    return ", minimum durations " + ", ".join(f"{k} {v:.2f} s" for k, v in d.min_s.items())
 
 
 def cmd_train_discriminative(args: argparse.Namespace) -> None:
@@ -414,7 +548,8 @@ def cmd_train_discriminative(args: argparse.Namespace) -> None:
         y[ph == "peak"] = emotion
         ys.append(y)
     model = train_discriminative(
-        Xs, ys, prob_out=args.prob_out, scaler=scaler, frame_step=args.frame_step
+        Xs, ys, prob_out=args.prob_out, scaler=scaler, frame_step=args.frame_step,
+        decoding=args.decoding, durations=_durations(args, args.segments, args.frame_step),
     )
     save_model(args.out, model)
     progress(
@@ -435,9 +570,16 @@ def cmd_annotate(args: argparse.Namespace) -> None:
     X, meta = _coefficients(args.coefficients)
     rate = meta["rate"]
     manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels)
-    Xs = _smoothed(X, rate, args.smooth_s)
-    hmm = annotate(load_model(args.composite, inference=True), Xs)
-    dis = annotate_discriminative(load_model(args.discriminative), Xs)
+    comp = load_model(args.composite, inference=True)
+    norm = load_model(args.actor_norm) if args.actor_norm else None
+    if norm is None and comp.scaler is not None and comp.scaler.normalise != "none":
+        raise InputError(args.composite, "normalise", f"the models normalise each actor's "
+                         f"coefficients ('{comp.scaler.normalise}') and no --actor-norm was "
+                         "given", "pass the actor's normalisation (lsfcorpus actor-norm)")
+    temps = _temperatures(args.calibration)
+    hmm = annotate(comp, X, rate=rate, actor=norm, temperature=temps["hmm"])
+    dis = annotate_discriminative(load_model(args.discriminative), X, rate=rate, actor=norm,
+                                  temperature=temps["discriminative"])
     n = len(X)
     df = pd.DataFrame(
         {
@@ -458,7 +600,9 @@ def cmd_annotate(args: argparse.Namespace) -> None:
             "rate": rate,
             "composite": args.composite,
             "discriminative": args.discriminative,
-            "smooth_s": args.smooth_s,
+            "actor_norm": args.actor_norm,
+            "decoding": comp.decoding,
+            "temperature": temps,
             "source": str(args.coefficients),
         },
     )
@@ -470,6 +614,82 @@ def cmd_annotate(args: argparse.Namespace) -> None:
         n,
         time.perf_counter() - t0,
     )
+
+
+def _temperatures(path: str | None) -> dict[str, float]:
+    """Temperature per annotator from a calibration file (1 = uncalibrated)."""
+    import json
+
+    if not path:
+        return {"hmm": 1.0, "discriminative": 1.0}
+    try:
+        doc = json.loads(Path(path).read_text())
+        return {k: float(doc["temperature"][k]) for k in ("hmm", "discriminative")}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(path, "temperature", f"not a calibration file ({exc})",
+                         "re-run 'lsfcorpus calibrate'") from exc
+
+
+def cmd_calibrate(args: argparse.Namespace) -> None:
+    """Fit a confidence temperature per annotator on held-out IE takes (manual labels where
+    the take has them, else its segmentation: peak = the emotion, neutral = neutral), or
+    average other model sets' temperatures."""
+    import json
+
+    from lsfcorpus.annotation.decode import annotate
+    from lsfcorpus.annotation.discriminative import annotate_discriminative
+    from lsfcorpus.annotation.durations import fit_temperature
+    from lsfcorpus.annotation.persist import load_model
+    from lsfcorpus.io.atomic import atomic_write_text
+    from lsfcorpus.io.tables import read_table
+
+    doc: dict = {"temperature": {}, "nll": {}, "n_frames": 0, "takes": list(args.coefficients)}
+    if args.coefficients:
+        comp = load_model(args.composite, inference=True)
+        disc = load_model(args.discriminative)
+        need = comp.scaler is not None and comp.scaler.normalise != "none"
+        norms = _actor_norms(args.actor_norm, len(args.coefficients), need)
+        if len(args.segments) != len(args.coefficients):
+            raise InputError(None, "--segments", f"{len(args.segments)} segmentations for "
+                             f"{len(args.coefficients)} coefficient tables", "give one per take")
+        out: dict[str, tuple[list, list]] = {"hmm": ([], []), "discriminative": ([], [])}
+        for coef, segp, norm in zip(args.coefficients, args.segments, norms, strict=True):
+            X, meta = _coefficients(coef)
+            seg, smeta = read_table(segp)
+            ref = seg["label_manual"].to_numpy(object) if "label_manual" in seg else None
+            if ref is None or all(r is None for r in ref):
+                ph = seg["phase"].to_numpy(object)
+                ref = np.where(ph == "peak", smeta["emotion"],
+                               np.where(ph == "neutral", "neutral", None)).astype(object)
+            for name, ann in (
+                ("hmm", annotate(comp, X, rate=meta["rate"], actor=norm)),
+                ("discriminative", annotate_discriminative(disc, X, rate=meta["rate"],
+                                                           actor=norm)),
+            ):
+                idx = {lab: i for i, lab in enumerate(ann.labels)}
+                out[name][0].append(ann.log_posterior)
+                out[name][1].append(np.array([idx.get(r, -1) if r is not None else -1
+                                              for r in ref]))
+        for name, (lps, ys) in out.items():
+            t, nll = fit_temperature(lps, ys)
+            doc["temperature"][name] = t
+            doc["nll"][name] = nll
+        doc["n_frames"] = int(sum((y >= 0).sum() for y in out["hmm"][1]))
+        doc["fitted_on"] = "held-out IE takes"
+    else:
+        temps = [json.loads(Path(p).read_text())["temperature"] for p in args.others]
+        for name in ("hmm", "discriminative"):
+            vals = [float(t[name]) for t in temps]
+            doc["temperature"][name] = float(np.exp(np.mean(np.log(vals)))) if vals else 1.0
+        doc["fitted_on"] = ("geometric mean of " + ", ".join(args.others) if temps
+                            else "nothing (no held-out take): uncalibrated")
+        if not temps:
+            progress("calibrate", "warning: no held-out IE take and no other model set: "
+                     "confidences are left uncalibrated (temperature 1)")
+    atomic_write_text(Path(args.out), json.dumps(doc, indent=1) + "\n")
+    progress("calibrate", ", ".join(f"{k} temperature {v:.3g}"
+                                    for k, v in doc["temperature"].items())
+             + f" ({doc['fitted_on']})")
 
 
 def _agreement(pred: np.ndarray, manual: np.ndarray) -> float | None:
@@ -493,7 +713,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         protocol = "pooled" if model_set == "pooled" else "leave_one_actor_out"
         df, meta = read_table(p)
         true = df["label_manual"].to_numpy(object)
-        for annotator, col in (("hmm", "label_hmm"), ("discriminative", "label_disc")):
+        for annotator, col, ccol in (("hmm", "label_hmm", "confidence_hmm"),
+                                     ("discriminative", "label_disc", "confidence_disc")):
             records.append(
                 {
                     "protocol": protocol,
@@ -502,6 +723,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
                     "take": take,
                     "true": true,
                     "pred": df[col].to_numpy(object),
+                    "conf": df[ccol].to_numpy(float),
                     "rate": meta["rate"],
                 }
             )
@@ -513,7 +735,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             "record SE_<emotion> takes with a manual annotation beside them",
         )
     labels = [*args.emotions, "neutral"]
-    result = evaluate(records, labels=labels)
+    result = evaluate(records, labels=labels, review_below=args.review_below)
     result["segmentation"] = {
         f"{Path(s).parent.name}/{Path(s).stem}": read_meta(s).get("score") for s in args.segments
     }

@@ -142,6 +142,10 @@ properties:
       min_duration_s: {type: number, minimum: 0, default: 0.1, description: Shortest state run the Viterbi decoding allows (s); 0 = plain Viterbi.}
       dwell_s: {type: number, exclusiveMinimum: 0, default: 1.0, description: Expected state dwell time (s) of the optional Dirichlet transition prior.}
       dwell_prior_s: {type: number, minimum: 0, default: 0.0, description: Weight of the Dirichlet transition prior in seconds of pseudo-data per state; 0 = off (measured to change nothing once features are smoothed).}
+      peaks: {type: string, enum: [repetitions, states], default: repetitions, description: "Which frames are peak. states: the HMM's most active state (the paper; weak repetitions then read transition, and a take without expression still gets a peak state). repetitions: the HMM's neutral state gives the take's neutral pose, and every repetition (a run rising above it by at least peak_min_height) is a peak on its own scale (its frames within peak_fraction of its height); a take without one has no peak and says so."}
+      peak_fraction: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.5, description: "A repetition's frames at least this fraction of its height above neutral are peak; its other frames transition (peaks: repetitions)."}
+      peak_min_height: {type: number, exclusiveMinimum: 0, default: 0.1, description: "Smallest rise above the take's neutral pose (displacement along the take's expression axis, its first principal axis, in coefficient units, smoothed over 0.05 s) that makes a repetition (peaks: repetitions); 8 times the neutral frames' noise when larger."}
+      peak_min_hold_s: {type: number, minimum: 0, default: 0.4, description: "A repetition holds within peak_fraction of its height for at least this long (s); shorter rises (blinks) are not repetitions (peaks: repetitions). The demo's holds last 1 to 1.8 s."}
       boundary_tolerance_s: {type: number, exclusiveMinimum: 0, default: 0.2, description: A predicted boundary matches a manual one (one to one) when closer than this; unmatched ones count against the boundary F1.}
   train:
     type: object
@@ -155,7 +159,10 @@ properties:
       n_iter: {type: integer, minimum: 1, default: 30, description: EM iterations per restart.}
       covar_floor: {type: number, exclusiveMinimum: 0, default: 0.01, description: "Variance floor of the class models' Gaussians, in standardised feature units (1 = the pooled training variance of a shape): a shape that never moves inside a class would otherwise make any later movement of it infinitely unlikely. The sparse and temporal solves put exact zeros where the paper's solve put noise, so the floor is what keeps the models from over-confidence: measured on the demo with the temporal solve, SE frame accuracy of the HMM 0.838 at 0.001 and 0.927 at 0.01 (pooled), 0.891 and 0.912 (leave one actor out)."}
       frame_step: {type: integer, minimum: 1, default: 4, description: Train and decode on every n-th frame (200 Hz captures are highly redundant); labels are held over the skipped frames.}
-      smooth_s: {type: number, minimum: 0, default: 0.02, description: "Gaussian temporal smoothing (s.d. in s) of the coefficients seen by the class models, the composite decoding and the discriminative annotator (the same for all). 0 = off."}
+      smooth_s: {type: number, minimum: 0, default: 0.02, description: "Gaussian temporal smoothing (s.d. in s) of the coefficients seen by the class models, the composite decoding and the discriminative annotator (the same for all; stored with the models and applied by annotate itself). 0 = off."}
+      normalise: {type: string, enum: [none, neutral, range], default: range, description: "Per-actor normalisation of the coefficients before every model (results/features/<actor>.npz, from the actor's IE takes and their segmentation, no labels): none; neutral = subtract the actor's neutral pose (median of its neutral frames); range = also divide each shape by the actor's expression range (range_quantile-th percentile of its peak frames' distance to neutral)."}
+      range_quantile: {type: number, exclusiveMinimum: 0, maximum: 100, default: 95, description: Percentile of the peak frames' distance to neutral taken as an actor's expression range per shape (normalise range).}
+      range_floor: {type: number, exclusiveMinimum: 0, default: 0.05, description: "Smallest expression range of a shape (coefficient units): a shape an actor barely moves is not blown up to the scale of the others."}
   composite:
     type: object
     additionalProperties: false
@@ -163,6 +170,8 @@ properties:
     description: Composite HMM (eqs. 7-9).
     properties:
       prob_out: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.01, description: Probability per frame of leaving a class.}
+      decoding: {type: string, enum: [duration, paper], default: duration, description: "How both annotators turn frame evidence into labels. duration: explicit label durations learned from the IE segmentation (a label run lasts at least min_duration_fraction of its short IE runs, then a geometric tail with the IE mean length). paper: the composite's Viterbi path (eqs. 7-9, probOut) and the discriminative annotator's sticky Viterbi."}
+      min_duration_fraction: {type: number, minimum: 0, maximum: 1, default: 0.5, description: "Minimum duration of a label run, as a fraction of the 10th percentile of that label's run lengths in the IE segmentation (peak runs for an emotion, neutral runs for neutral)."}
   annotate:
     type: object
     additionalProperties: false
