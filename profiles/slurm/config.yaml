@@ -1,24 +1,26 @@
-# Snakemake profile for a SLURM cluster (snakemake-executor-plugin-slurm).
-# Install: .venv/bin/pip install -e '.[slurm]'
+# Snakemake profile for a SLURM cluster (snakemake-executor-plugin-slurm, pinned in the
+# 'slurm' extra). Cluster settings only: threads, mem_mb and runtime of every rule are declared
+# by the rules themselves (workflow/rules/*.smk); override one with --set-resources RULE:mem_mb=N.
+# Install: .venv/bin/pip install -c constraints.txt -e '.[slurm]'
 # Run:     .venv/bin/snakemake --profile profiles/slurm --directory my-study --configfile my-study/my.yaml
-# Every per-take stage is an independent job; models and the corpus wait for their inputs.
 executor: slurm
-jobs: 100                 # jobs in the queue at once
+jobs: 100                 # cluster jobs in the queue at once
 latency-wait: 60          # shared file systems show outputs late
 retries: 1
 rerun-incomplete: true
 printshellcmds: true
+# 'squeue' works with and without accounting (slurmdbd). Without accounting 'sacct' only answers
+# "accounting storage is disabled" and the run waits forever; with accounting and a MinJobAge
+# below 120 s the plugin itself falls back to 'sacct'.
+slurm-status-command: squeue
 default-resources:
-  slurm_partition: ""     # set your partition, or leave empty for the cluster default
-  slurm_account: ""       # set your account if the cluster requires one
-  runtime: 30             # minutes
-  mem_mb: 2000
-  cpus_per_task: 1
-set-resources:
-  train:
-    runtime: 60
-    mem_mb: 4000
-  corpus:
-    mem_mb: 8000
-  thinshell:
-    mem_mb: 8000
+  slurm_partition: ""     # your partition, or empty for the cluster's default partition
+  slurm_account: ""       # your account where the cluster requires one; empty without accounting
+# Each take's chain after the per-actor solve strengths (solve -> quality, export, segment) is one
+# group job, and so is each take's labelling (annotate -> elan); a cluster job runs this many of
+# them. The tiny final rules (gate, features, quality_table, manifest, report, ...) run locally.
+group-components:
+  stabilise: 8
+  retarget: 8
+  take: 2
+  label: 8

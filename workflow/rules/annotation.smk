@@ -25,8 +25,10 @@ rule segment:
     benchmark:
         "logs/benchmarks/segment/{actor}/{take}.tsv"
     threads: 1
+    group: "take"
     resources:
         mem_mb=2000,
+        runtime=30,
     shell:
         "{LSF} --threads {threads} segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
         " --tier {params.tier} --n-states {params.n_states} --n-mix {params.n_mix}"
@@ -58,8 +60,10 @@ rule features:
     log:
         "logs/features/{model_set}.log",
     threads: 1
+    localrule: True
     resources:
         mem_mb=1000,
+        runtime=10,
     shell:
         "{LSF} --threads {threads} features --coefficients {input} --out {output} 2> {log}"
 
@@ -97,6 +101,7 @@ rule train:
         "logs/benchmarks/train/{model_set}/{emotion}.tsv"
     resources:
         mem_mb=3000,
+        runtime=60,
     threads: 1
     shell:
         "{LSF} --threads {threads} train --class {wildcards.emotion} neutral_{wildcards.emotion}"
@@ -123,6 +128,7 @@ rule composite:
     threads: 1
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
         " --frame-step {params.frame_step} --out {output} 2> {log}"
@@ -145,6 +151,7 @@ rule discriminative:
     threads: 1
     resources:
         mem_mb=3000,
+        runtime=60,
     shell:
         "{LSF} --threads {threads} train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
         " --segments {input.segments} --prob-out {params.prob_out}"
@@ -170,8 +177,10 @@ rule annotate:
     benchmark:
         "logs/benchmarks/annotate/{model_set}/{actor}/{take}.tsv"
     threads: 1
+    group: "label"
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} annotate {input.coefficients} --composite {input.composite}"
         " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
@@ -201,8 +210,10 @@ rule evaluate:
     benchmark:
         "logs/benchmarks/evaluate.tsv"
     threads: 1
+    localrule: True
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} evaluate {input.annotations} --segments {input.segments}"
         " --emotions {params.emotions}"

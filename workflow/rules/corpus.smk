@@ -29,6 +29,7 @@ rule corpus:
         "logs/benchmarks/corpus.tsv"
     resources:
         mem_mb=4000,
+        runtime=30,
     threads: 1
     shell:
         "{LSF} --threads {threads} corpus --coefficients {input.coefficients} --annotations {input.annotations}"
@@ -58,8 +59,10 @@ rule elan:
     log:
         "logs/elan/{actor}/{take}.log",
     threads: 1
+    group: "label"
     resources:
         mem_mb=1000,
+        runtime=10,
     shell:
         "{LSF} --threads {threads} elan {input.annotations} {params.segments} --capture {input.capture}"
         " --tier {params.tier} --labels {params.labels} --review-below {params.review}"
@@ -82,8 +85,10 @@ rule export:
     benchmark:
         "logs/benchmarks/export/{actor}/{take}.tsv"
     threads: 1
+    group: "take"
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --glb {output.glb} --csv {output.csv} 2> {log}"
@@ -110,8 +115,10 @@ rule quality_table:
     log:
         "logs/quality_table.log",
     threads: 1
+    localrule: True
     resources:
         mem_mb=3000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
@@ -133,8 +140,10 @@ rule report:
     log:
         "logs/report.log",
     threads: 1
+    localrule: True
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} report --results results --out {output} 2> {log}"
 
@@ -159,8 +168,10 @@ rule manifest:
     log:
         "logs/manifest.log",
     threads: 1
+    localrule: True
     resources:
         mem_mb=1000,
+        runtime=10,
     shell:
         "{LSF} --threads {threads} manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"

@@ -19,6 +19,7 @@ rule head_frame:
         "logs/benchmarks/headframe/{actor}.tsv"
     resources:
         mem_mb=2000,
+        runtime=20,
     threads: 1
     shell:
         "{LSF} --threads {threads} head-frame {input.captures} --marker-map {input.marker_map} --out {output}"
@@ -45,7 +46,9 @@ rule stabilise:
         "logs/benchmarks/stabilise/{actor}/{take}.tsv"
     resources:
         mem_mb=2000,
+        runtime=20,
     threads: 1
+    group: "stabilise"
     shell:
         "{LSF} --threads {threads} stabilise {input.capture} --marker-map {input.marker_map} --out {output}"
         " --head-frame {input.head_frame} --max-gap-s {params.max_gap_s} --lowpass-hz {params.lowpass_hz}"
@@ -80,6 +83,7 @@ rule neutral:
     threads: 1
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} neutral {input.takes} --specs {params.specs} --neutral-take {params.take}"
         " --quiet-fraction {params.quiet} --tier {params.tier} --labels {params.labels}"
@@ -104,6 +108,7 @@ rule thinshell:
         "logs/benchmarks/thinshell/{actor}.tsv"
     resources:
         mem_mb=4000,
+        runtime=30,
     threads: 1
     shell:
         "{LSF} --threads {threads} thinshell --rig {params.rig} --rig-neutral {params.neutral}"
@@ -128,8 +133,10 @@ rule retarget:
     benchmark:
         "logs/benchmarks/retarget/{actor}/{take}.tsv"
     threads: 1
+    group: "retarget"
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} retarget {input.stabilised} --neutral {input.neutral} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
@@ -171,6 +178,7 @@ rule strengths:
         "logs/benchmarks/strengths/{actor}.tsv"
     resources:
         mem_mb=3000,
+        runtime=60,
     threads: 2
     shell:
         "{LSF} --threads {threads} strengths {input.takes} --rig {params.rig} --rig-neutral {params.neutral}"
@@ -200,7 +208,9 @@ rule solve:
         "logs/benchmarks/solve/{actor}/{take}.tsv"
     resources:
         mem_mb=2000,
+        runtime=30,
     threads: 1
+    group: "take"
     shell:
         "{LSF} --threads {threads} solve {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
@@ -235,8 +245,10 @@ rule quality:
     benchmark:
         "logs/benchmarks/quality/{actor}/{take}.tsv"
     threads: 1
+    group: "take"
     resources:
         mem_mb=2000,
+        runtime=30,
     shell:
         "{LSF} --threads {threads} quality {input.retargeted} --gram {input.gram} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units} --marker-map {input.marker_map}"
@@ -268,8 +280,10 @@ rule gate:
     log:
         "logs/gate/{actor}.log",
     threads: 1
+    localrule: True
     resources:
         mem_mb=1000,
+        runtime=10,
     shell:
         "{LSF} --threads {threads} gate {input.coefficients} --specs {params.specs} --actor {wildcards.actor}"
         " --neutral-take {params.neutral_take} --tier {params.tier} --labels {params.labels}"
