@@ -3,10 +3,11 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | cksum | cut -d' ' -f1)
+SLURM_STAMP := $(VENV)/.slurm-$(shell cat pyproject.toml constraints.txt | cksum | cut -d' ' -f1)
 CORES ?= 2
 export PATH := $(abspath $(BIN)):$(PATH)
 
-.PHONY: run test bench lint clean setup
+.PHONY: run test test-slurm bench lint clean setup
 
 setup: $(STAMP)
 
@@ -25,6 +26,18 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -q
+
+# The cluster path on a real scheduler: installs the executor plugin (the 'slurm' extra) and, as
+# root with apt-get, Debian's slurm-wlm and munge; starts a single-node SLURM without accounting
+# in a temp folder; builds a small study through profiles/slurm and locally; compares the corpus
+# versions; stops the daemons (20 min measured on 2 cores shared with other builds, load ~15).
+$(SLURM_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[slurm]'
+	rm -f $(VENV)/.slurm-*
+	touch $@
+
+test-slurm: $(SLURM_STAMP)
+	LSF_TEST_SLURM=1 $(BIN)/python -m pytest -q -p no:cacheprovider tests/test_slurm.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_solve.py

@@ -135,8 +135,11 @@ class Cluster:
 
     root: Path
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    outputs: list = field(default_factory=list)
 
-    conf: Path = CONF
+    @property
+    def conf(self) -> Path:
+        return CONF
 
     @property
     def env(self) -> dict[str, str]:

@@ -56,11 +56,12 @@ def snakemake_cmd(work: Path, *extra: str) -> list[str]:
     ]
 
 
-def snakemake(work: Path, *extra: str, check: bool = False) -> subprocess.CompletedProcess:
+def snakemake(work: Path, *extra: str, check: bool = False,
+              timeout: float = 600) -> subprocess.CompletedProcess:
     """Run the workflow to the end; with ``check`` a failure raises with its output."""
     proc = subprocess.run(
         snakemake_cmd(work, *extra), cwd=REPO.parent, capture_output=True, text=True,
-        env=env(work), timeout=600,
+        env=env(work), timeout=timeout,
     )
     if check and proc.returncode:
         raise AssertionError(f"snakemake failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
