@@ -28,8 +28,10 @@ rule segment:
     benchmark:
         "logs/benchmarks/segment/{actor}/{take}.tsv"
     threads: 1
+    group: "take"
     resources:
         mem_mb=2000,
+        runtime=30,
     shell:
         "{LSF} --threads {threads} segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
         " --tier {params.tier} --n-states {params.n_states} --n-mix {params.n_mix}"
@@ -78,6 +80,7 @@ rule actor_norm:
     threads: 1
     resources:
         mem_mb=1000,
+        runtime=10,
     shell:
         "{LSF} --threads {threads} actor-norm --coefficients {input.coefficients}"
         " --segments {input.segments} --actor {wildcards.actor} {params.normalisation}"
@@ -104,8 +107,10 @@ rule features:
     log:
         "logs/features/{model_set}.log",
     threads: 1
+    localrule: True
     resources:
         mem_mb=1000,
+        runtime=10,
     shell:
         "{LSF} --threads {threads} features --coefficients {input.coefficients}"
         " --actor-norm {input.actor_norm} --smooth-s {params.smooth_s} {params.normalisation}"
@@ -145,6 +150,7 @@ rule train:
         "logs/benchmarks/train/{model_set}/{emotion}.tsv"
     resources:
         mem_mb=3000,
+        runtime=60,
     threads: 1
     shell:
         "{LSF} --threads {threads} train --class {wildcards.emotion} neutral_{wildcards.emotion}"
@@ -181,6 +187,7 @@ rule composite:
     threads: 1
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
         " --frame-step {params.frame_step} --segments {input.segments} {params.decoding}"
@@ -204,6 +211,7 @@ rule discriminative:
     threads: 1
     resources:
         mem_mb=3000,
+        runtime=60,
     shell:
         "{LSF} --threads {threads} train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
         " --segments {input.segments} --actor-norm {input.actor_norm} --prob-out {params.prob_out}"
@@ -250,6 +258,7 @@ rule calibrate:
     threads: 1
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} calibrate --composite {input.composite}"
         " --discriminative {input.discriminative} {params.takes} --out {output} 2> {log}"
@@ -274,8 +283,10 @@ rule annotate:
     benchmark:
         "logs/benchmarks/annotate/{model_set}/{actor}/{take}.tsv"
     threads: 1
+    group: "label"
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} annotate {input.coefficients} --composite {input.composite}"
         " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
@@ -307,8 +318,10 @@ rule evaluate:
     benchmark:
         "logs/benchmarks/evaluate.tsv"
     threads: 1
+    localrule: True
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} evaluate {input.annotations} --segments {input.segments}"
         " --emotions {params.emotions} --review-below {params.review}"

@@ -32,6 +32,7 @@ rule corpus:
         "logs/benchmarks/corpus.tsv"
     resources:
         mem_mb=4000,
+        runtime=30,
     threads: 1
     shell:
         "{LSF} --threads {threads} corpus --coefficients {input.coefficients} --annotations {input.annotations}"
@@ -61,8 +62,10 @@ rule elan:
     log:
         "logs/elan/{actor}/{take}.log",
     threads: 1
+    group: "label"
     resources:
         mem_mb=1000,
+        runtime=10,
     shell:
         "{LSF} --threads {threads} elan {input.annotations} {params.segments} --capture {input.capture}"
         " --tier {params.tier} --labels {params.labels} --review-below {params.review}"
@@ -85,8 +88,10 @@ rule export:
     benchmark:
         "logs/benchmarks/export/{actor}/{take}.tsv"
     threads: 1
+    group: "take"
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --glb {output.glb} --csv {output.csv} 2> {log}"
@@ -113,8 +118,10 @@ rule quality_table:
     log:
         "logs/quality_table.log",
     threads: 1
+    localrule: True
     resources:
         mem_mb=3000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
@@ -136,8 +143,10 @@ rule report:
     log:
         "logs/report.log",
     threads: 1
+    localrule: True
     resources:
         mem_mb=2000,
+        runtime=20,
     shell:
         "{LSF} --threads {threads} report --results results --out {output} 2> {log}"
 
@@ -162,8 +171,10 @@ rule manifest:
     log:
         "logs/manifest.log",
     threads: 1
+    localrule: True
     resources:
         mem_mb=1000,
+        runtime=10,
     shell:
         "{LSF} --threads {threads} manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"
