@@ -201,6 +201,29 @@ def map_states(state: np.ndarray, act: np.ndarray, n_states: int) -> tuple[dict[
     return mapping, {s: float(mean[s]) for s in range(n_states)}
 
 
+def half_sample_mode(x: np.ndarray) -> float:
+    """Robust mode of a sample (Bickel's half-sample mode): repeatedly keep the densest half.
+
+    Unlike the median it stays at the main cluster when up to half the sample is spread to
+    one side of it.
+
+    Examples
+    --------
+    >>> half_sample_mode(np.array([0.0, 0.01, -0.01, 0.02, 0.5, 0.7, 0.9]))
+    -0.005
+    """
+    x = np.sort(np.asarray(x, dtype=float).ravel())
+    if x.size == 0:
+        return float("nan")
+    while x.size > 3:  # log2(n) halvings
+        h = (x.size + 1) // 2
+        i = int(np.argmin(x[h - 1:] - x[: x.size - h + 1]))
+        x = x[i : i + h]
+    if x.size == 3:  # the closer pair
+        x = x[:2] if x[1] - x[0] < x[2] - x[1] else x[1:] if x[1] - x[0] > x[2] - x[1] else x
+    return float(np.mean(x))
+
+
 def find_peaks(
     X: np.ndarray,
     neutral: np.ndarray,
@@ -218,8 +241,10 @@ def find_peaks(
     frames) along the take's expression axis (the first principal axis of the
     displacements: other movements, e.g. blinks, project little on it), smoothed over
     ``smooth_s``, rises once per repetition. A repetition is a run of frames where it
-    exceeds the neutral level (its median on neutral frames) by ``max(noise_k * noise,
-    min_height)`` (noise: its scaled MAD on neutral frames) and holds within
+    exceeds the neutral level (its mode on neutral frames, :func:`half_sample_mode`) by
+    ``max(noise_k * noise, min_height)`` (noise: its scaled median deviation below that
+    level on neutral frames, which expression frames left in the neutral state do not
+    reach) and holds within
     ``peak_fraction`` of its own height for at least ``min_peak_s`` (a blink does not); those
     frames are ``"peak"``, its other frames ``"transition"``, every frame outside a repetition
     ``"neutral"``. A weak repetition is a peak like a strong one; a take without a
@@ -246,8 +271,13 @@ def find_peaks(
     d = np.full(X.shape[0], np.nan)
     d[valid] = D @ u
     d = smooth_features(d[:, None], rate, smooth_s)[:, 0]
-    level = float(np.median(d[neutral]))
-    noise = 1.4826 * float(np.median(np.abs(d[neutral] - level)))
+    # The rest level is the mode of the neutral frames' displacement and the noise its spread
+    # below that mode: expressions only raise d, so frames of an expression that the
+    # segmentation HMM left in its neutral state (short or unconverged takes) move neither.
+    dn = d[neutral]
+    level = half_sample_mode(dn)
+    below = level - dn[dn <= level]
+    noise = 1.4826 * float(np.median(below)) if below.size else 0.0
     threshold = level + max(noise_k * noise, min_height)
     phase[valid] = "neutral"
     heights = []
