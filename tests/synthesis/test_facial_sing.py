@@ -15,7 +15,7 @@ import pytest
 from lsfcorpus.io.markers import read_c3d
 from lsfcorpus.io.rig import load_rig
 from lsfcorpus.synthesis.headframe import head_frame
-from lsfcorpus.synthesis.mapping import propose_marker_map
+from lsfcorpus.synthesis.mapping import map_take, propose_marker_map
 from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
 from lsfcorpus.synthesis.retarget import fit_retarget
 from lsfcorpus.synthesis.solve import SolveParams, solve_frames
@@ -37,6 +37,48 @@ def capture():
     # 'Unlabeled1' is a nearly empty slot (99 % missing): not a marker of the face.
     keep = np.isnan(m.positions[..., 0]).mean(axis=0) < 0.5
     return m.select([lab for lab, k in zip(m.labels, keep, strict=True) if k])
+
+
+@pytest.fixture(scope="module")
+def ict(tmp_path_factory):
+    folder = SHARED / "data" / "ict-facekit"
+    if not folder.is_dir():
+        pytest.skip(f"{folder} not found")
+    return load_rig(folder, neutral="generic_neutral_mesh.obj", units="cm",
+                    cache_dir=tmp_path_factory.mktemp("ict"))
+
+
+def test_the_automatic_map_is_the_right_way_up(capture, ict):
+    """The map-markers path (map_take, head markers found without names): section1 on the
+    forehead, section14 on the chin, the headband above the forehead. By cost alone the fit
+    is upside down (head markers inside the neck); the up/front prior turns it round."""
+    V = ict.neutral
+    # ICT's eyeballs (vertices 21451-24590) end at y = 52 mm; the skin's front is +z.
+    eye_top = V[21451:24591, 1].max()
+    tm = map_take(capture, V, ict.faces)
+    rep = tm.report
+    print({k: rep[k] for k in ("cost", "runner_up_cost", "cost_against_prior", "up_angle_deg",
+                               "front_angle_deg", "warnings")})
+    assert rep["prior_ok"] and rep["up_angle_deg"] < 20 and rep["front_angle_deg"] < 20
+    assert rep["warnings"] == [] and (tm.table["marker"] != "(alignment)").all()
+    at = {m: V[v] for m, v in zip(tm.rows["marker"], tm.rows["vertex"], strict=True)}
+    face = tm.rows.loc[tm.rows["role"] == "face", "marker"].tolist()
+    height = {m: at[m][1] for m in face}
+    for m in ("section1-1", "section1-2"):  # forehead: above the eyes, on the front
+        assert at[m][1] > eye_top + 5 and at[m][2] > 60, (m, at[m])
+    # The chin: section14 are the lowest face markers, well below the mouth.
+    assert sorted(height, key=height.get)[:3] == sorted(
+        ["section14-1", "section14-2", "section14-3"], key=height.get)
+    assert max(height[f"section14-{k}"] for k in (1, 2, 3)) < -50
+    # The rigid headband (root-1..4) above the forehead markers; no head marker in the chest.
+    assert min(at[f"root-{k}"][1] for k in (1, 2, 3, 4)) > max(height["section1-1"],
+                                                                height["section1-2"])
+    assert min(at[m][1] for m in tm.head) > V[:, 1].min() + 100
+    assert not tm.table["check"].str.contains("inside the avatar").any()
+    # Without the prior the same search keeps the upside-down fit, and the check says so.
+    flat = map_take(capture, V, ict.faces, rig_up=None)
+    inside = flat.table.loc[flat.table["check"].str.contains("inside the avatar"), "marker"]
+    assert flat.report["cost"] > rep["cost"] and set(inside) >= {"root-3", "root-4"}
 
 
 def test_head_markers_are_found_without_names(capture):
@@ -65,7 +107,7 @@ def test_root_5_and_6_are_not_rigid_and_dropping_them_restores_stabilisation(cap
     assert np.percentile(all6.residual_mm, 95) > 2.5  # measured 3.00
 
 
-def test_facial_sing_through_the_whole_synthesis(capture, tmp_path):
+def test_facial_sing_through_the_whole_synthesis(capture, ict):
     m = capture
     assert m.rate == 100.0 and m.n_frames == 3000 and m.n_markers == 37
     missing = np.isnan(m.positions[..., 0]).mean()
@@ -93,8 +135,7 @@ def test_facial_sing_through_the_whole_synthesis(capture, tmp_path):
     ref = neutral_reference([NeutralTake("Facial-Sing", "other", filled)])
     assert ref.method == "quietest-frames" and ref.missing.size == 0
 
-    rig = load_rig(SHARED / "data" / "ict-facekit", neutral="generic_neutral_mesh.obj",
-                   units="cm", cache_dir=tmp_path)
+    rig = ict
     # The map is proposed as before, from the take stabilised on all six root markers (its
     # alignment to the rig starts from that frame's orientation); the RBF below starts from
     # the head-frame pose, whatever its orientation (eq. 1 has an affine part).

@@ -14,8 +14,9 @@ import pytest
 from lsfcorpus.cli import main
 from lsfcorpus.demo.captures import generate_demo
 from lsfcorpus.io.markermap import read_marker_map
+from lsfcorpus.io.markers import Markers, read_markers, write_c3d
 from lsfcorpus.io.rig import load_rig
-from lsfcorpus.synthesis.mapping import REPORT_COLUMNS
+from lsfcorpus.synthesis.mapping import ALIGNMENT_ROW, REPORT_COLUMNS, map_take
 
 
 @pytest.fixture(scope="module")
@@ -87,3 +88,55 @@ def test_map_markers_flags_and_checks(demo, tmp_path, capsys):
     assert face["check"].str.startswith("far from the skin (> 0 mm)").all()
     assert all(f"{m} (far from the skin" in err for m in face["marker"])
     assert _png_size(pic)[0] > 0 and not (tmp_path / "b.png").exists()
+
+
+def test_a_capture_turned_upside_down_maps_the_same(demo, tmp_path):
+    """The up/front prior is read off the capture itself (its face bulges to the front, its
+    head markers sit above): a take turned 180° (lab axes upside down) maps as before."""
+    take = read_markers(demo / "captures" / "actor01" / "IE_joy.c3d")
+    rig = load_rig(demo / "rig", cache_dir=tmp_path / "cache")
+    flip = np.diag([1.0, -1.0, -1.0])  # 180° about x
+    turned = Markers(take.positions @ flip.T + [100.0, -2000.0, 300.0], take.labels, take.rate)
+    write_c3d(tmp_path / "turned.c3d", turned)
+    turned = read_markers(tmp_path / "turned.c3d")
+    heads = ["head_front", "head_L", "head_R", "head_back"]
+    a = map_take(take, rig.neutral, rig.faces, head_labels=heads)
+    b = map_take(turned, rig.neutral, rig.faces, head_labels=heads)
+    for tm in (a, b):
+        rep = tm.report
+        assert rep["prior_ok"] and rep["warnings"] == [], rep["warnings"]
+        assert rep["up_angle_deg"] < 20 and rep["front_angle_deg"] < 20
+    same = a.rows["vertex"].to_numpy() == b.rows["vertex"].to_numpy()
+    assert same.mean() > 0.9
+    assert np.allclose(a.aligned_mm, b.aligned_mm, atol=1.0)
+
+
+def test_a_fit_against_the_prior_is_never_silent(demo, tmp_path):
+    """A rig given as facing -y (wrong): the best fit that agrees with that prior costs
+    more than the true one, so map-markers warns, and the table and picture say why."""
+    take = demo / "captures" / "actor01" / "IE_joy.c3d"
+    out = tmp_path / "marker_map.csv"
+    cmd = [sys.executable, "-m", "lsfcorpus", "map-markers", str(take), "--rig",
+           str(demo / "rig"), "--cache-dir", str(tmp_path / "cache"), "--head", "head_front",
+           "head_L", "head_R", "head_back", "--rig-up", "+z", "--rig-front=-y", "--out",
+           str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "warning: alignment: the lowest-cost fit (cost 0.53) is turned against the " \
+        "up/front prior" in proc.stderr
+    table = pd.read_csv(tmp_path / "marker_map.report.csv")
+    rows = table[table["marker"] == ALIGNMENT_ROW]
+    assert table["marker"].iloc[-1] == ALIGNMENT_ROW and rows["role"].isna().all()
+    assert rows["check"].str.startswith("warning: the lowest-cost fit (cost 0.53)").any()
+    assert _png_size(tmp_path / "marker_map.png")[0] > 0
+    # The prior off: the cost alone, the true orientation, no warning.
+    proc = subprocess.run([*cmd[:-2], "--no-orientation-prior", "--out",
+                           str(tmp_path / "plain.csv")], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0 and "warning: alignment" not in proc.stderr, proc.stderr
+    # A rig up along its front is refused in one line.
+    proc = subprocess.run([*cmd[:-5], "--rig-up", "+z", "--rig-front=-z", "--out",
+                           str(tmp_path / "bad.csv")], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 2 and "rig_up/rig_front" in proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "bad.csv").exists()

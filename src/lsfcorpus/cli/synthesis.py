@@ -232,6 +232,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--far-mm", type=float, default=10.0,
         help="face markers farther than this from their vertex are marked to check",
     )
+    axes = [f"{sign}{ax}" for ax in "xyz" for sign in "+-"]
+    p.add_argument("--rig-up", choices=axes, default="+y",
+                   help="the rig's up axis, for the up/front prior of the automatic fit")
+    p.add_argument("--rig-front", choices=axes, default="+z",
+                   help="the rig's front axis (the way the face looks); a minus sign needs "
+                        "'=': --rig-front=-z")
+    p.add_argument("--no-orientation-prior", action="store_true",
+                   help="fit by cost alone, without the up/front prior")
     p.add_argument("--out", required=True, help="marker map CSV to write")
     p.add_argument("--report", default=None,
                    help="per-marker check table (default: beside --out, <stem>.report.csv)")
@@ -1079,6 +1087,13 @@ def _beside(out: str, suffix: str) -> str:
     return str(p.with_name(p.stem + suffix))
 
 
+def _axis(name: str) -> tuple[float, float, float]:
+    """``"+y"`` -> (0, 1, 0), ``"-z"`` -> (0, 0, -1)."""
+    v = [0.0, 0.0, 0.0]
+    v["xyz".index(name[1])] = 1.0 if name[0] == "+" else -1.0
+    return v[0], v[1], v[2]
+
+
 def cmd_map_markers(args: argparse.Namespace) -> None:
     """Propose a marker map for a take and a rig; write the map, its check table and picture."""
     from lsfcorpus.io.markers import read_markers
@@ -1103,7 +1118,11 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
             head_labels=args.head or None, n_rigid=args.n_rigid,
             rigid_spread_mm=args.rigid_spread_mm, correspondences=corr or None,
             marker_offset_mm=args.marker_offset_mm, far_mm=args.far_mm,
+            rig_up=None if args.no_orientation_prior else _axis(args.rig_up),
+            rig_front=None if args.no_orientation_prior else _axis(args.rig_front),
         )
+    for line in tm.report.get("warnings", []):
+        progress("map-markers", f"{args.capture}: warning: alignment: {line}")
     for label, s in tm.non_rigid:
         progress(
             "map-markers",
@@ -1132,6 +1151,7 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
             title=f"{Path(args.capture).name} on {Path(args.rig).name}: {len(tm.rows)} markers "
                   f"({rep['method']} alignment of the {tm.pose_from})\nface markers to their "
                   f"vertex: median {rep['median_mm']:.1f} mm, max {rep['max_mm']:.1f} mm",
+            warnings=rep.get("warnings", []),
         )
         written.append(picture)
     to_check = [f"{m} ({c})" for m, c in zip(tm.table["marker"], tm.table["check"], strict=True)

@@ -208,6 +208,7 @@ def render_marker_map(
     path: str | Path,
     *,
     title: str | None = None,
+    warnings: Sequence[str] = (),
     margin_mm: float = 25.0,
     panel_size_in: float = 7.0,
     dpi: int = 130,
@@ -233,6 +234,8 @@ def render_marker_map(
     path : str or Path
         Output PNG, written atomically.
     title : str, optional
+    warnings : sequence of str
+        The alignment's warnings: added under the title, which is then red.
     margin_mm : float
         Room around the markers shown in each view, mm.
     panel_size_in, dpi
@@ -301,8 +304,9 @@ def render_marker_map(
                      label="to check (see the report table)"),
               Line2D([], [], marker="x", ls="", color="k", label="its vertex on the rig")]
     fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=7.5, frameon=False)
+    title = "\n".join([*([title] if title else []), *(f"WARNING: {w}" for w in warnings)])
     if title:
-        fig.suptitle(title, fontsize=9)
+        fig.suptitle(title, fontsize=9, color=_CHECK_COLOUR if warnings else "black")
     fig.tight_layout(rect=(0, 0.05, 1, 1 - (0.035 * (str(title).count("\n") + 1) if title
                                              else 0.0)))
     path = Path(path)

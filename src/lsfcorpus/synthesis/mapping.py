@@ -18,6 +18,18 @@ nearest candidate vertex. The user checks the resulting CSV.
   (along the vertex normals), which tells the face's front from the inside of the mask;
   distances are counted from ``marker_offset_mm`` outside the skin.
   The report gives the runner-up's cost so an ambiguous fit is visible.
+- **The up/front prior** (both ways): a symmetric face fits a generic head more than one
+  way, and the lowest cost can be upside down (Facial-Sing on ICT). The capture's own front
+  and up come from its markers (:func:`capture_axes`: the face patch bulges to the front,
+  the head markers sit above or behind the face); the rig's are given (``rig_up``,
+  ``rig_front``, default +Y and +Z, the OBJ/glTF convention of ICT and the demo). A fit
+  agrees with the prior when both turned axes are within ``prior_max_deg`` (60°) of the
+  rig's. When the lowest-cost automatic fit does not, the search is run again among the
+  orientations that do (adding starts with the capture's axes turned onto the rig's) and
+  the best of those is kept; a fit that agrees is never replaced, so the demo maps as it
+  did. ``report["warnings"]`` says so when the kept fit costs more than one against the
+  prior, when none agrees, when the runner-up is within ``ambiguous_ratio`` of the cost,
+  or when the correspondences themselves go against it.
 
 Head markers (``head_labels``, or labels matching ``root`` / ``head`` but not
 ``forehead``) are left out of the fit and get the role ``head``.
@@ -44,10 +56,12 @@ from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
 from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
 
 __all__ = [
+    "ALIGNMENT_ROW",
     "HEAD_INSIDE_MM",
     "HEAD_PATTERN",
     "REPORT_COLUMNS",
     "TakeMap",
+    "capture_axes",
     "largest_component",
     "map_take",
     "propose_marker_map",
@@ -191,6 +205,47 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _axis_angle(axis, float(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 else v
+
+
+def capture_axes(face_mm: np.ndarray, head_mm: np.ndarray | None) -> tuple[np.ndarray,
+                                                                             np.ndarray | None]:
+    """The capture's front and up directions, from its markers alone (unit vectors).
+
+    Front: the face patch's least-spread axis, signed so the patch bulges towards it (a
+    quadric fitted along that axis opens backwards: the nose and mouth stand out from the
+    cheeks). Up: from the face markers' centroid to the head markers' centroid (head
+    markers sit above or behind the face), made orthogonal to front; ``None`` without head
+    markers or when they lie straight behind the face.
+    """
+    cp, ap = _principal_axes(face_mm)
+    x = face_mm - cp
+    u, v, h = x @ ap[0], x @ ap[1], x @ ap[2]
+    A = np.column_stack([u**2, v**2, u * v, u, v, np.ones_like(u)])
+    coef, *_ = np.linalg.lstsq(A, h, rcond=None)
+    front = ap[2] if coef[0] + coef[1] < 0 else -ap[2]
+    up = None
+    if head_mm is not None and len(head_mm):
+        d = np.mean(head_mm, axis=0) - cp
+        d = d - (d @ front) * front
+        if np.linalg.norm(d) > 1e-6 * max(1.0, float(np.linalg.norm(x, axis=1).max())):
+            up = _unit(d)
+    return front, up
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(_unit(a) @ _unit(b), -1.0, 1.0))))
+
+
+def _frame(front: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Rows: front, up (orthogonalised), right-handed third axis."""
+    f = _unit(front)
+    u = _unit(up - (up @ f) * f)
+    return np.vstack([f, u, np.cross(f, u)])
+
+
 class _Surface:
     """Candidate vertices with a KD-tree and normals."""
 
@@ -254,6 +309,127 @@ def _icp(
     return scale, R, t, _cost(d, signed, trim, offset)
 
 
+def _prior_angles(R: np.ndarray, axes_c: tuple[np.ndarray, np.ndarray | None],
+                  prior: np.ndarray | None) -> tuple[float | None, float | None]:
+    """(up, front) angles in degrees between the capture's axes turned by R and the rig's."""
+    if prior is None:
+        return None, None
+    front_c, up_c = axes_c
+    up = None if up_c is None else _angle_deg(R @ up_c, prior[1])
+    return up, _angle_deg(R @ front_c, prior[0])
+
+
+def _prior_ok(up_deg: float | None, front_deg: float | None, max_deg: float) -> bool:
+    return (up_deg is None or up_deg <= max_deg) and (front_deg is None or front_deg <= max_deg)
+
+
+def _violation(up_deg: float | None, front_deg: float | None) -> str:
+    up = "" if up_deg is None else f"head markers {up_deg:.0f}° from the rig's up, "
+    return f"{up}face {front_deg:.0f}° from the rig's front"
+
+
+def _same_pose(a: tuple, b: tuple) -> bool:
+    """Candidates (cost, s, R, t) within 10° and 10 mm of each other."""
+    turn = np.degrees(np.arccos(np.clip((np.trace(a[2].T @ b[2]) - 1) / 2, -1, 1)))
+    return bool(turn <= 10 and np.linalg.norm(a[3] - b[3]) <= 10)
+
+
+def _automatic_fit(
+    Pf: np.ndarray, axes_c: tuple[np.ndarray, np.ndarray | None], surf: _Surface, *,
+    scale: float, trim: float, icp_iter: int, n_seeds: int, n_refine: int, offset: float,
+    estimate_scale: bool, prior: np.ndarray | None, prior_max_deg: float,
+    ambiguous_ratio: float,
+) -> tuple[float, np.ndarray, np.ndarray, float, dict[str, Any]]:
+    """Coarse search from seeds, ICP refinement and the up/front prior (module docstring)."""
+    cp, ap = _principal_axes(Pf)
+    seeds = _farthest(surf.points, n_seeds)
+
+    def coarse_fits(starts: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple]:
+        out = [(c[3], *c[:3]) for c in (
+            _icp(Pf, surf, scale, R0, t0, n_iter=8, trim=trim, offset=offset)
+            for R0, t0 in starts)]
+        return sorted(out, key=lambda c: c[0])
+
+    def refine(cands: list[tuple]) -> list[tuple]:
+        out = []
+        for _, s0, R0, t0 in cands:
+            s, R, t, cost = _icp(Pf, surf, s0, R0, t0, n_iter=icp_iter, trim=trim,
+                                 offset=offset)
+            out.append((cost, s, R, t))
+        return sorted(out, key=lambda c: c[0])
+
+    # The marker patch's normal is its least-spread principal axis. Candidates: at seed
+    # points spread over the surface (farthest-point sampling), that normal turned onto
+    # the surface normal (either sign) and spun about it in 30° steps.
+    starts = []
+    for k in seeds:
+        nk = surf.normals[k]
+        if not np.any(nk):
+            continue
+        for sign in (1.0, -1.0):
+            R_align = _rotation_between(sign * ap[2], nk)
+            for psi in np.radians(np.arange(0, 360, 30)):
+                R0 = _axis_angle(nk, psi) @ R_align
+                starts.append((R0, surf.points[k] - scale * R0 @ cp))
+    coarse = coarse_fits(starts)
+    best = refine(coarse[:n_refine])
+    angles = [_prior_angles(c[2], axes_c, prior) for c in best]
+    ok = [prior is None or _prior_ok(*a, prior_max_deg) for a in angles]
+    warnings: list[str] = []
+    pool, chosen = best, best[0]
+    if prior is not None and not ok[0]:
+        # The lowest cost is turned against the prior: search again among orientations
+        # that agree with it, adding starts with the capture's front and up turned onto
+        # the rig's (tilted by up to 20°) at the front-facing seeds.
+        front_c, up_c = axes_c
+        R_prior = prior.T @ _frame(front_c, up_c if up_c is not None else
+                                   np.cross(front_c, ap[0]))
+        extra = []
+        for k in seeds[surf.normals[seeds] @ prior[0] > 0.5]:
+            for ax in (prior[1], prior[2]):
+                for tilt in np.radians([-20.0, 0.0, 20.0]):
+                    R0 = _axis_angle(ax, tilt) @ R_prior
+                    extra.append((R0, surf.points[k] - scale * R0 @ cp))
+        agree = [c for c in coarse_fits(extra) + coarse
+                 if _prior_ok(*_prior_angles(c[2], axes_c, prior), prior_max_deg)]
+        agree.sort(key=lambda c: c[0])
+        fitted = [c for c in refine(agree[:n_refine])
+                  if _prior_ok(*_prior_angles(c[2], axes_c, prior), prior_max_deg)]
+        if fitted:
+            chosen = fitted[0]
+            pool = sorted(fitted + best, key=lambda c: c[0])
+        else:
+            warnings.append("no fit agrees with the up/front prior: the best has "
+                            + _violation(*angles[0]))
+    cost, s, R, t = chosen
+    against = [c[0] for c, a in zip(best, angles, strict=True)
+               if c[0] < cost and not _prior_ok(*a, prior_max_deg)]
+    if chosen is not best[0] and against:
+        warnings.append(
+            f"the lowest-cost fit (cost {against[0]:.2f}) is turned against the up/front "
+            f"prior ({_violation(*angles[0])}); kept the best fit that agrees with it "
+            f"(cost {cost:.2f}): look at the picture")
+    # Runner-up: the best other candidate, not the same pose, costing no less (a lower one is
+    # against the prior: cost_against_prior).
+    runner = next((c for c in pool if c is not chosen and c[0] >= cost
+                   and not _same_pose(c, chosen)), None)
+    if estimate_scale:
+        s, R, t, cost = _icp(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
+                             with_scale=True, offset=offset)
+    up_deg, front_deg = _prior_angles(R, axes_c, prior)
+    if runner is not None and runner[0] <= ambiguous_ratio * cost:
+        warnings.append(
+            f"ambiguous fit: a different orientation scores nearly as well (cost "
+            f"{runner[0]:.2f} against {cost:.2f}): look at the picture")
+    return s, R, t, cost, dict(
+        method="automatic", n_candidates=len(coarse),
+        runner_up_cost=None if runner is None else float(runner[0]),
+        cost_against_prior=float(against[0]) if against else None,
+        up_angle_deg=up_deg, front_angle_deg=front_deg,
+        prior_ok=None if prior is None else _prior_ok(up_deg, front_deg, prior_max_deg),
+        warnings=warnings)
+
+
 def propose_marker_map(
     neutral_markers: np.ndarray,
     labels: Sequence[str],
@@ -271,6 +447,10 @@ def propose_marker_map(
     n_seeds: int = 64,
     n_refine: int = 16,
     far_mm: float = 10.0,
+    rig_up: Sequence[float] | None = (0.0, 1.0, 0.0),
+    rig_front: Sequence[float] | None = (0.0, 0.0, 1.0),
+    prior_max_deg: float = 60.0,
+    ambiguous_ratio: float = 1.15,
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Propose a marker-to-vertex map (module docstring).
 
@@ -310,6 +490,13 @@ def propose_marker_map(
         24 × ``n_seeds`` coarse candidates are refined.
     far_mm : float
         Markers farther than this from their vertex are listed in the report.
+    rig_up, rig_front : 3 floats or None
+        The rig's up and front (the face's outward) directions for the up/front prior;
+        either ``None``: no prior.
+    prior_max_deg : float
+        Largest angle between the capture's up (front), turned onto the rig, and the rig's.
+    ambiguous_ratio : float
+        A runner-up of a different pose costing at most this times the cost is a warning.
 
     Returns
     -------
@@ -320,7 +507,11 @@ def propose_marker_map(
         ``method``, ``scale``, ``rotation``, ``translation``, ``rms_mm``,
         ``median_mm``, ``max_mm`` (face markers), ``cost``, ``runner_up_cost``
         (automatic only), ``duplicates`` (vertex -> labels sharing it), ``far``
-        (labels farther than ``far_mm``).
+        (labels farther than ``far_mm``), ``up_angle_deg`` and ``front_angle_deg`` (the
+        fit against the rig's axes; up ``None`` without head markers), ``prior_ok``
+        (``None`` without a prior), ``cost_against_prior`` (automatic: the lowest cost of a
+        fit against the prior, when it is lower than the kept one), ``warnings`` (list of
+        str).
 
     Raises
     ------
@@ -360,6 +551,16 @@ def propose_marker_map(
     surf = _Surface(V, vertex_normals(V, F), cand)
     Pf = P[face]
     report: dict[str, Any] = {}
+    prior = None
+    if rig_up is not None and rig_front is not None:
+        fr, up = np.asarray(rig_front, np.float64), np.asarray(rig_up, np.float64)
+        if fr.shape != (3,) or up.shape != (3,) or not 30 <= _angle_deg(fr, up) <= 150 \
+                or not (np.any(fr) and np.any(up)):
+            raise InputError(None, "rig_up/rig_front", f"{up.tolist()} and {fr.tolist()} are "
+                             "not two non-zero, roughly perpendicular 3-vectors",
+                             "give the rig's up and front axes, e.g. +y and +z")
+        prior = _frame(fr, up)
+    axes_c = capture_axes(Pf, P[head] if head.any() else None)
 
     if correspondences:
         idx = {lab: i for i, lab in enumerate(labels)}
@@ -381,42 +582,18 @@ def propose_marker_map(
         s, R, t, cost = _icp(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
                              anchors=(src, dst), with_scale=True, offset=marker_offset_mm)
         report.update(method="correspondences", n_correspondences=len(vtx))
+        up_deg, front_deg = _prior_angles(R, axes_c, prior)
+        ok = None if prior is None else _prior_ok(up_deg, front_deg, prior_max_deg)
+        report.update(up_angle_deg=up_deg, front_angle_deg=front_deg, prior_ok=ok,
+                      warnings=[] if ok in (True, None) else [
+                          "the correspondences give an orientation against the up/front "
+                          "prior: " + _violation(up_deg, front_deg)])
     else:
-        # The marker patch's normal is its least-spread principal axis. Candidates: at
-        # seed points spread over the surface (farthest-point sampling), that normal
-        # turned onto the surface normal (either sign) and spun about it in 30° steps.
-        cp, ap = _principal_axes(Pf)
-        seeds = _farthest(surf.points, n_seeds)
-        coarse: list[tuple[float, float, np.ndarray, np.ndarray]] = []
-        for k in seeds:
-            nk = surf.normals[k]
-            if not np.any(nk):
-                continue
-            for sign in (1.0, -1.0):
-                R_align = _rotation_between(sign * ap[2], nk)
-                for psi in np.radians(np.arange(0, 360, 30)):
-                    R0 = _axis_angle(nk, psi) @ R_align
-                    t0 = surf.points[k] - scale * R0 @ cp
-                    cost0 = _icp(Pf, surf, scale, R0, t0, n_iter=8, trim=trim,
-                                 offset=marker_offset_mm)
-                    coarse.append((cost0[3], *cost0[:3]))
-        coarse.sort(key=lambda c: c[0])
-        best = []
-        for _, s0, R0, t0 in coarse[:n_refine]:
-            s, R, t, cost = _icp(Pf, surf, s0, R0, t0, n_iter=icp_iter, trim=trim,
-                                 offset=marker_offset_mm)
-            best.append((cost, s, R, t))
-        best.sort(key=lambda c: c[0])
-        cost, s, R, t = best[0]
-        if estimate_scale:
-            s, R, t, cost = _icp(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
-                                 with_scale=True, offset=marker_offset_mm)
-        # Runner-up: the best refined candidate that is not the same pose.
-        runner = next((c for c in best[1:]
-                       if np.degrees(np.arccos(np.clip((np.trace(c[2].T @ R) - 1) / 2, -1, 1)))
-                       > 10 or np.linalg.norm(c[3] - t) > 10), None)
-        report.update(method="automatic", n_candidates=len(coarse),
-                      runner_up_cost=None if runner is None else float(runner[0]))
+        s, R, t, cost, auto = _automatic_fit(
+            Pf, axes_c, surf, scale=scale, trim=trim, icp_iter=icp_iter, n_seeds=n_seeds,
+            n_refine=n_refine, offset=marker_offset_mm, estimate_scale=estimate_scale,
+            prior=prior, prior_max_deg=prior_max_deg, ambiguous_ratio=ambiguous_ratio)
+        report.update(auto)
     Q = s * P @ R.T + t
     d, j, signed = surf.match(Q)
     vertex = surf.cand[j]
@@ -444,6 +621,9 @@ def propose_marker_map(
 #: A head marker (on a headband or the skull, never under the skin) this far inside the
 #: avatar (mm, along the vertex normal) means the whole fit is wrong, not the marker.
 HEAD_INSIDE_MM = 10.0
+
+#: The ``marker`` of the check table's rows that carry the alignment's warnings.
+ALIGNMENT_ROW = "(alignment)"
 
 #: Columns of the per-marker check table (:func:`map_take`, README "Marker map").
 REPORT_COLUMNS = [
@@ -503,6 +683,8 @@ def map_take(
     correspondences: Mapping[str, int] | None = None,
     marker_offset_mm: float = 3.0,
     far_mm: float = 10.0,
+    rig_up: Sequence[float] | None = (0.0, 1.0, 0.0),
+    rig_front: Sequence[float] | None = (0.0, 0.0, 1.0),
 ) -> TakeMap:
     """Propose a marker map from a take: drop rarely seen markers, check the head markers'
     rigidity over the take, stabilise on the rigid ones, take the neutral pose (or
@@ -511,7 +693,9 @@ def map_take(
     ``head_labels`` default: the ``n_rigid`` least-moving markers
     (:func:`~lsfcorpus.synthesis.stabilise.choose_rigid_markers`). ``rigid_spread_mm``
     default :data:`lsfcorpus.synthesis.headframe.RIGID_SPREAD_MM`. Markers farther than
-    ``far_mm`` from their vertex are flagged in ``table.check``.
+    ``far_mm`` from their vertex are flagged in ``table.check``. ``rig_up``/``rig_front``:
+    the rig's axes for the up/front prior (``None``: no prior). The alignment's warnings
+    (``report["warnings"]``) are rows ``(alignment)`` at the end of ``table``.
     """
     limit = RIGID_SPREAD_MM if rigid_spread_mm is None else float(rigid_spread_mm)
     seen_all = 1.0 - np.isnan(take.positions[..., 0]).mean(axis=0)
@@ -541,7 +725,8 @@ def map_take(
     head_names = list(head_labels) if head_labels else [labels[i] for i in head]
     rows, report = propose_marker_map(
         pose, labels, rig_neutral, rig_faces, correspondences=correspondences or None,
-        head_labels=head_names, marker_offset_mm=marker_offset_mm, far_mm=far_mm)
+        head_labels=head_names, marker_offset_mm=marker_offset_mm, far_mm=far_mm,
+        rig_up=rig_up, rig_front=rig_front)
     spread_of = {labels[i]: float(s) for i, s in zip(head, spread, strict=True)}
     rigid_of = {labels[i]: bool(k) for i, k in zip(head, rigid, strict=True)}
     rows["rigid_spread_mm"] = [spread_of.get(lab, np.nan) for lab in rows["marker"]]
@@ -600,4 +785,10 @@ def _check_table(rows: pd.DataFrame, height: np.ndarray, seen_of: dict[str, floa
                       for _, f in dropped],
         })
         table = pd.concat([table, gone], ignore_index=True)
+    if report.get("warnings"):
+        table = pd.concat([table, pd.DataFrame({
+            "marker": ALIGNMENT_ROW, "vertex": pd.array([None] * len(report["warnings"]),
+                                                        dtype="Int64"),
+            "role": "", "check": [f"warning: {w}" for w in report["warnings"]],
+        })], ignore_index=True)
     return table[REPORT_COLUMNS]
