@@ -73,6 +73,9 @@ def test_facial_sing_map_check_and_one_take_synthesis(shared_dir, tmp_path):
     table = pd.read_csv(tmp_path / "marker_map.report.csv")
     assert len(table) == 38  # 37 mapped, Unlabeled1 dropped (seen in 1% of frames)
     assert table.iloc[-1]["marker"] == "Unlabeled1" and "dropped" in table.iloc[-1]["check"]
+    # The right way up (the up/front prior): no head marker inside the avatar, no warning.
+    assert not table["check"].str.contains("inside the avatar|warning").any()
+    assert "warning: alignment" not in proc.stderr
     head = table[table["role"] == "head"].set_index("marker")
     assert head.loc[["root-5", "root-6"], "rigid"].eq(False).all()
     assert head.loc[[f"root-{k}" for k in range(1, 5)], "rigid"].all()

@@ -147,6 +147,8 @@ def test_facial_sing_through_the_whole_synthesis(capture, ict):
                                               "runner_up_cost")})
     assert list(rows.loc[rows["role"] == "head", "marker"]) == [m.labels[i] for i in head]
     assert rep["median_mm"] < 6.0 and not rep["duplicates"]
+    # The right way up (the same map as map_take's, test above): no warning of the prior.
+    assert rep["prior_ok"] and rep["warnings"] == []
     vf = rows.loc[rows["role"] == "face", "vertex"].to_numpy()
     # The face markers land on the face (ICT: face vertices are 0..9408), in front.
     assert (vf < 9409).all() and (rig.neutral[vf, 2] > 0).all()

@@ -1097,7 +1097,7 @@ def _axis(name: str) -> tuple[float, float, float]:
 def cmd_map_markers(args: argparse.Namespace) -> None:
     """Propose a marker map for a take and a rig; write the map, its check table and picture."""
     from lsfcorpus.io.markers import read_markers
-    from lsfcorpus.synthesis.mapping import map_take
+    from lsfcorpus.synthesis.mapping import ALIGNMENT_ROW, map_take
 
     take = read_markers(args.capture, csv_units=args.csv_units)
     corr = {}
@@ -1155,7 +1155,7 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
         )
         written.append(picture)
     to_check = [f"{m} ({c})" for m, c in zip(tm.table["marker"], tm.table["check"], strict=True)
-                if c != "ok"]
+                if c != "ok" and m != ALIGNMENT_ROW]
     summary = {k: tm.report[k] for k in ("method", "median_mm", "max_mm") if k in tm.report}
     progress(
         "map-markers",

@@ -304,7 +304,10 @@ def render_marker_map(
                      label="to check (see the report table)"),
               Line2D([], [], marker="x", ls="", color="k", label="its vertex on the rig")]
     fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=7.5, frameon=False)
-    title = "\n".join([*([title] if title else []), *(f"WARNING: {w}" for w in warnings)])
+    import textwrap
+
+    title = "\n".join([*([title] if title else []),
+                       *(textwrap.fill(f"WARNING: {w}", 120) for w in warnings)])
     if title:
         fig.suptitle(title, fontsize=9, color=_CHECK_COLOUR if warnings else "black")
     fig.tight_layout(rect=(0, 0.05, 1, 1 - (0.035 * (str(title).count("\n") + 1) if title
