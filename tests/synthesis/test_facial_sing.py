@@ -170,9 +170,12 @@ def test_facial_sing_through_the_whole_synthesis(capture, ict):
           f"{np.median(out.residual_mm):.2f} mm (paper {np.median(paper.residual_mm):.2f}); "
           f"shapes > 0.1 at the quietest frame {quiet}: {above}")
     assert out.valid.all() and np.isfinite(out.X).all() and out.converged.all()
+    # Re-measured with the up/front prior (2026-12-18): this map was already the right way
+    # up (map_take's upside-down one gave ~3.4 mm medians), so the figures are unchanged.
     # Issue 10 targets 1.5 mm; measured 1.57 mm with 10 marker folds (1.72 with 5; paper 1.91).
     assert np.median(out.residual_mm) <= 1.6 < np.median(paper.residual_mm)
-    assert above["default"] <= 3 < 10 < above["paper"]  # issue 10 target (paper: 31 before)
+    # Issue 10 target; measured at the quietest frame (2491): default 0, paper 30.
+    assert above["default"] <= 3 < 10 < above["paper"]
     assert out.X.min() >= 0.0 and out.X.max() <= 1.0
     # The face moves (singing): the solve is not stuck at the neutral.
     assert np.percentile(np.abs(out.X).sum(axis=1), 90) > 0.5

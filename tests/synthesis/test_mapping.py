@@ -7,6 +7,7 @@ import pytest
 
 from lsfcorpus.errors import InputError
 from lsfcorpus.synthesis.mapping import (
+    capture_axes,
     largest_component,
     propose_marker_map,
     umeyama,
@@ -80,3 +81,39 @@ def test_largest_component_drops_separate_parts(mesh):
     v2 = np.vstack([v, v[:3] + 500.0])
     f2 = np.vstack([f, [[len(v), len(v) + 1, len(v) + 2]]])
     np.testing.assert_array_equal(largest_component(f2, len(v2)), np.unique(f))
+
+
+
+def test_capture_axes_are_read_off_the_markers(rng, rotations, mesh):
+    """Front: the way the face patch bulges; up: towards the head markers (above the face),
+    whatever the lab's axes."""
+    v, f = mesh(60, 80)  # front +z, up +y
+    front_v = np.nonzero((v[:, 2] > 40) & (np.abs(v[:, 1]) < 80))[0]
+    idx = rng.choice(front_v, 20, replace=False)
+    face0 = v[idx] + 3.0 * vertex_normals(v, f)[idx]
+    head0 = face0.mean(axis=0) + np.array([[-40.0, 110, -30], [40, 110, -30], [0, 130, -60]])
+    for _ in range(3):
+        R, t = rotations(rng), rng.uniform(-500, 500, 3)
+        front, up = capture_axes(face0 @ R.T + t, head0 @ R.T + t)
+        assert front @ (R @ [0, 0, 1.0]) > np.cos(np.radians(15))
+        assert up @ (R @ [0, 1.0, 0]) > np.cos(np.radians(15)) and abs(front @ up) < 1e-9
+        front2, up2 = capture_axes(face0 @ R.T + t, None)
+        assert np.allclose(front2, front) and up2 is None
+
+
+def test_a_fit_against_the_prior_is_flagged(rng, rotations, mesh):
+    """Told the rig faces -z (it faces +z): the true fit is against the prior, the kept one
+    costs more, and the report says so (no head markers: the prior is the front alone)."""
+    v, f, idx, pts = _markers_on_mesh(rng, rotations, mesh)
+    labels = [f"m{k}" for k in range(len(idx))]
+    _, rep = propose_marker_map(pts, labels, v, f, marker_offset_mm=3.0)
+    assert rep["prior_ok"] and rep["up_angle_deg"] is None and rep["warnings"] == []
+    assert rep["front_angle_deg"] < 30
+    rows2, rep2 = propose_marker_map(pts, labels, v, f, marker_offset_mm=3.0,
+                                     rig_front=(0.0, 0.0, -1.0))
+    assert rep2["cost"] > rep["cost"] and rep2["cost_against_prior"] == pytest.approx(rep["cost"])
+    assert rep2["warnings"][0].startswith(f"the lowest-cost fit (cost {rep['cost']:.2f}) is "
+                                          "turned against the up/front prior (face ")
+    assert (rows2["vertex"].to_numpy() == idx).mean() < 0.5
+    with pytest.raises(InputError, match="rig_up/rig_front"):
+        propose_marker_map(pts, labels, v, f, rig_up=(0.0, 0.0, 2.0))

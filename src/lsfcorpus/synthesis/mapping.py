@@ -385,11 +385,14 @@ def _automatic_fit(
         R_prior = prior.T @ _frame(front_c, up_c if up_c is not None else
                                    np.cross(front_c, ap[0]))
         extra = []
+        # Without head markers the capture's up is unknown: spin about the front instead.
+        turns = ([(ax, tilt) for ax in (prior[1], prior[2])
+                  for tilt in np.radians([-20.0, 0.0, 20.0])] if up_c is not None else
+                 [(prior[0], psi) for psi in np.radians(np.arange(0, 360, 30))])
         for k in seeds[surf.normals[seeds] @ prior[0] > 0.5]:
-            for ax in (prior[1], prior[2]):
-                for tilt in np.radians([-20.0, 0.0, 20.0]):
-                    R0 = _axis_angle(ax, tilt) @ R_prior
-                    extra.append((R0, surf.points[k] - scale * R0 @ cp))
+            for ax, angle in turns:
+                R0 = _axis_angle(ax, angle) @ R_prior
+                extra.append((R0, surf.points[k] - scale * R0 @ cp))
         agree = [c for c in coarse_fits(extra) + coarse
                  if _prior_ok(*_prior_angles(c[2], axes_c, prior), prior_max_deg)]
         agree.sort(key=lambda c: c[0])
