@@ -151,3 +151,19 @@ def test_actor_norm_and_features_commands(rng, tmp_path):
     assert "--actor-norm: 0 actor normalisations for 1 coefficient tables" in p.stderr
     assert not (tmp_path / "bad.npz").exists()
     assert read_table(tmp_path / "seg.parquet")[1]["emotion"] == "joy"
+
+
+def test_an_actor_without_ie_takes_gets_the_identity_and_a_warning(rng, tmp_path):
+    """An actor with SE takes only (no IE segmentation): one line says its coefficients are
+    not normalised, and the identity of the right width is written (never a usage line)."""
+    X, _ = _actor(rng, gain=np.array([0.8, 0.4]), offset=np.array([0.1, 0.0]))
+    _table(tmp_path / "SE_joy.parquet", X, 100.0)
+    p = subprocess.run([sys.executable, "-m", "lsfcorpus", "actor-norm", "--coefficients",
+                        tmp_path / "SE_joy.parquet", "--actor", "a2", "--normalise", "range",
+                        "--out", tmp_path / "a2.npz"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "a2: warning: no IE take" in p.stderr and "usage:" not in p.stderr
+    norm = load_model(tmp_path / "a2.npz")
+    np.testing.assert_array_equal(norm.offset, np.zeros(2))
+    np.testing.assert_array_equal(norm.scale, np.ones(2))
+    np.testing.assert_allclose(norm.apply(X), X)

@@ -357,11 +357,14 @@ EAF_CASES = ("unknown_label", "overlap", "missing_tier", "past_end", "malformed"
              "entity_bomb", "external_entity", "time_overflow")
 
 
-def write_scaled_take(good: Path, path: Path, factor: float) -> None:
-    """The take ``good`` with every coordinate times ``factor`` (its units mislabelled)."""
+def write_scaled_take(good: Path, path: Path, factor: float, centred: bool = False) -> None:
+    """The take ``good`` with every coordinate times ``factor`` (its units mislabelled);
+    ``centred``: scaled about the take's mean position instead of the lab's origin."""
     take = read_c3d(good)
+    centre = np.nanmean(take.positions, axis=(0, 1)) if centred else np.zeros(3)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_c3d(path, Markers(take.positions * factor, take.labels, take.rate))
+    write_c3d(path, Markers((take.positions - centre) * factor + centre, take.labels,
+                            take.rate))
 
 
 def assert_names(message: str, path: str | Path, field: str, text: str) -> None:

@@ -127,9 +127,10 @@ def test_bad_rig(refuse, study, tmp_path, kind):
 @pytest.mark.parametrize(("factor", "text"), [(10.0, "about 10x too large"),
                                               (0.1, "about 10x too small")])
 def test_face_ten_times_off_the_rig(cli, refuse, study, tmp_path, factor, text):
-    """A take exported in the wrong units: stabilise and neutral accept it, retarget explains."""
+    """A take exported in the wrong units: stabilise and neutral accept it, retarget explains.
+    (Scaled about the take's centre, so the lab stays within the readers' ±10 m.)"""
     take = tmp_path / "in/SE_joy.c3d"
-    write_scaled_take(study / "demo/captures/actor01/SE_joy.c3d", take, factor)
+    write_scaled_take(study / "demo/captures/actor01/SE_joy.c3d", take, factor, centred=True)
     st, neutral = tmp_path / "work/st.parquet", tmp_path / "work/neutral.json"
     assert cli("stabilise", take, "--marker-map", study / "demo/marker_map.csv",
                "--out", st)[0] == 0
@@ -139,6 +140,16 @@ def test_face_ten_times_off_the_rig(cli, refuse, study, tmp_path, factor, text):
                    "--marker-map", study / "demo/marker_map.csv"],
                   "retarget/actor01/SE_joy.parquet", take, "units", text)
     assert "POINT:UNITS" in line and "rig_units" in line
+
+
+def test_lab_ten_times_too_large_is_refused_by_the_reader(refuse, study, tmp_path):
+    """mm written as cm about the lab's origin puts the face ~16 m up: beyond the readers'
+    ±10 m plausibility limit, refused at once with the units as the likely cause."""
+    take = tmp_path / "in/SE_joy.c3d"
+    write_scaled_take(study / "demo/captures/actor01/SE_joy.c3d", take, 10.0)
+    line = refuse(["stabilise", take, "--marker-map", study / "demo/marker_map.csv"],
+                  "stabilise/actor01/SE_joy.parquet", take, "data", "beyond ±10 m")
+    assert "POINT:UNITS" in line
 
 
 def test_rig_units_wrong(refuse, study, tmp_path):

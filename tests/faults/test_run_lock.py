@@ -15,7 +15,7 @@ import time
 
 import pytest
 from faultkit import copy_study, kill_group, snakemake, start_snakemake, wait_for
-from test_kill import SOLVE_AND_AFTER, _remove, _running
+from test_kill import CORPUS_AND_AFTER, _remove, _running
 
 from lsfcorpus.errors import InputError
 from lsfcorpus.io import runlock
@@ -98,7 +98,10 @@ def test_without_flock_a_dead_holder_is_stale_and_a_live_one_refuses(tmp_path, m
 def test_second_workflow_run_stops_at_once_and_the_first_completes(study, corpus_version,
                                                                    tmp_path):
     work = copy_study(study, tmp_path / "study")
-    _remove(work, SOLVE_AND_AFTER)
+    # Every take's solve and what follows: the first run must still have jobs to start when
+    # the second has parsed the workflow (tens of seconds on a busy machine); a run with
+    # nothing left to do never reaches onstart, where the lock is taken.
+    _remove(work, ["results/solve", "results/animation", *CORPUS_AND_AFTER])
     first = start_snakemake(work)
     try:
         assert wait_for(lambda: _running(first, "solve"), timeout=120, interval=0.01), (

@@ -72,7 +72,7 @@ def _plant(work: Path) -> dict[str, dict]:
         }
     for name, factor in (("big", 10.0), ("small", 0.1)):
         actor = f"units_{name}"
-        write_scaled_take(good, caps / actor / "SE_joy.c3d", factor)
+        write_scaled_take(good, caps / actor / "SE_joy.c3d", factor, centred=True)
         shutil.copy2(good_eaf, caps / actor / "SE_joy.eaf")
         cases[f"units-{name}"] = {
             "actor": actor, "target": f"results/retarget/{actor}/SE_joy.parquet",
@@ -107,11 +107,15 @@ def test_batch_fails_and_changes_nothing_in_results(batch):
     assert proc.returncode != 0
     assert "Error in rule" in proc.stderr + proc.stdout
     changed, removed, added = changes(batch["before"], batch["after"])
+    # The pooled set's temperature is the geometric mean of every leave-one-actor-out set's:
+    # the new actors' sets (complete, their SE takes annotated) legitimately move it.
+    changed.discard("models/pooled/calibration.json")
     assert not changed and not removed, (changed, removed)
     new_actors = {c["actor"] for c in batch["cases"].values()}
     for rel in added:  # only complete outputs of the new actors' stages that succeeded
         assert not any(part.startswith(".") for part in rel.split("/")), rel
-        assert any(f"/{a}/" in f"/{rel}" or rel.endswith(f"/{a}.json") for a in new_actors), rel
+        assert any(f"/{a}/" in f"/{rel}" or f"/loao-{a}/" in f"/{rel}"  # its model set
+                   or rel.endswith((f"/{a}.json", f"/{a}.npz")) for a in new_actors), rel
     for case in batch["cases"].values():
         assert case["target"].removeprefix("results/") not in added, case
 

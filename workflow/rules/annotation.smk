@@ -60,8 +60,12 @@ def train_inputs(wildcards):
 
 
 def actor_norm_inputs(wildcards):
-    """An actor's IE takes and their segmentations (its normalisation needs no labels)."""
+    """An actor's IE takes and their segmentations (its normalisation needs no labels); an
+    actor without IE takes gets one of its solve tables and no segmentation (identity)."""
     takes = takes_of(wildcards.actor, "IE")
+    if not takes:
+        return {"coefficients": [f"results/solve/{t.actor}/{t.take}.parquet"
+                                 for t in takes_of(wildcards.actor)[:1]], "segments": []}
     return {
         "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
         "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],

@@ -46,7 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("actor-norm", help="one actor's coefficient normalisation (IE takes)")
     p.add_argument("--coefficients", nargs="+", required=True, help="the actor's IE solve tables")
-    p.add_argument("--segments", nargs="+", required=True, help="their segmentations, same order")
+    p.add_argument("--segments", nargs="*", default=[],
+                   help="their segmentations, same order; none for an actor without IE takes "
+                        "(then give any of its solve tables: its features are not normalised)")
     p.add_argument("--actor", default=None)
     _normalisation(p)
     p.add_argument("--out", required=True)
@@ -141,7 +143,9 @@ def _training_inputs(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scaler", required=True,
                    help="feature definition of the model set (smoothing, normalisation, scale)")
     p.add_argument("--coefficients", nargs="+", required=True, help="solve tables of IE takes")
-    p.add_argument("--segments", nargs="+", required=True, help="their segmentations, same order")
+    p.add_argument("--segments", nargs="*", default=[],
+                   help="their segmentations, same order; none for an actor without IE takes "
+                        "(then give any of its solve tables: its features are not normalised)")
     p.add_argument("--actor-norm", nargs="*", default=[],
                    help="each take's actor normalisation, same order (when the scaler uses one)")
     p.add_argument("--frame-step", type=int, default=1)
@@ -356,12 +360,17 @@ def cmd_actor_norm(args: argparse.Namespace) -> None:
     from lsfcorpus.annotation.persist import save_model
     from lsfcorpus.io.tables import read_table
 
-    if len(args.coefficients) != len(args.segments):
+    if args.segments and len(args.coefficients) != len(args.segments):
         raise InputError(None, "--segments", f"{len(args.segments)} segmentations for "
                          f"{len(args.coefficients)} coefficient tables", "give one per take")
     Xs, phases = [], []
-    for coef, segp in zip(args.coefficients, args.segments, strict=True):
+    for i, coef in enumerate(args.coefficients):
         X, _ = _coefficients(coef)
+        if not args.segments:  # no IE take: nothing says which frames are neutral or peak
+            Xs.append(X)
+            phases.append(np.full(len(X), None, dtype=object))
+            continue
+        segp = args.segments[i]
         seg, _ = read_table(segp)
         if len(seg) != len(X):
             raise InputError(segp, "frames", f"{len(seg)} rows for {len(X)} coefficient "
@@ -373,9 +382,13 @@ def cmd_actor_norm(args: argparse.Namespace) -> None:
                           actor=args.actor)
     if args.normalise != "none" and (norm.n_neutral == 0 or
                                      (args.normalise == "range" and norm.n_peak == 0)):
-        progress("actor-norm", f"{args.actor}: warning: {norm.n_neutral} neutral and "
-                 f"{norm.n_peak} peak frames in the IE segmentation; the missing statistic "
-                 "is left at its identity (offset 0, scale 1)")
+        if not args.segments:
+            progress("actor-norm", f"{args.actor}: warning: no IE take (no segmentation): "
+                     "this actor's coefficients are not normalised (offset 0, scale 1)")
+        else:
+            progress("actor-norm", f"{args.actor}: warning: {norm.n_neutral} neutral and "
+                     f"{norm.n_peak} peak frames in the IE segmentation; the missing "
+                     "statistic is left at its identity (offset 0, scale 1)")
     save_model(args.out, norm)
     progress("actor-norm", f"{args.actor}: {norm.n_neutral} neutral, {norm.n_peak} peak "
              f"frames, median range {float(np.median(norm.scale)):.3g}")

@@ -71,6 +71,18 @@ def _draw(ax, v: np.ndarray, f: np.ndarray, sign: float, light: np.ndarray) -> N
     ax.add_collection(coll)
 
 
+def _bare_axes(ax, lo: Sequence[float], hi: Sequence[float]) -> None:
+    """Fix a panel to the box ``lo``–``hi`` at equal aspect, without ticks or frame."""
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_autoscale_on(False)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    for spine in ax.spines.values():
+        spine.set_visible(False)
+
+
 def render_modes(
     neutral: np.ndarray,
     faces: np.ndarray,
@@ -143,14 +155,7 @@ def render_modes(
     for k, m in enumerate(modes):
         ax = fig.add_subplot(1, len(modes), k + 1)
         _draw(ax, posed[m], f, sign, light)
-        ax.set_xlim(lo[0] - pad, hi[0] + pad)
-        ax.set_ylim(lo[1] - pad, hi[1] + pad)
-        ax.set_aspect("equal")
-        ax.set_autoscale_on(False)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        for spine in ax.spines.values():
-            spine.set_visible(False)
+        _bare_axes(ax, (lo[0] - pad, lo[1] - pad), (hi[0] + pad, hi[1] + pad))
         ax.set_xlabel(str(captions.get(m, m)), fontsize=8, family="monospace")
     if title:
         fig.suptitle(title, fontsize=10)
@@ -287,14 +292,7 @@ def render_marker_map(
                                                  "shrinkA": 0, "shrinkB": 2},
                         bbox={"boxstyle": "round,pad=0.12", "fc": "white", "ec": "none",
                               "alpha": 0.8})
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_aspect("equal")
-        ax.set_autoscale_on(False)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        for spine in ax.spines.values():
-            spine.set_visible(False)
+        _bare_axes(ax, lo, hi)
         ax.set_title(name, fontsize=9)
     from matplotlib.lines import Line2D
 
