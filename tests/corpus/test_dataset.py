@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
+import pytest
 from corpus_helpers import SHAPES, make_take
 
 from lsfcorpus.corpus.dataset import (
@@ -24,11 +25,11 @@ def test_write_read_contract_and_metadata(tmp_path):
     assert counts == {"a": 50, "b": 50}
     assert sorted(
         p.relative_to(tmp_path).as_posix() for p in (tmp_path / "frames").rglob("*.parquet")
-    ) == ["frames/actor=a/part-0.parquet", "frames/actor=b/part-0.parquet"]
+    ) == ["frames/a.parquet", "frames/b.parquet"]
     df = read_frames(tmp_path / "frames")
     assert list(df.columns) == frame_schema(SHAPES).names
-    file_schema = pq.read_schema(tmp_path / "frames/actor=a/part-0.parquet")
-    assert file_schema.remove_metadata().equals(frame_schema(SHAPES, with_actor=False))
+    file_schema = pq.read_schema(tmp_path / "frames/a.parquet")
+    assert file_schema.remove_metadata().equals(frame_schema(SHAPES))
     assert df["bs_jawOpen"].dtype == np.float32
     assert df.loc[(df.actor == "b") & (df.frame == 3), "label_auto"].isna().all()
     md = read_corpus_meta(tmp_path / "frames")
@@ -56,7 +57,7 @@ def test_rebuild_is_byte_identical(tmp_path):
             SHAPES,
             meta,
         )
-    for rel in ("frames/actor=a/part-0.parquet", "segments.parquet"):
+    for rel in ("frames/a.parquet", "segments.parquet"):
         assert (tmp_path / "one" / rel).read_bytes() == (tmp_path / "two" / rel).read_bytes()
 
 
@@ -73,3 +74,80 @@ def test_quality_flag_marks_every_frame_of_a_flagged_take(tmp_path):
     flags = df.groupby("take")["quality_flag"].agg(lambda s: set(s.fillna("<null>")))
     assert flags.to_dict() == {"IE_joy": {"<null>"}, "SE_joy": {"median_residual_mm"}}
     assert read_corpus_meta(tmp_path / "frames")["quality_flags"] == {"a/SE_joy": "m"}
+
+
+def _two_actor_corpus(root):
+    takes = [make_take("b", "IE_joy"), make_take("a", "SE_joy", seed=1)]
+    meta = corpus_metadata(SHAPES, rig="rig", rates={})
+    write_corpus(root / "frames", root / "segments.parquet", takes, SHAPES, meta)
+    return root
+
+
+def test_labels_are_dictionary_encoded_and_actor_comes_first(tmp_path):
+    import pyarrow as pa
+    import pyarrow.dataset as ds
+
+    root = _two_actor_corpus(tmp_path)
+    frames = pd.read_parquet(root / "frames")  # pandas, no options
+    assert list(frames.columns) == frame_schema(SHAPES).names
+    assert frames.columns[0] == "actor" and sorted(frames.actor.unique()) == ["a", "b"]
+    for col in ("actor", "take_type", "emotion", "label_auto", "label_discriminative",
+                "label_manual"):
+        assert isinstance(frames[col].dtype, pd.CategoricalDtype), col
+    # one dictionary per column for the whole corpus: the per-actor files share it
+    assert list(frames["label_manual"].cat.categories) == ["joy", "neutral"]
+    assert frames["label_auto"].isna().sum() == 2  # frame 3 of each take
+    table = ds.dataset(str(root / "frames"), format="parquet").to_table()  # pyarrow
+    assert pa.types.is_dictionary(table.schema.field("label_auto").type)
+    assert table.schema.names == frame_schema(SHAPES).names
+    seg = pq.read_table(root / "segments.parquet")
+    assert pa.types.is_dictionary(seg.schema.field("label").type)
+    assert pa.types.is_dictionary(seg.schema.field("source").type)
+    # the project's own reader gives plain strings (the stages compare them)
+    assert read_frames(root / "frames")["label_auto"].dtype == object
+
+
+def test_files_carry_the_corpus_version_and_commit(tmp_path, monkeypatch):
+    from lsfcorpus.corpus import manifest
+
+    a = _two_actor_corpus(tmp_path / "a")
+    files = [*sorted((a / "frames").glob("*.parquet")), a / "segments.parquet"]
+    kv = [pq.read_metadata(p).metadata for p in files]
+    versions = {m[b"corpus_version"] for m in kv}
+    assert len(versions) == 1 and len(versions.pop()) == 16
+    assert {m[b"git_commit"] for m in kv} == {(manifest.git_commit() or "unknown").encode()}
+    man = manifest.build_manifest(a, [], {})
+    manifest.write_manifest(a, man)
+    assert man["corpus_version"] == read_corpus_meta(a / "frames")["corpus_version"]
+    assert manifest.verify(a, root=tmp_path) == []
+
+    monkeypatch.setattr(manifest, "git_commit", lambda: None)  # not a git checkout
+    b = _two_actor_corpus(tmp_path / "b")
+    assert read_corpus_meta(b / "segments.parquet")["git_commit"] == "unknown"
+    # the version names the content, not the build: another commit, the same version
+    assert read_corpus_meta(b / "frames")["corpus_version"] == man["corpus_version"]
+    c = tmp_path / "c"
+    write_corpus(c / "frames", c / "segments.parquet", [make_take("a", "SE_joy", seed=2)],
+                 SHAPES, corpus_metadata(SHAPES, rig="rig", rates={}))
+    assert read_corpus_meta(c / "frames")["corpus_version"] != man["corpus_version"]
+
+
+def test_polars_and_duckdb_read_it_without_options(tmp_path):
+    root = _two_actor_corpus(tmp_path)
+    n = len(pd.read_parquet(root / "frames"))
+    try:
+        import polars as pl
+    except ImportError:
+        pl = None
+    try:
+        import duckdb
+    except ImportError:
+        duckdb = None
+    if pl is None and duckdb is None:
+        pytest.skip("neither polars nor duckdb is installed")
+    if pl is not None:
+        df = pl.read_parquet(str(root / "frames" / "*.parquet"))
+        assert df.columns[0] == "actor" and df.height == n
+    if duckdb is not None:
+        rel = duckdb.sql(f"select * from '{root / 'frames' / '*.parquet'}'")
+        assert rel.columns[0] == "actor" and len(rel.fetchall()) == n

@@ -32,7 +32,7 @@ def test_same_content_same_version_and_verify(tmp_path, capsys):
     b = _corpus(tmp_path / "b" / "corpus", [make_take("x", "IE_joy")])
     assert a["corpus_version"] == b["corpus_version"]
     assert {e["path"] for e in a["outputs"]} == {
-        "frames/actor=x/part-0.parquet",
+        "frames/x.parquet",
         "segments.parquet",
     }
     assert a["config"] == {"seed": 1} and a["lsfcorpus_version"]
@@ -46,6 +46,7 @@ def test_verify_catches_a_modified_file(tmp_path):
     _corpus(corpus, [make_take("x", "IE_joy")])
     seg = corpus / "segments.parquet"
     df = pd.read_parquet(seg)
+    df["label"] = df["label"].astype(object)  # a category: plain strings to add one
     df.loc[0, "label"] = "anger"
     df.to_parquet(seg)
     problems = verify(corpus, root=tmp_path)

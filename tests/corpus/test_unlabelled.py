@@ -46,8 +46,7 @@ def test_synthesis_only_corpus_has_every_column_and_null_labels(results, capsys)
     assert _corpus(results, "--annotation-skipped", WHY) == 0
     assert f"not labelled: annotation skipped: {WHY}" in capsys.readouterr().err
     frames = pd.read_parquet(results / "corpus/frames")
-    expected = [f.name for f in frame_schema(SHAPES, with_actor=False)]
-    assert [c for c in frames.columns if c != "actor"] == expected
+    assert list(frames.columns) == frame_schema(SHAPES).names
     assert len(frames) == 70
     for col in ("label_auto", "label_confidence", "label_discriminative",
                 "confidence_discriminative", "label_manual"):

@@ -1,18 +1,33 @@
-"""The corpus as Parquet: one row per frame (partitioned by actor) and one row per segment.
+"""The corpus as Parquet: one row per frame (one file per actor) and one row per segment.
 
 Column contract of ``results/corpus/frames/`` (schema version :data:`SCHEMA_VERSION`):
 ``actor, take, take_type, emotion, frame, time_s, bs_<shape>... (float32), marker_rmse_mm,
 valid, quality_flag, label_auto, label_confidence, label_discriminative,
-confidence_discriminative, label_manual``. ``actor`` is the hive partition key
-(``actor=<name>/part-0.parquet``). Labels are the config's emotions plus ``neutral``; null
+confidence_discriminative, label_manual``, in that order, one file per actor
+(``frames/<actor>.parquet``). Labels are the config's emotions plus ``neutral``; null
 where unknown (no manual annotation, or a frame the solver flagged invalid).
 ``quality_flag`` is null for a take that passed the quality gates, else the names of the
 gates it failed joined by ``;`` (kept only with ``quality_gates.on_fail: flag``).
+
+The label columns (:data:`LABEL_COLUMNS`: ``actor``, ``take_type``, ``emotion``, the three
+``label_*``; ``label`` and ``source`` of the segments) are dictionary-encoded (Arrow
+``dictionary<int32, string>``, pandas ``category``); every file of one build shares one
+dictionary per column (the sorted values of the whole corpus), so the per-actor files
+concatenate as one categorical.
+
+Every file's key-value metadata holds ``lsfcorpus`` (JSON: schema version, rig, shapes,
+rates, units), ``corpus_version`` and ``git_commit`` (of the lsfcorpus source, ``unknown``
+outside a git checkout). The corpus version is the manifest's
+(:func:`lsfcorpus.corpus.manifest.content_version`) over the files as written **without**
+those two keys, so it names the content and not the build: the same inputs give the same
+version, and a file can carry the version of the corpus it belongs to.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,28 +40,35 @@ import pyarrow.parquet as pq
 from lsfcorpus.io.annotations import frames_to_segments
 from lsfcorpus.io.atomic import atomic_path
 
-SCHEMA_VERSION = "1.2"
+SCHEMA_VERSION = "1.3"
 META_KEY = b"lsfcorpus"
+VERSION_KEY = b"corpus_version"
+COMMIT_KEY = b"git_commit"
+#: Dictionary-encoded columns of the frame and segment tables.
+LABEL_COLUMNS = ("actor", "take_type", "emotion", "label_auto", "label_discriminative",
+                 "label_manual", "label", "source")
+_LABEL = pa.dictionary(pa.int32(), pa.string())
 SEGMENT_SCHEMA = pa.schema(
     [
-        ("actor", pa.string()),
+        ("actor", _LABEL),
         ("take", pa.string()),
         ("start_s", pa.float64()),
         ("end_s", pa.float64()),
-        ("label", pa.string()),
-        ("source", pa.string()),
+        ("label", _LABEL),
+        ("source", _LABEL),
         ("confidence_mean", pa.float64()),
     ]
 )
 
 
 def frame_schema(shapes: Sequence[str], with_actor: bool = True) -> pa.Schema:
-    """The declared Arrow schema of the frame corpus for a rig's shape list."""
-    fields = [("actor", pa.string())] if with_actor else []
+    """The declared Arrow schema of the frame corpus for a rig's shape list (label columns
+    dictionary-encoded)."""
+    fields = [("actor", _LABEL)] if with_actor else []
     fields += [
         ("take", pa.string()),
-        ("take_type", pa.string()),
-        ("emotion", pa.string()),
+        ("take_type", _LABEL),
+        ("emotion", _LABEL),
         ("frame", pa.int64()),
         ("time_s", pa.float64()),
     ]
@@ -55,11 +77,11 @@ def frame_schema(shapes: Sequence[str], with_actor: bool = True) -> pa.Schema:
         ("marker_rmse_mm", pa.float64()),
         ("valid", pa.bool_()),
         ("quality_flag", pa.string()),
-        ("label_auto", pa.string()),
+        ("label_auto", _LABEL),
         ("label_confidence", pa.float64()),
-        ("label_discriminative", pa.string()),
+        ("label_discriminative", _LABEL),
         ("confidence_discriminative", pa.float64()),
-        ("label_manual", pa.string()),
+        ("label_manual", _LABEL),
     ]
     return pa.schema(fields)
 
@@ -154,8 +176,38 @@ def corpus_metadata(shapes: Sequence[str], rig: str, rates: dict[str, float], **
     }
 
 
-def _with_meta(schema: pa.Schema, meta: dict) -> pa.Schema:
-    return schema.with_metadata({META_KEY: json.dumps(meta, sort_keys=True).encode()})
+def _with_meta(schema: pa.Schema, meta: dict, provenance: dict[bytes, bytes] | None = None
+               ) -> pa.Schema:
+    md = {META_KEY: json.dumps(meta, sort_keys=True).encode()}
+    return schema.with_metadata(md | (provenance or {}))
+
+
+def _categorical(df: pd.DataFrame, vocab: dict[str, list[str]]) -> pd.DataFrame:
+    """The label columns of ``df`` as categoricals over the corpus-wide vocabularies."""
+    out = df.copy()
+    for col, cats in vocab.items():
+        if col in out.columns:
+            out[col] = pd.Categorical(out[col].astype(object).where(out[col].notna(), None),
+                                      categories=cats)
+    return out
+
+
+def _vocab(frames: Sequence[pd.DataFrame], columns: Iterable[str]) -> dict[str, list[str]]:
+    """Sorted distinct non-null values per label column over all tables."""
+    vocab = {}
+    for col in columns:
+        values: set[str] = set()
+        for df in frames:
+            if col in df.columns:
+                values.update(str(v) for v in df[col].dropna().unique())
+        vocab[col] = sorted(values)
+    return vocab
+
+
+def _parquet_bytes(table: pa.Table) -> bytes:
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="zstd")
+    return sink.getvalue().to_pybytes()
 
 
 def write_corpus(
@@ -164,56 +216,113 @@ def write_corpus(
     takes: Iterable[TakeFrames],
     shapes: Sequence[str],
     meta: dict,
+    *,
+    git_commit: str | None = None,
 ) -> dict[str, int]:
     """Write the frame dataset (one file per actor) and the segments table, atomically.
 
     Files are written deterministically (fixed names, sorted rows, no timestamps) so that two
-    builds from the same inputs are byte-identical. Returns row counts per actor.
+    builds from the same inputs and source are byte-identical. Each file carries the corpus
+    version and ``git_commit`` (default: the lsfcorpus source's, ``unknown`` outside git) in
+    its key-value metadata (module docstring). Returns row counts per actor.
     """
+    from lsfcorpus.corpus.manifest import content_version
+    from lsfcorpus.corpus.manifest import git_commit as source_commit
+
     takes = sorted(takes, key=lambda t: (t.actor, t.take))
-    schema = _with_meta(frame_schema(shapes, with_actor=False), meta)
-    counts: dict[str, int] = {}
-    seg_tables = []
-    with atomic_path(frames_dir, suffix="") as tmp:
-        tmp.mkdir(parents=True)
-        for actor in sorted({t.actor for t in takes}):
-            tables = [take_frame_table(t, shapes) for t in takes if t.actor == actor]
-            df = pd.concat(tables, ignore_index=True).drop(columns="actor")
-            table = pa.Table.from_pandas(df, schema=schema, preserve_index=False)
-            part = tmp / f"actor={actor}"
-            part.mkdir()
-            pq.write_table(table, part / "part-0.parquet", compression="zstd")
-            counts[actor] = len(df)
-        seg_tables = [take_segments(t) for t in takes]
+    frames_dir, segments_path = Path(frames_dir), Path(segments_path)
+    schema = frame_schema(shapes)
+    per_actor = {
+        actor: pd.concat([take_frame_table(t, shapes) for t in takes if t.actor == actor],
+                         ignore_index=True)
+        for actor in sorted({t.actor for t in takes})
+    }
+    seg_tables = [take_segments(t) for t in takes]
     seg = (
         pd.concat(seg_tables, ignore_index=True)
         if seg_tables
-        else pd.DataFrame(columns=SEGMENT_SCHEMA.names)
+        else pd.DataFrame({c: pd.Series(dtype=object) for c in SEGMENT_SCHEMA.names})
     )
     seg = seg.sort_values(["actor", "take", "source", "start_s"], kind="stable")
-    table = pa.Table.from_pandas(seg, schema=_with_meta(SEGMENT_SCHEMA, meta), preserve_index=False)
+    vocab = _vocab([*per_actor.values(), seg], LABEL_COLUMNS)
+
+    def tables(provenance: dict[bytes, bytes] | None) -> dict[Path, pa.Table]:
+        out = {
+            frames_dir / f"{actor}.parquet": pa.Table.from_pandas(
+                _categorical(df, vocab), schema=_with_meta(schema, meta, provenance),
+                preserve_index=False)
+            for actor, df in per_actor.items()
+        }
+        out[segments_path] = pa.Table.from_pandas(
+            _categorical(seg, vocab), schema=_with_meta(SEGMENT_SCHEMA, meta, provenance),
+            preserve_index=False)
+        return out
+
+    root = Path(os.path.commonpath([frames_dir.resolve(), segments_path.resolve().parent]))
+    version = content_version(
+        {"path": p.resolve().relative_to(root).as_posix(),
+         "sha256": hashlib.sha256(_parquet_bytes(t)).hexdigest()}
+        for p, t in tables(None).items())
+    commit = git_commit or source_commit() or "unknown"
+    final = tables({VERSION_KEY: version.encode(), COMMIT_KEY: commit.encode()})
+    with atomic_path(frames_dir, suffix="") as tmp:
+        tmp.mkdir(parents=True)
+        for path, table in final.items():
+            if path.parent == frames_dir:
+                pq.write_table(table, tmp / path.name, compression="zstd")
     with atomic_path(segments_path) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
-    return counts
+        pq.write_table(final[segments_path], tmp, compression="zstd")
+    return {actor: len(df) for actor, df in per_actor.items()}
 
 
 def read_frames(frames_dir: str | Path, columns: list[str] | None = None) -> pd.DataFrame:
-    """Read the frame corpus back as one DataFrame (``actor`` as a string column)."""
+    """Read the frame corpus back as one DataFrame, labels as plain strings (``object``), for
+    the stages that compare them; a corpus written as ``actor=<name>/`` folders reads too."""
     import pyarrow.dataset as ds
 
-    dataset = ds.dataset(str(frames_dir), format="parquet", partitioning="hive")
+    path = str(frames_dir)
+    dataset = ds.dataset(path, format="parquet")
+    if "actor" not in dataset.schema.names:  # hive layout of schema 1.2
+        dataset = ds.dataset(path, format="parquet", partitioning="hive")
     df = dataset.to_table(columns=columns).to_pandas()
+    for col in df.columns:
+        if isinstance(df[col].dtype, pd.CategoricalDtype) or col == "actor":
+            df[col] = df[col].astype(object).where(df[col].notna(), None)
+            if col == "actor":
+                df[col] = df[col].astype(str)
     if "actor" in df.columns:
-        df["actor"] = df["actor"].astype(str)
         df = df[["actor", *[c for c in df.columns if c != "actor"]]]
     sort = [c for c in ("actor", "take", "frame") if c in df.columns]
     return df.sort_values(sort, kind="stable").reset_index(drop=True) if sort else df
 
 
 def read_corpus_meta(path: str | Path) -> dict:
-    """The metadata blob of a corpus Parquet file (or of the first file of a dataset folder)."""
+    """The metadata of a corpus Parquet file (or of the first file of a dataset folder): the
+    ``lsfcorpus`` blob plus ``corpus_version`` and ``git_commit`` when the file has them."""
     path = Path(path)
     if path.is_dir():
         path = sorted(path.rglob("*.parquet"))[0]
     md = pq.read_schema(path).metadata or {}
-    return json.loads(md.get(META_KEY, b"{}"))
+    out = json.loads(md.get(META_KEY, b"{}"))
+    for key in (VERSION_KEY, COMMIT_KEY):
+        if key in md:
+            out[key.decode()] = md[key].decode()
+    return out
+
+
+def embedded_version(paths: Iterable[str | Path]) -> str | None:
+    """The corpus version the Parquet files among ``paths`` carry; None when none carries
+    one; ``ValueError`` when they disagree (files of two builds mixed)."""
+    found = {}
+    for p in paths:
+        if str(p).endswith(".parquet"):
+            try:
+                md = pq.read_schema(p).metadata or {}
+            except (pa.ArrowInvalid, OSError):  # a damaged file: its hash check reports it
+                continue
+            if VERSION_KEY in md:
+                found[str(p)] = md[VERSION_KEY].decode()
+    versions = sorted(set(found.values()))
+    if len(versions) > 1:
+        raise ValueError(f"files of different corpus versions {versions}")
+    return versions[0] if versions else None

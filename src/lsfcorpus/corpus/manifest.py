@@ -2,7 +2,10 @@
 
 The corpus version is the sha256 of the sorted ``(relative path, sha256)`` list of the corpus
 content files (the frame dataset and the segments table), so two clean rebuilds from the same
-inputs give the same version, and any change of content gives another.
+inputs give the same version, and any change of content gives another. The corpus stage
+computes it over its files as written without their provenance keys and stores it in each
+file (:mod:`lsfcorpus.corpus.dataset`); the manifest takes that version, and ``verify``
+checks that every file carries it (the files' own hashes are checked as before).
 """
 
 from __future__ import annotations
@@ -62,6 +65,19 @@ def content_version(entries: Iterable[dict[str, Any]]) -> str:
     return h.hexdigest()[:16]
 
 
+def _files_version(corpus: Path, entries: list[dict[str, Any]]) -> str:
+    """The version the corpus files carry (:mod:`lsfcorpus.corpus.dataset`), else (files
+    written before they carried one) :func:`content_version` of the entries."""
+    from lsfcorpus.corpus.dataset import embedded_version
+
+    paths = [corpus / e["path"] for e in entries if (corpus / e["path"]).is_file()]
+    try:
+        version = embedded_version(paths)
+    except ValueError as exc:
+        raise InputError(corpus, "corpus_version", str(exc), "rebuild the corpus") from None
+    return version or content_version(entries)
+
+
 def git_commit(where: Path | None = None) -> str | None:
     """The git commit of the lsfcorpus source (``+dirty`` if modified), when it is a checkout."""
     where = where or Path(__file__).resolve().parent
@@ -100,7 +116,7 @@ def build_manifest(
     others = [file_entry(Path(p), root) for p in sorted({str(p) for p in extra_outputs})]
     ins = [file_entry(Path(p), root) for p in sorted({str(p) for p in inputs})]
     out = {
-        "corpus_version": content_version(outputs),
+        "corpus_version": _files_version(corpus, outputs),
         "lsfcorpus_version": __version__,
         "git_commit": git_commit(),
         "config": config,
@@ -195,8 +211,13 @@ def verify(corpus: str | Path, root: str | Path = ".") -> list[str]:
         rel = p.relative_to(corpus).as_posix()
         if rel not in listed:
             problems.append(f"outputs: not in manifest {rel}")
-    if content_version(man.get("outputs", [])) != man.get("corpus_version"):
-        problems.append("corpus_version does not match the listed outputs")
+    try:
+        version = _files_version(corpus, man.get("outputs", []))
+    except InputError as exc:
+        problems.append(f"outputs: {exc.problem}")
+    else:
+        if version != man.get("corpus_version"):
+            problems.append("corpus_version does not match the listed outputs")
     return problems
 
 
