@@ -95,6 +95,8 @@ def test_facial_sing_map_check_and_one_take_synthesis(shared_dir, tmp_path):
     assert X.shape == (3000, 53) and df["valid"].all() and np.isfinite(X).all()
     assert np.median(df["marker_rmse_mm"]) < 5.0
     assert meta["chain"]["rigid_dropped"] == ["root-5", "root-6"]
-    assert len(pd.read_csv(out / "Facial-Sing.arkit.csv")) == 3000
+    arkit = pd.read_csv(out / "Facial-Sing.arkit.csv")  # 60 fps over the take
+    assert len(arkit) == int(np.floor(df["time_s"].iloc[-1] * 60 + 1e-6)) + 1
+    assert arkit.shape[1] == 63
     assert (out / "Facial-Sing.glb").stat().st_size > 1_000_000
     assert (out / "Facial-Sing.contact.png").read_bytes()[:4] == b"\x89PNG"

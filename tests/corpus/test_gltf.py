@@ -7,7 +7,6 @@ import struct
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pygltflib
 import pytest
 
@@ -169,6 +168,74 @@ def test_tiny_mesh_values_round_trip(tmp_path):
     assert js["nodes"][0]["name"] == "pyramid" and js["animations"][0]["name"] == "pyramid"
 
 
+def test_morph_targets_carry_normal_deltas_and_a_material(tmp_path):
+    from lsfcorpus.corpus.gltf import SKIN_RGBA, vertex_normals
+
+    v, f, d, names, w = _tiny()
+    write_glb(tmp_path / "n.glb", v, f, d, names, w, 50.0)
+    js, blob = _glb(tmp_path / "n.glb")
+    prim = js["meshes"][0]["primitives"][0]
+    base = _accessor(js, blob, prim["attributes"]["NORMAL"])
+    for j, tgt in enumerate(prim["targets"]):
+        dn = _accessor(js, blob, tgt["NORMAL"])
+        # the deformed shape's normals (neutral + delta) minus the neutral's, as glTF adds them
+        np.testing.assert_allclose(base + dn, vertex_normals(v + d[j], f), atol=1e-6)
+        np.testing.assert_allclose(np.linalg.norm(base + dn, axis=1), 1.0, atol=1e-6)
+    apex = _accessor(js, blob, prim["targets"][0]["NORMAL"])
+    assert np.abs(apex[[0, 1, 2, 3, 4]]).max() > 0.01  # raising the apex tilts the sides
+    assert (_accessor(js, blob, prim["targets"][2]["NORMAL"]) == 0).all()  # "nothing"
+    (mat,) = js["materials"]
+    assert prim["material"] == 0
+    pbr = mat["pbrMetallicRoughness"]
+    assert pbr["baseColorFactor"] == list(SKIN_RGBA) and pbr["metallicFactor"] == 0.0
+
+
+def _validator() -> tuple[list[str], dict] | None:
+    """``node`` with the Khronos glTF validator (npm ``gltf-validator``), or None."""
+    import os
+    import shutil
+    import subprocess
+
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        return None
+    root = subprocess.run([npm, "root", "-g"], capture_output=True, text=True).stdout.strip()
+    env = dict(os.environ, NODE_PATH=root)
+    probe = subprocess.run([node, "-e", "require('gltf-validator')"], env=env,
+                           capture_output=True)
+    return ([node, "-e", _VALIDATE_JS], env) if probe.returncode == 0 else None
+
+
+_VALIDATE_JS = """
+const v = require('gltf-validator');
+const data = new Uint8Array(require('fs').readFileSync(process.argv[1]));
+v.validateBytes(data, {maxIssues: 0}).then(r => console.log(JSON.stringify(r.issues)))
+  .catch(e => { console.error(String(e)); process.exit(3); });
+"""
+
+
+@pytest.mark.skipif(_validator() is None, reason="needs node and npm's gltf-validator")
+def test_khronos_validator_reports_no_issue(tmp_path):
+    import subprocess
+
+    cmd, env = _validator()
+    neutral, faces, deltas = build_demo_rig()
+    names = list(deltas)
+    d = np.stack([deltas[k] for k in names]) * 10.0
+    w = np.random.default_rng(2).random((40, len(names)))
+    paths = [tmp_path / "demo.glb", tmp_path / "tiny.glb"]
+    write_glb(paths[0], neutral * 10.0, faces, d, names, w, 200.0)
+    v, f, dt, nt, wt = _tiny()
+    write_glb(paths[1], v, f, dt, nt, wt, 50.0)
+    for path in paths:
+        proc = subprocess.run([*cmd, str(path)], env=env, capture_output=True, text=True,
+                              timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        issues = json.loads(proc.stdout)
+        assert (issues["numErrors"], issues["numWarnings"], issues["numInfos"],
+                issues["numHints"]) == (0, 0, 0, 0), issues["messages"]
+
+
 def test_hold_last_valid():
     w = np.array([[np.nan, 1.0], [0.2, 0.3], [np.inf, 0.0], [np.nan, np.nan], [0.4, 0.5]])
     filled, n_bad = hold_last_valid(w)
@@ -274,42 +341,141 @@ def test_live_link_names():
     assert len(ARKIT_SHAPES) == len(set(ARKIT_SHAPES)) == 52
 
 
-def test_csv_layout_and_values(tmp_path):
-    names = ["mouthSmile_L", "browDown_L", "jawOpen", "browInnerUp_L", "browInnerUp_R", "smirk"]
-    w = np.array([[0.1, 0.2, 0.3, 0.4, 0.6, 0.9],
-                  [np.nan, 0.0, 0.0, 0.0, 0.0, 0.0],
-                  [0.123456789, 1.0, -0.0000001, 0.2, 0.4, 0.5]])
-    time_s = np.array([0.0, 1.005, 3661.5])
-    header = write_arkit_csv(tmp_path / "take.csv", time_s, w, names, 200.0)
-    assert header == ["Timecode", "BlendShapeCount", "JawOpen", "MouthSmileLeft",
-                      "BrowDownLeft", "BrowInnerUp", "smirk"]
-    text = (tmp_path / "take.csv").read_text()
-    assert text.splitlines()[0] == ",".join(header)
-    df = pd.read_csv(tmp_path / "take.csv", dtype={"Timecode": str})
-    assert len(df) == 3
-    assert df["Timecode"].tolist() == ["00:00:00:000.000", "00:00:01:001.000",
-                                       "01:01:01:100.000"]
-    assert (df["BlendShapeCount"] == 5).all()
-    np.testing.assert_allclose(df["MouthSmileLeft"], [0.1, 0.1, 0.123457])  # NaN frame held
-    np.testing.assert_allclose(df["BrowInnerUp"], [0.5, 0.5, 0.3])  # mean of both sides
-    np.testing.assert_allclose(df["smirk"], [0.9, 0.9, 0.5])
-    assert "-0.000000" not in text
+# A reader written from the Live Link Face format: Timecode HH:MM:SS:FF.mmm with FF the
+# frame at 60 fps and mmm thousandths of a frame (read as Unreal's importer does: seconds +
+# frame / 60), BlendShapeCount, then the 61 values by position.
+LLF_HEADER = (
+    "Timecode,BlendShapeCount,EyeBlinkLeft,EyeLookDownLeft,EyeLookInLeft,EyeLookOutLeft,"
+    "EyeLookUpLeft,EyeSquintLeft,EyeWideLeft,EyeBlinkRight,EyeLookDownRight,EyeLookInRight,"
+    "EyeLookOutRight,EyeLookUpRight,EyeSquintRight,EyeWideRight,JawForward,JawRight,JawLeft,"
+    "JawOpen,MouthClose,MouthFunnel,MouthPucker,MouthRight,MouthLeft,MouthSmileLeft,"
+    "MouthSmileRight,MouthFrownLeft,MouthFrownRight,MouthDimpleLeft,MouthDimpleRight,"
+    "MouthStretchLeft,MouthStretchRight,MouthRollLower,MouthRollUpper,MouthShrugLower,"
+    "MouthShrugUpper,MouthPressLeft,MouthPressRight,MouthLowerDownLeft,MouthLowerDownRight,"
+    "MouthUpperUpLeft,MouthUpperUpRight,BrowDownLeft,BrowDownRight,BrowInnerUp,BrowOuterUpLeft,"
+    "BrowOuterUpRight,CheekPuff,CheekSquintLeft,CheekSquintRight,NoseSneerLeft,NoseSneerRight,"
+    "TongueOut,HeadYaw,HeadPitch,HeadRoll,LeftEyeYaw,LeftEyePitch,LeftEyeRoll,RightEyeYaw,"
+    "RightEyePitch,RightEyeRoll"
+).split(",")
 
 
-def test_csv_timecode_subframes_and_two_digit_frames(tmp_path):
-    write_arkit_csv(tmp_path / "t.csv", np.array([0.5, 0.51, 59.99]), np.zeros((3, 1)),
-                    ["jawOpen"], 30.0)
-    df = pd.read_csv(tmp_path / "t.csv", dtype={"Timecode": str})
-    # 0.51 s at 30 Hz is frame 15.3 of second 0; 59.99 s is frame 29.7 of second 59
-    assert df["Timecode"].tolist() == ["00:00:00:15.000", "00:00:00:15.300", "00:00:59:29.700"]
+def _read_live_link(path: Path) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """(header, seconds, BlendShapeCount, values (rows, 61)) of a Live Link Face CSV."""
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    seconds, counts, values = [], [], []
+    for line in lines[1:]:
+        cells = line.split(",")
+        assert len(cells) == 63, f"{len(cells)} cells"
+        hh, mm, ss, frame = cells[0].split(":")
+        ff, sub = frame.split(".")
+        assert len(hh) == len(mm) == len(ss) == len(ff) == 2 and len(sub) == 3
+        assert int(mm) < 60 and int(ss) < 60 and int(ff) < 60
+        seconds.append(int(hh) * 3600 + int(mm) * 60 + int(ss) + (int(ff) + int(sub) / 1000) / 60)
+        counts.append(int(cells[1]))
+        values.append([float(c) for c in cells[2:]])
+    return header, np.array(seconds), np.array(counts), np.array(values)
+
+
+def test_csv_is_the_apps_layout_at_60_fps(tmp_path):
+    _, _, deltas = build_demo_rig()
+    names = list(deltas)
+    rate, n = 200.0, 3341  # the take lasts 16.7 s: 200 Hz frame numbers made it 18.3 s
+    rng = np.random.default_rng(4)
+    w = rng.random((n, len(names))) * 1.4 - 0.2  # the solve can leave [0, 1] a little
+    w[100:120] = np.nan
+    time_s = np.arange(n) / rate
+    info = write_arkit_csv(tmp_path / "take.csv", time_s, w, names, rate)
+    header, sec, count, val = _read_live_link(tmp_path / "take.csv")
+    assert header == info["header"] == LLF_HEADER and len(header) == 63
+    assert (count == 61).all() and val.shape[1] == 61
+    np.testing.assert_allclose(np.diff(sec), 1 / 60, atol=1e-9)  # monotonic, exactly 60 fps
+    assert sec[0] == 0.0 and abs(sec[-1] - time_s[-1]) < 1 / 60
+    shapes = val[:, :52]
+    assert shapes.min() >= 0.0 and shapes.max() <= 1.0
+    assert info["missing"] == [c for c in LLF_HEADER[2:54] if c.startswith("EyeLook")] + [
+        "TongueOut"]
+    missing = [LLF_HEADER.index(c) - 2 for c in info["missing"]]
+    assert (shapes[:, missing] == 0).all() and info["unmapped"] == []
+    assert (val[:, 52:] == 0).all()  # no head given, no eyeLook shapes: rotations 0
+    # resampled linearly from 200 Hz: row k is at k / 60 s
+    jaw = np.clip(hold_last_valid(w)[0][:, names.index("jawOpen")], 0, 1)
+    k = 7  # 7 / 60 s = frame 23.33 at 200 Hz
+    want = jaw[23] + (jaw[24] - jaw[23]) * (k / 60 * rate - 23)
+    assert abs(val[k, LLF_HEADER.index("JawOpen") - 2] - np.clip(want, 0, 1)) < 2e-6
+
+
+def test_csv_split_shapes_take_the_max_and_extra_shapes_are_left_out(tmp_path):
+    names = ["mouthSmile_L", "browInnerUp_L", "browInnerUp_R", "cheekPuff_R", "smirk"]
+    w = np.array([[0.1, 0.8, 0.2, 0.3, 0.9], [0.2, 0.0, 0.6, 0.4, 0.9]])
+    info = write_arkit_csv(tmp_path / "t.csv", [0.0, 1 / 60], w, names, 60.0)
+    assert info["unmapped"] == ["smirk"] and "MouthSmileRight" in info["missing"]
+    _, _, _, val = _read_live_link(tmp_path / "t.csv")
+    col = {c: val[:, i] for i, c in enumerate(LLF_HEADER[2:])}
+    np.testing.assert_allclose(col["BrowInnerUp"], [0.8, 0.6])  # max of the two sides
+    np.testing.assert_allclose(col["CheekPuff"], [0.3, 0.4])  # one side only: that side
+    np.testing.assert_allclose(col["MouthSmileLeft"], [0.1, 0.2])
+    assert dict(arkit_columns(names))["BrowInnerUp"] == [1, 2]
+
+
+def test_csv_eye_rotations_from_the_eyelook_shapes(tmp_path):
+    names = ["eyeLookOut_L", "eyeLookIn_L", "eyeLookDown_L", "eyeLookIn_R", "eyeLookUp_R"]
+    w = np.array([[1.0, 0.0, 0.5, 1.0, 0.25]])
+    write_arkit_csv(tmp_path / "e.csv", [0.0], w, names, 60.0)
+    _, _, _, val = _read_live_link(tmp_path / "e.csv")
+    col = {c: val[0, i] for i, c in enumerate(LLF_HEADER[2:])}
+    a = np.radians(30)
+    # both eyes look towards the face's left (+yaw); the left eye also looks down (+pitch)
+    assert col["LeftEyeYaw"] == pytest.approx(a, abs=1e-6)
+    assert col["RightEyeYaw"] == pytest.approx(a, abs=1e-6)
+    assert col["LeftEyePitch"] == pytest.approx(0.5 * a, abs=1e-6)
+    assert col["RightEyePitch"] == pytest.approx(-0.25 * a, abs=1e-6)
+    assert col["LeftEyeRoll"] == col["RightEyeRoll"] == 0.0
+
+
+def test_head_angles_in_the_rig_axes():
+    from scipy.spatial.transform import Rotation
+
+    from lsfcorpus.corpus.gltf import head_angles
+
+    # known yaw/pitch/roll in rig axes, as pairs of opposite poses so the mean is the zero
+    base = np.array([[0.3, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 0.1], [0.1, -0.1, 0.05]])
+    ang = np.vstack([base, -base])
+    G = Rotation.from_euler("YXZ", ang)  # Ry(yaw) Rx(pitch) Rz(roll)
+    C = Rotation.from_euler("xyz", [20, -70, 130], degrees=True)  # head frame -> rig axes
+    H = Rotation.from_euler("zyx", [10, 50, -30], degrees=True) * C.inv() * G * C  # in the lab
+    R = H.inv()  # the stabilising rotation: lab -> head frame
+    q = R.as_quat()
+    q[2] = np.nan  # a failed fit
+    out = head_angles(q, C.as_matrix())
+    assert np.isnan(out[2]).all()
+    ok = np.arange(len(ang)) != 2
+    # the mean moves slightly without frame 2; the angles of the other frames stay close
+    np.testing.assert_allclose(out[ok], ang[ok], atol=0.03)
+    full = head_angles(R.as_quat(), C.as_matrix())
+    np.testing.assert_allclose(full, ang, atol=2e-3)
+    # yaw > 0 turns the face's front (+Z) towards its left (+X)
+    front = G[0].apply([0.0, 0.0, 1.0])
+    assert front[0] > 0 and full[0, 0] > 0
+
+
+def test_csv_head_columns_resampled(tmp_path):
+    head = np.column_stack([np.linspace(0, 0.5, 11), np.zeros(11), np.full(11, -0.1)])
+    head[4] = np.nan  # held from frame 3
+    write_arkit_csv(tmp_path / "h.csv", np.arange(11) / 30.0, np.zeros((11, 1)), ["jawOpen"],
+                    30.0, head=head)
+    _, sec, _, val = _read_live_link(tmp_path / "h.csv")
+    assert len(sec) == 21
+    yaw = val[:, LLF_HEADER.index("HeadYaw") - 2]
+    assert yaw[2] == pytest.approx(0.05) and yaw[3] == pytest.approx(0.075)
+    assert yaw[8] == pytest.approx(0.15) and yaw[-1] == pytest.approx(0.5)  # frame 4 held
+    assert (val[:, LLF_HEADER.index("HeadRoll") - 2] == -0.1).all()
 
 
 def test_csv_demo_rig_names_all_map():
     _, _, deltas = build_demo_rig()
     cols = arkit_columns(list(deltas))
-    live = {a[0].upper() + a[1:] for a in ARKIT_SHAPES}
-    assert all(c in live for c, _ in cols)
-    assert len(cols) == 45 - 2  # browInnerUp and cheekPuff pairs become one column each
+    assert [c for c, _ in cols] == LLF_HEADER[2:54]
     assert sorted(i for _, idx in cols for i in idx) == list(range(45))
 
 
@@ -321,4 +487,6 @@ def test_csv_rejects_collisions_and_bad_times(tmp_path):
         write_arkit_csv(tmp_path / "x.csv", [-1.0], np.zeros((1, 1)), ["jawOpen"], 30.0)
     with pytest.raises(ValueError, match=r"time_s must be \(1,\)"):
         write_arkit_csv(tmp_path / "x.csv", [0.0, 1.0], np.zeros((1, 1)), ["jawOpen"], 30.0)
+    with pytest.raises(ValueError, match="increase"):
+        write_arkit_csv(tmp_path / "x.csv", [1.0, 1.0], np.zeros((2, 1)), ["jawOpen"], 30.0)
     assert not list(tmp_path.iterdir())

@@ -89,7 +89,12 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
     assert len(glb.meshes[0].primitives[0].targets) == len(meta["shapes"])
     assert glb.accessors[glb.animations[0].samplers[0].input].count == n
     arkit = pd.read_csv(out / "SE_joy.arkit.csv")
-    assert len(arkit) == n and arkit.columns[:2].tolist() == ["Timecode", "BlendShapeCount"]
+    # Live Link Face layout: 60 fps over the take's duration, 61 values, head from the fit
+    assert len(arkit) == int(np.floor(df["time_s"].iloc[-1] * 60 + 1e-6)) + 1
+    assert arkit.columns[:2].tolist() == ["Timecode", "BlendShapeCount"]
+    assert arkit.shape[1] == 63 and (arkit["BlendShapeCount"] == 61).all()
+    head = arkit[["HeadYaw", "HeadPitch", "HeadRoll"]].to_numpy()
+    assert np.isfinite(head).all() and np.abs(head).max() < np.pi / 2
     png = (out / "SE_joy.contact.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     width, height = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")

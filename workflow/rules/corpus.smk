@@ -75,6 +75,8 @@ rule elan:
 rule export:
     input:
         coefficients="results/solve/{actor}/{take}.parquet",
+        stabilised="results/stabilise/{actor}/{take}.parquet",
+        marker_map=marker_map_path,
         rig=RIG_FILES,
     output:
         glb="results/animation/{actor}/{take}.glb",
@@ -94,7 +96,8 @@ rule export:
         runtime=20,
     shell:
         "{LSF} --threads {threads} export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
-        " --rig-units {params.units} --glb {output.glb} --csv {output.csv} 2> {log}"
+        " --rig-units {params.units} --glb {output.glb} --csv {output.csv}"
+        " --stabilised {input.stabilised} --marker-map {input.marker_map} 2> {log}"
 
 
 rule quality_table:

@@ -8,9 +8,13 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lsfcorpus.cli import progress
 from lsfcorpus.errors import InputError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -81,6 +85,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cache-dir", default="results/cache/rig")
     p.add_argument("--glb", required=True)
     p.add_argument("--csv", required=True)
+    p.add_argument(
+        "--stabilised", default=None,
+        help="the take's stabilise table: the CSV's head rotation comes from its rigid "
+             "transform (needs --marker-map); without it the head columns are 0")
+    p.add_argument("--marker-map", default=None,
+                   help="marker map of the take: turns the head frame into the rig's axes")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser(
@@ -296,13 +306,41 @@ def cmd_export(args: argparse.Namespace) -> None:
         meta["rate"],
         name=Path(args.coefficients).stem,
     )
-    write_arkit_csv(args.csv, df["time_s"].to_numpy(), weights, rig.shape_names, meta["rate"])
+    head = _export_head(args, len(df), rig.neutral) if args.stabilised else None
+    csv = write_arkit_csv(args.csv, df["time_s"].to_numpy(), weights, rig.shape_names,
+                          meta["rate"], head=head)
     progress(
         "export",
-        f"{args.glb}: {info['bytes'] / 1e6:.1f} MB, {info['held_frames']} invalid frames held",
+        f"{args.glb}: {info['bytes'] / 1e6:.1f} MB, {info['held_frames']} invalid frames held; "
+        f"{args.csv}: {csv['rows']} rows at 60 fps, written as 0 (not in the rig): "
+        f"{csv['missing'] or 'none'}, left out (no ARKit name): {csv['unmapped'] or 'none'}",
         len(df),
         time.perf_counter() - t0,
     )
+
+
+def _export_head(args: argparse.Namespace, n_frames: int, rig_neutral: np.ndarray) -> np.ndarray:
+    """HeadYaw/Pitch/Roll per frame from the stabilise table and the marker map."""
+    from lsfcorpus.corpus.gltf import stabilised_head_angles
+    from lsfcorpus.io.markermap import read_marker_map
+    from lsfcorpus.io.tables import read_table
+
+    if not args.marker_map:
+        raise InputError(None, "--marker-map", "--stabilised needs the take's marker map",
+                         "pass --marker-map")
+    st, st_meta = read_table(args.stabilised)
+    if len(st) != n_frames:
+        raise InputError(args.stabilised, "frames",
+                         f"{len(st)} frames, the coefficients have {n_frames}",
+                         "rerun 'stabilise' and 'solve' for this take")
+    mm = read_marker_map(args.marker_map)
+    labels = [lab for lab in st_meta.get("labels", []) if lab in mm.markers]
+    vertices = [int(mm.vertices[mm.markers.index(lab)]) for lab in labels]
+    try:
+        return stabilised_head_angles(st, labels, vertices, rig_neutral)
+    except ValueError as exc:
+        raise InputError(args.stabilised, "rigid transform", str(exc),
+                         "rerun 'stabilise' for this take") from None
 
 
 def cmd_check_config(args: argparse.Namespace) -> None:

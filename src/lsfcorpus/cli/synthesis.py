@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -502,7 +503,12 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
     from lsfcorpus.io.markers import read_markers
     from lsfcorpus.io.tables import markers_to_frame, write_table
     from lsfcorpus.synthesis.headframe import head_frame
-    from lsfcorpus.synthesis.stabilise import fill_gaps, lowpass, stabilise
+    from lsfcorpus.synthesis.stabilise import (
+        fill_gaps,
+        lowpass,
+        rigid_transform_columns,
+        stabilise,
+    )
 
     t0 = time.perf_counter()
     take = read_markers(args.capture, csv_units=args.csv_units)
@@ -543,6 +549,7 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
             out = lowpass(out, take.rate, args.lowpass_hz, order=args.filter_order)
     df = markers_to_frame(out, take.labels, take.rate)
     df.insert(2, "rigid_residual_mm", st.residual_mm)
+    df = df.assign(**rigid_transform_columns(st.rotation, st.translation))
     missing_before = float(np.isnan(pos[..., 0]).mean())
     missing_after = float(np.isnan(out[..., 0]).mean())
     meta = {
@@ -1187,13 +1194,19 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
     """One take through head frame, stabilise, neutral, retarget, strengths, solve and the
     gates (lsfcorpus.synthesis.chain); writes the solve table, .glb, ARKit CSV and a
     contact sheet into --out."""
-    from lsfcorpus.corpus.gltf import write_arkit_csv, write_glb
+    from lsfcorpus.corpus.gltf import (
+        head_angles,
+        head_to_rig_rotation,
+        write_arkit_csv,
+        write_glb,
+    )
     from lsfcorpus.io.markers import read_markers
     from lsfcorpus.io.tables import write_table
     from lsfcorpus.report.meshrender import render_contact_sheet
     from lsfcorpus.synthesis.chain import synthesise_take
     from lsfcorpus.synthesis.gates import GateThresholds, failure_message
     from lsfcorpus.synthesis.solve import solve_table
+    from lsfcorpus.synthesis.stabilise import TRANSFORM_COLUMNS, rigid_transform_columns
     from lsfcorpus.synthesis.thinshell import thinshell_gram_cached
 
     t0 = time.perf_counter()
@@ -1250,7 +1263,14 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
     weights = res.X
     info = write_glb(paths[".glb"], rig.neutral, rig.faces, rig.deltas, rig.shape_names,
                      weights, syn.rate, name=name)
-    write_arkit_csv(paths[".arkit.csv"], take.time_s, weights, rig.shape_names, syn.rate)
+    quat = rigid_transform_columns(syn.rotation, np.zeros((len(syn.rotation), 3)))
+    with warnings.catch_warnings():  # a marker never seen has weight 0 in the alignment
+        warnings.simplefilter("ignore", RuntimeWarning)
+        median = np.nanmedian(syn.stabilised, axis=0)
+    rig_axes = head_to_rig_rotation(median, rig.neutral[mm.vertices])
+    head = head_angles(np.column_stack([quat[c] for c in TRANSFORM_COLUMNS[:4]]), rig_axes)
+    write_arkit_csv(paths[".arkit.csv"], take.time_s, weights, rig.shape_names, syn.rate,
+                    head=head)
     written = [str(paths[k]) for k in (".parquet", ".glb", ".arkit.csv")]
     if args.contact_frames > 0 and res.valid.any():
         frames = render_contact_sheet(

@@ -5,11 +5,14 @@
 - one mesh, one primitive: ``POSITION`` (the neutral, **metres**, glTF's unit) and
   ``NORMAL`` (area-weighted vertex normals of the neutral), ``uint16``/``uint32`` triangle
   indices;
-- the ``b`` blendshapes as morph targets (``POSITION`` deltas, metres), named by
-  ``mesh.extras.targetNames`` (the convention Blender's importer and three.js read). A
-  target that moves few vertices is stored as a *sparse* accessor (indices of the moved
-  vertices plus their deltas) whenever that is smaller than the dense array. Morph targets
-  carry no ``NORMAL`` deltas: viewers keep the neutral's normals (Blender recomputes them);
+- the ``b`` blendshapes as morph targets, named by ``mesh.extras.targetNames`` (the
+  convention Blender's importer and three.js read): ``POSITION`` deltas (metres) and
+  ``NORMAL`` deltas (the :func:`vertex_normals` of neutral + delta minus the neutral's, so
+  an engine shades the deformed face with its own normals). A delta that changes few
+  vertices is stored as a *sparse* accessor (indices of the changed vertices plus their
+  deltas) whenever that is smaller than the dense array;
+- one plain PBR material (``skin``: base colour :data:`SKIN_RGBA`, metallic 0,
+  roughness 0.6);
 - one animation with a single ``weights`` channel, ``LINEAR`` interpolation, input the frame
   times ``i / rate`` (s) and output the ``f * b`` weights in frame-major order, as the glTF
   spec requires.
@@ -25,12 +28,15 @@ Invalid frames (any non-finite weight) must not put NaN in the file: such a fram
 the last valid frame** (all-zero weights, the neutral, before the first valid frame), see
 :func:`hold_last_valid`. The same rule applies to :func:`write_arkit_csv`.
 
-:func:`write_arkit_csv` writes the Live Link Face CSV layout (``Timecode``,
-``BlendShapeCount``, then one column per shape, ARKit names in PascalCase).
+:func:`write_arkit_csv` writes a take as the Live Link Face app writes its CSV: the 63
+columns ``Timecode, BlendShapeCount``, the 52 ARKit shapes, head and eye yaw/pitch/roll, at
+60 fps; see its docstring, :func:`arkit_columns` (how a rig's shapes map), :func:`head_angles`
+(the head's rotation convention) and :func:`eye_rotations`.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -42,9 +48,17 @@ from lsfcorpus.io.atomic import atomic_write_bytes, atomic_write_text
 
 __all__ = [
     "ARKIT_SHAPES",
+    "LIVE_LINK_COUNT",
+    "LIVE_LINK_FPS",
+    "LIVE_LINK_ROTATIONS",
     "arkit_columns",
+    "eye_rotations",
+    "head_angles",
+    "head_to_rig_rotation",
     "hold_last_valid",
     "live_link_name",
+    "missing_arkit",
+    "unmapped_shapes",
     "vertex_normals",
     "write_arkit_csv",
     "write_glb",
@@ -58,6 +72,8 @@ _ARRAY_BUFFER = 34962
 _ELEMENT_ARRAY_BUFFER = 34963
 _TRIANGLES = 4
 _ALIGN = 4
+#: The plain material's base colour (linear RGBA): a light skin tone.
+SKIN_RGBA = (0.80, 0.62, 0.53, 1.0)
 
 #: The 52 ARKit blendshapes, in the column order of Live Link Face CSV files.
 ARKIT_SHAPES: tuple[str, ...] = (
@@ -277,14 +293,13 @@ def write_glb(
 
     # Morph targets: sparse when the moved vertices are few enough to make it smaller.
     d32 = (d / 1000.0).astype(np.float32)
-    moved = (d32 != 0).any(axis=2)  # (b, n)
     sp_dtype, sp_type = (np.uint16, _USHORT) if n <= 65536 else (np.uint32, _UINT)
     sp_bytes = np.dtype(sp_dtype).itemsize
-    targets = []
-    n_sparse = 0
-    for j in range(b):
-        lo, hi = _minmax(d32[j])
-        vid = np.flatnonzero(moved[j])
+
+    def target_accessor(delta: np.ndarray, bounds: bool) -> tuple[int, bool]:
+        """A VEC3 morph-target accessor, sparse when smaller; (accessor, is_sparse)."""
+        vid = np.flatnonzero((delta != 0).any(axis=1))
+        mm = dict(zip(("min", "max"), _minmax(delta), strict=True)) if bounds else {}
         if vid.size * (sp_bytes + 12) < n * 12:
             kw = {"bufferView": None, "byteOffset": None}
             if vid.size:
@@ -292,12 +307,20 @@ def write_glb(
                     count=int(vid.size),
                     indices=pygltflib.AccessorSparseIndices(
                         bufferView=blob.add(vid.astype(sp_dtype)), componentType=sp_type),
-                    values=pygltflib.AccessorSparseValues(bufferView=blob.add(d32[j, vid])))
-            n_sparse += 1
+                    values=pygltflib.AccessorSparseValues(bufferView=blob.add(delta[vid])))
         else:
-            kw = {"bufferView": blob.add(d32[j], _ARRAY_BUFFER)}
-        targets.append(pygltflib.Attributes(POSITION=accessor(
-            componentType=_FLOAT, count=n, type="VEC3", min=lo, max=hi, **kw)))
+            kw = {"bufferView": blob.add(delta, _ARRAY_BUFFER)}
+        sparse = "bufferView" in kw and kw["bufferView"] is None
+        return accessor(componentType=_FLOAT, count=n, type="VEC3", **mm, **kw), sparse
+
+    targets = []
+    n_sparse = 0
+    for j in range(b):
+        a_dp, sparse = target_accessor(d32[j], bounds=True)
+        n_sparse += sparse
+        dn = (vertex_normals(v + d[j], f) - vertex_normals(v, f)).astype(np.float32)
+        a_dn, _ = target_accessor(dn, bounds=False)
+        targets.append(pygltflib.Attributes(POSITION=a_dp, NORMAL=a_dn))
 
     n_frames = w.shape[0]
     t = (np.arange(n_frames, dtype=np.float64) / rate).astype(np.float32)
@@ -316,9 +339,13 @@ def write_glb(
             name=name,
             primitives=[pygltflib.Primitive(
                 attributes=pygltflib.Attributes(POSITION=a_pos, NORMAL=a_nrm),
-                indices=a_idx, mode=_TRIANGLES, targets=targets)],
+                indices=a_idx, mode=_TRIANGLES, material=0, targets=targets)],
             weights=[0.0] * b,
             extras={"targetNames": names})],
+        materials=[pygltflib.Material(
+            name="skin", doubleSided=False,
+            pbrMetallicRoughness=pygltflib.PbrMetallicRoughness(
+                baseColorFactor=list(SKIN_RGBA), metallicFactor=0.0, roughnessFactor=0.6))],
         animations=[pygltflib.Animation(
             name=animation_name or name,
             samplers=[pygltflib.AnimationSampler(input=a_t, output=a_w, interpolation="LINEAR")],
@@ -362,14 +389,34 @@ def live_link_name(name: str) -> str | None:
     return key[0].upper() + key[1:] if key in _ARKIT_SET else None
 
 
-def arkit_columns(shape_names: Sequence[str]) -> list[tuple[str, list[int]]]:
-    """The CSV columns for a rig's shapes and the shape indices each averages.
+#: Live Link Face's frame rate: Unreal's importer reads the timecode's frames at 60 fps.
+LIVE_LINK_FPS = 60
+#: The nine rotation columns that follow the 52 shapes, radians.
+LIVE_LINK_ROTATIONS: tuple[str, ...] = (
+    "HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll",
+    "RightEyeYaw", "RightEyePitch", "RightEyeRoll",
+)  # fmt: skip
+#: The app's ``BlendShapeCount``: the 52 shapes and the 9 rotations.
+LIVE_LINK_COUNT = len(ARKIT_SHAPES) + len(LIVE_LINK_ROTATIONS)
+#: Eye rotation per unit of an ``eyeLook*`` coefficient, radians (30°; ARKit defines none).
+EYE_RAD_PER_UNIT = float(np.radians(30.0))
+#: ARKit's bilateral shapes, which an ICT-style rig splits into ``_L``/``_R``.
+_BILATERAL = ("browInnerUp", "cheekPuff")
 
-    ARKit shapes come first, in Live Link Face order; each is either one rig shape mapped
-    by :func:`live_link_name`, or, for ARKit's two bilateral shapes ``browInnerUp`` and
-    ``cheekPuff``, the mean of an ICT ``_L``/``_R`` pair when the rig has both sides (ARKit
-    drives both sides with one weight). The remaining shapes follow in rig order under their
-    own name.
+
+def _pascal(name: str) -> str:
+    return name[0].upper() + name[1:]
+
+
+def arkit_columns(shape_names: Sequence[str]) -> list[tuple[str, list[int]]]:
+    """The 52 Live Link Face shape columns and the rig shapes each takes the **max** of.
+
+    Every ARKit shape is a column, in the app's order. Each is one rig shape mapped by
+    :func:`live_link_name`, or, for ARKit's two bilateral shapes ``browInnerUp`` and
+    ``cheekPuff``, an ICT ``_L``/``_R`` pair (the max of the two sides: ARKit's one weight
+    fires when either inner brow rises or either cheek puffs, so a one-sided movement keeps
+    its strength), or nothing (an empty list: the column is written as 0). Rig shapes with
+    no ARKit counterpart are left out (:func:`unmapped_shapes`).
 
     Raises
     ------
@@ -378,12 +425,13 @@ def arkit_columns(shape_names: Sequence[str]) -> list[tuple[str, list[int]]]:
 
     Examples
     --------
-    >>> arkit_columns(["mouthSmile_L", "jawOpen", "browInnerUp_L", "browInnerUp_R", "x"])
-    [('JawOpen', [1]), ('MouthSmileLeft', [0]), ('BrowInnerUp', [2, 3]), ('x', [4])]
+    >>> cols = dict(arkit_columns(["mouthSmile_L", "jawOpen", "browInnerUp_L",
+    ...                            "browInnerUp_R", "x"]))
+    >>> len(cols), cols["JawOpen"], cols["MouthSmileLeft"], cols["BrowInnerUp"], cols["TongueOut"]
+    (52, [1], [0], [2, 3], [])
     """
     names = [str(s) for s in shape_names]
     by_col: dict[str, list[int]] = {}
-    used: set[int] = set()
     for i, s in enumerate(names):
         col = live_link_name(s)
         if col is not None:
@@ -391,48 +439,186 @@ def arkit_columns(shape_names: Sequence[str]) -> list[tuple[str, list[int]]]:
                 raise ValueError(f"shapes {names[by_col[col][0]]!r} and {s!r} both map to the "
                                  f"ARKit column {col!r}")
             by_col[col] = [i]
-            used.add(i)
-    for base in ("browInnerUp", "cheekPuff"):
-        col = base[0].upper() + base[1:]
-        pair = [names.index(f"{base}_{side}") if f"{base}_{side}" in names else -1
-                for side in ("L", "R")]
-        if col not in by_col and min(pair) >= 0:
-            by_col[col] = pair
-            used.update(pair)
-    cols = [(a[0].upper() + a[1:], by_col[a[0].upper() + a[1:]]) for a in ARKIT_SHAPES
-            if a[0].upper() + a[1:] in by_col]
-    taken = {c for c, _ in cols}
-    for i, s in enumerate(names):
-        if i not in used:
-            if s in taken:
-                raise ValueError(f"shape {s!r} clashes with an ARKit column of the same name")
-            cols.append((s, [i]))
-            taken.add(s)
-    return cols
+    for base in _BILATERAL:
+        pair = [names.index(f"{base}_{side}") for side in ("L", "R") if f"{base}_{side}" in names]
+        if _pascal(base) not in by_col and pair:
+            by_col[_pascal(base)] = pair
+    return [(_pascal(a), by_col.get(_pascal(a), [])) for a in ARKIT_SHAPES]
 
 
-def _timecodes(time_s: np.ndarray, rate: float) -> np.ndarray:
-    """``HH:MM:SS:FF.mmm`` per time: ``FF`` the frame within the second at ``rate``,
-    ``mmm`` the sub-frame fraction in thousandths."""
-    t = np.asarray(time_s, dtype=np.float64)
-    sec = np.floor(t + 1e-9)
-    ff = np.clip(np.round((t - sec) * rate, 3), 0.0, None)  # frame within the second, 1e-3
-    over = ff >= rate  # rounded up to the next second
-    sec[over] += 1
-    ff[over] = 0.0
-    frame = np.floor(ff)
-    sub = np.rint((ff - frame) * 1000.0).astype(np.int64)
-    sec_i = sec.astype(np.int64)
-    width = max(2, len(str(int(np.ceil(rate)) - 1)))
-    parts = [np.char.zfill((sec_i // 3600).astype(str), 2), ":",
-             np.char.zfill((sec_i // 60 % 60).astype(str), 2), ":",
-             np.char.zfill((sec_i % 60).astype(str), 2), ":",
-             np.char.zfill(frame.astype(np.int64).astype(str), width), ".",
-             np.char.zfill(sub.astype(str), 3)]
+def unmapped_shapes(shape_names: Sequence[str]) -> list[str]:
+    """The rig shapes that no Live Link Face column takes (left out of the CSV)."""
+    used = {i for _, idx in arkit_columns(shape_names) for i in idx}
+    return [str(s) for i, s in enumerate(shape_names) if i not in used]
+
+
+def missing_arkit(shape_names: Sequence[str]) -> list[str]:
+    """The Live Link Face shape columns a rig cannot drive (written as 0)."""
+    return [c for c, idx in arkit_columns(shape_names) if not idx]
+
+
+def eye_rotations(shapes: np.ndarray) -> np.ndarray:
+    """The six eye rotation columns from the 52 shape columns (Live Link Face order).
+
+    Each eye's yaw is ``(look towards the face's left − look towards its right)`` and its
+    pitch ``(look down − look up)`` times :data:`EYE_RAD_PER_UNIT`: for the left eye
+    ``EyeLookOutLeft − EyeLookInLeft``, for the right eye ``EyeLookInRight −
+    EyeLookOutRight``; roll is 0 (ARKit has no eye roll). The signs are those of
+    :func:`head_angles`. A rig without the eyeLook shapes gives 0.
+
+    Parameters
+    ----------
+    shapes : (f, 52) float
+        Shape columns in :data:`ARKIT_SHAPES` order, in [0, 1].
+
+    Returns
+    -------
+    (f, 6) float64
+        ``LeftEyeYaw, LeftEyePitch, LeftEyeRoll, RightEyeYaw, RightEyePitch, RightEyeRoll``.
+    """
+    s = np.asarray(shapes, dtype=np.float64)
+    col = {a: s[:, i] for i, a in enumerate(ARKIT_SHAPES)}
+    zero = np.zeros(s.shape[0])
+    out = [col["eyeLookOutLeft"] - col["eyeLookInLeft"],
+           col["eyeLookDownLeft"] - col["eyeLookUpLeft"], zero,
+           col["eyeLookInRight"] - col["eyeLookOutRight"],
+           col["eyeLookDownRight"] - col["eyeLookUpRight"], zero]
+    return np.column_stack(out) * EYE_RAD_PER_UNIT
+
+
+def head_to_rig_rotation(head_mm: np.ndarray, rig_mm: np.ndarray) -> np.ndarray:
+    """The rotation from the head-fixed (stabilised) frame to the rig's axes.
+
+    A rigid least-squares fit (:func:`~lsfcorpus.synthesis.stabilise.kabsch`, rotation only:
+    a uniform scale between actor and avatar does not change it) of marker positions in the
+    head frame onto their rig vertices, so that ``rig ≈ R @ head + t``.
+
+    Parameters
+    ----------
+    head_mm : (m, 3) float
+        Markers in the head-fixed frame (e.g. their median over a take), NaN allowed.
+    rig_mm : (m, 3) float
+        The same markers' rig vertices.
+
+    Returns
+    -------
+    (3, 3) float64
+        A proper rotation.
+
+    Raises
+    ------
+    ValueError
+        Fewer than 3 usable, non-collinear markers.
+    """
+    from lsfcorpus.synthesis.stabilise import kabsch
+
+    R, _ = kabsch(np.asarray(head_mm, dtype=np.float64)[None], np.asarray(rig_mm, float))
+    if not np.isfinite(R).all():
+        raise ValueError("need 3 or more non-collinear markers to align the head with the rig")
+    return R[0]
+
+
+def head_angles(quat_xyzw: np.ndarray, head_to_rig: np.ndarray) -> np.ndarray:
+    """Live Link Face head yaw, pitch and roll (radians) from the stabilising rotations.
+
+    ``quat_xyzw`` holds per frame the stabilisation's rotation ``R_i`` (raw lab coordinates
+    to the head-fixed frame: stabilised = ``R_i @ raw + t_i``), so the head's orientation in
+    the lab is ``H_i = R_iᵀ``. The app's zero is the head facing the phone; a marker capture
+    has no camera, so the zero here is the take's **mean head orientation** ``H̄`` (chordal
+    L2 mean). The rotation of frame ``i`` from it, ``H̄ᵀ H_i``, is expressed in the rig's
+    axes (ARKit's face frame: ``+X`` the face's left, ``+Y`` up, ``+Z`` out of the face) and
+    split as ``Ry(yaw) · Rx(pitch) · Rz(roll)`` (intrinsic Y-X-Z, right-handed):
+
+    - ``HeadYaw > 0``: the head turns towards its left (about ``+Y``);
+    - ``HeadPitch > 0``: the head nods down, chin towards the chest (about ``+X``);
+    - ``HeadRoll > 0``: the head tilts towards its right shoulder (about ``+Z``).
+
+    Parameters
+    ----------
+    quat_xyzw : (f, 4) float
+        Rotations as unit quaternions, scalar last; a row with NaN is a failed fit.
+    head_to_rig : (3, 3) float
+        :func:`head_to_rig_rotation`.
+
+    Returns
+    -------
+    (f, 3) float64
+        ``HeadYaw, HeadPitch, HeadRoll``; NaN rows where the fit failed.
+    """
+    from scipy.spatial.transform import Rotation
+
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    out = np.full((q.shape[0], 3), np.nan)
+    ok = np.isfinite(q).all(axis=1) & (np.linalg.norm(q, axis=1) > 0)
+    if not ok.any():
+        return out
+    head = Rotation.from_quat(q[ok]).inv()
+    rel = head.mean().inv() * head
+    C = Rotation.from_matrix(np.asarray(head_to_rig, dtype=np.float64))
+    out[ok] = (C * rel * C.inv()).as_euler("YXZ")
+    return out
+
+
+def stabilised_head_angles(
+    stabilised: pd.DataFrame, labels: Sequence[str], vertices: Sequence[int],
+    rig_neutral_mm: np.ndarray,
+) -> np.ndarray:
+    """``HeadYaw, HeadPitch, HeadRoll`` per frame of a stabilised take (``lsfcorpus
+    stabilise`` table: markers in the head frame and the rigid transform's quaternion).
+
+    The head frame is turned into the rig's axes with :func:`head_to_rig_rotation` of the
+    markers' median stabilised positions onto their rig vertices, then :func:`head_angles`.
+
+    Parameters
+    ----------
+    stabilised : DataFrame
+        The stabilised table (``<label>_x/_y/_z`` and ``head_qx … head_qw`` columns).
+    labels, vertices : sequences of the same length
+        Mapped markers and their rig vertices (marker map).
+    rig_neutral_mm : (n, 3) float
+        The rig's neutral vertices.
+
+    Raises
+    ------
+    ValueError
+        A table without the rigid transform (written before it was recorded).
+    """
+    from lsfcorpus.io.tables import frame_to_markers
+    from lsfcorpus.synthesis.stabilise import TRANSFORM_COLUMNS
+
+    quat = list(TRANSFORM_COLUMNS[:4])
+    if not set(quat) <= set(stabilised.columns):
+        raise ValueError("the stabilised table has no rigid transform columns (head_qx ...)")
+    pos = frame_to_markers(stabilised, list(labels))
+    with warnings.catch_warnings():  # a marker never seen: all-NaN median, weight 0
+        warnings.simplefilter("ignore", RuntimeWarning)
+        median = np.nanmedian(pos, axis=0)
+    C = head_to_rig_rotation(median, np.asarray(rig_neutral_mm, float)[np.asarray(vertices)])
+    return head_angles(stabilised[quat].to_numpy(np.float64), C)
+
+
+def _timecodes(frames: np.ndarray, fps: int) -> np.ndarray:
+    """``HH:MM:SS:FF.mmm`` of whole frame numbers at ``fps`` (``mmm`` the sub-frame, 000)."""
+    k = np.asarray(frames, dtype=np.int64)
+    sec = k // fps
+    parts = [np.char.zfill((sec // 3600).astype(str), 2), ":",
+             np.char.zfill((sec // 60 % 60).astype(str), 2), ":",
+             np.char.zfill((sec % 60).astype(str), 2), ":",
+             np.char.zfill((k % fps).astype(str), 2), ".000"]
     out = parts[0]
     for p in parts[1:]:
         out = np.char.add(out, p)
     return out
+
+
+def _resample(time_s: np.ndarray, values: np.ndarray, t_out: np.ndarray) -> np.ndarray:
+    """Linear interpolation of every column of ``values`` (f, c) at ``t_out``, vectorised."""
+    t = np.asarray(time_s, dtype=np.float64)
+    if t.size == 1:
+        return np.repeat(values[:1], t_out.size, axis=0)
+    j = np.clip(np.searchsorted(t, t_out, side="right") - 1, 0, t.size - 2)
+    a = np.clip((t_out - t[j]) / (t[j + 1] - t[j]), 0.0, 1.0)[:, None]
+    return values[j] * (1.0 - a) + values[j + 1] * a
 
 
 def write_arkit_csv(
@@ -442,41 +628,53 @@ def write_arkit_csv(
     shape_names: Sequence[str],
     rate: float,
     *,
+    head: np.ndarray | None = None,
     decimals: int = 6,
-) -> list[str]:
-    """Write weights as a Live Link Face style CSV.
+) -> dict:
+    """Write a take as the Live Link Face app writes its CSV.
 
-    Layout: ``Timecode,BlendShapeCount,<shape columns>``, one row per frame.
-    ``Timecode`` is ``HH:MM:SS:FF.mmm`` from ``time_s``: ``FF`` the frame number within the
-    second at ``rate`` (zero-padded to two digits, three above 100 Hz), ``mmm`` the
-    sub-frame fraction in thousandths (``000`` for times on the frame grid).
-    ``BlendShapeCount`` is the number of shape columns. Shape columns follow
-    :func:`arkit_columns`: ARKit shapes in Live Link spelling and order
-    (``browDown_L`` -> ``BrowDownLeft``), then shapes with no ARKit counterpart under their
-    own names. Invalid frames hold the last valid frame (:func:`hold_last_valid`).
+    Layout, as the app: ``Timecode, BlendShapeCount``, the 52 ARKit shapes
+    (:data:`ARKIT_SHAPES` in PascalCase), then :data:`LIVE_LINK_ROTATIONS`; one row per
+    frame at :data:`LIVE_LINK_FPS` (60) fps from ``time_s[0]`` to the take's last frame
+    (the duration is the take's to within one 60 fps frame). ``Timecode`` is
+    ``HH:MM:SS:FF.mmm``, ``FF`` the frame within the second at 60 fps (00–59) and ``mmm``
+    ``000``; ``BlendShapeCount`` is :data:`LIVE_LINK_COUNT` (61).
+
+    Shapes (:func:`arkit_columns`): rig shapes in Live Link spelling (``browDown_L`` →
+    ``BrowDownLeft``), split ``_L``/``_R`` pairs of ARKit's bilateral shapes by their max,
+    shapes the rig lacks written as 0 (:func:`missing_arkit`), rig shapes without an ARKit
+    name left out. Weights are resampled from ``rate`` by linear interpolation and clipped
+    to [0, 1]; invalid frames first hold the last valid frame (:func:`hold_last_valid`).
+    Rotations are radians: the head's from ``head`` (:func:`head_angles`, resampled the
+    same way; 0 without it), the eyes' from the eyeLook shapes (:func:`eye_rotations`).
 
     Parameters
     ----------
     path : str or Path
         Target ``.csv``, written atomically.
     time_s : (f,) float
-        Frame times, s, non-negative.
+        Capture frame times, s, non-negative and increasing.
     weights : (f, b) float
     shape_names : sequence of str, length b
     rate : float
-        Frame rate, Hz.
+        Capture frame rate, Hz.
+    head : (f, 3) float, optional
+        ``HeadYaw, HeadPitch, HeadRoll`` per capture frame, radians; NaN rows hold the last
+        valid one.
     decimals : int
-        Decimals written per weight.
+        Decimals written per value.
 
     Returns
     -------
-    list of str
-        The header.
+    dict
+        ``{"header": columns, "rows": frames written, "missing": ARKit shapes written as 0,
+        "unmapped": rig shapes left out}``.
 
     Raises
     ------
     ValueError
-        Shapes that disagree, negative or non-finite times, or colliding column names.
+        Shapes that disagree, times that are negative, non-finite or not increasing, or two
+        shapes mapping to one column.
     """
     names = [str(s) for s in shape_names]
     rate = float(rate)
@@ -486,12 +684,32 @@ def write_arkit_csv(
         raise ValueError(f"time_s must be ({w.shape[0]},) like weights, got {t.shape}")
     if not (np.isfinite(t).all() and (t >= 0).all()):
         raise ValueError("time_s must be finite and non-negative")
+    if (np.diff(t) <= 0).any():
+        raise ValueError("time_s must increase")
     cols = arkit_columns(names)
-    table = {"Timecode": _timecodes(t, rate),
-             "BlendShapeCount": np.full(t.size, len(cols), dtype=np.int64)}
-    for col, idx in cols:
-        table[col] = np.round(w[:, idx].mean(axis=1), decimals) + 0.0  # + 0.0: no "-0.0"
-    df = pd.DataFrame(table)
+    fps = LIVE_LINK_FPS
+    k = np.arange(int(np.ceil(t[0] * fps - 1e-6)), int(np.floor(t[-1] * fps + 1e-6)) + 1)
+    t_out = k / fps
+    shapes = np.zeros((w.shape[0], len(cols)))
+    for j, (_, idx) in enumerate(cols):
+        if idx:
+            shapes[:, j] = w[:, idx].max(axis=1)
+    shapes = np.clip(_resample(t, shapes, t_out), 0.0, 1.0)
+    if head is None:
+        head_out = np.zeros((t_out.size, 3))
+    else:
+        h = np.asarray(head, dtype=np.float64)
+        if h.shape != (w.shape[0], 3):
+            raise ValueError(f"head must be ({w.shape[0]}, 3) like weights, got {h.shape}")
+        h, _ = hold_last_valid(h)
+        head_out = _resample(t, np.unwrap(h, axis=0), t_out)
+    values = np.hstack([shapes, head_out, eye_rotations(shapes)])
+    values = np.round(values, decimals) + 0.0  # + 0.0: no "-0.0"
+    header = ["Timecode", "BlendShapeCount", *(c for c, _ in cols), *LIVE_LINK_ROTATIONS]
+    df = pd.DataFrame(values, columns=header[2:])
+    df.insert(0, "BlendShapeCount", np.full(t_out.size, LIVE_LINK_COUNT, dtype=np.int64))
+    df.insert(0, "Timecode", _timecodes(k, fps))
     atomic_write_text(path, df.to_csv(index=False, float_format=f"%.{int(decimals)}f",
                                       lineterminator="\n"))
-    return list(df.columns)
+    return {"header": header, "rows": int(t_out.size), "missing": missing_arkit(names),
+            "unmapped": unmapped_shapes(names)}

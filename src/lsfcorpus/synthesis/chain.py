@@ -82,6 +82,8 @@ class TakeSynthesis:
         Coefficients and per-frame diagnostics.
     gates : DataFrame
         One row of :data:`lsfcorpus.synthesis.gates.GATE_COLUMNS`.
+    rotation : ndarray, shape (n_frames, 3, 3), optional
+        The stabilisation's rotations ``R_i`` (stabilised = ``R_i @ raw + t_i``).
     """
 
     take: str
@@ -96,6 +98,7 @@ class TakeSynthesis:
     params: SolveParams
     result: SolveResult
     gates: pd.DataFrame
+    rotation: np.ndarray | None = None
 
     def strengths_record(self) -> dict:
         """What a solve table records of its strengths (``lsfcorpus solve`` metadata)."""
@@ -242,4 +245,5 @@ def synthesise_take(
         take=name, rate=float(take.rate), head_frame=hf, stabilised=pos,
         rigid_residual_mm=st.residual_mm, neutral=ref, neutral_frames=neutral_frames,
         targets=targets, strengths=choice, params=params, result=res, gates=gates,
+        rotation=st.rotation,
     )

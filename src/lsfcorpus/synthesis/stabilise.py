@@ -45,8 +45,15 @@ __all__ = [
     "kabsch",
     "lowpass",
     "rigid_reference",
+    "rigid_transform_columns",
     "stabilise",
 ]
+
+#: Columns of the stabilised table holding each frame's rigid transform: the rotation
+#: ``R_i`` as a unit quaternion (scalar last) and the translation ``t_i`` (mm), with
+#: stabilised = ``R_i @ raw + t_i``; NaN where the fit failed.
+TRANSFORM_COLUMNS = ("head_qx", "head_qy", "head_qz", "head_qw",
+                     "head_tx_mm", "head_ty_mm", "head_tz_mm")
 
 
 def _check_positions(positions: np.ndarray, name: str = "positions") -> np.ndarray:
@@ -465,6 +472,21 @@ def stabilise(
         n_rigid_visible=(~_missing(rig)).sum(axis=1).astype(np.int64),
         frame_margins=margins,
     )
+
+
+def rigid_transform_columns(rotation: np.ndarray, translation: np.ndarray
+                            ) -> dict[str, np.ndarray]:
+    """Per-frame rigid transforms as table columns (:data:`TRANSFORM_COLUMNS`)."""
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(rotation, dtype=np.float64)
+    t = np.asarray(translation, dtype=np.float64)
+    q = np.full((R.shape[0], 4), np.nan)
+    ok = np.isfinite(R).all(axis=(1, 2))
+    if ok.any():
+        q[ok] = Rotation.from_matrix(R[ok]).as_quat()
+    values = np.hstack([q, t])
+    return {c: values[:, j] for j, c in enumerate(TRANSFORM_COLUMNS)}
 
 
 def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
