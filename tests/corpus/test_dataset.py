@@ -151,3 +151,21 @@ def test_polars_and_duckdb_read_it_without_options(tmp_path):
     if duckdb is not None:
         rel = duckdb.sql(f"select * from '{root / 'frames' / '*.parquet'}'")
         assert rel.columns[0] == "actor" and len(rel.fetchall()) == n
+
+
+def test_verify_names_files_of_two_builds(tmp_path):
+    import shutil
+
+    from lsfcorpus.corpus import manifest
+
+    a = _two_actor_corpus(tmp_path / "a")
+    manifest.write_manifest(a, manifest.build_manifest(a, [], {}))
+    other = tmp_path / "c"
+    write_corpus(other / "frames", other / "segments.parquet", [make_take("a", "SE_joy", seed=2)],
+                 SHAPES, corpus_metadata(SHAPES, rig="rig", rates={}))
+    shutil.copy(other / "frames" / "a.parquet", a / "frames" / "a.parquet")
+    problems = manifest.verify(a, root=tmp_path)
+    assert "outputs: modified frames/a.parquet" in problems
+    assert any(p.startswith("outputs: files of different corpus versions [") for p in problems)
+    with pytest.raises(manifest.InputError, match="files of different corpus versions"):
+        manifest.build_manifest(a, [], {})

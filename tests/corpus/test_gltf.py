@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pygltflib
 import pytest
+from corpus_helpers import LLF_HEADER, read_live_link
 
 from lsfcorpus.corpus.gltf import (
     ARKIT_SHAPES,
@@ -341,42 +342,6 @@ def test_live_link_names():
     assert len(ARKIT_SHAPES) == len(set(ARKIT_SHAPES)) == 52
 
 
-# A reader written from the Live Link Face format: Timecode HH:MM:SS:FF.mmm with FF the
-# frame at 60 fps and mmm thousandths of a frame (read as Unreal's importer does: seconds +
-# frame / 60), BlendShapeCount, then the 61 values by position.
-LLF_HEADER = (
-    "Timecode,BlendShapeCount,EyeBlinkLeft,EyeLookDownLeft,EyeLookInLeft,EyeLookOutLeft,"
-    "EyeLookUpLeft,EyeSquintLeft,EyeWideLeft,EyeBlinkRight,EyeLookDownRight,EyeLookInRight,"
-    "EyeLookOutRight,EyeLookUpRight,EyeSquintRight,EyeWideRight,JawForward,JawRight,JawLeft,"
-    "JawOpen,MouthClose,MouthFunnel,MouthPucker,MouthRight,MouthLeft,MouthSmileLeft,"
-    "MouthSmileRight,MouthFrownLeft,MouthFrownRight,MouthDimpleLeft,MouthDimpleRight,"
-    "MouthStretchLeft,MouthStretchRight,MouthRollLower,MouthRollUpper,MouthShrugLower,"
-    "MouthShrugUpper,MouthPressLeft,MouthPressRight,MouthLowerDownLeft,MouthLowerDownRight,"
-    "MouthUpperUpLeft,MouthUpperUpRight,BrowDownLeft,BrowDownRight,BrowInnerUp,BrowOuterUpLeft,"
-    "BrowOuterUpRight,CheekPuff,CheekSquintLeft,CheekSquintRight,NoseSneerLeft,NoseSneerRight,"
-    "TongueOut,HeadYaw,HeadPitch,HeadRoll,LeftEyeYaw,LeftEyePitch,LeftEyeRoll,RightEyeYaw,"
-    "RightEyePitch,RightEyeRoll"
-).split(",")
-
-
-def _read_live_link(path: Path) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
-    """(header, seconds, BlendShapeCount, values (rows, 61)) of a Live Link Face CSV."""
-    lines = path.read_text().splitlines()
-    header = lines[0].split(",")
-    seconds, counts, values = [], [], []
-    for line in lines[1:]:
-        cells = line.split(",")
-        assert len(cells) == 63, f"{len(cells)} cells"
-        hh, mm, ss, frame = cells[0].split(":")
-        ff, sub = frame.split(".")
-        assert len(hh) == len(mm) == len(ss) == len(ff) == 2 and len(sub) == 3
-        assert int(mm) < 60 and int(ss) < 60 and int(ff) < 60
-        seconds.append(int(hh) * 3600 + int(mm) * 60 + int(ss) + (int(ff) + int(sub) / 1000) / 60)
-        counts.append(int(cells[1]))
-        values.append([float(c) for c in cells[2:]])
-    return header, np.array(seconds), np.array(counts), np.array(values)
-
-
 def test_csv_is_the_apps_layout_at_60_fps(tmp_path):
     _, _, deltas = build_demo_rig()
     names = list(deltas)
@@ -386,7 +351,7 @@ def test_csv_is_the_apps_layout_at_60_fps(tmp_path):
     w[100:120] = np.nan
     time_s = np.arange(n) / rate
     info = write_arkit_csv(tmp_path / "take.csv", time_s, w, names, rate)
-    header, sec, count, val = _read_live_link(tmp_path / "take.csv")
+    header, sec, count, val = read_live_link(tmp_path / "take.csv")
     assert header == info["header"] == LLF_HEADER and len(header) == 63
     assert (count == 61).all() and val.shape[1] == 61
     np.testing.assert_allclose(np.diff(sec), 1 / 60, atol=1e-9)  # monotonic, exactly 60 fps
@@ -410,7 +375,7 @@ def test_csv_split_shapes_take_the_max_and_extra_shapes_are_left_out(tmp_path):
     w = np.array([[0.1, 0.8, 0.2, 0.3, 0.9], [0.2, 0.0, 0.6, 0.4, 0.9]])
     info = write_arkit_csv(tmp_path / "t.csv", [0.0, 1 / 60], w, names, 60.0)
     assert info["unmapped"] == ["smirk"] and "MouthSmileRight" in info["missing"]
-    _, _, _, val = _read_live_link(tmp_path / "t.csv")
+    _, _, _, val = read_live_link(tmp_path / "t.csv")
     col = {c: val[:, i] for i, c in enumerate(LLF_HEADER[2:])}
     np.testing.assert_allclose(col["BrowInnerUp"], [0.8, 0.6])  # max of the two sides
     np.testing.assert_allclose(col["CheekPuff"], [0.3, 0.4])  # one side only: that side
@@ -422,7 +387,7 @@ def test_csv_eye_rotations_from_the_eyelook_shapes(tmp_path):
     names = ["eyeLookOut_L", "eyeLookIn_L", "eyeLookDown_L", "eyeLookIn_R", "eyeLookUp_R"]
     w = np.array([[1.0, 0.0, 0.5, 1.0, 0.25]])
     write_arkit_csv(tmp_path / "e.csv", [0.0], w, names, 60.0)
-    _, _, _, val = _read_live_link(tmp_path / "e.csv")
+    _, _, _, val = read_live_link(tmp_path / "e.csv")
     col = {c: val[0, i] for i, c in enumerate(LLF_HEADER[2:])}
     a = np.radians(30)
     # both eyes look towards the face's left (+yaw); the left eye also looks down (+pitch)
@@ -464,7 +429,7 @@ def test_csv_head_columns_resampled(tmp_path):
     head[4] = np.nan  # held from frame 3
     write_arkit_csv(tmp_path / "h.csv", np.arange(11) / 30.0, np.zeros((11, 1)), ["jawOpen"],
                     30.0, head=head)
-    _, sec, _, val = _read_live_link(tmp_path / "h.csv")
+    _, sec, _, val = read_live_link(tmp_path / "h.csv")
     assert len(sec) == 21
     yaw = val[:, LLF_HEADER.index("HeadYaw") - 2]
     assert yaw[2] == pytest.approx(0.05) and yaw[3] == pytest.approx(0.075)

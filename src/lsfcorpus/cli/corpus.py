@@ -296,6 +296,7 @@ def cmd_export(args: argparse.Namespace) -> None:
             "rerun 'solve' with this rig",
         )
     weights = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(float)
+    head = _export_head(args, len(df), rig.neutral) if args.stabilised else None
     info = write_glb(
         args.glb,
         rig.neutral,
@@ -306,7 +307,6 @@ def cmd_export(args: argparse.Namespace) -> None:
         meta["rate"],
         name=Path(args.coefficients).stem,
     )
-    head = _export_head(args, len(df), rig.neutral) if args.stabilised else None
     csv = write_arkit_csv(args.csv, df["time_s"].to_numpy(), weights, rig.shape_names,
                           meta["rate"], head=head)
     progress(

@@ -80,7 +80,7 @@ def _files_version(corpus: Path, entries: list[dict[str, Any]]) -> str:
 
 def git_commit(where: Path | None = None) -> str | None:
     """The git commit of the lsfcorpus source (``+dirty`` if modified), when it is a checkout."""
-    where = where or Path(__file__).resolve().parent
+    where = where or Path(__file__).resolve().parents[1]  # the lsfcorpus package
     try:
         commit = subprocess.run(
             ["git", "-C", str(where), "rev-parse", "HEAD"],
