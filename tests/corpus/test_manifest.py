@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
+import sys
 
 import pandas as pd
 from corpus_helpers import SHAPES, make_take
@@ -81,10 +84,12 @@ def test_diff_reports_takes_and_changed_labels(tmp_path, capsys):
     assert d["takes_added"] == ["y/SE_joy"] and d["takes_removed"] == []
     assert d["frames_changed_per_take"]["label_auto"] == {"x/IE_joy": 10}
     assert d["frames_changed"]["label_manual"] == 0
-    assert (
+    try:  # they differ: exit 1, as diff(1)
         main(["diff", str(tmp_path / "a" / "corpus"), str(tmp_path / "b" / "corpus"), "--json"])
-        == 0
-    )
+    except SystemExit as exc:
+        assert exc.code == 1
+    else:
+        raise AssertionError("diff should exit 1 when the corpora differ")
     assert json.loads(capsys.readouterr().out)["takes_added"] == ["y/SE_joy"]
 
 
@@ -114,3 +119,108 @@ def test_manifest_records_the_quality_gates(tmp_path, capsys):
                                        "quality_flag": None}
     assert q["takes"]["a/SE_joy"]["neutral_coef_sum"] is None
     assert q["takes"]["a/SE_joy"]["quality_flag"] == "median_residual_mm;p95_residual_mm"
+
+
+def _lsf(*args, cwd):
+    """``lsfcorpus ARGS`` in a subprocess from folder ``cwd``."""
+    return subprocess.run([sys.executable, "-m", "lsfcorpus", *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=120)
+
+
+def _study(tmp_path, name="study", seed=0):
+    """A study folder as the workflow leaves it: a capture, an ELAN output and the corpus,
+    its manifest written by the CLI from the study folder with relative paths."""
+    study = tmp_path / name
+    corpus = study / "results" / "corpus"
+    write_corpus(corpus / "frames", corpus / "segments.parquet",
+                 [make_take("x", "IE_joy", seed=seed)], SHAPES,
+                 corpus_metadata(SHAPES, rig="rig", rates={}))
+    (study / "captures" / "x").mkdir(parents=True)
+    (study / "captures" / "x" / "IE_joy.c3d").write_bytes(b"capture")
+    (study / "results" / "elan" / "x").mkdir(parents=True)
+    (study / "results" / "elan" / "x" / "IE_joy.eaf").write_text("<ANNOTATION_DOCUMENT/>")
+    r = _lsf("manifest", "--corpus", "results/corpus", "--inputs", "captures/x/IE_joy.c3d",
+             "--outputs", "results/elan/x/IE_joy.eaf", "--study", ".",
+             "--out", "results/corpus/MANIFEST.json", cwd=study)
+    assert r.returncode == 0, r.stderr
+    return study, corpus
+
+
+def test_manifest_paths_are_relative_to_the_corpus_and_the_study(tmp_path):
+    _, corpus = _study(tmp_path)
+    man = json.loads((corpus / "MANIFEST.json").read_text())
+    assert man["study_root"] == "../.."
+    assert [e["path"] for e in man["inputs"]] == ["captures/x/IE_joy.c3d"]
+    assert [e["path"] for e in man["other_outputs"]] == ["results/elan/x/IE_joy.eaf"]
+    assert {e["path"] for e in man["outputs"]} == {"frames/actor=x/part-0.parquet",
+                                                   "segments.parquet"}
+
+
+def test_verify_from_another_folder_checks_outputs_and_inputs(tmp_path):
+    study, corpus = _study(tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    r = _lsf("verify", corpus, cwd=elsewhere)
+    assert r.returncode == 0, r.stderr
+    assert "2 outputs, 1 inputs, 1 other outputs" in r.stdout and "missing" not in r.stdout
+    (study / "captures" / "x" / "IE_joy.c3d").write_bytes(b"changed")
+    r = _lsf("verify", corpus, cwd=elsewhere)
+    assert r.returncode == 1
+    assert "inputs: modified captures/x/IE_joy.c3d" in r.stderr
+    assert "Traceback" not in r.stderr
+    # The inputs skipped on request: the corpus's own files still match.
+    r = _lsf("verify", corpus, "--outputs-only", cwd=elsewhere)
+    assert r.returncode == 0, r.stderr
+
+
+def test_verify_of_a_corpus_copied_without_its_study(tmp_path):
+    _, corpus = _study(tmp_path)
+    copy = tmp_path / "received" / "corpus"
+    shutil.copytree(corpus, copy)
+    r = _lsf("verify", copy, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "every hash matches the manifest: 2 outputs" in r.stdout
+    assert "inputs not present" in r.stdout and "1 inputs, 1 other outputs not checked" in r.stdout
+    assert "missing" not in r.stdout + r.stderr
+    r = _lsf("verify", copy, "--outputs-only", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "not checked (--outputs-only): 1 inputs, 1 other outputs" in r.stdout
+    # A tampered file of the corpus: exit 1, the file named.
+    seg = copy / "segments.parquet"
+    df = pd.read_parquet(seg)
+    df.loc[0, "label"] = "anger"
+    df.to_parquet(seg)
+    r = _lsf("verify", copy, "--outputs-only", cwd=tmp_path)
+    assert r.returncode == 1
+    assert "outputs: modified segments.parquet" in r.stderr
+
+
+def test_diff_exit_codes_like_diff(tmp_path):
+    _, a = _study(tmp_path, "a")
+    _, b = _study(tmp_path, "b")
+    r = _lsf("diff", a, b, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "identical" in r.stdout
+    frames = b / "frames" / "actor=x" / "part-0.parquet"
+    df = pd.read_parquet(frames)
+    df.loc[:4, "bs_jawOpen"] += 0.25
+    df.to_parquet(frames)
+    r = _lsf("diff", a, b, cwd=tmp_path)
+    assert r.returncode == 1, r.stderr
+    assert "~ file frames/actor=x/part-0.parquet" in r.stdout
+    assert "~ take x/IE_joy: 5 frames changed coefficients" in r.stdout
+    r = _lsf("diff", a, b, "--json", cwd=tmp_path)
+    assert r.returncode == 1 and json.loads(r.stdout)["files_changed"] == [
+        "frames/actor=x/part-0.parquet"]
+
+
+def test_diff_and_verify_on_a_wrong_folder_say_one_line(tmp_path):
+    _, a = _study(tmp_path, "a")
+    not_corpus = tmp_path / "a"  # the study, not its corpus
+    for args in (("diff", a, not_corpus), ("diff", a, tmp_path / "nowhere"),
+                 ("verify", not_corpus), ("verify", a / "segments.parquet")):
+        r = _lsf(*args, cwd=tmp_path)
+        assert r.returncode == 2, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"lsfcorpus {args[0]}: error: "), lines
+        assert "Fix: " in lines[0]

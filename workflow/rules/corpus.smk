@@ -179,5 +179,5 @@ rule manifest:
         "{LSF} --threads {threads} manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"
         " --outputs {input.metrics} {input.quality} {input.gates} {input.elan} {input.animation}"
-        " --gates {input.gates} --config-json {params.config_json}"
+        " --gates {input.gates} --study . --config-json {params.config_json}"
         " --out {output} 2> {log}"

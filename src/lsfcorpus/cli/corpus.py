@@ -37,23 +37,32 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_corpus)
 
     p = sub.add_parser("manifest", help="hash every input and output into MANIFEST.json")
-    p.add_argument("--corpus", required=True)
-    p.add_argument("--inputs", nargs="*", default=[])
+    p.add_argument("--corpus", required=True, help="the corpus folder (results/corpus)")
+    p.add_argument("--inputs", nargs="*", default=[], help="the study's inputs to list")
     p.add_argument("--outputs", nargs="*", default=[], help="other outputs to list")
-    p.add_argument("--config-json", default="{}")
+    p.add_argument("--study", default=".", metavar="DIR",
+                   help="the study folder: inputs and other outputs are recorded relative to "
+                        "it, and it relative to the corpus (default: the current folder)")
+    p.add_argument("--config-json", default="{}", help="the resolved config, as JSON")
     p.add_argument("--gates", nargs="*", default=[], help="gate tables: recorded per take")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="CORPUS/MANIFEST.json")
     p.set_defaults(func=cmd_manifest)
 
     p = sub.add_parser("verify", help="recompute a corpus' hashes and report any drift")
-    p.add_argument("corpus")
-    p.add_argument("--root", default=".", help="folder the manifest's input paths are relative to")
+    p.add_argument("corpus", help="the corpus folder (with its MANIFEST.json)")
+    p.add_argument("--root", default=None, metavar="STUDY",
+                   help="the study folder the inputs are read in (default: the one the "
+                        "manifest records, relative to the corpus)")
+    p.add_argument("--outputs-only", action="store_true",
+                   help="check only the corpus folder's own files, not the study's inputs "
+                        "and other outputs")
     p.set_defaults(func=cmd_verify)
 
-    p = sub.add_parser("diff", help="what changed between two corpus versions")
-    p.add_argument("a")
-    p.add_argument("b")
-    p.add_argument("--json", action="store_true")
+    p = sub.add_parser(
+        "diff", help="what changed between two corpus versions (exit 1 when they differ)")
+    p.add_argument("a", help="the first corpus folder")
+    p.add_argument("b", help="the second corpus folder")
+    p.add_argument("--json", action="store_true", help="print the differences as JSON")
     p.set_defaults(func=cmd_diff)
 
     p = sub.add_parser("report", help="write the self-contained HTML evaluation report")
@@ -194,7 +203,8 @@ def cmd_manifest(args: argparse.Namespace) -> None:
     config = json.loads(args.config_json)
     quality = quality_summary(read_gates(args.gates)) if args.gates else None
     man = build_manifest(
-        args.corpus, args.inputs, config, extra_outputs=args.outputs, quality=quality
+        args.corpus, args.inputs, config, extra_outputs=args.outputs, root=args.study,
+        quality=quality,
     )
     path = write_manifest(args.corpus, man)
     if Path(args.out).resolve() != path.resolve():
@@ -209,25 +219,37 @@ def cmd_manifest(args: argparse.Namespace) -> None:
 
 
 def cmd_verify(args: argparse.Namespace) -> None:
-    """Exit 1 and list the drift when any hash differs from the manifest."""
-    from lsfcorpus.corpus.manifest import read_manifest, verify
+    """Exit 1 and list the drift when any hash differs from the manifest; say which files
+    were not checked (the study's, when the corpus came without it)."""
+    from lsfcorpus.corpus.manifest import verify_report
 
-    problems = verify(args.corpus, root=args.root)
-    version = read_manifest(args.corpus)["corpus_version"]
-    if problems:
-        print(f"corpus {version}: {len(problems)} problem(s)", file=sys.stderr)
-        for line in problems:
+    r = verify_report(args.corpus, root=args.root, outputs_only=args.outputs_only)
+    checked = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in r.checked.items())
+    skipped = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in r.skipped.items() if n)
+    if args.outputs_only:
+        note = f"; not checked (--outputs-only): {skipped}" if skipped else ""
+    elif not r.study_present:
+        note = (f"; inputs not present: the study is not at {r.study} ({skipped} not "
+                "checked; give --root STUDY to check them)")
+    else:
+        note = f" (study {r.study})"
+    if r.problems:
+        print(f"corpus {r.version}: {len(r.problems)} problem(s) in {checked}{note}",
+              file=sys.stderr)
+        for line in r.problems:
             print(f"  {line}", file=sys.stderr)
         raise SystemExit(1)
-    print(f"corpus {version}: every hash matches the manifest")
+    print(f"corpus {r.version}: every hash matches the manifest: {checked}{note}")
 
 
 def cmd_diff(args: argparse.Namespace) -> None:
-    """Print what changed between two corpus folders."""
+    """Print what changed between two corpus folders; exit 1 when they differ (as diff)."""
     from lsfcorpus.corpus.manifest import diff, format_diff
 
     d = diff(args.a, args.b)
     print(json.dumps(d, indent=1) if args.json else format_diff(d))
+    if not d["equal"]:
+        raise SystemExit(1)
 
 
 def cmd_report(args: argparse.Namespace) -> None:

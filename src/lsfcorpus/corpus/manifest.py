@@ -3,14 +3,21 @@
 The corpus version is the sha256 of the sorted ``(relative path, sha256)`` list of the corpus
 content files (the frame dataset and the segments table), so two clean rebuilds from the same
 inputs give the same version, and any change of content gives another.
+
+Paths are recorded so that the manifest can be checked from any folder: the corpus's own
+files relative to the corpus folder, the inputs and other outputs relative to the study
+(``study_root``, itself relative to the corpus folder; a file outside the study by its
+absolute path). A corpus copied without its study still verifies its own files.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import subprocess
 from collections.abc import Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,11 +42,17 @@ def sha256_file(path: str | Path) -> str:
 
 
 def file_entry(path: Path, root: Path) -> dict[str, Any]:
-    """``{path, size, sha256}`` of one file, its path relative to ``root`` when inside it."""
-    try:
-        rel = path.resolve().relative_to(root.resolve()).as_posix()
-    except ValueError:
-        rel = path.as_posix()
+    """``{path, size, sha256}`` of one file, its path relative to ``root`` when inside it
+    (as given or with links resolved), else absolute: valid from any working folder."""
+    rel = None
+    for p, r in ((Path(os.path.abspath(path)), Path(os.path.abspath(root))),
+                 (path.resolve(), root.resolve())):
+        try:
+            rel = p.relative_to(r).as_posix()
+            break
+        except ValueError:
+            continue
+    rel = rel if rel is not None else Path(os.path.abspath(path)).as_posix()
     return {"path": rel, "size": path.stat().st_size, "sha256": sha256_file(path)}
 
 
@@ -94,13 +107,18 @@ def build_manifest(
     quality: dict | None = None,
 ) -> dict:
     """A corpus folder's manifest: inputs, outputs, resolved config, package version, commit,
-    and the quality gates' verdict per take (``quality``, from :func:`quality_summary`)."""
+    and the quality gates' verdict per take (``quality``, from :func:`quality_summary`).
+
+    ``root`` is the study folder: inputs and other outputs are recorded relative to it, and
+    it relative to the corpus folder (``study_root``)."""
     corpus, root = Path(corpus), Path(root)
     outputs = [file_entry(p, corpus) for p in corpus_files(corpus)]
     others = [file_entry(Path(p), root) for p in sorted({str(p) for p in extra_outputs})]
     ins = [file_entry(Path(p), root) for p in sorted({str(p) for p in inputs})]
     out = {
         "corpus_version": content_version(outputs),
+        "study_root": Path(os.path.relpath(os.path.abspath(root), os.path.abspath(corpus)))
+        .as_posix(),
         "lsfcorpus_version": __version__,
         "git_commit": git_commit(),
         "config": config,
@@ -166,6 +184,10 @@ def write_manifest(corpus: str | Path, manifest: dict) -> Path:
 
 def read_manifest(corpus: str | Path) -> dict:
     """Read a corpus folder's manifest."""
+    if not Path(corpus).is_dir():
+        raise InputError(corpus, None,
+                         "not a folder" if Path(corpus).exists() else "no such folder",
+                         "give the corpus folder (results/corpus of a study)")
     path = Path(corpus) / MANIFEST
     try:
         return json.loads(path.read_text())
@@ -177,50 +199,153 @@ def read_manifest(corpus: str | Path) -> dict:
         raise InputError(path, None, f"not valid JSON ({exc})", "rebuild the corpus") from None
 
 
-def verify(corpus: str | Path, root: str | Path = ".") -> list[str]:
-    """Recompute every hash of a corpus manifest; return one line per drift (empty when clean)."""
-    corpus, root = Path(corpus), Path(root)
+@dataclass
+class Verification:
+    """What :func:`verify_report` checked and found.
+
+    ``study`` is the folder the inputs were looked for in; ``study_present`` is False when
+    none of them is there (a corpus received without its study): they are then not checked,
+    which is not a drift. ``checked`` counts the files compared per manifest section."""
+
+    version: str | None
+    study: Path | None
+    study_present: bool
+    checked: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, int] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+
+
+def _located(entry: dict[str, Any], base: Path) -> Path:
+    p = Path(entry["path"])
+    return p if p.is_absolute() else base / p
+
+
+def _check(entries: list[dict[str, Any]], base: Path, section: str) -> list[str]:
+    problems = []
+    for e in entries:
+        p = _located(e, base)
+        if not p.is_file():
+            problems.append(f"{section}: missing {e['path']}")
+        elif p.stat().st_size != e["size"] or sha256_file(p) != e["sha256"]:
+            problems.append(f"{section}: modified {e['path']}")
+    return problems
+
+
+def study_folder(corpus: str | Path, manifest: dict) -> Path:
+    """Where the manifest says its study is: ``study_root`` from the corpus folder (a
+    manifest written before it was recorded: ``../..``, the workflow's results/corpus)."""
+    rel = manifest.get("study_root") or "../.."
+    return Path(os.path.normpath(Path(corpus).absolute() / rel))
+
+
+def verify_report(
+    corpus: str | Path, root: str | Path | None = None, outputs_only: bool = False
+) -> Verification:
+    """Recompute the hashes of a corpus manifest: the corpus's own files always, the study's
+    inputs and other outputs (in ``root``, default the recorded study) when they are there."""
+    corpus = Path(corpus)
     man = read_manifest(corpus)
-    problems: list[str] = []
-    for section, base in (("outputs", corpus), ("inputs", root), ("other_outputs", root)):
-        for e in man.get(section, []):
-            p = Path(e["path"])
-            p = p if p.is_absolute() else base / p
-            if not p.is_file():
-                problems.append(f"{section}: missing {e['path']}")
-            elif p.stat().st_size != e["size"] or sha256_file(p) != e["sha256"]:
-                problems.append(f"{section}: modified {e['path']}")
-    listed = {e["path"] for e in man.get("outputs", [])}
+    outputs = man.get("outputs", [])
+    study_sections = {k: man.get(k, []) for k in ("inputs", "other_outputs")}
+    problems = _check(outputs, corpus, "outputs")
+    listed = {e["path"] for e in outputs}
     for p in corpus_files(corpus):
         rel = p.relative_to(corpus).as_posix()
         if rel not in listed:
             problems.append(f"outputs: not in manifest {rel}")
-    if content_version(man.get("outputs", [])) != man.get("corpus_version"):
+    if content_version(outputs) != man.get("corpus_version"):
         problems.append("corpus_version does not match the listed outputs")
-    return problems
+    study = None if outputs_only else (Path(root) if root is not None
+                                       else study_folder(corpus, man))
+    entries = [e for v in study_sections.values() for e in v]
+    anchor = [e for e in entries if not Path(e["path"]).is_absolute()] or entries
+    present = study is not None and (
+        not anchor or any(_located(e, study).is_file() for e in anchor))
+    result = Verification(man.get("corpus_version"), study, present,
+                          checked={"outputs": len(outputs)})
+    for section, v in study_sections.items():
+        if present:
+            problems += _check(v, study, section)
+            result.checked[section] = len(v)
+        else:
+            result.skipped[section] = len(v)
+    result.problems = problems
+    return result
+
+
+def verify(
+    corpus: str | Path, root: str | Path | None = None, outputs_only: bool = False
+) -> list[str]:
+    """One line per drift of :func:`verify_report` (empty when clean)."""
+    return verify_report(corpus, root, outputs_only).problems
+
+
+def _content(corpus: Path) -> dict[str, str]:
+    """``relative path -> sha256`` of a corpus folder's content files, as they are now."""
+    return {p.relative_to(corpus).as_posix(): sha256_file(p) for p in corpus_files(corpus)}
+
+
+def corpus_folder(path: str | Path) -> Path:
+    """``path`` if it is a corpus folder (a ``frames`` Parquet dataset inside), else an
+    :class:`InputError` that says what it is."""
+    path = Path(path)
+    fix = "give a corpus folder (results/corpus of a study)"
+    if not path.is_dir():
+        raise InputError(path, None, "not a folder" if path.exists() else "no such folder", fix)
+    if not any((path / "frames").rglob("*.parquet")):
+        raise InputError(path, "frames", "not a corpus folder (no frames/ Parquet dataset)", fix)
+    return path
+
+
+def _read_frames(corpus: Path) -> pd.DataFrame:
+    from lsfcorpus.corpus.dataset import read_frames
+
+    try:
+        return read_frames(corpus / "frames")
+    except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+        raise InputError(corpus / "frames", None, f"not a readable frame dataset ({exc})",
+                         "rebuild the corpus") from None
 
 
 def diff(a: str | Path, b: str | Path) -> dict[str, Any]:
-    """What changed from corpus ``a`` to ``b``: versions, takes added or removed, labels changed."""
-    from lsfcorpus.corpus.dataset import read_frames
+    """What changed from corpus ``a`` to ``b``: versions, content files, takes added or
+    removed, frames whose labels or coefficients changed; ``equal`` when no file differs."""
+    import numpy as np
 
-    a, b = Path(a), Path(b)
-    cols = ["actor", "take", "frame", "label_auto", "label_manual"]
-    fa, fb = read_frames(a / "frames", columns=cols), read_frames(b / "frames", columns=cols)
+    a, b = corpus_folder(a), corpus_folder(b)
+    ca, cb = _content(a), _content(b)
+    fa, fb = _read_frames(a), _read_frames(b)
     ta = set(map(tuple, fa[["actor", "take"]].drop_duplicates().to_numpy()))
     tb = set(map(tuple, fb[["actor", "take"]].drop_duplicates().to_numpy()))
-    both = fa.merge(fb, on=["actor", "take", "frame"], suffixes=("_a", "_b"))
+    coefs = sorted(c for c in set(fa.columns) & set(fb.columns) if c.startswith("bs_"))
+    cols = ["actor", "take", "frame", "label_auto", "label_manual", *coefs]
+    both = fa[cols].merge(fb[cols], on=["actor", "take", "frame"], suffixes=("_a", "_b"))
     changed = {}
-    for col in ("label_auto", "label_manual"):
-        x, y = both[f"{col}_a"], both[f"{col}_b"]
-        mask = ~((x == y) | (x.isna() & y.isna()))
+    for name, group in (("label_auto", ["label_auto"]), ("label_manual", ["label_manual"]),
+                        ("coefficients", coefs)):
+        mask = np.zeros(len(both), bool)
+        for col in group:
+            x, y = both[f"{col}_a"], both[f"{col}_b"]
+            mask |= ~((x == y) | (x.isna() & y.isna())).to_numpy(bool)
         per_take = both[mask].groupby(["actor", "take"]).size()
-        changed[col] = {f"{k[0]}/{k[1]}": int(v) for k, v in per_take.items()}
-    va = _version_or_none(a)
-    vb = _version_or_none(b)
+        changed[name] = {f"{k[0]}/{k[1]}": int(v) for k, v in per_take.items()}
+    files_changed = sorted(k for k in ca.keys() & cb.keys() if ca[k] != cb[k])
+    files_added, files_removed = sorted(cb.keys() - ca.keys()), sorted(ca.keys() - cb.keys())
+    va = content_version({"path": k, "sha256": v} for k, v in ca.items())
+    vb = content_version({"path": k, "sha256": v} for k, v in cb.items())
     return {
+        "equal": not (files_changed or files_added or files_removed),
         "version_a": va,
         "version_b": vb,
+        "manifest_version_a": _version_or_none(a),
+        "manifest_version_b": _version_or_none(b),
+        "files_changed": files_changed,
+        "files_added": files_added,
+        "files_removed": files_removed,
+        "shapes_added": sorted(c[3:] for c in set(fb.columns) - set(fa.columns)
+                               if c.startswith("bs_")),
+        "shapes_removed": sorted(c[3:] for c in set(fa.columns) - set(fb.columns)
+                                 if c.startswith("bs_")),
         "takes_added": sorted(f"{x}/{y}" for x, y in tb - ta),
         "takes_removed": sorted(f"{x}/{y}" for x, y in ta - tb),
         "frames_compared": len(both),
@@ -237,13 +362,20 @@ def _version_or_none(corpus: Path) -> str | None:
 
 
 def format_diff(d: dict[str, Any]) -> str:
-    """A short human-readable rendering of :func:`diff`."""
+    """A short human-readable rendering of :func:`diff`, one line per difference."""
+    if d["equal"]:
+        return f"corpus {d['version_a']}: identical ({d['frames_compared']:,} frames)"
     lines = [f"corpus {d['version_a']} -> {d['version_b']}"]
+    lines += [f"  ~ file {f}" for f in d["files_changed"]]
+    lines += [f"  + file {f}" for f in d["files_added"]]
+    lines += [f"  - file {f}" for f in d["files_removed"]]
+    lines += [f"  + shape {s}" for s in d["shapes_added"]]
+    lines += [f"  - shape {s}" for s in d["shapes_removed"]]
     lines += [f"  + take {t}" for t in d["takes_added"]]
     lines += [f"  - take {t}" for t in d["takes_removed"]]
     for col, per_take in d["frames_changed_per_take"].items():
         for take, n in per_take.items():
-            lines.append(f"  ~ {take}: {n} frames changed {col}")
+            lines.append(f"  ~ take {take}: {n} frames changed {col}")
     lines.append(
         f"{d['frames_compared']:,} frames compared; changed: "
         + ", ".join(f"{k} {v:,}" for k, v in d["frames_changed"].items())
