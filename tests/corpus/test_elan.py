@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import defusedxml.ElementTree as DET
 import numpy as np
 import pandas as pd
@@ -81,22 +83,23 @@ def test_pympi_round_trip_tiers_times_values(tmp_path):
         assert [v[0][0][0] for v in entries.values()] == list(values), tier
     assert "CONTROLLED_VOCABULARY_REF" not in eaf.linguistic_types[
         eaf.tiers["auto_confidence"][2]["LINGUISTIC_TYPE_REF"]]
-    # the capture is linked by a path relative to the .eaf
+    # the capture is linked by an absolute file URI (as ELAN writes it) and its path
+    # relative to the .eaf
     (md,) = eaf.media_descriptors
     assert md["RELATIVE_MEDIA_URL"] == "../../../captures/A/IE_joy.c3d"
-    assert md["MEDIA_URL"] == md["RELATIVE_MEDIA_URL"]
+    assert md["MEDIA_URL"] == media.resolve().as_uri()
     assert (path.parent / md["RELATIVE_MEDIA_URL"]).resolve() == media.resolve()
     assert dict(eaf.properties)["lsfcorpus:manual_tier_source"] == "manual"
     assert eaf.tiers["emotion"][2].get("ANNOTATOR") is None
 
 
-def test_absolute_media_url_option(tmp_path):
+def test_relative_media_url_option(tmp_path):
+    """absolute_media_url=False: bytes that do not depend on where the study is."""
     auto, conf, *_ = _take()
     media, path = _layout(tmp_path)
-    write_take_eaf(path, RATE, N, auto, conf, media=media, absolute_media_url=True)
+    write_take_eaf(path, RATE, N, auto, conf, media=media, absolute_media_url=False)
     (md,) = pympi.Elan.Eaf(str(path)).media_descriptors
-    assert md["MEDIA_URL"] == media.resolve().as_uri()
-    assert md["RELATIVE_MEDIA_URL"] == "../../../captures/A/IE_joy.c3d"
+    assert md["MEDIA_URL"] == md["RELATIVE_MEDIA_URL"] == "../../../captures/A/IE_joy.c3d"
 
 
 def test_structure_elan_requires(tmp_path):
@@ -247,16 +250,23 @@ def test_all_none_manual_counts_as_absent():
 
 
 def test_same_bytes_twice_and_across_checkouts(tmp_path):
+    """The same input gives the same bytes; in another place only the absolute media URL
+    differs, and nothing at all with absolute_media_url=False."""
     auto, conf, phase, manual, _ = _take()
-    blobs = []
+    blobs = {}
     for where in ("a", "b"):
-        media, path = _layout(tmp_path / where)
-        for _ in range(2):
-            write_take_eaf(path, RATE, N, auto, conf, phase=phase, label_manual=manual,
-                           media=media)
-            blobs.append(path.read_bytes())
-    assert len(set(blobs)) == 1
-    assert b"file:" not in blobs[0]  # nothing tied to the checkout location
+        for absolute in (True, False):
+            media, path = _layout(tmp_path / where / str(absolute))
+            for k in range(2):
+                write_take_eaf(path, RATE, N, auto, conf, phase=phase, label_manual=manual,
+                               media=media, absolute_media_url=absolute)
+                blobs[where, absolute, k] = path.read_bytes()
+    assert len({blobs[w, a, 0] for w in "ab" for a in (True, False)}) == 3
+    assert all(blobs[w, a, 0] == blobs[w, a, 1] for w in "ab" for a in (True, False))
+    assert blobs["a", False, 0] == blobs["b", False, 0]
+    assert b"file:" not in blobs["a", False, 0]  # nothing tied to the checkout location
+    url = rb' MEDIA_URL="[^"]*"'
+    assert re.sub(url, b"", blobs["a", True, 0]) == re.sub(url, b"", blobs["b", True, 0])
 
 
 def test_rejects_bad_input(tmp_path):

@@ -47,11 +47,46 @@ def segment_of(wildcards):
     return [f"results/segment/{t.actor}/{t.take}.parquet"] if t.take_type == "IE" else []
 
 
+PREVIEW = config["elan"]["preview"]
+
+
+def preview_of(wildcards):
+    """The take's preview video when elan.preview.enabled, else nothing."""
+    return [f"results/preview/{wildcards.actor}/{wildcards.take}.mp4"] if PREVIEW["enabled"] else []
+
+
+rule preview:
+    input:
+        coefficients="results/solve/{actor}/{take}.parquet",
+        rig=RIG_FILES,
+    output:
+        "results/preview/{actor}/{take}.mp4",
+    params:
+        rig=config["rig"],
+        neutral=config["rig_neutral"],
+        units=config["rig_units"],
+        fps=PREVIEW["fps"],
+        size=PREVIEW["size"],
+    log:
+        "logs/preview/{actor}/{take}.log",
+    benchmark:
+        "logs/benchmarks/preview/{actor}/{take}.tsv"
+    threads: 2
+    group: "take"
+    resources:
+        mem_mb=1500,
+        runtime=10,
+    shell:
+        "{LSF} --threads {threads} preview {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
+        " --rig-units {params.units} --fps {params.fps} --size {params.size} --out {output} 2> {log}"
+
+
 rule elan:
     input:
         annotations="results/annotate/pooled/{actor}/{take}.parquet",
         segments=segment_of,
         capture=capture_path,
+        preview=preview_of,
     output:
         "results/elan/{actor}/{take}.eaf",
     params:
@@ -59,6 +94,7 @@ rule elan:
         labels=" ".join(EMOTIONS + ["neutral"]),
         review=config["annotate"]["review_confidence"],
         segments=optional_input("segments", "segments"),
+        preview=optional_input("preview", "preview"),
     log:
         "logs/elan/{actor}/{take}.log",
     threads: 1
@@ -67,7 +103,7 @@ rule elan:
         mem_mb=1000,
         runtime=10,
     shell:
-        "{LSF} --threads {threads} elan {input.annotations} {params.segments} --capture {input.capture}"
+        "{LSF} --threads {threads} elan {input.annotations} {params.segments} --capture {input.capture} {params.preview}"
         " --tier {params.tier} --labels {params.labels} --review-below {params.review}"
         " --participant {wildcards.actor} --out {output} 2> {log}"
 
@@ -164,6 +200,9 @@ rule manifest:
         rig=RIG_FILES,
         elan=annotated(*(f"results/elan/{t.actor}/{t.take}.eaf" for t in TAKES.values())),
         animation=[f"results/animation/{t.actor}/{t.take}.glb" for t in TAKES.values()],
+        previews=[f"results/preview/{t.actor}/{t.take}.mp4" for t in TAKES.values()]
+        if PREVIEW["enabled"]
+        else [],
     output:
         "results/corpus/MANIFEST.json",
     params:
@@ -178,6 +217,6 @@ rule manifest:
     shell:
         "{LSF} --threads {threads} manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"
-        " --outputs {input.metrics} {input.quality} {input.gates} {input.elan} {input.animation}"
+        " --outputs {input.metrics} {input.quality} {input.gates} {input.elan} {input.animation} {input.previews}"
         " --gates {input.gates} --study . --config-json {params.config_json}"
         " --out {output} 2> {log}"

@@ -1,4 +1,4 @@
-"""Corpus stages: corpus, manifest, verify, diff, report, elan, export, check-config,
+"""Corpus stages: corpus, manifest, verify, diff, report, elan, preview, export, check-config,
 check-study."""
 
 from __future__ import annotations
@@ -74,13 +74,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("elan", help="write a take's ELAN file for review and correction")
     p.add_argument("annotations", help="annotate table (pooled models) of the take")
     p.add_argument("--segments", default=None, help="IE segmentation table, if any")
-    p.add_argument("--capture", default=None, help="capture to link as media")
+    p.add_argument("--capture", default=None,
+                   help="capture to link: the media, or with --preview a secondary file")
+    p.add_argument("--preview", default=None, metavar="MP4",
+                   help="the take's preview video (lsfcorpus preview) to link as the media")
     p.add_argument("--tier", default="emotion", help="manual tier name")
     p.add_argument("--labels", nargs="+", required=True)
     p.add_argument("--review-below", type=float, default=0.6)
     p.add_argument("--participant", default=None)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_elan)
+
+    p = sub.add_parser(
+        "preview", help="a take's preview video for ELAN: the avatar posed by its coefficients, "
+                        "on the .eaf's clock (MP4, H.264)")
+    p.add_argument("coefficients", help="solve table of the take")
+    p.add_argument("--rig", required=True, help="the rig folder the take was solved with")
+    p.add_argument("--rig-neutral", default="neutral.obj", help="neutral OBJ in the rig folder")
+    p.add_argument("--rig-units", default="cm", help="units of the rig's OBJ files")
+    p.add_argument("--cache-dir", default="results/cache/rig", help="parsed-rig cache folder")
+    p.add_argument("--fps", type=float, default=25.0, help="video frames per second")
+    p.add_argument("--size", type=int, default=480, help="video height in pixels (even)")
+    p.add_argument("--out", required=True, help="output .mp4")
+    p.set_defaults(func=cmd_preview)
 
     p = sub.add_parser("export", help="a take's animation as glTF (.glb) and ARKit-style CSV")
     p.add_argument("coefficients", help="solve table of the take")
@@ -282,6 +298,7 @@ def cmd_elan(args: argparse.Namespace) -> None:
         label_manual=manual if any(m is not None for m in manual) else None,
         manual_tier=args.tier,
         media=args.capture,
+        preview=args.preview,
         review_below=args.review_below,
         labels=args.labels,
         participant=args.participant,
@@ -289,13 +306,11 @@ def cmd_elan(args: argparse.Namespace) -> None:
     progress("elan", f"{args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in tiers.items()))
 
 
-def cmd_export(args: argparse.Namespace) -> None:
-    """glTF 2.0 binary with morph targets and a weights animation, and a Live Link Face CSV."""
-    from lsfcorpus.corpus.gltf import write_arkit_csv, write_glb
+def _take_and_rig(args: argparse.Namespace):
+    """A take's solve table, its metadata and the rig it was solved with (``--rig``)."""
     from lsfcorpus.io.rig import load_rig
     from lsfcorpus.io.tables import read_table
 
-    t0 = time.perf_counter()
     df, meta = read_table(args.coefficients)
     rig = load_rig(
         args.rig, neutral=args.rig_neutral, units=args.rig_units, cache_dir=args.cache_dir
@@ -307,6 +322,38 @@ def cmd_export(args: argparse.Namespace) -> None:
             "solved with another rig than --rig",
             "rerun 'solve' with this rig",
         )
+    return df, meta, rig
+
+
+def cmd_preview(args: argparse.Namespace) -> None:
+    """The take's preview MP4: frame i shows the avatar at i / fps from the take's start."""
+    from lsfcorpus.cli import naming
+    from lsfcorpus.report.video import ffmpeg_exe, write_preview
+
+    t0 = time.perf_counter()
+    ffmpeg_exe()  # before any work, and not blamed on the take
+    df, meta, rig = _take_and_rig(args)
+    X = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(float, copy=True)
+    if "valid" in df:
+        X[~df["valid"].to_numpy(bool)] = float("nan")  # bridged, not drawn
+    with naming(args.coefficients):
+        info = write_preview(args.out, rig.neutral, rig.faces, rig.deltas, X, meta["rate"],
+                             fps=args.fps, size=args.size, threads=args.threads or 1)
+    progress(
+        "preview",
+        f"{args.out}: {info['frames']} frames of {info['width']}x{info['height']} at "
+        f"{info['fps']:g} fps ({info['duration_s']:.2f} s)",
+        len(df),
+        time.perf_counter() - t0,
+    )
+
+
+def cmd_export(args: argparse.Namespace) -> None:
+    """glTF 2.0 binary with morph targets and a weights animation, and a Live Link Face CSV."""
+    from lsfcorpus.corpus.gltf import write_arkit_csv, write_glb
+
+    t0 = time.perf_counter()
+    df, meta, rig = _take_and_rig(args)
     weights = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(float)
     info = write_glb(
         args.glb,

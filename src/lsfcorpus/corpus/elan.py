@@ -32,13 +32,17 @@ order):
 
 The label tiers carry controlled vocabularies (``emotion-cv``: the labels, emotions plus
 ``neutral``, shared by ``<manual_tier>`` and ``auto_emotion``; ``phase-cv``; ``review-cv``).
-The capture is linked as a ``MEDIA_DESCRIPTOR``; by default both ``MEDIA_URL`` and
-``RELATIVE_MEDIA_URL`` hold its path relative to the ``.eaf`` (ELAN falls back to the
-relative URL when the first does not resolve), so the bytes do not depend on where the
-project is checked out. Times are whole milliseconds; every annotation has its own two
-time slots (no slot is shared across tiers, so moving a boundary of the manual tier in ELAN
-moves nothing else) and the slots are numbered in time order. The document ``DATE`` is
-fixed to :data:`EAF_DATE`, so the same input gives the same bytes.
+The take's preview video (``lsfcorpus preview``: the avatar posed by the coefficients,
+frame ``i`` at ``i / fps`` from the take's start, the origin of every annotation here) is
+the ``MEDIA_DESCRIPTOR`` (``video/mp4``), and the capture, which ELAN cannot play, a
+``LINKED_FILE_DESCRIPTOR`` associated with it; without a preview the capture is the media.
+``MEDIA_URL`` / ``LINK_URL`` are absolute ``file://`` URIs, as ELAN writes them, and
+``RELATIVE_MEDIA_URL`` / ``RELATIVE_LINK_URL`` the path from the ``.eaf`` (``../../../demo/
+captures/…``), which ELAN follows when the study has moved. Times are whole milliseconds;
+every annotation has its own two time slots (no slot is shared across tiers, so moving a
+boundary of the manual tier in ELAN moves nothing else) and the slots are numbered in time
+order. The document ``DATE`` is fixed to :data:`EAF_DATE`, so the same input in the same
+place gives the same bytes.
 """
 
 from __future__ import annotations
@@ -316,7 +320,8 @@ def take_eaf_tiers(
 # --------------------------------------------------------------------------------------
 
 def _media_descriptor(media: str | Path, eaf_path: Path, absolute: bool) -> dict[str, str]:
-    """MEDIA_DESCRIPTOR attributes for ``media`` (a path, relative to the working directory)."""
+    """MEDIA_DESCRIPTOR attributes for ``media`` (a path, relative to the working directory);
+    a secondary file's LINKED_FILE_DESCRIPTOR takes the same URLs (:func:`_linked_file`)."""
     target = Path(os.path.abspath(media))
     rel = Path(os.path.relpath(target, os.path.abspath(eaf_path.parent))).as_posix()
     rel = rel if rel.startswith("../") else f"./{rel}"
@@ -325,6 +330,15 @@ def _media_descriptor(media: str | Path, eaf_path: Path, absolute: bool) -> dict
         mime = "application/octet-stream"
     return {"MEDIA_URL": target.as_uri() if absolute else rel,
             "RELATIVE_MEDIA_URL": rel, "MIME_TYPE": mime}
+
+
+def _linked_file(media: str | Path, eaf_path: Path, absolute: bool,
+                 associated_with: str | None) -> dict[str, str | None]:
+    """LINKED_FILE_DESCRIPTOR attributes of a secondary file (EAF 3.0: LINK_URL and
+    MIME_TYPE required; RELATIVE_LINK_URL, ASSOCIATED_WITH, the media URL, optional)."""
+    md = _media_descriptor(media, eaf_path, absolute)
+    return {"LINK_URL": md["MEDIA_URL"], "RELATIVE_LINK_URL": md["RELATIVE_MEDIA_URL"],
+            "MIME_TYPE": md["MIME_TYPE"], "ASSOCIATED_WITH": associated_with}
 
 
 def _to_ms(seconds: pd.Series) -> np.ndarray:
@@ -358,7 +372,8 @@ def write_take_eaf(
     review_below: float = 0.6,
     labels: Sequence[str] = LABELS,
     participant: str | None = None,
-    absolute_media_url: bool = False,
+    preview: str | Path | None = None,
+    absolute_media_url: bool = True,
 ) -> dict[str, pd.DataFrame]:
     """Write one take's ELAN 3.0 file (tiers described in the module docstring).
 
@@ -377,16 +392,20 @@ def write_take_eaf(
     media : str or Path, optional
         The capture (or a video of the take) to link, a path like ``path`` (absolute, or
         relative to the working directory). ELAN cannot play a C3D: it reports the media as
-        unplayable and still opens the annotations; link a video when there is one.
+        unplayable and still opens the annotations; give ``preview`` when there is one.
     review_below : float
         Confidence under which a labelled frame is marked for review.
     labels : sequence of str
         Vocabulary of the emotion tiers; labels outside it raise.
     participant : str, optional
         Written as every tier's ``PARTICIPANT`` (e.g. the actor).
+    preview : str or Path, optional
+        The take's preview video (``lsfcorpus preview``), linked as the media; ``media``
+        is then linked as a secondary file associated with it.
     absolute_media_url : bool
-        Write ``MEDIA_URL`` as an absolute ``file://`` URI (ELAN's own habit) instead of
-        the relative path; the bytes then depend on the checkout location.
+        Write ``MEDIA_URL`` / ``LINK_URL`` as absolute ``file://`` URIs (ELAN's own habit;
+        the default); False writes the relative path there too, so that the bytes do not
+        depend on where the study is.
 
     Returns
     -------
@@ -482,7 +501,13 @@ def write_take_eaf(
         ("lsfcorpus:n_frames", n_frames),
         ("lsfcorpus:review_below", repr(float(review_below))),
     ]
-    if media is not None:
+    if preview is not None:
+        video = _media_descriptor(preview, path, absolute_media_url)
+        eaf.media_descriptors.append(video)
+        if media is not None:
+            eaf.linked_file_descriptors.append(
+                _linked_file(media, path, absolute_media_url, video["MEDIA_URL"]))
+    elif media is not None:
         eaf.media_descriptors.append(_media_descriptor(media, path, absolute_media_url))
     with atomic_path(path) as tmp:
         pympi.Elan.to_eaf(str(tmp), eaf)

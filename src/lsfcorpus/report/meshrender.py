@@ -3,11 +3,15 @@
 Like the paper's fig. 2, with the measured numbers under each panel. Pure matplotlib
 (Agg): per-face Lambert shading, back faces culled, painter's-algorithm depth order. The
 mesh is assumed Y-up and facing +Z (the ICT rig and most OBJ heads); ``view`` turns it.
+
+For moving pictures (:func:`render_frames`, the ELAN preview videos) the same view, light
+and skin go through an orthographic z-buffer rasteriser compiled by numba (loaded only
+then): Lambert shading of the deformed vertex normals, interpolated per pixel.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -18,14 +22,23 @@ from lsfcorpus.io.atomic import atomic_path
 
 __all__ = [
     "contact_frames",
+    "frame_box",
     "posed_vertices",
     "render_contact_sheet",
+    "render_frames",
     "render_marker_map",
     "render_modes",
     "view_rotation",
 ]
 
 _SKIN = np.array([0.86, 0.72, 0.62])
+_BACKGROUND = np.array([0.16, 0.17, 0.19])
+
+
+def _light() -> np.ndarray:
+    """The key light of every render: from the upper left, in front (unit vector)."""
+    light = np.array([-0.35, 0.45, 1.0])
+    return light / np.linalg.norm(light)
 
 
 def view_rotation(elev_deg: float = 0.0, azim_deg: float = 0.0) -> np.ndarray:
@@ -140,8 +153,7 @@ def render_modes(
         raise ValueError("no modes to render")
     R = view_rotation(*view)
     sign = _orientation(v0, f)
-    light = np.array([-0.35, 0.45, 1.0])
-    light /= np.linalg.norm(light)
+    light = _light()
     posed = {m: posed_vertices(v0, d, coeffs[m]) @ R.T for m in modes}
     # One frame for every panel, from the neutral (a wild solve, e.g. unregularised least
     # squares, is clipped by the panel instead of shrinking all the others).
@@ -252,8 +264,7 @@ def render_marker_map(
     vtx = np.asarray(vertices, dtype=np.int64)
     flagged = np.asarray(flagged, dtype=bool)
     sign = _orientation(v0, f)
-    light = np.array([-0.35, 0.45, 1.0])
-    light /= np.linalg.norm(light)
+    light = _light()
     views = [("front", (0.0, 0.0)), ("side (from the actor's right)", (0.0, 90.0))]
     pts = np.vstack([P, v0[vtx]])
     spans = []
@@ -359,3 +370,143 @@ def render_contact_sheet(
     render_modes(neutral, faces, deltas, coeffs, captions, path, title=title,
                  panel_size_in=2.6)
     return frames
+
+
+# --------------------------------------------------------------------------------------
+# Frames for video: an orthographic z-buffer rasteriser
+# --------------------------------------------------------------------------------------
+
+def frame_box(neutral: np.ndarray, faces: np.ndarray, height: int,
+              view: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, float, int]:
+    """The picture of :func:`render_frames`: its top-left corner in view coordinates (2,),
+    pixels per mm and width (even, for yuv420p video) for ``height`` pixels; the neutral's
+    box plus 6 % (as :func:`render_modes`), so every frame of a take has the same framing."""
+    v = np.asarray(neutral, dtype=np.float64)[np.unique(faces)] @ view_rotation(*view).T
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    pad = 0.06 * float(np.max(hi - lo))
+    lo, hi = lo - pad, hi + pad
+    scale = height / float(hi[1] - lo[1])
+    width = max(2, 2 * round(float(hi[0] - lo[0]) * scale / 2))
+    return np.array([lo[0], hi[1]]), scale, int(width)
+
+
+def _raster(V, faces, sign, light, corner, scale, skin, background, zbuf, normals, out):
+    """Draw one posed mesh into ``out`` (H, W, 3) uint8: vertex normals from the deformed
+    faces, Lambert shade per vertex, then every front face filled pixel by pixel (centre
+    sampling) with the nearest depth winning and the shade interpolated (Gouraud)."""
+    H, W = out.shape[0], out.shape[1]
+    n = V.shape[0]
+    for i in range(n):
+        normals[i, 0] = 0.0
+        normals[i, 1] = 0.0
+        normals[i, 2] = 0.0
+    for k in range(faces.shape[0]):
+        a, b, c = faces[k, 0], faces[k, 1], faces[k, 2]
+        ux, uy, uz = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
+        wx, wy, wz = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
+        nx = sign * (uy * wz - uz * wy)
+        ny = sign * (uz * wx - ux * wz)
+        nz = sign * (ux * wy - uy * wx)
+        for j in (a, b, c):
+            normals[j, 0] += nx
+            normals[j, 1] += ny
+            normals[j, 2] += nz
+    shade = np.empty(n)
+    px = np.empty(n)
+    py = np.empty(n)
+    for i in range(n):
+        norm = np.sqrt(normals[i, 0] ** 2 + normals[i, 1] ** 2 + normals[i, 2] ** 2)
+        d = 0.0
+        if norm > 0.0:
+            d = (normals[i, 0] * light[0] + normals[i, 1] * light[1]
+                 + normals[i, 2] * light[2]) / norm
+        shade[i] = 0.25 + 0.75 * min(max(d, 0.0), 1.0)
+        px[i] = (V[i, 0] - corner[0]) * scale
+        py[i] = (corner[1] - V[i, 1]) * scale
+    for p in range(H * W):
+        zbuf[p] = -np.inf
+    for y in range(H):
+        for x in range(W):
+            for ch in range(3):
+                out[y, x, ch] = np.uint8(background[ch] * 255.0 + 0.5)
+    for k in range(faces.shape[0]):
+        a, b, c = faces[k, 0], faces[k, 1], faces[k, 2]
+        x0, y0, x1, y1, x2, y2 = px[a], py[a], px[b], py[b], px[c], py[c]
+        # Image rows grow downwards: a face turned to the viewer is clockwise here.
+        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+        if sign * area >= 0.0:
+            continue
+        c0 = max(int(np.ceil(min(x0, x1, x2) - 0.5)), 0)
+        c1 = min(int(np.floor(max(x0, x1, x2) - 0.5)), W - 1)
+        r0 = max(int(np.ceil(min(y0, y1, y2) - 0.5)), 0)
+        r1 = min(int(np.floor(max(y0, y1, y2) - 0.5)), H - 1)
+        inv = 1.0 / area
+        for r in range(r0, r1 + 1):
+            yc = r + 0.5
+            for col in range(c0, c1 + 1):
+                xc = col + 0.5
+                w0 = ((x1 - xc) * (y2 - yc) - (x2 - xc) * (y1 - yc)) * inv
+                w1 = ((x2 - xc) * (y0 - yc) - (x0 - xc) * (y2 - yc)) * inv
+                w2 = 1.0 - w0 - w1
+                if w0 < 0.0 or w1 < 0.0 or w2 < 0.0:
+                    continue
+                z = w0 * V[a, 2] + w1 * V[b, 2] + w2 * V[c, 2]
+                q = r * W + col
+                if z <= zbuf[q]:
+                    continue
+                zbuf[q] = z
+                s = w0 * shade[a] + w1 * shade[b] + w2 * shade[c]
+                for ch in range(3):
+                    out[r, col, ch] = np.uint8(min(s * skin[ch], 1.0) * 255.0 + 0.5)
+
+
+_KERNEL = None
+
+
+def _raster_kernel():
+    """:func:`_raster` compiled by numba (disk-cached); imported here so that the stages
+    drawing still pictures do not load numba."""
+    global _KERNEL
+    if _KERNEL is None:
+        import numba as nb
+
+        _KERNEL = nb.njit(cache=True, nogil=True)(_raster)
+    return _KERNEL
+
+
+def render_frames(
+    neutral: np.ndarray,
+    faces: np.ndarray,
+    deltas: np.ndarray,
+    X: np.ndarray,
+    height: int,
+    *,
+    view: tuple[float, float] = (0.0, 0.0),
+    chunk: int = 32,
+) -> Iterator[np.ndarray]:
+    """The avatar posed by each row of ``X`` (n_frames, b), one RGB picture (height, width,
+    3) uint8 per row, framed by :func:`frame_box`; yielded in order, ``chunk`` poses
+    computed at a time (one matrix product). Rows must be finite."""
+    v0 = np.asarray(neutral, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    d = np.asarray(deltas, dtype=np.float64)
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != d.shape[0] or not np.isfinite(X).all():
+        raise ValueError(f"X must be (n_frames, {d.shape[0]}) finite numbers, got {X.shape}")
+    R = view_rotation(*view)
+    # Single precision: a quarter of a micrometre on a 30 cm head, half the product's time.
+    rest = (v0 @ R.T).ravel().astype(np.float32)
+    basis = (d @ R.T).reshape(d.shape[0], -1).astype(np.float32)
+    X = X.astype(np.float32)
+    corner, scale, width = frame_box(v0, f, height, view)
+    sign = _orientation(v0, f)
+    kernel = _raster_kernel()
+    zbuf = np.empty(height * width)
+    normals = np.empty(v0.shape)
+    for start in range(0, len(X), chunk):
+        posed = rest + X[start:start + chunk] @ basis
+        for row in posed:
+            out = np.empty((height, width, 3), dtype=np.uint8)
+            kernel(row.reshape(-1, 3), f, sign, _light(), corner, scale, _SKIN, _BACKGROUND,
+                   zbuf, normals, out)
+            yield out

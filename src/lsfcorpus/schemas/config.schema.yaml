@@ -183,3 +183,18 @@ properties:
         default: auto
         description: "Label the frames with emotions (segment, train, composite, annotate, evaluate, ELAN files). auto: when at least one IE take has a manual annotation; every emotion then needs an annotated IE take and at least one SE take must be annotated (to score). false: a synthesis-only corpus (coefficients, glTF/CSV, quality, report; label columns empty)."
       review_confidence: {type: number, minimum: 0, maximum: 1, default: 0.6, description: Spans whose confidence falls below this are marked for review in ELAN.}
+  elan:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: The ELAN review files (results/elan/<actor>/<take>.eaf).
+    properties:
+      preview:
+        type: object
+        additionalProperties: false
+        default: {}
+        description: "A preview video per take (results/preview/<actor>/<take>.mp4, H.264): the avatar rendered from the solved coefficients, frame i at i/fps from the take's start (the .eaf's time origin), linked as each .eaf's media (the capture then a linked secondary file). Off by default to keep the demo build's time; a 10 s take renders in about a second or two."
+        properties:
+          enabled: {type: boolean, default: false, description: "Render the preview videos and link them in the .eaf files."}
+          fps: {type: number, exclusiveMinimum: 0, maximum: 120, default: 25, description: Frames per second of the preview videos (the coefficients are interpolated between capture frames).}
+          size: {type: integer, minimum: 16, maximum: 2160, multipleOf: 2, default: 480, description: "Height of the preview videos in pixels (even, for H.264 yuv420p); the width follows the face's proportions."}
