@@ -407,10 +407,15 @@ def _raster(V, faces, sign, light, corner, scale, skin, background, zbuf, normal
         nx = sign * (uy * wz - uz * wy)
         ny = sign * (uz * wx - ux * wz)
         nz = sign * (ux * wy - uy * wx)
-        for j in (a, b, c):
-            normals[j, 0] += nx
-            normals[j, 1] += ny
-            normals[j, 2] += nz
+        normals[a, 0] += nx
+        normals[a, 1] += ny
+        normals[a, 2] += nz
+        normals[b, 0] += nx
+        normals[b, 1] += ny
+        normals[b, 2] += nz
+        normals[c, 0] += nx
+        normals[c, 1] += ny
+        normals[c, 2] += nz
     shade = np.empty(n)
     px = np.empty(n)
     py = np.empty(n)
@@ -441,21 +446,28 @@ def _raster(V, faces, sign, light, corner, scale, skin, background, zbuf, normal
         r0 = max(int(np.ceil(min(y0, y1, y2) - 0.5)), 0)
         r1 = min(int(np.floor(max(y0, y1, y2) - 0.5)), H - 1)
         inv = 1.0 / area
+        # Barycentric weights are linear in the pixel centre: w = a·x + b·y + c.
+        a0, b0 = (y1 - y2) * inv, (x2 - x1) * inv
+        a1, b1 = (y2 - y0) * inv, (x0 - x2) * inv
+        k0 = (x1 * y2 - x2 * y1) * inv
+        k1 = (x2 * y0 - x0 * y2) * inv
+        za, zb, zc = V[a, 2], V[b, 2], V[c, 2]
+        sa, sb, sc = shade[a], shade[b], shade[c]
         for r in range(r0, r1 + 1):
             yc = r + 0.5
             for col in range(c0, c1 + 1):
                 xc = col + 0.5
-                w0 = ((x1 - xc) * (y2 - yc) - (x2 - xc) * (y1 - yc)) * inv
-                w1 = ((x2 - xc) * (y0 - yc) - (x0 - xc) * (y2 - yc)) * inv
+                w0 = a0 * xc + b0 * yc + k0
+                w1 = a1 * xc + b1 * yc + k1
                 w2 = 1.0 - w0 - w1
                 if w0 < 0.0 or w1 < 0.0 or w2 < 0.0:
                     continue
-                z = w0 * V[a, 2] + w1 * V[b, 2] + w2 * V[c, 2]
+                z = w0 * za + w1 * zb + w2 * zc
                 q = r * W + col
                 if z <= zbuf[q]:
                     continue
                 zbuf[q] = z
-                s = w0 * shade[a] + w1 * shade[b] + w2 * shade[c]
+                s = w0 * sa + w1 * sb + w2 * sc
                 for ch in range(3):
                     out[r, col, ch] = np.uint8(min(s * skin[ch], 1.0) * 255.0 + 0.5)
 
