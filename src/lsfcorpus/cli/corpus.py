@@ -8,9 +8,15 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lsfcorpus.cli import progress
 from lsfcorpus.errors import InputError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from lsfcorpus.io.rig import Rig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -306,7 +312,7 @@ def cmd_elan(args: argparse.Namespace) -> None:
     progress("elan", f"{args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in tiers.items()))
 
 
-def _take_and_rig(args: argparse.Namespace):
+def _take_and_rig(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, Rig]:
     """A take's solve table, its metadata and the rig it was solved with (``--rig``)."""
     from lsfcorpus.io.rig import load_rig
     from lsfcorpus.io.tables import read_table
