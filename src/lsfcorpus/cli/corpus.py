@@ -1,4 +1,4 @@
-"""Corpus stages: corpus, manifest, verify, diff, report, elan, export, check-config,
+"""Corpus stages: corpus, manifest, verify, diff, report, elan, preview, export, check-config,
 check-study."""
 
 from __future__ import annotations
@@ -15,6 +15,9 @@ from lsfcorpus.errors import InputError
 
 if TYPE_CHECKING:
     import numpy as np
+    import pandas as pd
+
+    from lsfcorpus.io.rig import Rig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,23 +44,32 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_corpus)
 
     p = sub.add_parser("manifest", help="hash every input and output into MANIFEST.json")
-    p.add_argument("--corpus", required=True)
-    p.add_argument("--inputs", nargs="*", default=[])
+    p.add_argument("--corpus", required=True, help="the corpus folder (results/corpus)")
+    p.add_argument("--inputs", nargs="*", default=[], help="the study's inputs to list")
     p.add_argument("--outputs", nargs="*", default=[], help="other outputs to list")
-    p.add_argument("--config-json", default="{}")
+    p.add_argument("--study", default=".", metavar="DIR",
+                   help="the study folder: inputs and other outputs are recorded relative to "
+                        "it, and it relative to the corpus (default: the current folder)")
+    p.add_argument("--config-json", default="{}", help="the resolved config, as JSON")
     p.add_argument("--gates", nargs="*", default=[], help="gate tables: recorded per take")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="CORPUS/MANIFEST.json")
     p.set_defaults(func=cmd_manifest)
 
     p = sub.add_parser("verify", help="recompute a corpus' hashes and report any drift")
-    p.add_argument("corpus")
-    p.add_argument("--root", default=".", help="folder the manifest's input paths are relative to")
+    p.add_argument("corpus", help="the corpus folder (with its MANIFEST.json)")
+    p.add_argument("--root", default=None, metavar="STUDY",
+                   help="the study folder the inputs are read in (default: the one the "
+                        "manifest records, relative to the corpus)")
+    p.add_argument("--outputs-only", action="store_true",
+                   help="check only the corpus folder's own files, not the study's inputs "
+                        "and other outputs")
     p.set_defaults(func=cmd_verify)
 
-    p = sub.add_parser("diff", help="what changed between two corpus versions")
-    p.add_argument("a")
-    p.add_argument("b")
-    p.add_argument("--json", action="store_true")
+    p = sub.add_parser(
+        "diff", help="what changed between two corpus versions (exit 1 when they differ)")
+    p.add_argument("a", help="the first corpus folder")
+    p.add_argument("b", help="the second corpus folder")
+    p.add_argument("--json", action="store_true", help="print the differences as JSON")
     p.set_defaults(func=cmd_diff)
 
     p = sub.add_parser("report", help="write the self-contained HTML evaluation report")
@@ -69,13 +81,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("elan", help="write a take's ELAN file for review and correction")
     p.add_argument("annotations", help="annotate table (pooled models) of the take")
     p.add_argument("--segments", default=None, help="IE segmentation table, if any")
-    p.add_argument("--capture", default=None, help="capture to link as media")
+    p.add_argument("--capture", default=None,
+                   help="capture to link: the media, or with --preview a secondary file")
+    p.add_argument("--preview", default=None, metavar="MP4",
+                   help="the take's preview video (lsfcorpus preview) to link as the media")
     p.add_argument("--tier", default="emotion", help="manual tier name")
     p.add_argument("--labels", nargs="+", required=True)
     p.add_argument("--review-below", type=float, default=0.6)
     p.add_argument("--participant", default=None)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_elan)
+
+    p = sub.add_parser(
+        "preview", help="a take's preview video for ELAN: the avatar posed by its coefficients, "
+                        "on the .eaf's clock (MP4, H.264)")
+    p.add_argument("coefficients", help="solve table of the take")
+    p.add_argument("--rig", required=True, help="the rig folder the take was solved with")
+    p.add_argument("--rig-neutral", default="neutral.obj", help="neutral OBJ in the rig folder")
+    p.add_argument("--rig-units", default="cm", help="units of the rig's OBJ files")
+    p.add_argument("--cache-dir", default="results/cache/rig", help="parsed-rig cache folder")
+    p.add_argument("--fps", type=float, default=25.0, help="video frames per second")
+    p.add_argument("--size", type=int, default=480, help="video height in pixels (even)")
+    p.add_argument("--out", required=True, help="output .mp4")
+    p.set_defaults(func=cmd_preview)
 
     p = sub.add_parser("export", help="a take's animation as glTF (.glb) and ARKit-style CSV")
     p.add_argument("coefficients", help="solve table of the take")
@@ -204,7 +232,8 @@ def cmd_manifest(args: argparse.Namespace) -> None:
     config = json.loads(args.config_json)
     quality = quality_summary(read_gates(args.gates)) if args.gates else None
     man = build_manifest(
-        args.corpus, args.inputs, config, extra_outputs=args.outputs, quality=quality
+        args.corpus, args.inputs, config, extra_outputs=args.outputs, root=args.study,
+        quality=quality,
     )
     path = write_manifest(args.corpus, man)
     if Path(args.out).resolve() != path.resolve():
@@ -219,25 +248,37 @@ def cmd_manifest(args: argparse.Namespace) -> None:
 
 
 def cmd_verify(args: argparse.Namespace) -> None:
-    """Exit 1 and list the drift when any hash differs from the manifest."""
-    from lsfcorpus.corpus.manifest import read_manifest, verify
+    """Exit 1 and list the drift when any hash differs from the manifest; say which files
+    were not checked (the study's, when the corpus came without it)."""
+    from lsfcorpus.corpus.manifest import verify_report
 
-    problems = verify(args.corpus, root=args.root)
-    version = read_manifest(args.corpus)["corpus_version"]
-    if problems:
-        print(f"corpus {version}: {len(problems)} problem(s)", file=sys.stderr)
-        for line in problems:
+    r = verify_report(args.corpus, root=args.root, outputs_only=args.outputs_only)
+    checked = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in r.checked.items())
+    skipped = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in r.skipped.items() if n)
+    if args.outputs_only:
+        note = f"; not checked (--outputs-only): {skipped}" if skipped else ""
+    elif not r.study_present:
+        note = (f"; inputs not present: the study is not at {r.study} ({skipped} not "
+                "checked; give --root STUDY to check them)")
+    else:
+        note = f" (study {r.study})"
+    if r.problems:
+        print(f"corpus {r.version}: {len(r.problems)} problem(s) in {checked}{note}",
+              file=sys.stderr)
+        for line in r.problems:
             print(f"  {line}", file=sys.stderr)
         raise SystemExit(1)
-    print(f"corpus {version}: every hash matches the manifest")
+    print(f"corpus {r.version}: every hash matches the manifest: {checked}{note}")
 
 
 def cmd_diff(args: argparse.Namespace) -> None:
-    """Print what changed between two corpus folders."""
+    """Print what changed between two corpus folders; exit 1 when they differ (as diff)."""
     from lsfcorpus.corpus.manifest import diff, format_diff
 
     d = diff(args.a, args.b)
     print(json.dumps(d, indent=1) if args.json else format_diff(d))
+    if not d["equal"]:
+        raise SystemExit(1)
 
 
 def cmd_report(args: argparse.Namespace) -> None:
@@ -270,6 +311,7 @@ def cmd_elan(args: argparse.Namespace) -> None:
         label_manual=manual if any(m is not None for m in manual) else None,
         manual_tier=args.tier,
         media=args.capture,
+        preview=args.preview,
         review_below=args.review_below,
         labels=args.labels,
         participant=args.participant,
@@ -277,13 +319,11 @@ def cmd_elan(args: argparse.Namespace) -> None:
     progress("elan", f"{args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in tiers.items()))
 
 
-def cmd_export(args: argparse.Namespace) -> None:
-    """glTF 2.0 binary with morph targets and a weights animation, and a Live Link Face CSV."""
-    from lsfcorpus.corpus.gltf import write_arkit_csv, write_glb
+def _take_and_rig(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, Rig]:
+    """A take's solve table, its metadata and the rig it was solved with (``--rig``)."""
     from lsfcorpus.io.rig import load_rig
     from lsfcorpus.io.tables import read_table
 
-    t0 = time.perf_counter()
     df, meta = read_table(args.coefficients)
     rig = load_rig(
         args.rig, neutral=args.rig_neutral, units=args.rig_units, cache_dir=args.cache_dir
@@ -295,6 +335,38 @@ def cmd_export(args: argparse.Namespace) -> None:
             "solved with another rig than --rig",
             "rerun 'solve' with this rig",
         )
+    return df, meta, rig
+
+
+def cmd_preview(args: argparse.Namespace) -> None:
+    """The take's preview MP4: frame i shows the avatar at i / fps from the take's start."""
+    from lsfcorpus.cli import naming
+    from lsfcorpus.report.video import ffmpeg_exe, write_preview
+
+    t0 = time.perf_counter()
+    ffmpeg_exe()  # before any work, and not blamed on the take
+    df, meta, rig = _take_and_rig(args)
+    X = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(float, copy=True)
+    if "valid" in df:
+        X[~df["valid"].to_numpy(bool)] = float("nan")  # bridged, not drawn
+    with naming(args.coefficients):
+        info = write_preview(args.out, rig.neutral, rig.faces, rig.deltas, X, meta["rate"],
+                             fps=args.fps, size=args.size, threads=args.threads or 1)
+    progress(
+        "preview",
+        f"{args.out}: {info['frames']} frames of {info['width']}x{info['height']} at "
+        f"{info['fps']:g} fps ({info['duration_s']:.2f} s)",
+        len(df),
+        time.perf_counter() - t0,
+    )
+
+
+def cmd_export(args: argparse.Namespace) -> None:
+    """glTF 2.0 binary with morph targets and a weights animation, and a Live Link Face CSV."""
+    from lsfcorpus.corpus.gltf import write_arkit_csv, write_glb
+
+    t0 = time.perf_counter()
+    df, meta, rig = _take_and_rig(args)
     weights = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(float)
     head = _export_head(args, len(df), rig.neutral) if args.stabilised else None
     info = write_glb(
