@@ -153,7 +153,7 @@ def test_manifest_paths_are_relative_to_the_corpus_and_the_study(tmp_path):
     assert man["study_root"] == "../.."
     assert [e["path"] for e in man["inputs"]] == ["captures/x/IE_joy.c3d"]
     assert [e["path"] for e in man["other_outputs"]] == ["results/elan/x/IE_joy.eaf"]
-    assert {e["path"] for e in man["outputs"]} == {"frames/actor=x/part-0.parquet",
+    assert {e["path"] for e in man["outputs"]} == {"frames/x.parquet",
                                                    "segments.parquet"}
 
 
@@ -188,7 +188,7 @@ def test_verify_of_a_corpus_copied_without_its_study(tmp_path):
     assert "not checked (--outputs-only): 1 inputs, 1 other outputs" in r.stdout
     # A tampered file of the corpus: exit 1, the file named.
     seg = copy / "segments.parquet"
-    df = pd.read_parquet(seg)
+    df = pd.read_parquet(seg).astype({"label": str})  # dictionary-encoded in the file
     df.loc[0, "label"] = "anger"
     df.to_parquet(seg)
     r = _lsf("verify", copy, "--outputs-only", cwd=tmp_path)
@@ -202,17 +202,17 @@ def test_diff_exit_codes_like_diff(tmp_path):
     r = _lsf("diff", a, b, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "identical" in r.stdout
-    frames = b / "frames" / "actor=x" / "part-0.parquet"
+    frames = b / "frames" / "x.parquet"
     df = pd.read_parquet(frames)
     df.loc[:4, "bs_jawOpen"] += 0.25
     df.to_parquet(frames)
     r = _lsf("diff", a, b, cwd=tmp_path)
     assert r.returncode == 1, r.stderr
-    assert "~ file frames/actor=x/part-0.parquet" in r.stdout
+    assert "~ file frames/x.parquet" in r.stdout
     assert "~ take x/IE_joy: 5 frames changed coefficients" in r.stdout
     r = _lsf("diff", a, b, "--json", cwd=tmp_path)
     assert r.returncode == 1 and json.loads(r.stdout)["files_changed"] == [
-        "frames/actor=x/part-0.parquet"]
+        "frames/x.parquet"]
 
 
 def test_diff_and_verify_on_a_wrong_folder_say_one_line(tmp_path):

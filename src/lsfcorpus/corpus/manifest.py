@@ -352,16 +352,15 @@ def diff(a: str | Path, b: str | Path) -> dict[str, Any]:
         per_take = both[mask].groupby(["actor", "take"]).size()
         changed[name] = {f"{k[0]}/{k[1]}": int(v) for k, v in per_take.items()}
     differ = sorted(k for k in ca.keys() & cb.keys() if ca[k] != cb[k])
+    # two builds of the same content from different commits differ in their provenance keys
+    # (git commit) only: such files are not changes
+    files_changed = [k for k in differ if not _same_table(a / k, b / k)]
     files_added, files_removed = sorted(cb.keys() - ca.keys()), sorted(ca.keys() - cb.keys())
-    # the versions the files carry are hashed without their provenance keys (git commit):
-    # two builds of the same content from different commits differ in bytes, not in version
     va = _files_version(a, [{"path": k, "sha256": v} for k, v in ca.items()])
     vb = _files_version(b, [{"path": k, "sha256": v} for k, v in cb.items()])
-    files_changed = differ if va != vb else []
     return {
-        "equal": va == vb and not (files_changed or files_added or files_removed
-                                   or any(changed.values())),
-        "provenance_only": differ if va == vb else [],
+        "equal": not (files_changed or files_added or files_removed or any(changed.values())),
+        "provenance_only": sorted(set(differ) - set(files_changed)),
         "version_a": va,
         "version_b": vb,
         "manifest_version_a": _version_or_none(a),
@@ -379,6 +378,20 @@ def diff(a: str | Path, b: str | Path) -> dict[str, Any]:
         "frames_changed": {k: int(sum(v.values())) for k, v in changed.items()},
         "frames_changed_per_take": changed,
     }
+
+
+def _same_table(a: Path, b: Path) -> bool:
+    """Whether two Parquet files hold the same table (schema and data; key-value metadata
+    such as the git commit ignored); False for any other file whose bytes differ."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if a.suffix != ".parquet":
+        return False
+    try:
+        return pq.read_table(a).equals(pq.read_table(b))
+    except (pa.ArrowInvalid, OSError):
+        return False
 
 
 def _version_or_none(corpus: Path) -> str | None:
