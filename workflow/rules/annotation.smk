@@ -42,6 +42,12 @@ rule segment:
 NORMALISATION = (
     "--normalise {normalise} --range-quantile {range_quantile} --range-floor {range_floor}"
 ).format(**config["train"])
+if MODELS_FROM:
+    # A new study's actors are normalised as the borrowed models' features were (their stored
+    # definition), from their own IE takes; the config's train block is not used.
+    from lsfcorpus.io.modelset import read_model_source
+
+    NORMALISATION = read_model_source(config["models_from"]).normalisation_args()
 DECODING = "--decoding {decoding} --min-duration-fraction {min_duration_fraction}".format(
     **config["composite"]
 )
@@ -271,9 +277,9 @@ rule calibrate:
 rule annotate:
     input:
         coefficients="results/solve/{actor}/{take}.parquet",
-        composite="results/models/{model_set}/composite.npz",
-        discriminative="results/models/{model_set}/discriminative.npz",
-        calibration="results/models/{model_set}/calibration.json",
+        composite=model_file("composite.npz"),
+        discriminative=model_file("discriminative.npz"),
+        calibration=model_file("calibration.json"),
         actor_norm="results/features/{actor}.npz",
         annotation=annotation_path,
     output:
@@ -296,6 +302,67 @@ rule annotate:
         " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
         " --labels {params.labels} --actor-norm {input.actor_norm}"
         " --calibration {input.calibration} --out {output} 2> {log}"
+
+
+def model_set_inputs(wildcards):
+    """A model set's annotators and the solve tables of its training takes."""
+    return {
+        **{k: f"results/models/{wildcards.model_set}/{k}.{x}" for k, x in
+           (("composite", "npz"), ("discriminative", "npz"), ("calibration", "json"))},
+        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet"
+                         for t in training_takes(wildcards.model_set)],
+    }
+
+
+# What trained a model set, stored beside it for studies that label with it (models_from);
+# the study's MANIFEST.json lists it, which ties the models to that corpus version.
+rule model_set:
+    input:
+        unpack(model_set_inputs),
+    output:
+        "results/models/{model_set}/model_set.json",
+    params:
+        emotions=" ".join(EMOTIONS),
+    log:
+        "logs/model_set/{model_set}.log",
+    threads: 1
+    localrule: True
+    resources:
+        mem_mb=1000,
+        runtime=10,
+    shell:
+        "{LSF} --threads {threads} model-set --name {wildcards.model_set}"
+        " --coefficients {input.coefficients} --emotions {params.emotions} --out {output} 2> {log}"
+
+
+def models_from_inputs(wildcards):
+    """The borrowed model set's files, and its study's manifest when built (its version)."""
+    from lsfcorpus.io.modelset import INFO, MODEL_FILES
+
+    folder = Path(MODELS_FROM)
+    files = [str(folder / f) for f in (*MODEL_FILES, INFO) if f in MODEL_FILES or (folder / f).is_file()]
+    manifest = folder.parent.parent / "corpus" / "MANIFEST.json"
+    return files + ([str(manifest)] if manifest.is_file() else [])
+
+
+# models_from: where the labelling models came from (files, sha256, the corpus version of the
+# study that trained them), for the report and this study's manifest.
+rule models_from:
+    input:
+        models_from_inputs,
+    output:
+        "results/annotate/models_from.json",
+    params:
+        models=shlex.quote(str(config.get("models_from") or "")),
+    log:
+        "logs/models_from.log",
+    threads: 1
+    localrule: True
+    resources:
+        mem_mb=1000,
+        runtime=10,
+    shell:
+        "{LSF} --threads {threads} models-from {params.models} --out {output} 2> {log}"
 
 
 def evaluate_inputs(wildcards):

@@ -54,6 +54,10 @@ ACTORS = PLAN.actors
 ANNOTATE = PLAN.annotate
 # Model sets: 'pooled' trains on every actor's IE takes; 'loao-<actor>' leaves that actor out.
 MODEL_SETS = list(PLAN.model_sets) or ["pooled"]
+# models_from: the takes are labelled with a model set trained in another study (nothing is
+# trained here, results/models is not written); SCORED: an annotated SE take scores the labels.
+MODELS_FROM = PLAN.models_from
+SCORED = PLAN.scored
 RIG = Path(config["rig"])
 RIG_FILES = sorted(str(p) for p in RIG.glob("*.obj")) if RIG.is_dir() else []
 
@@ -179,7 +183,7 @@ def config_json(wildcards):
 def get_final_output():
     """Everything 'rule all' builds."""
     out = ["results/corpus/MANIFEST.json", "reports/evaluation.html"]
-    out += ["reports/metrics.json"] if ANNOTATE else []
+    out += ["reports/metrics.json"] if SCORED else []
     for t in takes_of():
         out += [f"results/animation/{t.actor}/{t.take}.glb"]
         out += [f"results/elan/{t.actor}/{t.take}.eaf"] if ANNOTATE else []
@@ -189,6 +193,34 @@ def get_final_output():
 def annotated(*paths):
     """``paths`` in an annotated study, nothing in a synthesis-only one."""
     return list(paths) if ANNOTATE else []
+
+
+def scored(*paths):
+    """``paths`` when the labels are scored (an annotated SE take), else nothing."""
+    return list(paths) if SCORED else []
+
+
+def model_file(name):
+    """Input function: a file of the model set labelling the takes (``models_from`` when set)."""
+
+    def _path(wildcards):
+        return f"{MODELS_FROM}/{name}" if MODELS_FROM else f"results/models/{wildcards.model_set}/{name}"
+
+    return _path
+
+
+def model_provenance():
+    """What the manifest records of the models: the pooled set with its provenance when
+    trained here; the provenance of the borrowed set (its files are inputs) with models_from."""
+    if not ANNOTATE:
+        return {"models": [], "borrowed": []}
+    if MODELS_FROM:
+        from lsfcorpus.io.modelset import MODEL_FILES
+
+        return {"models": ["results/annotate/models_from.json"],
+                "borrowed": [f"{MODELS_FROM}/{f}" for f in MODEL_FILES]}
+    files = ["composite.npz", "discriminative.npz", "calibration.json", "model_set.json"]
+    return {"models": [f"results/models/pooled/{f}" for f in files], "borrowed": []}
 
 
 def annotation_skipped():

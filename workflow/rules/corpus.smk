@@ -132,8 +132,9 @@ rule report:
     input:
         frames="results/corpus/frames",
         segments="results/corpus/segments.parquet",
-        metrics=annotated("reports/metrics.json"),
-        evaluation=annotated("results/evaluation"),
+        metrics=scored("reports/metrics.json"),
+        evaluation=scored("results/evaluation"),
+        models=model_provenance()["models"][:1] if MODELS_FROM else [],
         quality="results/quality/synthesis_quality.csv",
         modes="results/quality/modes.png",
         gates=[f"results/gates/{a}.csv" for a in ACTORS],
@@ -155,9 +156,11 @@ rule manifest:
     input:
         frames="results/corpus/frames",
         segments="results/corpus/segments.parquet",
-        metrics=annotated("reports/metrics.json"),
+        metrics=scored("reports/metrics.json"),
         quality="results/quality/synthesis_quality.csv",
         gates=[f"results/gates/{a}.csv" for a in ACTORS],
+        models=model_provenance()["models"],
+        borrowed=model_provenance()["borrowed"],
         captures=[str(t.path) for t in TAKES.values()],
         annotations=[str(t.annotation) for t in TAKES.values() if t.annotation],
         marker_maps=sorted({marker_map_path(t) for t in TAKES.values()}),
@@ -177,7 +180,8 @@ rule manifest:
         runtime=10,
     shell:
         "{LSF} --threads {threads} manifest --corpus results/corpus"
-        " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig}"
+        " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig} {input.borrowed}"
         " --outputs {input.metrics} {input.quality} {input.gates} {input.elan} {input.animation}"
+        " {input.models}"
         " --gates {input.gates} --config-json {params.config_json}"
         " --out {output} 2> {log}"

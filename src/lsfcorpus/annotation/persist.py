@@ -304,3 +304,35 @@ def load_model(path: str | Path, *, inference: bool = False) -> Any:
         return _model_from("model/", meta["model"], arrays, inference)
     raise InputError(path, "kind", f"unknown model kind {kind!r}",
                      "save models with lsfcorpus.annotation.persist.save_model")
+
+
+def model_set_info(
+    folder: str | Path, name: str, takes: list[str], rate_hz: float | None, emotions: list[str]
+) -> dict[str, Any]:
+    """The provenance stored beside a model set (``model_set.json``): what trained it (the
+    training takes ``actor/take``, their frame rate, the emotions), its feature definition
+    and the package versions, so another study can label with it (config ``models_from``)
+    and say where its labels came from. The corpus version of the training study is not
+    known yet when the models are written: that study's MANIFEST.json lists this file."""
+    from lsfcorpus.io.modelset import INFO, npz_meta
+
+    comp = npz_meta(Path(folder) / "composite.npz")
+    scaler = comp.get("scaler") or {}
+    return {
+        "format": "lsfcorpus-model-set",
+        "format_version": 1,
+        "file": INFO,
+        "model_set": name,
+        "emotions": list(emotions),
+        "classes": list(comp["classes"]),
+        "actors": sorted({t.split("/")[0] for t in takes}),
+        "training_takes": sorted(takes),
+        "rate_hz": rate_hz,
+        "feature_definition": {k: scaler.get(k) for k in
+                               ("normalise", "range_quantile", "range_floor", "smooth_s",
+                                "standardise")},
+        "decoding": comp.get("decoding"),
+        "lsfcorpus_version": lsfcorpus.__version__,
+        "hmmlearn_version": hmmlearn.__version__,
+        "numpy_version": np.__version__,
+    }

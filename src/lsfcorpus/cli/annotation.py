@@ -128,6 +128,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate)
 
+    p = sub.add_parser("model-set", help="write a model set's provenance (model_set.json)")
+    p.add_argument("--name", required=True, help="the model set (pooled, loao-<actor>)")
+    p.add_argument("--coefficients", nargs="+", required=True,
+                   help="solve tables of its training takes (results/solve/<actor>/<take>)")
+    p.add_argument("--emotions", nargs="+", required=True)
+    p.add_argument("--out", required=True, help="<model set folder>/model_set.json")
+    p.set_defaults(func=cmd_model_set)
+
     p = sub.add_parser("evaluate", help="score both annotators under both protocols")
     p.add_argument("annotations", nargs="+", help="results/annotate/<set>/<actor>/<take>.parquet")
     p.add_argument("--segments", nargs="*", default=[], help="IE segmentation tables")
@@ -703,6 +711,22 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
     progress("calibrate", ", ".join(f"{k} temperature {v:.3g}"
                                     for k, v in doc["temperature"].items())
              + f" ({doc['fitted_on']})")
+
+
+def cmd_model_set(args: argparse.Namespace) -> None:
+    """Record what trained a model set beside its models, for studies labelled with it."""
+    import json
+
+    from lsfcorpus.annotation.persist import model_set_info
+    from lsfcorpus.io.atomic import atomic_write_text
+    from lsfcorpus.io.tables import read_meta
+
+    takes = [f"{Path(c).parent.name}/{Path(c).stem}" for c in args.coefficients]
+    rates = sorted({float(read_meta(c)["rate"]) for c in args.coefficients})
+    info = model_set_info(Path(args.out).parent, args.name, takes, rates[0], args.emotions)
+    atomic_write_text(Path(args.out), json.dumps(info, indent=1) + "\n")
+    progress("model-set", f"{args.name}: {len(takes)} training takes of "
+             f"{len(info['actors'])} actors at {rates[0]:g} Hz")
 
 
 def _agreement(pred: np.ndarray, manual: np.ndarray) -> float | None:

@@ -101,6 +101,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "snakemake --directory (default: the current folder)")
     p.set_defaults(func=cmd_check_study)
 
+    p = sub.add_parser(
+        "models-from",
+        help="record where the models labelling this study came from (config models_from)")
+    p.add_argument("models", help="the models_from value: a model set, corpus or study folder")
+    p.add_argument("--out", required=True,
+                   help="provenance JSON (results/annotate/models_from.json)")
+    p.set_defaults(func=cmd_models_from)
+
 
 def cmd_corpus(args: argparse.Namespace) -> None:
     """Gather every take's coefficients and labels into the corpus."""
@@ -228,6 +236,18 @@ def cmd_diff(args: argparse.Namespace) -> None:
 
     d = diff(args.a, args.b)
     print(json.dumps(d, indent=1) if args.json else format_diff(d))
+
+
+def cmd_models_from(args: argparse.Namespace) -> None:
+    """Hash the borrowed model set and name the corpus version of the study that trained it."""
+    from lsfcorpus.corpus.manifest import models_provenance
+    from lsfcorpus.io.atomic import atomic_write_text
+
+    doc = models_provenance(args.models)
+    atomic_write_text(Path(args.out), json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    t = doc["trained_in"]
+    progress("models-from", f"{doc['folder']}: corpus {t['corpus_version']}"
+             + ("" if t["verified"] else f" (not verified: {t.get('note')})"))
 
 
 def cmd_report(args: argparse.Namespace) -> None:

@@ -249,3 +249,51 @@ def format_diff(d: dict[str, Any]) -> str:
         + ", ".join(f"{k} {v:,}" for k, v in d["frames_changed"].items())
     )
     return "\n".join(lines)
+
+
+def models_provenance(value: str | Path, root: str | Path = ".") -> dict[str, Any]:
+    """Where the models of a ``models_from`` value came from, as the labelled study records
+    it (``results/annotate/models_from.json``, read by the report and its manifest).
+
+    The model set's files with their sha256, its ``model_set.json`` (what trained it), and the
+    corpus of the study that trained it: ``<set>/../../corpus/MANIFEST.json``. Its corpus
+    version counts as ``verified`` when that manifest lists every model file with the same
+    sha256 (those models labelled that corpus); otherwise the version is given with the
+    reason it could not be verified, or None when there is no manifest.
+
+    Raises
+    ------
+    InputError
+        When the value names no usable model set (:func:`lsfcorpus.io.modelset.read_model_source`).
+    """
+    from lsfcorpus.io.modelset import INFO, MODEL_FILES, read_model_source
+
+    source = read_model_source(value, root)
+    folder = source.folder.resolve()
+    files = [{"file": name, "size": (folder / name).stat().st_size,
+              "sha256": sha256_file(folder / name)}
+             for name in (*MODEL_FILES, INFO) if (folder / name).is_file()]
+    man_path = folder.parent.parent / "corpus" / MANIFEST
+    trained_in: dict[str, Any] = {"manifest": str(man_path), "corpus_version": None,
+                                  "verified": False}
+    if not man_path.is_file():
+        trained_in["note"] = "no corpus manifest beside the models (its corpus is not built)"
+    else:
+        man = read_manifest(man_path.parent)
+        listed = {e["sha256"] for e in man.get("other_outputs", [])}
+        unlisted = [f["file"] for f in files if f["sha256"] not in listed]
+        trained_in.update(corpus_version=man.get("corpus_version"),
+                          lsfcorpus_version=man.get("lsfcorpus_version"),
+                          git_commit=man.get("git_commit"), verified=not unlisted)
+        if unlisted:
+            trained_in["note"] = (f"its manifest does not list {unlisted} with these hashes: "
+                                  "the models were changed or retrained after that corpus")
+    return {
+        "models_from": str(value),
+        "folder": str(folder),
+        "emotions": list(source.emotions),
+        "feature_definition": source.definition,
+        "files": files,
+        "model_set": source.info,
+        "trained_in": trained_in,
+    }

@@ -12,7 +12,9 @@ of the other takes still run).
 
 The requirements of annotation live in two named functions, :func:`require_training_takes`
 (every emotion needs an annotated IE take) and :func:`require_scored_takes` (an annotated SE
-take to score on), so that a study labelled with models trained elsewhere can relax them.
+take to score on), so that a study labelled with models trained elsewhere can relax them:
+with ``models_from`` (:mod:`lsfcorpus.io.modelset`) nothing is trained, no annotated take is
+needed, and the labels are scored only when an SE take is annotated.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ __all__ = [
     "check_study",
     "marker_map_for",
     "model_sets",
+    "plan_models_from",
     "plan_study",
     "require_one_rate",
     "require_scored_takes",
@@ -61,6 +64,12 @@ class StudyPlan:
         not annotated).
     notes : tuple of str
         Model sets left out, and why.
+    models_from : str or None
+        The model set folder labelling the takes when the config's ``models_from`` names
+        one (nothing is trained then); None otherwise.
+    scored : bool
+        Whether the labels are scored (evaluate): an annotated study, or one labelled with
+        ``models_from`` that has an annotated SE take.
     """
 
     takes: tuple[Take, ...]
@@ -69,6 +78,8 @@ class StudyPlan:
     reason: str
     model_sets: tuple[str, ...]
     notes: tuple[str, ...] = ()
+    models_from: str | None = None
+    scored: bool = False
 
     @property
     def actors(self) -> list[str]:
@@ -163,6 +174,10 @@ def plan_study(config: dict[str, Any], root: str | Path = ".") -> StudyPlan:
     ``auto`` annotates when at least one IE take has a manual annotation, and then requires
     the same. Relative paths are read from ``root`` (the study folder).
 
+    With ``models_from`` (and annotation not switched off) the takes are labelled with those
+    models: no annotated take is required, and the labels are scored when an SE take is
+    annotated (:func:`plan_models_from`).
+
     Raises
     ------
     InputError
@@ -175,6 +190,8 @@ def plan_study(config: dict[str, Any], root: str | Path = ".") -> StudyPlan:
     annotated_ie = [t for t in takes if t.take_type == "IE" and t.annotation is not None]
     if enabled is False:
         return StudyPlan(takes, emotions, False, "annotate.enabled is false", ())
+    if config.get("models_from"):
+        return plan_models_from(takes, emotions, config["models_from"], root)
     if enabled == "auto" and not annotated_ie:
         n_ann = sum(t.annotation is not None for t in takes)
         return StudyPlan(
@@ -190,7 +207,29 @@ def plan_study(config: dict[str, Any], root: str | Path = ".") -> StudyPlan:
     counts = ", ".join(f"{e} {sum(t.emotion == e for t in annotated_ie)}" for e in emotions)
     reason = (f"annotate.enabled: {'auto' if enabled == 'auto' else 'true'}; annotated IE "
               f"takes per emotion: {counts}; {n_se} annotated SE takes to score")
-    return StudyPlan(takes, emotions, True, reason, tuple(sets), tuple(notes))
+    return StudyPlan(takes, emotions, True, reason, tuple(sets), tuple(notes), scored=True)
+
+
+def plan_models_from(
+    takes: tuple[Take, ...], emotions: tuple[str, ...], value: str, root: str | Path = "."
+) -> StudyPlan:
+    """The plan of a study labelled with models trained elsewhere: one model set (``pooled``,
+    the given models), scored only when an SE take has a manual annotation. An actor's
+    normalisation comes from its own IE takes (segmented without labels); the notes name the
+    actors without one."""
+    from lsfcorpus.io.modelset import model_set_dir
+
+    folder = model_set_dir(value, root) or Path(root) / value
+    n_se = sum(t.take_type == "SE" and t.annotation is not None for t in takes)
+    score = (f"{n_se} annotated SE takes to score" if n_se
+             else "no annotated SE take: the labels are unscored")
+    reason = f"labelled with the models of models_from {value} (nothing trained); {score}"
+    bare = sorted({t.actor for t in takes} - {t.actor for t in takes if t.take_type == "IE"})
+    notes = tuple(f"{a} has no IE take: its coefficients reach the models without the "
+                  "actor normalisation (offset 0, scale 1); record IE takes (no annotation "
+                  "needed) to normalise it" for a in bare)
+    return StudyPlan(takes, emotions, True, reason, ("pooled",), notes,
+                     models_from=str(folder), scored=n_se > 0)
 
 
 @dataclass(frozen=True)
@@ -310,9 +349,11 @@ def check_study(
     ------
     InputError
         A missing path (:func:`lsfcorpus.config.check_config_paths`), no takes, an annotated
-        study that lacks what annotation needs, or takes at several frame rates when
-        annotating. Problems of single files (unreadable header, marker map naming markers
-        a capture lacks, a bad annotation) are in :attr:`StudyCheck.problems` instead.
+        study that lacks what annotation needs, takes at several frame rates when
+        annotating, or a ``models_from`` that names no usable model set
+        (:func:`lsfcorpus.io.modelset.check_model_source`). Problems of single files
+        (unreadable header, marker map naming markers a capture lacks, a bad annotation)
+        are in :attr:`StudyCheck.problems` instead.
     """
     from lsfcorpus.config import check_config_paths
     from lsfcorpus.io.annotations import check_annotations, read_annotations
@@ -371,6 +412,12 @@ def check_study(
         checks.append(TakeCheck(take, header, mpath, mapped, unmapped, segments))
     if plan.annotate:
         require_one_rate(checks, captures)
+    if plan.models_from is not None:
+        from lsfcorpus.io.modelset import check_model_source, read_model_source
+
+        source = read_model_source(config["models_from"], root, config_path)
+        rates = [t.header.rate for t in checks if t.header is not None]
+        check_model_source(source, config["emotions"], rates, config_path)
     summary_maps = {
         p: (len(m), len(m.face()), len(m.head())) for p, m in maps.items() if m is not None
     }

@@ -130,6 +130,36 @@ def _skipped(reason: str) -> str:
             "Annotate IE takes for every emotion (and an SE take to score on) to label it.")
 
 
+def _models_from(results: Path, scored: bool) -> str:
+    """Which models labelled the takes when they came from another study (config
+    models_from): their folder, what trained them and that study's corpus version; and
+    whether the labels are scored. Empty for a study that trained its own models."""
+    path = results / "annotate" / "models_from.json"
+    if not path.is_file():
+        return ""
+    doc = json.loads(path.read_text())
+    info, trained = doc.get("model_set") or {}, doc.get("trained_in") or {}
+    version = trained.get("corpus_version")
+    where = (f"corpus version <b>{html.escape(str(version))}</b> "
+             f"(<code>{html.escape(str(trained.get('manifest')))}</code>"
+             + ("" if trained.get("verified") else
+                f"; not verified: {html.escape(str(trained.get('note')))}") + ")"
+             if version else f"corpus version unknown: {html.escape(str(trained.get('note')))}")
+    takes = info.get("training_takes") or []
+    what = (f"trained on {len(takes)} IE takes of {', '.join(map(html.escape, info['actors']))}"
+            f" at {info['rate_hz']:g} Hz with lsfcorpus {html.escape(info['lsfcorpus_version'])}"
+            if takes else "no model_set.json beside them: their training takes are not known")
+    return (
+        f"<p><b>Labelled with models trained elsewhere</b> (models_from "
+        f"<code>{html.escape(doc['models_from'])}</code>): model set "
+        f"<code>{html.escape(doc['folder'])}</code>, {what}; the study that trained them "
+        f"built {where}. Nothing was trained here.</p>"
+        + ("" if scored else
+           "<p><b>Labels unscored</b>: no SE take of this study has a manual annotation, so "
+           "the labels were not evaluated (annotate an SE take to score them).</p>")
+    )
+
+
 #: Per-mode columns of the synthesis table, in order (those present are shown).
 MODE_METRICS = (
     "coef_rmse",
@@ -376,6 +406,7 @@ def write_report(results: str | Path, metrics_path: str | Path, out: str | Path)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         summary, facts = _summary(results)
+        summary += _models_from(results, bool(metrics))
         parts = {"summary": summary, "synthesis": _synthesis(results)}
         if facts["annotation_skipped"]:
             skipped = f"<p>Not annotated: {_skipped(facts['annotation_skipped'])}</p>"

@@ -183,3 +183,7 @@ properties:
         default: auto
         description: "Label the frames with emotions (segment, train, composite, annotate, evaluate, ELAN files). auto: when at least one IE take has a manual annotation; every emotion then needs an annotated IE take and at least one SE take must be annotated (to score). false: a synthesis-only corpus (coefficients, glTF/CSV, quality, report; label columns empty)."
       review_confidence: {type: number, minimum: 0, maximum: 1, default: 0.6, description: Spans whose confidence falls below this are marked for review in ELAN.}
+  models_from:
+    type: [string, "null"]
+    default: null
+    description: "Label this study's takes with models trained in another study instead of training here: a model set folder (<other study>/results/models/pooled), the corpus folder of a built study (<other study>/results/corpus) or the study folder. No train job runs and no annotated take is needed; each actor is normalised from its own IE takes (segmented without labels); the labels are scored when an SE take is annotated, else the report says they are unscored. The config's emotions must be the models' and the takes at their frame rate ('lsfcorpus check-study' checks both). null: train on this study's annotated IE takes."
