@@ -77,6 +77,15 @@ def test_new_study_is_labelled_with_the_other_studys_models(study, labelled):
     assert labels.notna().all() and set(labels) <= {"joy", "anger", "neutral"}
     assert len(set(labels)) >= 2, set(labels)
     assert frames["label_manual"].isna().all()
+    # A's models label B's new actor well above its majority class (the demo's ground truth;
+    # measured 0.66 on both takes, neutral, the majority, is 0.50).
+    truth = pd.concat([pd.read_parquet(work / CAPTURES / ACTOR / f"{t}.truth.parquet")
+                       .assign(take=t) for t in KEEP])
+    both = frames.astype({"take": str}).merge(truth[["take", "frame", "label"]],
+                                              on=["take", "frame"])
+    both = both[both["valid"]]
+    assert len(both) == valid.sum()
+    assert (both["label_auto"].astype(str) == both["label"].astype(str)).mean() > 0.6
     assert not (work / "reports/metrics.json").exists()
     # Where the labels came from: A's model set, tied to A's corpus version by A's manifest.
     a_version = json.loads((study / "results/corpus/MANIFEST.json").read_text())["corpus_version"]
