@@ -198,3 +198,7 @@ properties:
           enabled: {type: boolean, default: false, description: "Render the preview videos and link them in the .eaf files."}
           fps: {type: number, exclusiveMinimum: 0, maximum: 120, default: 25, description: Frames per second of the preview videos (the coefficients are interpolated between capture frames).}
           size: {type: integer, minimum: 16, maximum: 2160, multipleOf: 2, default: 480, description: "Height of the preview videos in pixels (even, for H.264 yuv420p); the width follows the face's proportions."}
+  models_from:
+    type: [string, "null"]
+    default: null
+    description: "Label this study's takes with models trained in another study instead of training here: a model set folder (<other study>/results/models/pooled), the corpus folder of a built study (<other study>/results/corpus) or the study folder. No train job runs and no annotated take is needed; each actor is normalised from its own IE takes (segmented without labels); the labels are scored when an SE take is annotated, else the report says they are unscored. The config's emotions must be the models' and the takes at their frame rate ('lsfcorpus check-study' checks both). null: train on this study's annotated IE takes."
