@@ -92,6 +92,30 @@ def marker_folds(n_markers: int, n_folds: int, seed: int) -> list[np.ndarray]:
     return [np.sort(f) for f in np.array_split(order, n_folds)]
 
 
+def _stacked(blocks: Sequence[np.ndarray], gap: int) -> tuple[np.ndarray, list[slice]]:
+    """The blocks one after the other, ``gap`` all-missing frames between them, and each
+    block's rows: the folds of a search solved in one call (one kernel launch instead of one
+    per fold; with a gap longer than ``temporal_gap_s`` the ``temporal`` chains of the
+    blocks are separate, so each block's optimum is its own)."""
+    m = blocks[0].shape[1]
+    parts, rows, at = [], [], 0
+    for k, blk in enumerate(blocks):
+        if k and gap:
+            parts.append(np.full((gap, m, 3), np.nan))
+            at += gap
+        parts.append(blk)
+        rows.append(slice(at, at + len(blk)))
+        at += len(blk)
+    return np.concatenate(parts), rows
+
+
+def _gap_frames(params: SolveParams, rate: float | None) -> int:
+    """Missing frames between stacked folds: enough to cut the ``temporal`` chain."""
+    if params.mode != "temporal" or rate is None:
+        return 0
+    return int(np.ceil(params.temporal_gap_s * rate)) + 2
+
+
 def held_out_error_mm(
     targets: np.ndarray,
     rest: np.ndarray,
@@ -104,20 +128,25 @@ def held_out_error_mm(
 
     Each fold's markers are set missing, the take is solved, and the solved face
     ``rest + X·basis`` is compared with the held-out markers at the frames the solve
-    kept valid. Returns (error, number of held-out samples).
+    kept valid. Returns (error, number of held-out samples). The folds are solved in one
+    call (:func:`_stacked`).
     """
     T = np.asarray(targets, dtype=np.float64)
     b, m, _ = basis.shape
     flat = basis.reshape(b, m * 3)
-    sq, n = 0.0, 0
+    masked = []
     for fold in folds:
-        masked = T.copy()
-        masked[:, fold] = np.nan
-        res = solve_frames(masked, rest, basis, None, params, rate=rate)
-        ok = res.valid
+        blk = T.copy()
+        blk[:, fold] = np.nan
+        masked.append(blk)
+    stack, rows = _stacked(masked, _gap_frames(params, rate))
+    res = solve_frames(stack, rest, basis, None, params, rate=rate)
+    sq, n = 0.0, 0
+    for fold, r in zip(folds, rows, strict=True):
+        ok = res.valid[r]
         if not ok.any():
             continue
-        pred = rest[None] + (res.X[ok] @ flat).reshape(-1, m, 3)
+        pred = rest[None] + (res.X[r][ok] @ flat).reshape(-1, m, 3)
         d2 = np.sum((T[ok][:, fold] - pred[:, fold]) ** 2, axis=-1)
         seen = np.isfinite(d2)
         sq += float(d2[seen].sum())
@@ -135,19 +164,25 @@ def held_out_frames_error_mm(
 ) -> tuple[float, int]:
     """RMS distance (mm) between the markers of held-out frames and the face the
     ``temporal`` chain gives them from their neighbours (every ``n_folds``-th frame held out
-    per fold): the classic cross-validation of a smoother's strength."""
+    per fold): the classic cross-validation of a smoother's strength. The folds are solved
+    in one call, as separate chains (:func:`_stacked`)."""
     T = np.asarray(targets, dtype=np.float64)
     b, m, _ = basis.shape
     flat = basis.reshape(b, m * 3)
     p = replace(params, bridge_invalid=True)
-    sq, n = 0.0, 0
     idx = np.arange(len(T))
+    outs, masked = [], []
     for k in range(n_folds):
         out = idx[(idx % n_folds == k) & (idx > 0) & (idx < len(T) - 1)]
-        masked = T.copy()
-        masked[out] = np.nan
-        res = solve_frames(masked, rest, basis, None, p, rate=rate)
-        X = res.X[out]
+        blk = T.copy()
+        blk[out] = np.nan
+        outs.append(out)
+        masked.append(blk)
+    stack, rows = _stacked(masked, _gap_frames(p, rate))
+    res = solve_frames(stack, rest, basis, None, p, rate=rate)
+    sq, n = 0.0, 0
+    for out, r in zip(outs, rows, strict=True):
+        X = res.X[r][out]
         ok = np.isfinite(X).all(axis=1)
         pred = rest[None] + (X[ok] @ flat).reshape(-1, m, 3)
         d2 = np.sum((T[out][ok] - pred) ** 2, axis=-1)
