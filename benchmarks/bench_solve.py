@@ -48,12 +48,13 @@ Measured, all in one run on the same frames:
    :func:`~lsfcorpus.synthesis.solve.take_objective`, checked against it), tight
    tolerances, started from the per-frame solution.
 
-Prints frames/s, iterations, max |ΔX| against the references, the ratios, and PASS/FAIL
-against the targets: sparse ≥ 30,000 frames/s and ≥ 100× the baseline (take order and
-shuffled), temporal ≥ 10,000 frames/s, accuracy max |ΔX| ≤ 1e-3 per frame and ≤ 1e-2 for
-the temporal ADMM (its tolerance ``admm_tol`` is on the iterates, not on the optimum).
-Exit code 1 if an accuracy check fails (``--strict``: also if a take-order speed target
-fails).
+Prints frames/s (wall clock, and frames per CPU-second: on a shared machine the first falls
+with the load, the second hardly does), iterations, max |ΔX| against the references, the
+ratios, and PASS/FAIL against the targets: sparse ≥ 30,000 frames/s and ≥ 100× the
+baseline (take order and shuffled), temporal ≥ 10,000 frames/s, accuracy max |ΔX| ≤ 1e-3
+per frame and ≤ 1e-2 for the temporal ADMM (its tolerance ``admm_tol`` is on the iterates,
+not on the optimum). Exit code 1 if an accuracy check fails (``--strict``: also if a
+take-order speed target fails).
 
 ``--sweep`` instead measures coefficient RMSE against the truth, marker residual and the
 fraction outside [l_inf, l_sup] over a grid of (s, α_bounds, α_thinShell) for the
@@ -308,16 +309,28 @@ def reference(targets, rest, basis, G, params, frames):
 
 
 def _time_batched(targets, rest, basis, G, params, repeats, rate=None, budget_s=np.inf):
-    """(frames/s, result): best of ``repeats`` solves, fewer once ``budget_s`` is spent."""
-    best, res, spent = np.inf, None, 0.0
+    """(frames/s, result): best of ``repeats`` solves, fewer once ``budget_s`` is spent.
+
+    Also records, in ``CPU_FPS[id(result)]``, the frames per CPU-second of the best run (all
+    threads' CPU time): on a shared machine the wall-clock figure falls with the load, this
+    one hardly does; times the cores it is what idle cores would give.
+    """
+    best, res, spent, cpu = np.inf, None, 0.0, np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = solve_frames(targets, rest, basis, G, params, rate=rate)
-        best = min(best, time.perf_counter() - t0)
-        spent += time.perf_counter() - t0
+        wall = time.perf_counter() - t0
+        if wall < best:
+            best, cpu = wall, time.process_time() - c0
+        spent += wall
         if spent > budget_s:
             break
+    CPU_FPS[id(res)] = targets.shape[0] / max(cpu, 1e-9)
     return targets.shape[0] / best, res
+
+
+#: Frames per CPU-second of the results timed by :func:`_time_batched`, by ``id(result)``.
+CPU_FPS: dict[int, float] = {}
 
 
 #: L-BFGS-B options, loosest first; the baseline uses the first that reaches the optimum.
@@ -468,7 +481,7 @@ def run_bench(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         X_tref, info = temporal_reference(stretch, rest, basis, G, p_temp, RATE, X_start)
         t_tref = time.perf_counter() - t0
-    print(f"\n{'':17s} {'batched f/s':>12s} {'iters':>6s} {'max|dX|':>8s}   "
+    print(f"\n{'':17s} {'batched f/s':>12s} {'f/CPU-s':>8s} {'iters':>6s} {'max|dX|':>8s}   "
           f"{'baseline f/s':>12s} {'max|dX|':>8s}  {'ratio':>7s}  L-BFGS-B options")
     ok = {}
     for name in runs:
@@ -478,15 +491,17 @@ def run_bench(args: argparse.Namespace) -> int:
         ratio = fps[name] / bfps
         ok[name] = (err <= 1e-3, fps[name] >= 30_000, ratio >= 100, berr <= 1e-3)
         label = f"sparse, {name}" if not name.startswith("paper") else name
-        print(f"{label:25s} {fps[name]:12,.0f} {res[name].iterations.mean():6.2f} {err:8.1e}"
+        print(f"{label:25s} {fps[name]:12,.0f} {CPU_FPS[id(res[name])]:8,.0f} "
+              f"{res[name].iterations.mean():6.2f} {err:8.1e}"
               f"   {bfps:12,.1f} {berr:8.1e}  {ratio:6,.0f}x  {opts or 'scipy defaults'}")
         for o, f_, e in base[name][:-1]:
-            print(f"{'':25s} {'':12s} {'':6s} {'':8s}   {f_:12,.1f} {e:8.1e}  {'':7s}  "
+            print(f"{'':25s} {'':12s} {'':8s} {'':6s} {'':8s}   {f_:12,.1f} {e:8.1e}  {'':7s}  "
                   f"{o or 'scipy defaults'} (misses the optimum)")
     err_t = float(np.max(np.abs(X_st - X_tref)))
     fun = info["fun"]
     J_admm = fun(np.clip(X_st, p_temp.l_inf, p_temp.l_sup).reshape(-1))[0]
-    print(f"{'temporal, take order':25s} {fps_t:12,.0f} {admm_it.mean():6.1f} {err_t:8.1e}"
+    print(f"{'temporal, take order':25s} {fps_t:12,.0f} {CPU_FPS[id(res_t)]:8,.0f} "
+          f"{admm_it.mean():6.1f} {err_t:8.1e}"
           f"   (ADMM iterations over the whole take; max|dX| on the {k}-frame stretch)")
     print(f"\nbatched: all {n} frames, best of {args.repeats} (temporal: of as many as fit "
           f"in 30 s; iters: active-set / Newton "
@@ -494,6 +509,9 @@ def run_bench(args: argparse.Namespace) -> int:
           f"baseline: {k} consecutive frames (of the same order), per frame L-BFGS-B "
           f"(bounds [{params.l_inf:g}, {params.l_sup:g}] for sparse, none for paper), "
           "warm-started like the batch (except 'no warm start'), one BLAS thread")
+    print(f"f/CPU-s: frames per CPU-second of the best batched run (all threads); times "
+          f"{nb_threads()} threads it is the rate on idle cores (load average now "
+          f"{os.getloadavg()[0]:.2f}; the f/s targets are wall clock)")
     print("reference: sparse, per frame the exact bounded QP (lsq_linear bvls, tol 1e-12); "
           "paper, trust-exact, analytic Hessian, gtol 1e-12")
     print(f"temporal reference: L-BFGS-B with bounds on the {k}-frame stretch "
