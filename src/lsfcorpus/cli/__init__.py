@@ -22,6 +22,18 @@ from lsfcorpus.errors import InputError, OutputError, TrainingError, output_errn
 
 Command = Callable[[argparse.Namespace], None]
 
+#: The stages as the data flows (read → stabilise → retarget → solve → segment → train →
+#: annotate → corpus → report), which is how ``lsfcorpus --help`` lists them: checks and
+#: set-up first, one-take shortcut after the synthesis stages, corpus tools last.
+PIPELINE_ORDER = (
+    "check-config", "check-study", "demo", "map-markers",
+    "head-frame", "stabilise", "neutral", "thinshell", "retarget", "strengths", "solve",
+    "quality", "gate", "quality-table", "synthesise",
+    "segment", "actor-norm", "features", "train", "composite", "train-discriminative",
+    "model-set", "calibrate", "models-from", "annotate", "evaluate",
+    "corpus", "elan", "preview", "export", "manifest", "report", "verify", "diff",
+)
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser, with every stage registered by its wing."""
@@ -37,9 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="threads of the numerical libraries (numba, BLAS); the workflow passes each "
              "rule's declared threads, so jobs running side by side do not oversubscribe "
              "the cores (default: all cores)")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="<stage>")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="<stage>",
+                                title="stages, in pipeline order")
     for wing in (synthesis, annotation, corpus):
         wing.register(sub)
+    rank = {name: i for i, name in enumerate(PIPELINE_ORDER)}
+    sub._choices_actions.sort(key=lambda a: rank.get(a.dest, len(rank)))  # the --help listing
     return parser
 
 
