@@ -21,27 +21,52 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the annotation sub-commands."""
     p = sub.add_parser("segment", help="3-state GMM-HMM segmentation of one IE take")
     p.add_argument("coefficients", help="solve table of an IE take")
-    p.add_argument("--emotion", required=True)
+    p.add_argument("--emotion", required=True,
+                   help="emotion of the IE take (its stem is IE_<emotion>), recorded with the "
+                        "segmentation")
     p.add_argument("--annotation", default=None, help="manual annotation (.eaf or .csv)")
-    p.add_argument("--tier", default="emotion")
+    p.add_argument("--tier", default="emotion",
+                   help="tier of the manual annotation that holds the emotion labels (default: "
+                        "%(default)s)")
     p.add_argument(
         "--labels", nargs="+", default=None, help="allowed manual labels (checked when given)"
     )
-    p.add_argument("--n-states", type=int, default=3)
-    p.add_argument("--n-mix", type=int, default=20)
-    p.add_argument("--n-iter", type=int, default=30)
-    p.add_argument("--seed", type=int, default=2016)
-    p.add_argument("--smooth-s", type=float, default=0.02)
-    p.add_argument("--min-duration-s", type=float, default=0.1)
-    p.add_argument("--dwell-s", type=float, default=1.0)
-    p.add_argument("--dwell-prior-s", type=float, default=0.0)
-    p.add_argument("--boundary-tolerance-s", type=float, default=0.2)
+    p.add_argument("--n-states", type=int, default=3,
+                   help="hidden states of the take's HMM (default: %(default)s)")
+    p.add_argument("--n-mix", type=int, default=20,
+                   help="Gaussian mixture components per state (default: %(default)s)")
+    p.add_argument("--n-iter", type=int, default=30, help="EM iterations (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2016,
+                   help="seed of the HMM initialisation (default: %(default)s)")
+    p.add_argument("--smooth-s", type=float, default=0.02,
+                   help="Gaussian smoothing (s.d., s) of the coefficients before fitting and "
+                        "decoding; 0 switches it off (default: %(default)s)")
+    p.add_argument("--min-duration-s", type=float, default=0.1,
+                   help="shortest state run the Viterbi decoding allows, s; 0: plain Viterbi "
+                        "(default: %(default)s)")
+    p.add_argument("--dwell-s", type=float, default=1.0,
+                   help="expected state dwell time of the Dirichlet transition prior, s (default: "
+                        "%(default)s)")
+    p.add_argument("--dwell-prior-s", type=float, default=0.0,
+                   help="weight of the Dirichlet transition prior, s of pseudo-data per state; 0: "
+                        "off (default: %(default)s)")
+    p.add_argument("--boundary-tolerance-s", type=float, default=0.2,
+                   help="a predicted boundary matches a manual one when closer than this, s "
+                        "(boundary F1; default: %(default)s)")
     p.add_argument("--peaks", choices=["states", "repetitions"], default="states",
                    help="phases from the HMM states, or from each repetition's own height")
-    p.add_argument("--peak-fraction", type=float, default=0.5)
-    p.add_argument("--peak-min-height", type=float, default=0.1)
-    p.add_argument("--peak-min-hold-s", type=float, default=0.4)
-    p.add_argument("--out", required=True)
+    p.add_argument("--peak-fraction", type=float, default=0.5,
+                   help="with --peaks repetitions: a repetition's frames at least this fraction "
+                        "of its height above neutral are peak, its others transition (default: "
+                        "%(default)s)")
+    p.add_argument("--peak-min-height", type=float, default=0.1,
+                   help="with --peaks repetitions: smallest rise above the take's neutral pose "
+                        "that makes a repetition, coefficient units (default: %(default)s)")
+    p.add_argument("--peak-min-hold-s", type=float, default=0.4,
+                   help="with --peaks repetitions: shortest hold near a repetition's top, s; "
+                        "shorter rises (blinks) are not repetitions (default: %(default)s)")
+    p.add_argument("--out", required=True,
+                   help="segmentation table to write (Parquet: phase and manual label per frame)")
     p.set_defaults(func=cmd_segment)
 
     p = sub.add_parser("actor-norm", help="one actor's coefficient normalisation (IE takes)")
@@ -49,19 +74,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--segments", nargs="*", default=[],
                    help="their segmentations, same order; none for an actor without IE takes "
                         "(then give any of its solve tables: its features are not normalised)")
-    p.add_argument("--actor", default=None)
+    p.add_argument("--actor", default=None,
+                   help="actor name, recorded in the normalisation and named in the log")
     _normalisation(p)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True,
+                   help="actor normalisation to write (.npz: neutral pose and expression range "
+                        "per shape)")
     p.set_defaults(func=cmd_actor_norm)
 
     p = sub.add_parser("features", help="fit the feature definition (scaler) of a model set")
     p.add_argument("--coefficients", nargs="+", required=True, help="solve tables of IE takes")
     p.add_argument("--actor-norm", nargs="*", default=[],
                    help="each take's actor normalisation, same order (when --normalise)")
-    p.add_argument("--no-standardise", action="store_true")
+    p.add_argument("--no-standardise", action="store_true",
+                   help="keep the coefficients' scale (no per-shape mean and variance "
+                        "standardisation)")
     _smoothing(p)
     _normalisation(p)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="feature definition (scaler) to write (.npz)")
     p.set_defaults(func=cmd_features)
 
     p = sub.add_parser(
@@ -75,10 +105,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="classes to train; they share one read of the training data",
     )
     _training_inputs(p)
-    p.add_argument("--n-states", type=int, default=5)
-    p.add_argument("--n-mix", type=int, default=20)
-    p.add_argument("--n-seeds", type=int, default=3)
-    p.add_argument("--n-iter", type=int, default=30)
+    p.add_argument("--n-states", type=int, default=5,
+                   help="hidden states per class model (default: %(default)s)")
+    p.add_argument("--n-mix", type=int, default=20,
+                   help="Gaussian mixture components per state (default: %(default)s)")
+    p.add_argument("--n-seeds", type=int, default=3,
+                   help="random restarts (seeds --seed, --seed + 1, ...); the best likelihood is "
+                        "kept (default: %(default)s)")
+    p.add_argument("--n-iter", type=int, default=30,
+                   help="EM iterations per restart (default: %(default)s)")
     p.add_argument("--covar-floor", type=float, default=1e-2,
                    help="variance floor of the class models, in standardised feature units")
     p.add_argument("--out", nargs="+", required=True, help="one model file per --class, in order")
@@ -86,64 +121,86 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("composite", help="assemble the composite HMM of eqs. 7-9")
     p.add_argument("models", nargs="+", help="class model files")
-    p.add_argument("--scaler", required=True)
-    p.add_argument("--prob-out", type=float, default=0.01)
-    p.add_argument("--frame-step", type=int, default=1)
+    p.add_argument("--scaler", required=True,
+                   help="feature definition of the model set (lsfcorpus features)")
+    p.add_argument("--prob-out", type=float, default=0.01,
+                   help="probability per frame of leaving a class (probOut, eq. 8; default: "
+                        "%(default)s)")
+    p.add_argument("--frame-step", type=int, default=1,
+                   help="decode every n-th frame; labels are held over the skipped ones (default: "
+                        "%(default)s)")
     p.add_argument("--segments", nargs="*", default=[],
                    help="IE segmentations the label durations are learned from")
     _decoding(p)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="composite model to write (.npz)")
     p.set_defaults(func=cmd_composite)
 
     p = sub.add_parser("train-discriminative", help="train the discriminative frame annotator")
     _training_inputs(p)
-    p.add_argument("--prob-out", type=float, default=0.01)
+    p.add_argument("--prob-out", type=float, default=0.01,
+                   help="probability per frame of leaving a class in the annotator's sticky "
+                        "decoding (default: %(default)s)")
     _decoding(p)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="discriminative annotator to write (.npz)")
     p.set_defaults(func=cmd_train_discriminative)
 
     p = sub.add_parser("annotate", help="label every frame of a take (both annotators)")
-    p.add_argument("coefficients")
-    p.add_argument("--composite", required=True)
-    p.add_argument("--discriminative", required=True)
+    p.add_argument("coefficients", help="solve table of the take")
+    p.add_argument("--composite", required=True,
+                   help="composite model of the model set (lsfcorpus composite)")
+    p.add_argument("--discriminative", required=True,
+                   help="discriminative annotator of the model set (lsfcorpus "
+                        "train-discriminative)")
     p.add_argument("--annotation", default=None, help="manual annotation (.eaf or .csv)")
-    p.add_argument("--tier", default="emotion")
+    p.add_argument("--tier", default="emotion",
+                   help="tier of the manual annotation that holds the emotion labels (default: "
+                        "%(default)s)")
     p.add_argument("--labels", nargs="+", required=True, help="allowed manual labels")
     p.add_argument("--actor-norm", default=None,
                    help="the take's actor normalisation (when the models use one)")
     p.add_argument("--calibration", default=None,
                    help="confidence temperatures (lsfcorpus calibrate); none: uncalibrated")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True,
+                   help="annotate table to write (Parquet: both annotators' label and confidence "
+                        "per frame, beside the manual label)")
     p.set_defaults(func=cmd_annotate)
 
     p = sub.add_parser("calibrate", help="confidence temperatures of a model set's annotators")
-    p.add_argument("--composite", required=True)
-    p.add_argument("--discriminative", required=True)
+    p.add_argument("--composite", required=True,
+                   help="composite model of the model set (lsfcorpus composite)")
+    p.add_argument("--discriminative", required=True,
+                   help="discriminative annotator of the model set (lsfcorpus "
+                        "train-discriminative)")
     p.add_argument("--coefficients", nargs="*", default=[],
                    help="held-out IE takes (not trained on by these models)")
     p.add_argument("--segments", nargs="*", default=[], help="their segmentations, same order")
     p.add_argument("--actor-norm", nargs="*", default=[], help="their actor normalisations")
     p.add_argument("--from", dest="others", nargs="*", default=[],
                    help="calibrations of other model sets to average (no held-out takes)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True,
+                   help="calibration JSON to write (a confidence temperature per annotator)")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("model-set", help="write a model set's provenance (model_set.json)")
     p.add_argument("--name", required=True, help="the model set (pooled, loao-<actor>)")
     p.add_argument("--coefficients", nargs="+", required=True,
                    help="solve tables of its training takes (results/solve/<actor>/<take>)")
-    p.add_argument("--emotions", nargs="+", required=True)
+    p.add_argument("--emotions", nargs="+", required=True,
+                   help="the study's emotions; the labels are these and neutral")
     p.add_argument("--out", required=True, help="<model set folder>/model_set.json")
     p.set_defaults(func=cmd_model_set)
 
     p = sub.add_parser("evaluate", help="score both annotators under both protocols")
     p.add_argument("annotations", nargs="+", help="results/annotate/<set>/<actor>/<take>.parquet")
     p.add_argument("--segments", nargs="*", default=[], help="IE segmentation tables")
-    p.add_argument("--emotions", nargs="+", required=True)
+    p.add_argument("--emotions", nargs="+", required=True,
+                   help="the study's emotions; the labels are these and neutral")
     p.add_argument("--review-below", type=float, default=0.6,
                    help="confidence below which a frame is in the review tier")
-    p.add_argument("--out-dir", required=True)
-    p.add_argument("--metrics", required=True)
+    p.add_argument("--out-dir", required=True,
+                   help="folder to write the evaluation tables and figures into (CSV, PNG)")
+    p.add_argument("--metrics", required=True,
+                   help="metrics JSON to write (read by lsfcorpus report)")
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -156,8 +213,11 @@ def _training_inputs(p: argparse.ArgumentParser) -> None:
                         "(then give any of its solve tables: its features are not normalised)")
     p.add_argument("--actor-norm", nargs="*", default=[],
                    help="each take's actor normalisation, same order (when the scaler uses one)")
-    p.add_argument("--frame-step", type=int, default=1)
-    p.add_argument("--seed", type=int, default=2016)
+    p.add_argument("--frame-step", type=int, default=1,
+                   help="train on every n-th frame (200 Hz captures are highly redundant; "
+                        "default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2016,
+                   help="seed of the model initialisation (default: %(default)s)")
 
 
 def _smoothing(p: argparse.ArgumentParser) -> None:
@@ -172,8 +232,12 @@ def _smoothing(p: argparse.ArgumentParser) -> None:
 def _normalisation(p: argparse.ArgumentParser) -> None:
     p.add_argument("--normalise", choices=["none", "neutral", "range"], default="none",
                    help="per-actor normalisation: none, its neutral pose, and its range")
-    p.add_argument("--range-quantile", type=float, default=95.0)
-    p.add_argument("--range-floor", type=float, default=0.05)
+    p.add_argument("--range-quantile", type=float, default=95.0,
+                   help="percentile of the peak frames' distance to neutral taken as an actor's "
+                        "expression range per shape (--normalise range; default: %(default)s)")
+    p.add_argument("--range-floor", type=float, default=0.05,
+                   help="smallest expression range of a shape, coefficient units (--normalise "
+                        "range; default: %(default)s)")
 
 
 def _decoding(p: argparse.ArgumentParser) -> None:

@@ -36,9 +36,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--gates", nargs="*", default=[], help="gate tables (lsfcorpus gate): flags takes"
     )
     p.add_argument("--specs", nargs="+", required=True, help="actor:take:type:emotion, same order")
-    p.add_argument("--rig", required=True)
-    p.add_argument("--rig-neutral", default="neutral.obj")
-    p.add_argument("--rig-units", default="cm")
+    p.add_argument("--rig", required=True,
+                   help="rig folder the takes were solved with (recorded in the corpus metadata)")
+    p.add_argument("--rig-neutral", default="neutral.obj",
+                   help="file name of the neutral mesh inside the rig folder (recorded in the "
+                        "metadata; default: %(default)s)")
+    p.add_argument("--rig-units", default="cm",
+                   help="length unit of the rig's OBJ files (mm, cm, m; recorded in the metadata; "
+                        "default: %(default)s)")
     p.add_argument("--frames", required=True, help="output folder of the frame dataset")
     p.add_argument("--segments", required=True, help="output segments Parquet file")
     p.set_defaults(func=cmd_corpus)
@@ -73,9 +78,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_diff)
 
     p = sub.add_parser("report", help="write the self-contained HTML evaluation report")
-    p.add_argument("--results", default="results")
-    p.add_argument("--metrics", default="reports/metrics.json")
-    p.add_argument("--out", required=True)
+    p.add_argument("--results", default="results",
+                   help="results folder the report is built from (default: %(default)s)")
+    p.add_argument("--metrics", default="reports/metrics.json",
+                   help="metrics JSON of lsfcorpus evaluate; when absent the report has no scores "
+                        "(default: %(default)s)")
+    p.add_argument("--out", required=True, help="HTML report to write (self-contained)")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("elan", help="write a take's ELAN file for review and correction")
@@ -86,10 +94,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preview", default=None, metavar="MP4",
                    help="the take's preview video (lsfcorpus preview) to link as the media")
     p.add_argument("--tier", default="emotion", help="manual tier name")
-    p.add_argument("--labels", nargs="+", required=True)
-    p.add_argument("--review-below", type=float, default=0.6)
-    p.add_argument("--participant", default=None)
-    p.add_argument("--out", required=True)
+    p.add_argument("--labels", nargs="+", required=True,
+                   help="vocabulary of the emotion tiers; other labels are an error")
+    p.add_argument("--review-below", type=float, default=0.6,
+                   help="confidence (0-1) under which a labelled frame is marked for review "
+                        "(default: %(default)s)")
+    p.add_argument("--participant", default=None,
+                   help="written as every tier's PARTICIPANT, e.g. the actor (default: none)")
+    p.add_argument("--out", required=True, help="ELAN file to write (.eaf)")
     p.set_defaults(func=cmd_elan)
 
     p = sub.add_parser(
@@ -107,12 +119,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("export", help="a take's animation as glTF (.glb) and ARKit-style CSV")
     p.add_argument("coefficients", help="solve table of the take")
-    p.add_argument("--rig", required=True)
-    p.add_argument("--rig-neutral", default="neutral.obj")
-    p.add_argument("--rig-units", default="cm")
-    p.add_argument("--cache-dir", default="results/cache/rig")
-    p.add_argument("--glb", required=True)
-    p.add_argument("--csv", required=True)
+    p.add_argument("--rig", required=True, help="the rig folder the take was solved with")
+    p.add_argument("--rig-neutral", default="neutral.obj",
+                   help="file name of the neutral mesh inside the rig folder (default: "
+                        "%(default)s)")
+    p.add_argument("--rig-units", default="cm",
+                   help="length unit of the rig's OBJ files (mm, cm, m); the rig is read into mm "
+                        "(default: %(default)s)")
+    p.add_argument("--cache-dir", default="results/cache/rig",
+                   help="cache folder of the parsed rig, reused while the rig files are unchanged "
+                        "(default: %(default)s)")
+    p.add_argument("--glb", required=True,
+                   help="glTF binary to write (.glb): the rig with one morph target per shape, "
+                        "animated by the coefficients")
+    p.add_argument("--csv", required=True,
+                   help="ARKit-style CSV to write (Live Link Face columns, 60 fps)")
     p.add_argument(
         "--stabilised", default=None,
         help="the take's stabilise table: the CSV's head rotation comes from its rigid "
@@ -123,7 +144,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "check-config", help="validate a config file against the schema; check its paths exist")
-    p.add_argument("config")
+    p.add_argument("config", help="config file to check (YAML)")
     p.add_argument("--directory", default=".", metavar="DIR",
                    help="study folder the config's relative paths are read from, as "
                         "snakemake --directory (default: the current folder)")
@@ -133,7 +154,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "check-study",
         help="list a study's actors, takes, annotations, frame rates and mapped markers, and "
              "stop on what the workflow cannot build (the workflow runs the same check)")
-    p.add_argument("config")
+    p.add_argument("config", help="the study's config file (YAML)")
     p.add_argument("--directory", default=".", metavar="DIR",
                    help="study folder the config's relative paths are read from, as "
                         "snakemake --directory (default: the current folder)")

@@ -28,68 +28,101 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("stabilise", help="read a take, remove rigid head motion, fill short gaps")
     p.add_argument("capture", help="marker file (.c3d, .trc or .csv)")
-    p.add_argument("--marker-map", required=True)
-    p.add_argument("--out", required=True)
-    p.add_argument("--max-gap-s", type=float, default=0.1)
+    p.add_argument("--marker-map", required=True,
+                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
+    p.add_argument("--out", required=True,
+                   help="stabilised take table to write (Parquet, mm, with the rigid transform "
+                        "per frame)")
+    p.add_argument("--max-gap-s", type=float, default=0.1,
+                   help="longest occlusion gap filled by interpolation, s; longer gaps stay "
+                        "missing (default: %(default)s)")
     p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
-    p.add_argument("--filter-order", type=int, default=4)
-    p.add_argument("--n-rigid", type=int, default=6)
+    p.add_argument("--filter-order", type=int, default=4,
+                   help="Butterworth order of the low-pass filter (with --lowpass-hz; default: "
+                        "%(default)s)")
+    p.add_argument("--n-rigid", type=int, default=6,
+                   help="markers chosen (the least-moving ones) as the rigid set when the marker "
+                        "map has fewer than 3 head markers (default: %(default)s)")
     _rigid_spread_arg(p)
     p.add_argument(
         "--head-frame",
         default=None,
         help="the actor's head-frame JSON (from 'head-frame'); default: this take's own",
     )
-    p.add_argument("--csv-units", default="mm")
+    p.add_argument("--csv-units", default="mm",
+                   help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
+                        "their own; default: %(default)s)")
     p.set_defaults(func=cmd_stabilise)
 
     p = sub.add_parser(
         "head-frame", help="one rigid marker set and reference shape for all takes of an actor"
     )
     p.add_argument("captures", nargs="+", help="marker files of every take of one actor")
-    p.add_argument("--marker-map", required=True)
+    p.add_argument("--marker-map", required=True,
+                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     p.add_argument(
         "--n-rigid", type=int, default=6, help="markers chosen when there are < 3 head markers"
     )
     _rigid_spread_arg(p)
     p.add_argument("--max-frames", type=int, default=2000, help="frames used per take")
-    p.add_argument("--csv-units", default="mm")
+    p.add_argument("--csv-units", default="mm",
+                   help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
+                        "their own; default: %(default)s)")
     p.add_argument("--out", required=True, help="head-frame JSON to write")
     p.set_defaults(func=cmd_head_frame)
 
     p = sub.add_parser("neutral", help="choose an actor's neutral reference pose")
     p.add_argument("takes", nargs="+", help="stabilised take tables of one actor")
     p.add_argument("--specs", nargs="+", required=True, help="take:type:annotation per table")
-    p.add_argument("--neutral-take", default="neutral")
-    p.add_argument("--quiet-fraction", type=float, default=0.1)
-    p.add_argument("--tier", default="emotion")
+    p.add_argument("--neutral-take", default="neutral",
+                   help="stem of a take recorded as neutral; used when the actor has it (default: "
+                        "%(default)s)")
+    p.add_argument("--quiet-fraction", type=float, default=0.1,
+                   help="fraction of the quietest IE frames whose median is the neutral pose when "
+                        "there is no neutral take or neutral annotation (default: %(default)s)")
+    p.add_argument("--tier", default="emotion",
+                   help="tier of the manual annotation that holds the emotion labels (default: "
+                        "%(default)s)")
     p.add_argument(
         "--labels", nargs="+", default=None, help="allowed manual labels (checked when given)"
     )
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True,
+                   help="neutral pose JSON to write (pose_mm per marker, and how it was chosen)")
     p.set_defaults(func=cmd_neutral)
 
     p = sub.add_parser("thinshell", help="precompute the thin-shell Gram matrix G (eq. 5)")
     _rig_args(p)
-    p.add_argument("--marker-map", required=True)
-    p.add_argument("--k-s", type=float, default=1.0)
-    p.add_argument("--k-b", type=float, default=1.0)
-    p.add_argument("--out", required=True)
+    p.add_argument("--marker-map", required=True,
+                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
+    p.add_argument("--k-s", type=float, default=1.0,
+                   help="stretching stiffness k_s in A = -k_s L + k_b L^2 (default: %(default)s)")
+    p.add_argument("--k-b", type=float, default=1.0,
+                   help="bending stiffness k_b in A = -k_s L + k_b L^2 (default: %(default)s)")
+    p.add_argument("--out", required=True,
+                   help="Gram matrix G to write (.npz, with the marker vertices, shape names, k_s "
+                        "and k_b)")
     p.set_defaults(func=cmd_thinshell)
 
     p = sub.add_parser("retarget", help="map stabilised markers onto the avatar (eq. 1)")
-    p.add_argument("stabilised")
-    p.add_argument("--neutral", required=True)
+    p.add_argument("stabilised", help="stabilised take table (lsfcorpus stabilise)")
+    p.add_argument("--neutral", required=True,
+                   help="the actor's neutral pose JSON (lsfcorpus neutral)")
     _rig_args(p)
-    p.add_argument("--marker-map", required=True)
-    p.add_argument("--out", required=True)
+    p.add_argument("--marker-map", required=True,
+                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
+    p.add_argument("--out", required=True,
+                   help="retargeted take table to write (Parquet: face markers in avatar space, "
+                        "mm)")
     p.set_defaults(func=cmd_retarget)
 
     p = sub.add_parser("solve", help="solve per-frame blendshape coefficients (eqs. 2-6)")
-    p.add_argument("retargeted")
-    p.add_argument("--gram", required=True)
+    p.add_argument("retargeted", help="retargeted take table (lsfcorpus retarget)")
+    p.add_argument("--gram", required=True,
+                   help="thin-shell Gram matrix .npz of this rig and marker map (lsfcorpus "
+                        "thinshell)")
     _rig_args(p)
-    p.add_argument("--marker-map", required=True)
+    p.add_argument("--marker-map", required=True,
+                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
                    help="solve mode (default: the SolveParams default, 'temporal'); 'both' is "
                         "the former name of 'paper'")
@@ -97,7 +130,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--strengths", default=None,
                    help="the actor's strengths JSON (lsfcorpus strengths): its tikhonov, l1 "
                         "and temporal_s are used unless given here")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True,
+                   help="coefficient table to write (Parquet: one bs_<shape> column per "
+                        "blendshape, residual and validity per frame)")
     p.set_defaults(func=cmd_solve)
 
     p = sub.add_parser("strengths",
@@ -105,7 +140,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                             "cross-validation")
     p.add_argument("retargeted", nargs="+", help="the actor's retargeted take tables")
     _rig_args(p)
-    p.add_argument("--marker-map", required=True)
+    p.add_argument("--marker-map", required=True,
+                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
                    help="solve mode; temporal_s is cross-validated only for 'temporal'")
     _solve_args(p)
@@ -119,10 +155,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_strengths)
 
     p = sub.add_parser("quality", help="solve one take in every mode and measure each")
-    p.add_argument("retargeted")
-    p.add_argument("--gram", required=True)
+    p.add_argument("retargeted", help="retargeted take table (lsfcorpus retarget)")
+    p.add_argument("--gram", required=True,
+                   help="thin-shell Gram matrix .npz of this rig and marker map (lsfcorpus "
+                        "thinshell)")
     _rig_args(p)
-    p.add_argument("--marker-map", required=True)
+    p.add_argument("--marker-map", required=True,
+                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     p.add_argument("--truth", default=None, help="ground-truth table (demo takes)")
     p.add_argument(
         "--solve",
@@ -133,32 +172,44 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default=None, help="default mode when --solve is not given")
     _neutral_args(p)
     _solve_args(p)
-    p.add_argument("--out", required=True)
-    p.add_argument("--peak-out", required=True)
+    p.add_argument("--out", required=True,
+                   help="quality table to write (CSV, one row per solve mode)")
+    p.add_argument("--peak-out", required=True,
+                   help="JSON to write with the take's most expressive frame solved in every mode "
+                        "(the figure of quality-table)")
     p.set_defaults(func=cmd_quality)
 
     p = sub.add_parser("gate", help="quality gates of an actor's solved takes (stop or flag)")
     p.add_argument("coefficients", nargs="+", help="solve tables of one actor's takes")
     p.add_argument("--specs", nargs="+", required=True, help="take:type:annotation per table")
     p.add_argument("--actor", default=None, help="actor name (default: the tables' folder)")
-    p.add_argument("--neutral-take", default="neutral")
-    p.add_argument("--tier", default="emotion")
+    p.add_argument("--neutral-take", default="neutral",
+                   help="stem of the actor's neutral take: all its frames are neutral frames "
+                        "(default: %(default)s)")
+    p.add_argument("--tier", default="emotion",
+                   help="tier of the manual annotation that holds the emotion labels (default: "
+                        "%(default)s)")
     p.add_argument("--labels", nargs="+", default=None, help="allowed manual labels")
     for name, what in _GATE_OPTIONS.items():
         p.add_argument(
             f"--{name.replace('_', '-')}", type=_limit, default=argparse.SUPPRESS,
             help=f"{what} ('off' disables; default: the GateThresholds value)",
         )
-    p.add_argument("--on-fail", choices=["stop", "flag"], default="stop")
+    p.add_argument("--on-fail", choices=["stop", "flag"], default="stop",
+                   help="stop: exit 2 naming the first failing take; flag: write the gate table "
+                        "with the failing takes flagged (default: %(default)s)")
     p.add_argument("--out", required=True, help="gate table (CSV)")
     p.set_defaults(func=cmd_gate)
 
     p = sub.add_parser("quality-table", help="gather per-take quality and render the mode figure")
-    p.add_argument("tables", nargs="+")
-    p.add_argument("--peaks", nargs="+", required=True)
+    p.add_argument("tables", nargs="+", help="per-take quality tables (lsfcorpus quality --out)")
+    p.add_argument("--peaks", nargs="+", required=True,
+                   help="their peak-frame JSON files (lsfcorpus quality --peak-out)")
     _rig_args(p)
-    p.add_argument("--out", required=True)
-    p.add_argument("--figure", required=True)
+    p.add_argument("--out", required=True, help="table of every take's quality to write (CSV)")
+    p.add_argument("--figure", required=True,
+                   help="solve-mode figure to write (PNG): the most expressive IE peak frame in "
+                        "every mode")
     p.set_defaults(func=cmd_quality_table)
 
     p = sub.add_parser(
@@ -171,11 +222,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--marker-map", required=True, help="marker map CSV (lsfcorpus map-markers)")
     p.add_argument("--out", required=True, help="folder to write <take>.parquet, .glb, "
                    ".arkit.csv and .contact.png into")
-    p.add_argument("--csv-units", default="mm")
-    p.add_argument("--max-gap-s", type=float, default=0.1)
+    p.add_argument("--csv-units", default="mm",
+                   help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
+                        "their own; default: %(default)s)")
+    p.add_argument("--max-gap-s", type=float, default=0.1,
+                   help="longest occlusion gap filled by interpolation, s; longer gaps stay "
+                        "missing (default: %(default)s)")
     p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
-    p.add_argument("--filter-order", type=int, default=4)
-    p.add_argument("--n-rigid", type=int, default=6)
+    p.add_argument("--filter-order", type=int, default=4,
+                   help="Butterworth order of the low-pass filter (with --lowpass-hz; default: "
+                        "%(default)s)")
+    p.add_argument("--n-rigid", type=int, default=6,
+                   help="markers chosen (the least-moving ones) as the rigid set when the marker "
+                        "map has fewer than 3 head markers (default: %(default)s)")
     _rigid_spread_arg(p)
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
                    help="solve mode (default: the SolveParams default, 'temporal')")
@@ -199,7 +258,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_synthesise)
 
     p = sub.add_parser("map-markers", help="propose a marker map for a capture and a rig")
-    p.add_argument("capture")
+    p.add_argument("capture", help="marker file of one take of the actor (.c3d, .trc or .csv)")
     _rig_args(p)
     p.add_argument(
         "--frame",
@@ -221,14 +280,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=3.0,
         help="how far marker centres sit outside the skin",
     )
-    p.add_argument("--correspondence", nargs="*", default=[], metavar="MARKER=VERTEX")
+    p.add_argument("--correspondence", nargs="*", default=[], metavar="MARKER=VERTEX",
+                   help="known pairs (0-based vertex of the rig's neutral OBJ; at least 3): the "
+                        "fit starts from them and keeps them fixed (default: an automatic "
+                        "alignment)")
     p.add_argument(
         "--head",
         nargs="*",
         default=None,
         help="labels of head markers (default: the least-moving markers)",
     )
-    p.add_argument("--csv-units", default="mm")
+    p.add_argument("--csv-units", default="mm",
+                   help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
+                        "their own; default: %(default)s)")
     p.add_argument(
         "--far-mm", type=float, default=10.0,
         help="face markers farther than this from their vertex are marked to check",
@@ -265,9 +329,15 @@ def _rigid_spread_arg(p: argparse.ArgumentParser) -> None:
 
 def _rig_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", required=True, help="rig folder")
-    p.add_argument("--rig-neutral", default="neutral.obj")
-    p.add_argument("--rig-units", default="cm")
-    p.add_argument("--cache-dir", default="results/cache/rig")
+    p.add_argument("--rig-neutral", default="neutral.obj",
+                   help="file name of the neutral mesh inside the rig folder (default: "
+                        "%(default)s)")
+    p.add_argument("--rig-units", default="cm",
+                   help="length unit of the rig's OBJ files (mm, cm, m); the rig is read into mm "
+                        "(default: %(default)s)")
+    p.add_argument("--cache-dir", default="results/cache/rig",
+                   help="cache folder of the parsed rig (and of thinshell's Gram matrix), reused "
+                        "while the rig files are unchanged (default: %(default)s)")
 
 
 #: The solve modes (lsfcorpus.synthesis.solve.MODES, not imported here: it loads numba).
@@ -311,7 +381,9 @@ def _limit(text: str) -> float | None:
 def _neutral_args(p: argparse.ArgumentParser) -> None:
     """Where a take's neutral frames come from: its manual annotation or the neutral take."""
     p.add_argument("--annotation", default=None, help="manual annotation of the take")
-    p.add_argument("--tier", default="emotion")
+    p.add_argument("--tier", default="emotion",
+                   help="tier of the manual annotation that holds the emotion labels (default: "
+                        "%(default)s)")
     p.add_argument("--labels", nargs="+", default=None, help="allowed manual labels")
     p.add_argument("--neutral-take", default="neutral", help="stem of the actor's neutral take")
 
