@@ -14,6 +14,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from lsfcorpus.io.atomic import atomic_path
+from lsfcorpus.report.palette import label_colours, text_colour, tint
 
 
 def _save(fig: Figure, path: str | Path, dpi: int) -> Path:
@@ -22,6 +23,14 @@ def _save(fig: Figure, path: str | Path, dpi: int) -> Path:
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         fig.savefig(fh, format="png", dpi=dpi)
     return path
+
+
+def _label_ticks(ticks, names: list[str]) -> None:
+    """Each tick label on a box of its label's colour (the report's one palette)."""
+    colours = label_colours(names)
+    for tick, name in zip(ticks, names, strict=True):
+        tick.set_color(text_colour(colours[name]))
+        tick.set_bbox({"boxstyle": "round,pad=0.2", "fc": colours[name], "ec": "none"})
 
 
 def plot_confusion(
@@ -55,12 +64,14 @@ def plot_confusion(
     fig = Figure(figsize=(size + 1.0, size), layout="constrained")
     ax = fig.add_subplot()
     values = np.ma.masked_invalid(normalised.to_numpy(dtype=float))
-    im = ax.imshow(values, cmap="Blues", vmin=0.0, vmax=1.0, aspect="auto")
+    im = ax.imshow(values, cmap="Greys", vmin=0.0, vmax=1.0, aspect="auto")
     fig.colorbar(im, ax=ax, label="fraction of the true class")
     ax.set_xticks(range(n_cols), [str(c) for c in counts.columns], rotation=45, ha="right")
     ax.set_yticks(range(n_rows), [str(i) for i in counts.index])
     ax.set_xlabel("predicted")
     ax.set_ylabel("true (manual)")
+    _label_ticks(ax.get_xticklabels(), [str(c) for c in counts.columns])
+    _label_ticks(ax.get_yticklabels(), [str(i) for i in counts.index])
     c = counts.to_numpy()
     for i in range(n_rows):  # cell labels: a loop over the (small) matrix
         for j in range(n_cols):
@@ -106,15 +117,22 @@ def plot_per_class_f1(
     fig = Figure(figsize=(max(5.0, 0.9 * len(labels) + 2.0), 4.0), layout="constrained")
     ax = fig.add_subplot()
     width = 0.27
-    for k, (col, colour) in enumerate((("precision", "#9ecae1"), ("recall", "#4292c6"),
-                                       ("f1", "#08306b"))):
+    # Each label's bars in its colour: precision palest, F1 full (legend in greys).
+    colours = label_colours([str(i) for i in per_class.index])
+    for k, (col, pale) in enumerate((("precision", 0.6), ("recall", 0.3), ("f1", 0.0))):
         vals = np.nan_to_num(per_class[col].to_numpy(dtype=float), nan=0.0)
-        ax.bar(x + (k - 1) * width, vals, width, label=col, color=colour)
+        ax.bar(x + (k - 1) * width, vals, width, label=col, edgecolor="#444", linewidth=0.5,
+               color=[tint(colours[str(i)], pale) for i in per_class.index])
     ax.set_xticks(x, labels, fontsize=8)
+    _label_ticks(ax.get_xticklabels(), [str(i) for i in per_class.index])
     ax.set_ylim(0.0, 1.18)
     ax.set_yticks(np.linspace(0.0, 1.0, 6))
     ax.set_ylabel("score")
-    ax.legend(loc="upper center", ncols=3, fontsize=8, frameon=False)
+    from matplotlib.patches import Patch
+
+    ax.legend(handles=[Patch(fc=tint("#555555", p), ec="#444", lw=0.5, label=c)
+                       for c, p in (("precision", 0.6), ("recall", 0.3), ("f1", 0.0))],
+              loc="upper center", ncols=3, fontsize=8, frameon=False)
     ax.grid(axis="y", alpha=0.3)
     if title:
         ax.set_title(title)
@@ -145,7 +163,7 @@ def plot_reliability(
     n = np.array([b["n"] for b in bins], dtype=float)
     acc = np.array([np.nan if b["accuracy"] is None else b["accuracy"] for b in bins], float)
     filled = n > 0
-    ax.bar(lo[filled], acc[filled], width=(hi - lo)[filled], align="edge", color="#4c72b0",
+    ax.bar(lo[filled], acc[filled], width=(hi - lo)[filled], align="edge", color="#666666",
            edgecolor="white", label="accuracy")
     ax.plot([0, 1], [0, 1], color="0.4", lw=1, ls="--", label="calibrated")
     for x, y, k in zip((lo + hi)[filled] / 2, acc[filled], n[filled], strict=True):

@@ -1,5 +1,6 @@
-"""Report figures drawn from what the stages wrote: label timelines (paper fig. 3) and IE
-segmentations (paper fig. 4). Matplotlib with the Agg backend; PNG files."""
+"""Report figures drawn from what the stages wrote: label timelines (paper fig. 3), their
+small multiples (one strip per SE take) and IE segmentations (paper fig. 4). Matplotlib with
+the Agg backend; PNG files; label colours from :mod:`lsfcorpus.report.palette`."""
 
 from __future__ import annotations
 
@@ -14,28 +15,17 @@ import numpy as np
 from matplotlib.patches import Patch
 
 from lsfcorpus.io.annotations import frames_to_segments
+from lsfcorpus.report.palette import label_colours, tint
 
-#: Colours close to the paper's fig. 3 (anger blue, joy pink, surprise white → light grey here,
-#: fear cyan, sadness yellow, disgust green), neutral grey.
-PAPER_COLOURS = {
-    "anger": "#1f4fd1",
-    "joy": "#ff69b4",
-    "surprise": "#c9c9de",
-    "fear": "#00bcd4",
-    "sadness": "#f2d600",
-    "disgust": "#2e9d3a",
-    "neutral": "#7a7a7a",
-}
-PHASE_COLOURS = {"neutral": "#1f4fd1", "transition": "#00bcd4", "peak": "#2e9d3a"}
+#: The phases of an IE segmentation: neutral, then the take's emotion pale (transition) and
+#: full (peak), in the palette's colours.
+PHASES = ("neutral", "transition", "peak")
 
 
-def label_colours(labels: Sequence[str]) -> dict[str, str]:
-    """A colour per label: the paper's for its six emotions, tab10 for any other."""
-    extra = iter(plt.get_cmap("tab10").colors)
-    out = {}
-    for lab in labels:
-        out[lab] = PAPER_COLOURS.get(lab) or matplotlib.colors.to_hex(next(extra))
-    return out
+def phase_colours(emotion: str) -> dict[str, str]:
+    """Colours of the IE phases of an ``emotion`` take, from the label palette."""
+    c = label_colours([emotion, "neutral"])
+    return {"neutral": c["neutral"], "transition": tint(c[emotion]), "peak": c[emotion]}
 
 
 def _bands(
@@ -106,6 +96,42 @@ def timeline_figure(
     plt.close(fig)
 
 
+def timeline_strip(
+    time_s: np.ndarray,
+    auto: np.ndarray,
+    manual: np.ndarray,
+    labels: Sequence[str],
+    path: str | Path,
+    *,
+    title: str = "",
+    t_max: float | None = None,
+    width_px: int = 520,
+    dpi: int = 100,
+) -> None:
+    """One take's labels as two bands, automatic over manual, on a seconds axis that runs to
+    ``t_max`` (the longest take: small multiples share their scale)."""
+    time_s = np.asarray(time_s, dtype=float)
+    auto, manual = np.asarray(auto, dtype=object), np.asarray(manual, dtype=object)
+    rate = 1.0 / float(np.median(np.diff(time_s))) if len(time_s) > 1 else 1.0
+    t0 = time_s[0] if len(time_s) else 0.0
+    span = t_max or (time_s[-1] - t0 + 1.0 / rate if len(time_s) else 1.0)
+    colours = label_colours(labels)
+    fig = plt.figure(figsize=(width_px / dpi, 1.45), dpi=dpi)
+    ax = fig.add_axes((0.16, 0.32, 0.82, 0.5))
+    _bands(ax, auto, rate, 0.0, 0.52, 0.46, colours)
+    _bands(ax, manual, rate, 0.0, 0.02, 0.46, colours)
+    ax.set_xlim(0, span)
+    ax.set_ylim(0, 1)
+    ax.set_yticks([0.25, 0.75], ["manual", "auto"], fontsize=11)
+    ax.tick_params(axis="x", labelsize=11)
+    ax.set_xlabel("s", fontsize=11, labelpad=1)
+    for side in ("top", "right", "left"):
+        ax.spines[side].set_visible(False)
+    ax.set_title(title, fontsize=12, loc="left")
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def segmentation_figure(
     time_s: np.ndarray,
     phase: np.ndarray,
@@ -114,21 +140,24 @@ def segmentation_figure(
     *,
     title: str = "",
     seconds_per_line: float = 6.0,
+    emotion: str | None = None,
 ) -> None:
-    """IE segmentation as neutral / transition / peak bands with the manual labels (fig. 4)."""
+    """IE segmentation as neutral / transition / peak bands with the manual labels (fig. 4),
+    in the take's emotion colour (``emotion``; default the most frequent manual emotion)."""
     manual = np.asarray(manual, dtype=object)
-    manual_colours = {
-        lab: PHASE_COLOURS["neutral" if lab == "neutral" else "peak"]
-        for lab in set(manual) - {None}
-    }
+    if emotion is None:
+        found, n = np.unique([m for m in manual if m not in (None, "neutral")] or ["neutral"],
+                             return_counts=True)
+        emotion = str(found[int(np.argmax(n))])
+    colours = phase_colours(emotion)
     timeline_figure(
         time_s,
         phase,
         manual,
-        list(PHASE_COLOURS),
+        list(PHASES),
         path,
         title=title,
         seconds_per_line=seconds_per_line,
-        colours=PHASE_COLOURS,
-        manual_colours=manual_colours,
+        colours=colours,
+        manual_colours=label_colours([m for m in set(manual) - {None}]),
     )
