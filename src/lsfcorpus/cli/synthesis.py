@@ -951,6 +951,8 @@ def cmd_quality(args: argparse.Namespace) -> None:
         "activation": float(np.abs(ref[frame]).sum()),
         "coefficients": coeffs,
         "captions": captions,
+        # The frame's ground truth (demo takes): the report's per-vertex error map.
+        "truth": None if truth is None else truth[frame].tolist(),
     }
     atomic_write_text(args.peak_out, json.dumps(peak))
     progress(
@@ -971,11 +973,12 @@ def replace_mode(params, mode: str):
 
 
 def _caption(q: dict) -> str:
+    # Short lines (<= 20 characters): legible at the report's size under five panels.
     parts = [q["mode"]]
     if np.isfinite(q["coef_rmse"]):
         parts.append(f"coef. RMSE {q['coef_rmse']:.3f}")
     parts.append(f"residual {q['marker_residual_mm']:.2f} mm")
-    parts.append(f"outside [l_inf, l_sup] {100 * q['fraction_outside']:.0f}%")
+    parts.append(f"outside bounds {100 * q['fraction_outside']:.0f}%")
     if np.isfinite(q["thinshell_energy"]):
         parts.append(f"thin-shell {q['thinshell_energy']:.3g}")
     return "\n".join(parts)
@@ -985,7 +988,7 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
     """Concatenate per-take quality tables; render the regularisation-mode figure."""
     import pandas as pd
 
-    from lsfcorpus.report.meshrender import render_modes
+    from lsfcorpus.report.meshrender import render_modes, vertex_errors
 
     table = pd.concat([pd.read_csv(p) for p in args.tables], ignore_index=True)
     with atomic_path(args.out) as tmp:
@@ -996,6 +999,16 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
     rig = _load_rig(args)
     coeffs = {mode: np.asarray(c) for mode, c in best["coefficients"].items()}
     captions = {mode: best["captions"][mode] for mode in coeffs}
+    # The error map: each mode's mesh against the one the ground truth poses (demo takes),
+    # else against the mode the corpus is solved in.
+    if best.get("truth") is not None:
+        reference, against = np.asarray(best["truth"]), "the ground truth"
+    else:
+        default = table.get("default", pd.Series(False, index=table.index)).astype(str)
+        chosen = table.loc[(table["take"] == best["take"]) & (table["actor"] == best["actor"])
+                           & (default == "True"), "mode"]
+        mode = str(chosen.iloc[0]) if len(chosen) else next(iter(coeffs))
+        reference, against = coeffs[mode], f"the {mode} mode"
     with atomic_path(args.figure) as tmp:
         render_modes(
             rig.neutral,
@@ -1005,6 +1018,11 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
             captions,
             tmp,
             title=f"{best['actor']} {best['take']} frame {best['frame']}",
+            errors=vertex_errors(rig.neutral, rig.deltas, coeffs, reference),
+            error_label=f"vertex distance to {against} (mm)",
+            panel_size_in=2.1,
+            dpi=100,
+            font_px=14,
         )
     progress("quality-table", f"{len(table)} rows; figure of {best['actor']}/{best['take']}")
 

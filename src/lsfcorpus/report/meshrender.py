@@ -22,6 +22,7 @@ __all__ = [
     "render_contact_sheet",
     "render_marker_map",
     "render_modes",
+    "vertex_errors",
     "view_rotation",
 ]
 
@@ -56,15 +57,21 @@ def _orientation(v: np.ndarray, f: np.ndarray) -> float:
     return 1.0 if np.sum(n * c) >= 0 else -1.0
 
 
-def _draw(ax, v: np.ndarray, f: np.ndarray, sign: float, light: np.ndarray) -> None:
+def _draw(ax, v: np.ndarray, f: np.ndarray, sign: float, light: np.ndarray,
+          face_rgb: np.ndarray | None = None) -> None:
+    """Draw the faces seen from +Z, Lambert-shaded skin, or ``face_rgb`` (k, 3) per face
+    (an error map: lightly shaded so the colour stays readable)."""
     tri = v[f]  # (k, 3, 3) view coordinates
     n = sign * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(n, axis=1)
     keep = (n[:, 2] > 0) & (norm > 0)  # facing the viewer
     tri, n, norm = tri[keep], n[keep], norm[keep]
     n = n / norm[:, None]
-    shade = 0.25 + 0.75 * np.clip(n @ light, 0.0, 1.0)
-    colours = np.clip(shade[:, None] * _SKIN, 0, 1)
+    lambert = np.clip(n @ light, 0.0, 1.0)
+    if face_rgb is None:
+        colours = np.clip((0.25 + 0.75 * lambert)[:, None] * _SKIN, 0, 1)
+    else:
+        colours = np.clip((0.6 + 0.4 * lambert)[:, None] * face_rgb[keep], 0, 1)
     order = np.argsort(tri[:, :, 2].mean(axis=1), kind="stable")  # far first
     coll = PolyCollection(tri[order, :, :2], facecolors=colours[order],
                           edgecolors=colours[order], linewidths=0.15, antialiased=False)
@@ -83,6 +90,22 @@ def _bare_axes(ax, lo: Sequence[float], hi: Sequence[float]) -> None:
         spine.set_visible(False)
 
 
+def vertex_errors(
+    neutral: np.ndarray, deltas: np.ndarray, coeffs: Mapping[str, np.ndarray],
+    reference: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """Per-vertex distance (mm, (n,)) of the mesh posed by each mode's coefficients to the
+    mesh posed by ``reference`` (e.g. the frame's ground-truth coefficients)."""
+    ref = posed_vertices(neutral, deltas, reference)
+    return {m: np.linalg.norm(posed_vertices(neutral, deltas, c) - ref, axis=1)
+            for m, c in coeffs.items()}
+
+
+#: PNG text key holding the smallest font of a figure in image pixels (the report's check
+#: that the numbers are legible at the size it shows them).
+FONT_PX_KEY = "lsfcorpus-min-font-px"
+
+
 def render_modes(
     neutral: np.ndarray,
     faces: np.ndarray,
@@ -97,6 +120,9 @@ def render_modes(
     panel_size_in: float = 3.2,
     dpi: int = 110,
     order: Sequence[str] | None = None,
+    errors: Mapping[str, np.ndarray] | None = None,
+    error_label: str = "per-vertex error (mm)",
+    font_px: float | None = None,
 ) -> Path:
     """Render the avatar posed by each mode's coefficients, side by side, to a PNG.
 
@@ -124,6 +150,14 @@ def render_modes(
         Panel size in inches and resolution.
     order : sequence of str, optional
         Panel order; default the order of ``coeffs``.
+    errors : mapping mode -> ndarray (n,), optional
+        Per-vertex errors (:func:`vertex_errors`): a second row of panels colours each face
+        by its vertices' mean error, on one colour scale shared by every mode.
+    error_label : str
+        Label of that colour scale.
+    font_px : float, optional
+        Size of the captions in image pixels (default 8 pt); recorded in the PNG's text
+        (``FONT_PX_KEY``) with the smallest font used.
 
     Returns
     -------
@@ -149,20 +183,44 @@ def render_modes(
     lo, hi = ref.min(axis=0), ref.max(axis=0)
     pad = 0.06 * float(np.max(hi - lo))
     n_lines = max(str(captions.get(m, m)).count("\n") + 1 for m in modes)
+    pt = 8.0 if font_px is None else font_px * 72.0 / dpi
+    line_in = 1.45 * pt / 72.0
+    panel_h = panel_size_in * (hi[1] - lo[1]) / max(hi[0] - lo[0], 1e-9)
+    rows = 1 if errors is None else 2
     fig = Figure(figsize=(panel_size_in * len(modes),
-                          panel_size_in * (hi[1] - lo[1]) / max(hi[0] - lo[0], 1e-9)
-                          + 0.18 * n_lines + (0.35 if title else 0.0)), dpi=dpi)
+                          rows * panel_h + line_in * n_lines + (0.35 if title else 0.0)
+                          + (0.5 if errors is not None else 0.0)), dpi=dpi,
+                 layout="constrained" if errors is not None else None)
+    box = ((lo[0] - pad, lo[1] - pad), (hi[0] + pad, hi[1] + pad))
+    axes = fig.subplots(rows, len(modes), squeeze=False)
     for k, m in enumerate(modes):
-        ax = fig.add_subplot(1, len(modes), k + 1)
-        _draw(ax, posed[m], f, sign, light)
-        _bare_axes(ax, (lo[0] - pad, lo[1] - pad), (hi[0] + pad, hi[1] + pad))
-        ax.set_xlabel(str(captions.get(m, m)), fontsize=8, family="monospace")
+        _draw(axes[0, k], posed[m], f, sign, light)
+        _bare_axes(axes[0, k], *box)
+        axes[rows - 1, k].set_xlabel(str(captions.get(m, m)), fontsize=pt)
+    if errors is not None:
+        from matplotlib import colormaps
+        from matplotlib.cm import ScalarMappable
+        from matplotlib.colors import Normalize
+
+        face_err = {m: np.asarray(errors[m], dtype=np.float64)[f].mean(axis=1) for m in modes}
+        top = max(float(np.percentile(e, 99)) for e in face_err.values())
+        norm = Normalize(0.0, max(top, 1e-9))
+        cmap = colormaps["viridis"]
+        for k, m in enumerate(modes):
+            _draw(axes[1, k], posed[m], f, sign, light, cmap(norm(face_err[m]))[:, :3])
+            _bare_axes(axes[1, k], *box)
+        bar = fig.colorbar(ScalarMappable(norm, cmap), ax=axes[1, :], orientation="horizontal",
+                           shrink=0.5, aspect=40, extend="max")
+        bar.set_label(error_label, fontsize=pt)
+        bar.ax.tick_params(labelsize=pt)
     if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+        fig.suptitle(title, fontsize=pt * 1.15)
+    if errors is None:
+        fig.tight_layout()
     path = Path(path)
+    meta = {} if font_px is None else {FONT_PX_KEY: f"{font_px:g}"}
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
+        fig.savefig(tmp, format="png", metadata=meta)
     return path
 
 
