@@ -148,3 +148,29 @@ def test_report_renders_every_section_in_chromium(study, tmp_path):
     img = imread(shot)[..., :3]
     rows_with_content = (img.std(axis=(1, 2)) > 0.02).mean()
     assert rows_with_content > 0.5, rows_with_content  # figures and tables fill the page
+    # Measured in the laid-out page (every <details> open): each table fits 1,400 px, and the
+    # solve-mode figure's numbers are >= 11 px as shown (font in the PNG x shown / own width).
+    measure = (
+        "<script>document.querySelectorAll('details').forEach(d => d.open = true);"
+        "const out = {tables: [...document.querySelectorAll('table')].map("
+        "t => t.getBoundingClientRect().width), fonts: [...document.querySelectorAll("
+        "'img[data-font-px]')].map(i => parseFloat(i.dataset.fontPx) * "
+        "i.getBoundingClientRect().width / parseFloat(i.style.width))};"
+        "const pre = document.createElement('pre'); pre.id = 'measured';"
+        "pre.textContent = JSON.stringify(out); document.body.appendChild(pre);</script>"
+    )
+    probe = tmp_path / "probe.html"
+    probe.write_text((study / "reports/evaluation.html").read_text().replace(
+        "</body>", measure + "</body>"))
+    dom = subprocess.run([*base, "--window-size=1200,3000", "--dump-dom", probe.as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    import html as htmllib
+    import re
+
+    found = re.search(r'<pre id="measured">(.*?)</pre>', dom.stdout, re.S)
+    assert found, dom.stdout[-2000:]
+    measured = json.loads(htmllib.unescape(found.group(1)))
+    assert len(measured["tables"]) >= 8 and min(measured["tables"]) > 0, measured
+    assert max(measured["tables"]) <= 1400, measured["tables"]
+    assert measured["fonts"] and min(measured["fonts"]) >= 11, measured["fonts"]

@@ -22,9 +22,16 @@ body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2em a
 max-width:1100px;color:#222;line-height:1.4;padding:0 1em}
 h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:2px solid #ddd;padding-bottom:.2em;
 margin-top:2em} h3{margin-top:1.4em}
-table{border-collapse:collapse;margin:.6em 0;font-size:.86em}
-th,td{border:1px solid #ccc;padding:.25em .55em;text-align:right}
-th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
+table{border-collapse:collapse;margin:.6em 0;font-size:.86em;max-width:100%}
+th,td{border:1px solid #ccc;padding:.25em .45em;text-align:right}
+th{background:#f3f3f3;font-weight:600;vertical-align:bottom;overflow-wrap:anywhere}
+td:first-child,th:first-child{text-align:left}
+dl.prov{display:grid;grid-template-columns:max-content 1fr;gap:.15em 1em;margin:.6em 0}
+dl.prov dt{font-weight:600} dl.prov dd{margin:0;font-family:ui-monospace,monospace}
+pre.config{font-size:.8em;background:#f7f7f7;padding:.6em;overflow-x:auto;max-height:32em}
+.strips{display:grid;grid-template-columns:repeat(auto-fill,minmax(520px,1fr));gap:.4em 1em}
+.strips figure{margin:0} .legend span{display:inline-block;margin-right:1em}
+.legend i{display:inline-block;width:1.1em;height:.9em;margin-right:.3em;vertical-align:-.1em}
 img{max-width:100%;border:1px solid #eee;margin:.4em 0}
 .note{color:#555;font-size:.9em} .grid{display:flex;flex-wrap:wrap;gap:1em}
 .grid figure{margin:0;flex:1 1 480px} figcaption{font-size:.85em;color:#555}
@@ -33,6 +40,7 @@ tr.fail td{background:#fde0e0;color:#a00000;font-weight:600}
 p.fail{color:#a00000;font-weight:600}
 """
 SECTIONS = [
+    ("provenance", "Provenance"),
     ("summary", "Corpus"),
     ("synthesis", "Synthesis quality"),
     ("segmentation", "IE segmentation"),
@@ -41,9 +49,37 @@ SECTIONS = [
 ]
 
 
+def _png_text(data: bytes) -> dict[str, str]:
+    """The tEXt chunks of a PNG (matplotlib's ``savefig(metadata=...)``)."""
+    import struct
+
+    out, pos = {}, 8
+    while pos + 8 <= len(data):
+        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        if kind == b"tEXt":
+            key, _, value = data[pos + 8:pos + 8 + n].partition(b"\0")
+            out[key.decode("latin-1")] = value.decode("latin-1")
+        elif kind == b"IDAT":
+            break  # text chunks come first in matplotlib's files
+        pos += 12 + n
+    return out
+
+
 def _img(path: Path, alt: str) -> str:
-    data = base64.b64encode(path.read_bytes()).decode()
-    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+    """The PNG embedded; one that records its smallest font (``FONT_PX_KEY``) is shown at
+    its own pixel width and carries that size (``data-font-px``) for the legibility check."""
+    from lsfcorpus.report.meshrender import FONT_PX_KEY
+
+    raw = path.read_bytes()
+    data = base64.b64encode(raw).decode()
+    font = _png_text(raw).get(FONT_PX_KEY)
+    extra = ""
+    if font:
+        import struct
+
+        width = struct.unpack(">I", raw[16:20])[0]  # IHDR
+        extra = f' data-font-px="{html.escape(font)}" style="width:{width}px"'
+    return f'<img alt="{html.escape(alt)}"{extra} src="data:image/png;base64,{data}">'
 
 
 def _table(
@@ -65,6 +101,104 @@ def _table(
         for row, c in zip(df.itertuples(index=False), classes, strict=True)
     )
     return f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>"
+
+
+#: Libraries whose versions the provenance block records (distribution names).
+LIBRARIES = ("numpy", "scipy", "hmmlearn", "pandas", "pyarrow", "snakemake")
+
+
+def _build_time() -> str:
+    """The report's build time, UTC ISO 8601; ``SOURCE_DATE_EPOCH`` (reproducible builds)
+    overrides the clock."""
+    import datetime as dt
+    import os
+
+    epoch = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    when = (dt.datetime.fromtimestamp(int(epoch), dt.UTC) if epoch.isdigit()
+            else dt.datetime.now(dt.UTC))
+    return when.replace(microsecond=0).isoformat().replace("+00:00", "Z")
+
+
+def _seeds(node: Any, prefix: str = "") -> dict[str, Any]:
+    """Every config key naming a seed (``seed``, ``n_seeds`` …), by dotted path."""
+    out: dict[str, Any] = {}
+    if isinstance(node, dict):
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                out |= _seeds(v, key + ".")
+            elif "seed" in str(k).lower():
+                out[key] = v
+    return out
+
+
+def provenance(results: Path) -> dict[str, Any]:
+    """What a citation of the corpus needs: its version, the lsfcorpus version and git commit
+    that built it (``unknown`` outside git), the config with the schema's defaults filled,
+    its seeds, the report's build time, Python and the key libraries' versions. Never fails:
+    a missing piece reads ``unknown``."""
+    import copy
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    from lsfcorpus import __version__
+    from lsfcorpus.config import validate_config
+    from lsfcorpus.corpus.manifest import git_commit
+    from lsfcorpus.errors import InputError
+
+    man_path = results / "corpus" / "MANIFEST.json"
+    try:
+        man = json.loads(man_path.read_text()) if man_path.is_file() else {}
+    except (OSError, ValueError):
+        man = {}
+    raw = man.get("config") if isinstance(man.get("config"), dict) else {}
+    try:
+        config = validate_config(copy.deepcopy(raw)) if raw else {}
+    except InputError:
+        config = raw  # as recorded: a config of another lsfcorpus version
+    libraries = {}
+    for name in LIBRARIES:
+        try:
+            libraries[name] = version(name)
+        except PackageNotFoundError:
+            libraries[name] = "not installed"
+    return {
+        "corpus_version": str(man.get("corpus_version") or "unknown"),
+        "lsfcorpus_version": str(man.get("lsfcorpus_version") or __version__),
+        "git_commit": str(man.get("git_commit") or git_commit() or "unknown"),
+        "built": _build_time(),
+        "python": platform.python_version(),
+        "libraries": libraries,
+        "seeds": _seeds(config),
+        "config": config,
+    }
+
+
+def _provenance(prov: dict[str, Any]) -> str:
+    """The provenance block: the facts as a list, the whole config folded away."""
+    import yaml
+
+    facts = [
+        ("corpus version", prov["corpus_version"]),
+        ("lsfcorpus version", prov["lsfcorpus_version"]),
+        ("git commit", prov["git_commit"]),
+        ("seeds", ", ".join(f"{k} = {v}" for k, v in prov["seeds"].items()) or "unknown"),
+        ("report built (UTC)", prov["built"]),
+        ("Python", prov["python"]),
+        *((name, v) for name, v in prov["libraries"].items()),
+    ]
+    items = "".join(f'<dt>{html.escape(k)}</dt><dd data-field="{html.escape(k)}">'
+                    f"{html.escape(str(v))}</dd>" for k, v in facts)
+    config = (yaml.safe_dump(prov["config"], sort_keys=True, allow_unicode=True)
+              if prov["config"] else "unknown (no MANIFEST.json)\n")
+    return (
+        "<p>To cite this corpus, give its version; to rebuild it, the source at the commit and "
+        "the config below (every key, the schema's defaults filled in). The report's build "
+        "time is not part of the corpus version (the version hashes the corpus files only).</p>"
+        f'<dl class="prov">{items}</dl>'
+        "<details><summary>Config (defaults filled)</summary>"
+        f'<pre class="config">{html.escape(config)}</pre></details>'
+    )
 
 
 def _summary(results: Path) -> tuple[str, dict]:
@@ -181,8 +315,10 @@ def _synthesis(results: Path) -> str:
     if fig.is_file():
         out.append(
             "<figure>" + _img(fig, "mesh in each mode") + "<figcaption>The avatar at "
-            "the same peak frame solved in each mode (cf. the paper's fig. 2), with the "
-            "frame's numbers under each.</figcaption></figure>"
+            "the same peak frame solved in each mode (cf. the paper's fig. 2); beneath, each "
+            "vertex coloured by its distance to the mesh the frame's ground truth poses (demo "
+            "takes; else to the corpus' mode), one colour scale for every mode; the frame's "
+            "numbers under each.</figcaption></figure>"
         )
     out.append("<details><summary>Per take</summary>" + _table(df) + "</details>")
     return "\n".join(out)
@@ -255,41 +391,53 @@ def _segmentation(results: Path, tmp: Path) -> str:
         title=f"{files[0].parent.name} {files[0].stem}",
     )
     out.append(
-        "<figure>" + _img(png, "IE segmentation") + "<figcaption>Blue neutral, cyan "
-        "transition, green peak; manual labels as text (cf. the paper's fig. 4)."
+        "<figure>" + _img(png, "IE segmentation") + "<figcaption>Grey neutral, the take's "
+        "emotion colour pale for the transition and full for the peak (the label colours of "
+        "every figure); manual labels as text and the thin bar (cf. the paper's fig. 4)."
         "</figcaption></figure>"
     )
     return "\n".join(out)
 
 
+def _legend(labels: list[str]) -> str:
+    """The label palette as an HTML legend."""
+    from lsfcorpus.report.palette import label_colours
+
+    return '<p class="legend">' + "".join(
+        f'<span data-label="{html.escape(lab)}"><i style="background:{c}"></i>'
+        f"{html.escape(lab)}</span>" for lab, c in label_colours(labels).items()) + "</p>"
+
+
 def _timelines(results: Path, tmp: Path, labels: list[str]) -> str:
+    """Small multiples: every SE take's automatic labels over its manual ones, one strip
+    each, on one time scale."""
     from lsfcorpus.corpus.dataset import read_frames
-    from lsfcorpus.report.figures import timeline_figure
+    from lsfcorpus.report.figures import timeline_strip
 
     frames = read_frames(
         results / "corpus" / "frames",
         columns=["actor", "take", "take_type", "time_s", "label_auto", "label_manual"],
     )
     se = frames[frames["take_type"] == "SE"]
-    out = []
-    for actor, sub in se.groupby("actor", sort=True):
-        take = sorted(sub["take"].unique())[0]
-        t = sub[sub["take"] == take]
-        png = tmp / f"timeline-{actor}.png"
-        timeline_figure(
-            t.time_s.to_numpy(),
-            t.label_auto.to_numpy(object),
-            t.label_manual.to_numpy(object),
-            labels,
-            png,
-            title=f"{actor} {take}",
-        )
-        out.append(
-            f"<figure>{_img(png, f'timeline {actor}')}<figcaption>{html.escape(actor)} "
-            f"{html.escape(take)}: composite-HMM labels (pooled models) against the "
-            "manual annotation (cf. the paper's fig. 3).</figcaption></figure>"
-        )
-    return "\n".join(out) or "<p>No SE take in the corpus.</p>"
+    if se.empty:
+        return "<p>No SE take in the corpus.</p>"
+    groups = list(se.groupby(["actor", "take"], sort=True, observed=True))
+    t_max = max(float(t.time_s.max() - t.time_s.min()) for _, t in groups) or 1.0
+    out = [
+        "<p>Every SE take: composite-HMM labels of the pooled models (<b>auto</b>, the "
+        "corpus' label_auto) over the manual annotation, on one time scale (cf. the paper's "
+        "fig. 3).</p>",
+        _legend(labels),
+        '<div class="strips">',
+    ]
+    for k, ((actor, take), t) in enumerate(groups):
+        png = tmp / f"timeline-{k}.png"
+        timeline_strip(t.time_s.to_numpy(), t.label_auto.to_numpy(object),
+                       t.label_manual.to_numpy(object), labels, png,
+                       title=f"{actor} {take}", t_max=t_max)
+        out.append(f'<figure class="timeline" data-take="{html.escape(f"{actor}/{take}")}">'
+                   f"{_img(png, f'timeline {actor} {take}')}</figure>")
+    return "\n".join([*out, "</div>"])
 
 
 PROTOCOL_NAMES = {"pooled": "pooled", "leave_one_actor_out": "leave-one-actor-out"}
@@ -336,6 +484,7 @@ def _evaluation(results: Path, metrics: dict) -> str:
         "<b>ECE</b>: expected calibration error of the frames' confidence (10 bins); the "
         "<b>review tier</b> is the frames below annotate.review_confidence.</p>",
         _table(pd.DataFrame(rows)),
+        _per_actor(res),
         "<h3>Per-class F1</h3>",
         _table(pd.DataFrame(f1).reset_index(names="label")),
     ]
@@ -360,6 +509,34 @@ def _evaluation(results: Path, metrics: dict) -> str:
     return "\n".join(out)
 
 
+def _per_actor(res: dict) -> str:
+    """Leave-one-actor-out per held-out actor, both annotators (pooled beside, for scale)."""
+    loao = res.get("leave_one_actor_out") or {}
+    if not loao:
+        return ""
+    actors = sorted({a for r in loao.values() for a in r.get("per_actor", {})})
+    rows = []
+    for actor in actors:
+        row: dict[str, Any] = {"held-out actor": actor}
+        for protocol, short in (("leave_one_actor_out", "LOAO"), ("pooled", "pooled")):
+            for annotator, r in (res.get(protocol) or {}).items():
+                a = r.get("per_actor", {}).get(actor, {})
+                if protocol == "leave_one_actor_out":
+                    row[f"{short} {annotator}: accuracy"] = a.get("accuracy", np.nan)
+                row[f"{short} {annotator}: macro-F1"] = a.get("macro_f1", np.nan)
+                row.setdefault("frames", a.get("n_frames", ""))
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    df = df[["held-out actor", "frames", *[c for c in df.columns if c.startswith("LOAO")],
+             *[c for c in df.columns if c.startswith("pooled")]]]
+    return (
+        "<h3>Leave-one-actor-out, per actor</h3><p class=note>Each actor's SE takes labelled "
+        "by models trained on the other actors' IE takes (hmm and discriminative), frame "
+        "accuracy and macro-F1; the pooled models' macro-F1 beside them (they saw the actor).</p>"
+        + f'<div id="loao-per-actor">{_table(df)}</div>'
+    )
+
+
 def write_report(results: str | Path, metrics_path: str | Path, out: str | Path) -> None:
     """Render the report from a results folder and the metrics JSON, atomically."""
     results = Path(results)
@@ -376,7 +553,8 @@ def write_report(results: str | Path, metrics_path: str | Path, out: str | Path)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         summary, facts = _summary(results)
-        parts = {"summary": summary, "synthesis": _synthesis(results)}
+        parts = {"provenance": _provenance(provenance(results)), "summary": summary,
+                 "synthesis": _synthesis(results)}
         if facts["annotation_skipped"]:
             skipped = f"<p>Not annotated: {_skipped(facts['annotation_skipped'])}</p>"
             parts |= dict.fromkeys(("segmentation", "timelines", "evaluation"), skipped)
