@@ -1020,9 +1020,10 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
             title=f"{best['actor']} {best['take']} frame {best['frame']}",
             errors=vertex_errors(rig.neutral, rig.deltas, coeffs, reference),
             error_label=f"vertex distance to {against} (mm)",
-            panel_size_in=2.1,
+            # At most 1,040 px wide: shown at its own size in the report, 13 px numbers.
+            panel_size_in=min(2.1, 10.4 / len(coeffs)),
             dpi=100,
-            font_px=14,
+            font_px=13,
         )
     progress("quality-table", f"{len(table)} rows; figure of {best['actor']}/{best['take']}")
 

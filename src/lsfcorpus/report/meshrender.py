@@ -152,7 +152,8 @@ def render_modes(
         Panel order; default the order of ``coeffs``.
     errors : mapping mode -> ndarray (n,), optional
         Per-vertex errors (:func:`vertex_errors`): a second row of panels colours each face
-        by its vertices' mean error, on one colour scale shared by every mode.
+        by its vertices' mean error, on one colour scale shared by every mode (up to the
+        median mode's 99th percentile; beyond it saturates).
     error_label : str
         Label of that colour scale.
     font_px : float, optional
@@ -203,7 +204,9 @@ def render_modes(
         from matplotlib.colors import Normalize
 
         face_err = {m: np.asarray(errors[m], dtype=np.float64)[f].mean(axis=1) for m in modes}
-        top = max(float(np.percentile(e, 99)) for e in face_err.values())
+        # The scale ends at the median mode's 99th percentile: a wild mode (unbounded least
+        # squares) saturates instead of darkening every other panel.
+        top = float(np.median([np.percentile(e, 99) for e in face_err.values()]))
         norm = Normalize(0.0, max(top, 1e-9))
         cmap = colormaps["viridis"]
         for k, m in enumerate(modes):
