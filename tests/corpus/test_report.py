@@ -184,3 +184,16 @@ def test_report_legend_uses_the_palette(built):
     legend = dict(re.findall(r'<span data-label="([^"]+)"><i style="background:(#[0-9a-f]+)">',
                              page))
     assert legend == label_colours(list(legend)) and legend["neutral"] == "#8c8c8c"
+
+
+def test_solve_metrics_of_every_mode_are_shown(study, built):
+    """Issue 10's trust metrics, a row per mode, in the synthesis section."""
+    _, page = built
+    section = page[page.index('<section id="synthesis">'):]
+    section = section[: section.index("</section>")]
+    for col in ("rest_coef_sum", "cardinality", "roughness", "cv_error_mm",
+                "marker_residual_mm", "coef_rmse"):
+        assert f"<th>{col}</th>" in section, col
+    modes = pd.read_csv(study / "results/quality/synthesis_quality.csv")["mode"].unique()
+    for mode in modes:
+        assert re.search(rf"<tr><td>{mode}( \(default\))?</td>", section), mode
