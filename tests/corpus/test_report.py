@@ -188,7 +188,7 @@ def test_report_legend_uses_the_palette(built):
 
 def test_solve_metrics_of_every_mode_are_shown(study, built):
     """Issue 10's trust metrics, a row per mode, in the synthesis section."""
-    _, page = built
+    page = built[1].replace("<wbr>", "")  # the headers' break points
     section = page[page.index('<section id="synthesis">'):]
     section = section[: section.index("</section>")]
     for col in ("rest_coef_sum", "cardinality", "roughness", "cv_error_mm",

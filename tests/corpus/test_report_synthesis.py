@@ -43,7 +43,7 @@ def _results(tmp_path, flags):
 
 
 def test_flagged_take_is_red_and_metrics_are_per_mode(tmp_path):
-    html = _synthesis(_results(tmp_path, ["", "median_residual_mm", ""]))
+    html = _synthesis(_results(tmp_path, ["", "median_residual_mm", ""])).replace("<wbr>", "")
     red = re.findall(r'<tr class="fail">(.*?)</tr>', html)
     assert len(red) == 1 and "<td>T1</td>" in red[0] and "median_residual_mm" in red[0]
     assert '<p class="fail">1 of 3 takes failed the quality gates' in html

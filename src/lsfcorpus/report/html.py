@@ -24,7 +24,7 @@ h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:2px solid #ddd;padding-b
 margin-top:2em} h3{margin-top:1.4em}
 table{border-collapse:collapse;margin:.6em 0;font-size:.86em;max-width:100%}
 th,td{border:1px solid #ccc;padding:.25em .45em;text-align:right}
-th{background:#f3f3f3;font-weight:600;vertical-align:bottom;overflow-wrap:anywhere}
+th{background:#f3f3f3;font-weight:600;vertical-align:bottom}
 td:first-child,th:first-child{text-align:left}
 dl.prov{display:grid;grid-template-columns:max-content 1fr;gap:.15em 1em;margin:.6em 0}
 dl.prov dt{font-weight:600} dl.prov dd{margin:0;font-family:ui-monospace,monospace}
@@ -32,7 +32,7 @@ pre.config{font-size:.8em;background:#f7f7f7;padding:.6em;overflow-x:auto;max-he
 .strips{display:grid;grid-template-columns:repeat(auto-fill,minmax(520px,1fr));gap:.4em 1em}
 .strips figure{margin:0} .legend span{display:inline-block;margin-right:1em}
 .legend i{display:inline-block;width:1.1em;height:.9em;margin-right:.3em;vertical-align:-.1em}
-img{max-width:100%;border:1px solid #eee;margin:.4em 0}
+img{max-width:100%;border:1px solid #eee;margin:.4em 0} figure{margin:1em 0}
 .note{color:#555;font-size:.9em} .grid{display:flex;flex-wrap:wrap;gap:1em}
 .grid figure{margin:0;flex:1 1 480px} figcaption{font-size:.85em;color:#555}
 nav a{margin-right:1em}
@@ -92,7 +92,9 @@ def _table(
             return "–" if not np.isfinite(v) else floatfmt.format(v)
         return html.escape(str(v))
 
-    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
+    # A long snake_case header may break after an underscore: every table fits 1,400 px.
+    head = "".join(f"<th>{html.escape(str(c)).replace('_', '_<wbr>')}</th>"
+                   for c in df.columns)
     classes = row_classes or [""] * len(df)
     rows = "".join(
         (f'<tr class="{c}">' if c else "<tr>")
@@ -199,6 +201,18 @@ def _provenance(prov: dict[str, Any]) -> str:
         "<details><summary>Config (defaults filled)</summary>"
         f'<pre class="config">{html.escape(config)}</pre></details>'
     )
+
+
+def _split_table(df: pd.DataFrame, keys: list[str], per: int = 8) -> str:
+    """A wide table as several, each with the ``keys`` columns and at most ``per`` others
+    (a table of many columns would not fit 1,400 px)."""
+    keys = [k for k in keys if k in df.columns]
+    rest = [c for c in df.columns if c not in keys]
+    if len(rest) <= per:
+        return _table(df)
+    n = -(-len(rest) // per)
+    size = -(-len(rest) // n)  # even chunks
+    return "".join(_table(df[keys + rest[i:i + size]]) for i in range(0, len(rest), size))
 
 
 def _summary(results: Path) -> tuple[str, dict]:
@@ -320,7 +334,8 @@ def _synthesis(results: Path) -> str:
             "takes; else to the corpus' mode), one colour scale for every mode; the frame's "
             "numbers under each.</figcaption></figure>"
         )
-    out.append("<details><summary>Per take</summary>" + _table(df) + "</details>")
+    out.append("<details><summary>Per take</summary>"
+               + _split_table(df, ["actor", "take", "mode"]) + "</details>")
     return "\n".join(out)
 
 
@@ -380,7 +395,7 @@ def _segmentation(results: Path, tmp: Path) -> str:
         "<p>Each IE take segmented by its own 3-state GMM-HMM, scored against the "
         "manual annotation (neutral vs peak frame accuracy; boundary error).</p>"
     )
-    out.append(_table(pd.DataFrame(rows)))
+    out.append(_split_table(pd.DataFrame(rows), ["actor", "take"]))
     df, _ = read_table(files[0])
     png = tmp / "segmentation.png"
     segmentation_figure(
