@@ -1030,6 +1030,8 @@ def cmd_quality(args: argparse.Namespace) -> None:
         "activation": float(np.abs(ref[frame]).sum()),
         "coefficients": coeffs,
         "captions": captions,
+        # The frame's ground truth (demo takes): the report's per-vertex error map.
+        "truth": None if truth is None else truth[frame].tolist(),
     }
     atomic_write_text(args.peak_out, json.dumps(peak))
     progress(
@@ -1050,11 +1052,12 @@ def replace_mode(params, mode: str):
 
 
 def _caption(q: dict) -> str:
+    # Short lines (<= 20 characters): legible at the report's size under five panels.
     parts = [q["mode"]]
     if np.isfinite(q["coef_rmse"]):
         parts.append(f"coef. RMSE {q['coef_rmse']:.3f}")
     parts.append(f"residual {q['marker_residual_mm']:.2f} mm")
-    parts.append(f"outside [l_inf, l_sup] {100 * q['fraction_outside']:.0f}%")
+    parts.append(f"outside bounds {100 * q['fraction_outside']:.0f}%")
     if np.isfinite(q["thinshell_energy"]):
         parts.append(f"thin-shell {q['thinshell_energy']:.3g}")
     return "\n".join(parts)
@@ -1064,7 +1067,7 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
     """Concatenate per-take quality tables; render the regularisation-mode figure."""
     import pandas as pd
 
-    from lsfcorpus.report.meshrender import render_modes
+    from lsfcorpus.report.meshrender import render_modes, vertex_errors
 
     table = pd.concat([pd.read_csv(p) for p in args.tables], ignore_index=True)
     with atomic_path(args.out) as tmp:
@@ -1075,6 +1078,16 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
     rig = _load_rig(args)
     coeffs = {mode: np.asarray(c) for mode, c in best["coefficients"].items()}
     captions = {mode: best["captions"][mode] for mode in coeffs}
+    # The error map: each mode's mesh against the one the ground truth poses (demo takes),
+    # else against the mode the corpus is solved in.
+    if best.get("truth") is not None:
+        reference, against = np.asarray(best["truth"]), "the ground truth"
+    else:
+        default = table.get("default", pd.Series(False, index=table.index)).astype(str)
+        chosen = table.loc[(table["take"] == best["take"]) & (table["actor"] == best["actor"])
+                           & (default == "True"), "mode"]
+        mode = str(chosen.iloc[0]) if len(chosen) else next(iter(coeffs))
+        reference, against = coeffs[mode], f"the {mode} mode"
     with atomic_path(args.figure) as tmp:
         render_modes(
             rig.neutral,
@@ -1084,6 +1097,12 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
             captions,
             tmp,
             title=f"{best['actor']} {best['take']} frame {best['frame']}",
+            errors=vertex_errors(rig.neutral, rig.deltas, coeffs, reference),
+            error_label=f"vertex distance to {against} (mm)",
+            # At most 1,040 px wide: shown at its own size in the report, 13 px numbers.
+            panel_size_in=min(2.1, 10.4 / len(coeffs)),
+            dpi=100,
+            font_px=13,
         )
     progress("quality-table", f"{len(table)} rows; figure of {best['actor']}/{best['take']}")
 
