@@ -70,6 +70,10 @@ def test_calibrate_then_annotate(tmp_path):
     assert p.returncode == 0, p.stderr
     pooled = json.loads((tmp_path / "pooled.json").read_text())
     assert pooled["temperature"]["hmm"] == t_hmm
+    for name in ("hmm", "discriminative"):  # the review tier, chosen on the held-out frames
+        rev = cal["review"][name]
+        assert rev["fitted"]["fraction"] <= 0.15 and rev["fitted"]["n_frames"] > 1000
+        assert pooled["review"][name]["threshold"] == rev["threshold"]
     out = {}
     for name, extra in (("raw", []), ("cal", ["--calibration", tmp_path / "cal.json"])):
         p = subprocess.run([*RUN, "annotate", coefs[0], "--composite", tmp_path / "c.npz",
@@ -80,6 +84,11 @@ def test_calibrate_then_annotate(tmp_path):
         out[name] = read_table(tmp_path / f"{name}.parquet")
     raw, cal_ann = out["raw"][0], out["cal"][0]
     assert (raw["label_hmm"] == cal_ann["label_hmm"]).all()  # calibration keeps the labels
+    assert "review_hmm" not in raw  # uncalibrated: no review model
+    thr = out["cal"][1]["review_below"]["hmm"]
+    assert thr == cal["review"]["hmm"]["threshold"]
+    assert (cal_ann["review_hmm"] == (cal_ann["review_confidence_hmm"] < thr)).all()
+    assert cal_ann["review_disc"].dtype == bool
     assert out["cal"][1]["temperature"]["hmm"] == t_hmm
     if t_hmm > 1:
         assert cal_ann["confidence_hmm"].mean() < raw["confidence_hmm"].mean()

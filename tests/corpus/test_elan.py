@@ -164,6 +164,24 @@ def test_low_confidence_spans_marked_for_review(tmp_path):
     assert not frames[20] and not frames[150:160].any()
 
 
+def test_review_tier_follows_the_review_confidence_when_given(tmp_path):
+    """The annotate stage's review confidence (posterior and boundary distance) makes the
+    review tier; the auto_confidence tier keeps the label confidence."""
+    auto, conf, *_ = _take()
+    rconf = np.full(N, 0.99)
+    rconf[45:55] = 0.4  # the frames about the neutral -> joy boundary at 500 ms
+    path = tmp_path / "t.eaf"
+    tiers = write_take_eaf(path, RATE, N, auto, conf, review_below=0.5, review_confidence=rconf)
+    review = read_annotations(path, tier="review")
+    np.testing.assert_allclose(review[["start_s", "end_s"]].to_numpy(), [[0.45, 0.55]],
+                               atol=1e-3)
+    assert tiers["auto_confidence"]["label"].tolist() == ["0.88", "0.60", "0.65"]
+    eaf = pympi.Elan.Eaf(str(path))
+    assert dict(eaf.properties)["lsfcorpus:review_below"] == "0.5"
+    with pytest.raises(ValueError, match="review_confidence"):
+        take_eaf_tiers(RATE, auto, conf, review_confidence=rconf[:-1])
+
+
 def test_review_spans_thresholds():
     rate = 100.0
     labelled = np.ones(100, bool)

@@ -121,16 +121,59 @@ rule features:
         " --out {output} 2> {log}"
 
 
+MODEL_CHOICE = config["train"]["model_choice"]
+
+
 def class_train_inputs(wildcards):
     """Coefficients and IE segmentations of the takes of one emotion in a model set (the only
-    data its two class models see), and the model set's scaler."""
+    data its two class models see), the model set's scaler and, with model_choice cv, the
+    model size chosen for the set."""
     takes = training_takes(wildcards.model_set, wildcards.emotion)
     return {
         "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
         "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
         "actor_norm": [f"results/features/{t.actor}.npz" for t in takes],
         "scaler": f"results/models/{wildcards.model_set}/scaler.npz",
+        "choice": ([f"results/models/{wildcards.model_set}/model_choice.json"]
+                   if MODEL_CHOICE["mode"] == "cv" else []),
     }
+
+
+# Class model size by cross-validation over the set's IE takes (train.model_choice.mode cv):
+# candidates x folds run side by side on the job's threads.
+rule model_choice:
+    input:
+        unpack(train_inputs),
+    output:
+        choice="results/models/{model_set}/model_choice.json",
+        table="results/models/{model_set}/model_choice.csv",
+    params:
+        grid=" ".join([
+            "--states", *map(str, MODEL_CHOICE["states"]),
+            "--mixtures", *map(str, MODEL_CHOICE["mixtures"]),
+            "--covariances", *MODEL_CHOICE["covariance"],
+        ]),
+        cv=("--criterion {criterion} --folds {folds} --cv-frame-step {frame_step}"
+            " --cv-n-iter {n_iter}").format(**MODEL_CHOICE),
+        covar_floor=config["train"]["covar_floor"],
+        prob_out=config["composite"]["prob_out"],
+        frame_step=config["train"]["frame_step"],
+        decoding=DECODING,
+        seed=config["seed"],
+    log:
+        "logs/model_choice/{model_set}.log",
+    benchmark:
+        "logs/benchmarks/model_choice/{model_set}.tsv"
+    threads: 2
+    resources:
+        mem_mb=3000,
+        runtime=60,
+    shell:
+        "{LSF} --threads {threads} model-choice --scaler {input.scaler} --coefficients {input.coefficients}"
+        " --segments {input.segments} --actor-norm {input.actor_norm} --mode cv {params.grid}"
+        " {params.cv} --covar-floor {params.covar_floor} --prob-out {params.prob_out}"
+        " --frame-step {params.frame_step} {params.decoding} --seed {params.seed}"
+        " --out {output.choice} --table {output.table} 2> {log}"
 
 
 # HMM[emotion] and HMM[neutral_emotion] learn from the same IE takes: one job trains both.
@@ -147,6 +190,8 @@ rule train:
         n_iter=config["train"]["n_iter"],
         frame_step=config["train"]["frame_step"],
         covar_floor=config["train"]["covar_floor"],
+        covariance=config["train"]["covariance"],
+        choice=optional_input("model-choice", "choice"),
         seed=config["seed"],
     log:
         "logs/train/{model_set}/{emotion}.log",
@@ -162,7 +207,7 @@ rule train:
         " --segments {input.segments} --actor-norm {input.actor_norm}"
         " --n-states {params.n_states} --n-mix {params.n_mix}"
         " --n-seeds {params.n_seeds} --n-iter {params.n_iter} --frame-step {params.frame_step}"
-        " --covar-floor {params.covar_floor}"
+        " --covar-floor {params.covar_floor} --covariance {params.covariance} {params.choice}"
         " --seed {params.seed} --out {output.peak} {output.neutral} 2> {log}"
 
 
@@ -257,6 +302,7 @@ rule calibrate:
         "results/models/{model_set}/calibration.json",
     params:
         takes=calibrate_args,
+        review=config["annotate"]["review_fraction"],
     log:
         "logs/calibrate/{model_set}.log",
     threads: 1
@@ -265,7 +311,8 @@ rule calibrate:
         runtime=20,
     shell:
         "{LSF} --threads {threads} calibrate --composite {input.composite}"
-        " --discriminative {input.discriminative} {params.takes} --out {output} 2> {log}"
+        " --discriminative {input.discriminative} {params.takes} --review-fraction {params.review}"
+        " --out {output} 2> {log}"
 
 
 rule annotate:

@@ -322,7 +322,8 @@ RECORD_KEYS = ("protocol", "annotator", "actor", "take", "true", "pred", "rate")
 
 
 def calibration(
-    true: Any, pred: Any, conf: Any, *, n_bins: int = 10, review_below: float = 0.6
+    true: Any, pred: Any, conf: Any, *, n_bins: int = 10, review_below: float = 0.6,
+    review: Any = None,
 ) -> dict[str, Any]:
     """Reliability of per-frame confidences, and what the review tier catches.
 
@@ -330,8 +331,11 @@ def calibration(
     ``ece`` (expected calibration error: the frame-weighted mean of ``|accuracy - mean
     confidence|`` over ``n_bins`` equal-width confidence bins), ``bins`` (per bin:
     ``lo``, ``hi``, ``n``, ``confidence``, ``accuracy``), and the review tier (frames with
-    confidence below ``review_below``): ``review_fraction`` of the frames flagged and
-    ``review_error_share`` of the wrong frames inside it.
+    confidence below ``review_below``, or the frames of ``review`` when given: the annotate
+    stage's boundary-aware tier, :mod:`lsfcorpus.annotation.review`): ``review_fraction``
+    of the frames flagged and ``review_error_share`` of the wrong frames inside it;
+    ``posterior_error_share`` is the share the posterior alone would hold when flagging as
+    many frames (its lowest confidences), ``review_rule`` which rule made the tier.
 
     Examples
     --------
@@ -356,8 +360,16 @@ def calibration(
     filled = count > 0
     ece = float(np.sum(count[filled] * np.abs(acc[filled] - mean_c[filled])) / n) if n else (
         float("nan"))
-    low = c < float(review_below)
+    if review is None:
+        low = c < float(review_below)
+    else:
+        flags = np.asarray(review, dtype=bool)
+        if flags.shape != t.shape:
+            raise ValueError(f"{flags.size} review flags for {t.size} frames")
+        low = flags[ok]
     wrong = ~right
+    by_post = np.zeros(n, dtype=bool)
+    by_post[np.argsort(c, kind="stable")[: int(low.sum())]] = True
     return {
         "ece": ece,
         "n_frames": n,
@@ -371,6 +383,9 @@ def calibration(
         "review_error_share": float((low & wrong).sum() / wrong.sum()) if wrong.any() else (
             float("nan")),
         "review_accuracy": float(right[low].mean()) if low.any() else float("nan"),
+        "review_rule": "confidence" if review is None else "boundary",
+        "posterior_error_share": float((by_post & wrong).sum() / wrong.sum()) if wrong.any()
+        else float("nan"),
     }
 
 
@@ -458,7 +473,10 @@ def evaluate(
             extra: dict[str, Any] = {}
             if all("conf" in r for r in recs):
                 conf = np.concatenate([np.asarray(r["conf"], dtype=float) for r in recs])
-                extra["calibration"] = calibration(true, pred, conf, review_below=review_below)
+                flags = (np.concatenate([np.asarray(r["review"], dtype=bool) for r in recs])
+                         if all("review" in r for r in recs) else None)
+                extra["calibration"] = calibration(true, pred, conf, review_below=review_below,
+                                                   review=flags)
             results[protocol][annotator] = {
                 "frame": frame_scores(true, pred, labels),
                 "segmental": {**_f1_from_counts(seg), "iou": iou},

@@ -81,8 +81,33 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-iter", type=int, default=30)
     p.add_argument("--covar-floor", type=float, default=1e-2,
                    help="variance floor of the class models, in standardised feature units")
+    p.add_argument("--covariance", choices=["diag", "full", "spherical"], default="diag")
+    p.add_argument("--model-choice", default=None,
+                   help="model size chosen by 'lsfcorpus model-choice' (overrides --n-states, "
+                        "--n-mix and --covariance; recorded with each model)")
     p.add_argument("--out", nargs="+", required=True, help="one model file per --class, in order")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("model-choice", help="class model size by cross-validation over IE takes")
+    _training_inputs(p)
+    p.add_argument("--mode", choices=["cv", "fixed"], default="cv")
+    p.add_argument("--states", type=int, nargs="+", default=[3, 5])
+    p.add_argument("--mixtures", type=int, nargs="+", default=[1, 2, 4])
+    p.add_argument("--covariances", nargs="+", choices=["diag", "full", "spherical"],
+                   default=["diag", "full"])
+    p.add_argument("--criterion", choices=["accuracy", "loglik"], default="accuracy")
+    p.add_argument("--folds", type=int, default=2)
+    p.add_argument("--cv-frame-step", type=int, default=8)
+    p.add_argument("--cv-n-iter", type=int, default=10)
+    p.add_argument("--covar-floor", type=float, default=1e-2)
+    p.add_argument("--prob-out", type=float, default=0.01)
+    _decoding(p)
+    p.add_argument("--n-states", type=int, default=5, help="the size in mode fixed")
+    p.add_argument("--n-mix", type=int, default=20)
+    p.add_argument("--covariance", choices=["diag", "full", "spherical"], default="diag")
+    p.add_argument("--out", required=True, help="the choice and every candidate's scores (JSON)")
+    p.add_argument("--table", default=None, help="the candidates' scores as CSV")
+    p.set_defaults(func=cmd_model_choice)
 
     p = sub.add_parser("composite", help="assemble the composite HMM of eqs. 7-9")
     p.add_argument("models", nargs="+", help="class model files")
@@ -125,6 +150,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--actor-norm", nargs="*", default=[], help="their actor normalisations")
     p.add_argument("--from", dest="others", nargs="*", default=[],
                    help="calibrations of other model sets to average (no held-out takes)")
+    p.add_argument("--review-fraction", type=float, default=0.15,
+                   help="largest fraction of the held-out frames the review tier may flag")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate)
 
@@ -449,7 +476,14 @@ def cmd_train(args: argparse.Namespace) -> None:
             "give each class once, and one --out file per --class in the same order",
         )
     takes, scaler = _training_data(args)
+    choice = _model_choice(args.model_choice)
+    if choice is not None:
+        args.n_states, args.n_mix, args.covariance = (choice.n_states, choice.n_mix,
+                                                      choice.covariance)
     results = [_train_class(args, cls, takes, scaler) for cls in args.cls]
+    if choice is not None:
+        for res in results:
+            res.selection = choice.selection()
     for out, res in zip(args.out, results, strict=True):
         save_model(out, res)
 
@@ -504,6 +538,7 @@ def _train_class(
             n_iter=args.n_iter,
             class_name=cls,
             covar_floor=args.covar_floor,
+            covariance_type=args.covariance,
         )
     for w in res.warnings:
         progress("train", f"{cls}: warning: {w}")
@@ -516,6 +551,82 @@ def _train_class(
         time.perf_counter() - t0,
     )
     return res
+
+
+def _model_choice(path: str | None):
+    """The :class:`~lsfcorpus.annotation.modelchoice.ModelChoice` in a model-choice file."""
+    import json
+
+    from lsfcorpus.annotation.modelchoice import ModelChoice
+
+    if not path:
+        return None
+    try:
+        return ModelChoice.from_dict(json.loads(Path(path).read_text()))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(path, "model choice", f"not a model-choice file ({exc})",
+                         "re-run 'lsfcorpus model-choice'") from exc
+
+
+def cmd_model_choice(args: argparse.Namespace) -> None:
+    """Choose the class models' states, mixture components and covariance type by
+    cross-validation over the model set's IE takes (or record the fixed size)."""
+    import json
+
+    import pandas as pd
+
+    from lsfcorpus.annotation.modelchoice import (
+        CVSettings,
+        CVTake,
+        ModelChoice,
+        candidate_grid,
+        choose_model,
+    )
+    from lsfcorpus.io.atomic import atomic_path, atomic_write_text
+    from lsfcorpus.io.tables import read_table
+
+    t0 = time.perf_counter()
+    if args.mode == "fixed":
+        choice = ModelChoice(mode="fixed", n_states=args.n_states, n_mix=args.n_mix,
+                             covariance=args.covariance, criterion="fixed")
+    else:
+        try:
+            grid = candidate_grid(args.states, args.mixtures, args.covariances)
+        except ValueError as exc:
+            raise InputError(None, "--states/--mixtures/--covariances", str(exc),
+                             "give at least one value of each") from exc
+        if args.folds < 2:
+            raise InputError(None, "--folds", f"{args.folds} folds", "give at least 2")
+        takes, scaler = _training_data(args)
+        cv = []
+        for X, ph, emotion, segp in takes:
+            seg, smeta = read_table(segp)
+            manual = seg["label_manual"].to_numpy(object) if "label_manual" in seg else None
+            cv.append(CVTake(scaler.transform(X), ph, emotion, float(smeta["rate"]), manual,
+                             segp))
+        settings = CVSettings(folds=args.folds, frame_step=args.cv_frame_step,
+                              n_iter=args.cv_n_iter, seed=args.seed, covar_floor=args.covar_floor,
+                              prob_out=args.prob_out, decoding=args.decoding,
+                              min_duration_fraction=args.min_duration_fraction,
+                              criterion=args.criterion)
+        try:
+            choice = choose_model(cv, grid, settings, threads=args.threads or 1)
+        except ValueError as exc:
+            raise InputError(", ".join(args.segments), "model choice", str(exc),
+                             "add IE takes, or set train.model_choice.mode: fixed") from exc
+    atomic_write_text(Path(args.out), json.dumps(choice.to_dict(), indent=1) + "\n")
+    if args.table:
+        cols = ["n_states", "n_mix", "covariance", "accuracy", "loglik_per_frame", "n_scored",
+                "n_parameters", "chosen", "seconds", "fallbacks", "failed"]
+        rows = choice.table or [{"n_states": choice.n_states, "n_mix": choice.n_mix,
+                                 "covariance": choice.covariance, "chosen": True}]
+        with atomic_path(Path(args.table)) as tmp:
+            pd.DataFrame(rows).reindex(columns=cols).to_csv(tmp, index=False, float_format="%.6g")
+    progress("model-choice", f"{choice.mode}: {choice.n_states} states x {choice.n_mix} "
+             f"components, {choice.covariance}" + (
+                 f" ({choice.criterion} over {choice.n_folds} folds of {choice.scheme}, "
+                 f"{len(choice.table)} candidates)" if choice.mode == "cv" else ""),
+             seconds=time.perf_counter() - t0)
 
 
 def cmd_composite(args: argparse.Namespace) -> None:
@@ -605,6 +716,16 @@ def cmd_annotate(args: argparse.Namespace) -> None:
             "label_manual": manual,
         }
     )
+    review_below, reviews = {}, _review_models(args.calibration)
+    for name, col, ann in (("hmm", "hmm", hmm), ("discriminative", "disc", dis)):
+        model = reviews.get(name)
+        if model is not None:  # confidence that also weighs the distance to a boundary
+            from lsfcorpus.annotation.review import review_confidence
+
+            rc = review_confidence(model, ann.confidence, ann.label, rate)
+            df[f"review_confidence_{col}"] = rc
+            df[f"review_{col}"] = np.isfinite(rc) & (rc < model.threshold)
+            review_below[name] = model.threshold
     write_table(
         args.out,
         df,
@@ -616,6 +737,7 @@ def cmd_annotate(args: argparse.Namespace) -> None:
             "actor_norm": args.actor_norm,
             "decoding": comp.decoding,
             "temperature": temps,
+            "review_below": review_below or None,
             "source": str(args.coefficients),
         },
     )
@@ -643,6 +765,36 @@ def _temperatures(path: str | None) -> dict[str, float]:
                          "re-run 'lsfcorpus calibrate'") from exc
 
 
+def _review_models(path: str | None) -> dict:
+    """Review model per annotator from a calibration file (none: the confidence alone)."""
+    import json
+
+    from lsfcorpus.annotation.review import ReviewModel
+
+    if not path:
+        return {}
+    try:
+        doc = json.loads(Path(path).read_text()).get("review") or {}
+        return {k: ReviewModel.from_dict(v) for k, v in doc.items() if v}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise InputError(path, "review", f"not a calibration file ({exc})",
+                         "re-run 'lsfcorpus calibrate'") from exc
+
+
+def _label_confidence(ann, temperature: float) -> np.ndarray:
+    """Tempered posterior of each frame's label, from an annotation's log posteriors."""
+    from lsfcorpus.annotation.durations import tempered
+
+    lp = ann.log_posterior
+    conf = np.full(len(ann.label), np.nan)
+    ok = np.isfinite(lp).all(axis=1) & (ann.state >= 0)
+    if ok.any():
+        idx = {lab: i for i, lab in enumerate(ann.labels)}
+        col = np.array([idx[lab] for lab in ann.label[ok]])
+        conf[ok] = tempered(lp[ok], temperature)[np.arange(col.size), col]
+    return conf
+
+
 def cmd_calibrate(args: argparse.Namespace) -> None:
     """Fit a confidence temperature per annotator on held-out IE takes (manual labels where
     the take has them, else its segmentation: peak = the emotion, neutral = neutral), or
@@ -653,10 +805,15 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
     from lsfcorpus.annotation.discriminative import annotate_discriminative
     from lsfcorpus.annotation.durations import fit_temperature
     from lsfcorpus.annotation.persist import load_model
+    from lsfcorpus.annotation.review import ReviewModel, average_review, fit_review
     from lsfcorpus.io.atomic import atomic_write_text
     from lsfcorpus.io.tables import read_table
 
-    doc: dict = {"temperature": {}, "nll": {}, "n_frames": 0, "takes": list(args.coefficients)}
+    if not 0 < args.review_fraction < 1:
+        raise InputError(None, "--review-fraction", f"{args.review_fraction} is not in (0, 1)",
+                         "give the largest fraction of frames to flag, e.g. 0.15")
+    doc: dict = {"temperature": {}, "nll": {}, "n_frames": 0, "takes": list(args.coefficients),
+                 "review": {}}
     if args.coefficients:
         comp = load_model(args.composite, inference=True)
         disc = load_model(args.discriminative)
@@ -666,6 +823,8 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
             raise InputError(None, "--segments", f"{len(args.segments)} segmentations for "
                              f"{len(args.coefficients)} coefficient tables", "give one per take")
         out: dict[str, tuple[list, list]] = {"hmm": ([], []), "discriminative": ([], [])}
+        anns: dict[str, list] = {"hmm": [], "discriminative": []}
+        refs, rates = [], []
         for coef, segp, norm in zip(args.coefficients, args.segments, norms, strict=True):
             X, meta = _coefficients(coef)
             seg, smeta = read_table(segp)
@@ -674,11 +833,14 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
                 ph = seg["phase"].to_numpy(object)
                 ref = np.where(ph == "peak", smeta["emotion"],
                                np.where(ph == "neutral", "neutral", None)).astype(object)
+            refs.append(ref)
+            rates.append(float(meta["rate"]))
             for name, ann in (
                 ("hmm", annotate(comp, X, rate=meta["rate"], actor=norm)),
                 ("discriminative", annotate_discriminative(disc, X, rate=meta["rate"],
                                                            actor=norm)),
             ):
+                anns[name].append(ann)
                 idx = {lab: i for i, lab in enumerate(ann.labels)}
                 out[name][0].append(ann.log_posterior)
                 out[name][1].append(np.array([idx.get(r, -1) if r is not None else -1
@@ -687,13 +849,21 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
             t, nll = fit_temperature(lps, ys)
             doc["temperature"][name] = t
             doc["nll"][name] = nll
+            review = fit_review([_label_confidence(a, t) for a in anns[name]],
+                                [a.label for a in anns[name]], refs, rates,
+                                max_fraction=args.review_fraction)
+            doc["review"][name] = review.to_dict()
         doc["n_frames"] = int(sum((y >= 0).sum() for y in out["hmm"][1]))
         doc["fitted_on"] = "held-out IE takes"
     else:
         temps = [json.loads(Path(p).read_text())["temperature"] for p in args.others]
+        reviews = [json.loads(Path(p).read_text()).get("review") or {} for p in args.others]
         for name in ("hmm", "discriminative"):
             vals = [float(t[name]) for t in temps]
             doc["temperature"][name] = float(np.exp(np.mean(np.log(vals)))) if vals else 1.0
+            avg = average_review([ReviewModel.from_dict(r[name]) for r in reviews if r.get(name)])
+            if avg is not None:
+                doc["review"][name] = avg.to_dict()
         doc["fitted_on"] = ("geometric mean of " + ", ".join(args.others) if temps
                             else "nothing (no held-out take): uncalibrated")
         if not temps:
@@ -703,6 +873,13 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
     progress("calibrate", ", ".join(f"{k} temperature {v:.3g}"
                                     for k, v in doc["temperature"].items())
              + f" ({doc['fitted_on']})")
+    for name, r in doc["review"].items():
+        fit = r.get("fitted", {})
+        if fit.get("n_wrong"):
+            progress("calibrate", f"{name} review tier on the held-out frames: "
+                     f"{fit['fraction']:.1%} flagged hold {fit['error_share']:.1%} of the "
+                     f"{fit['n_wrong']} wrong frames (posterior alone: "
+                     f"{fit['posterior_error_share']:.1%})")
 
 
 def _agreement(pred: np.ndarray, manual: np.ndarray) -> float | None:
@@ -728,18 +905,20 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         true = df["label_manual"].to_numpy(object)
         for annotator, col, ccol in (("hmm", "label_hmm", "confidence_hmm"),
                                      ("discriminative", "label_disc", "confidence_disc")):
-            records.append(
-                {
-                    "protocol": protocol,
-                    "annotator": annotator,
-                    "actor": actor,
-                    "take": take,
-                    "true": true,
-                    "pred": df[col].to_numpy(object),
-                    "conf": df[ccol].to_numpy(float),
-                    "rate": meta["rate"],
-                }
-            )
+            rec = {
+                "protocol": protocol,
+                "annotator": annotator,
+                "actor": actor,
+                "take": take,
+                "true": true,
+                "pred": df[col].to_numpy(object),
+                "conf": df[ccol].to_numpy(float),
+                "rate": meta["rate"],
+            }
+            flag = col.replace("label_", "review_")
+            if flag in df:  # the review tier the annotate stage chose (boundary-aware)
+                rec["review"] = df[flag].to_numpy(bool)
+            records.append(rec)
     if not records:
         raise InputError(
             None,

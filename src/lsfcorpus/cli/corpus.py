@@ -250,6 +250,11 @@ def cmd_elan(args: argparse.Namespace) -> None:
         seg, _ = read_table(args.segments)
         phase = seg["phase"].to_numpy(object)
     manual = df["label_manual"].to_numpy(object)
+    review_below, review_conf = args.review_below, None
+    if "review_confidence_hmm" in df and (meta.get("review_below") or {}).get("hmm") is not None:
+        # the annotate stage's review confidence and the threshold chosen on held-out takes
+        review_below = float(meta["review_below"]["hmm"])
+        review_conf = df["review_confidence_hmm"].to_numpy(float)
     tiers = write_take_eaf(
         args.out,
         meta["rate"],
@@ -260,9 +265,10 @@ def cmd_elan(args: argparse.Namespace) -> None:
         label_manual=manual if any(m is not None for m in manual) else None,
         manual_tier=args.tier,
         media=args.capture,
-        review_below=args.review_below,
+        review_below=review_below,
         labels=args.labels,
         participant=args.participant,
+        review_confidence=review_conf,
     )
     progress("elan", f"{args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in tiers.items()))
 

@@ -225,6 +225,7 @@ def take_eaf_tiers(
     manual_tier: str = "emotion",
     merge_gap_s: float = 0.2,
     min_review_frames: int = 3,
+    review_confidence: Sequence[float] | np.ndarray | None = None,
 ) -> dict[str, pd.DataFrame]:
     """The tiers of one take's ELAN file, as segments.
 
@@ -251,6 +252,10 @@ def take_eaf_tiers(
     merge_gap_s, min_review_frames : float, int
         Review spans closer than ``merge_gap_s`` s are merged; shorter than
         ``min_review_frames`` frames dropped (see :func:`review_spans`).
+    review_confidence : (n_frames,) float, optional
+        The confidence the review tier thresholds at ``review_below`` (default
+        ``label_confidence``): the annotate stage's review confidence, which also weighs the
+        distance to the nearest predicted boundary (:mod:`lsfcorpus.annotation.review`).
 
     Returns
     -------
@@ -304,7 +309,10 @@ def take_eaf_tiers(
         tiers[manual_tier] = auto_seg.copy()
     tiers[AUTO_TIER] = auto_seg
     tiers[CONFIDENCE_TIER] = _segment_confidence(auto_seg, conf, rate)
-    tiers[REVIEW_TIER] = review_spans(conf, pd.notna(auto), rate, review_below,
+    rconf = conf if review_confidence is None else np.asarray(review_confidence, np.float64)
+    if rconf.shape != (n,):
+        raise ValueError(f"review_confidence must be ({n},) like label_auto, got {rconf.shape}")
+    tiers[REVIEW_TIER] = review_spans(rconf, pd.notna(auto), rate, review_below,
                                       merge_gap_s, min_review_frames)
     if parsed["phase"] is not None:
         tiers[PHASE_TIER] = frames_to_segments(parsed["phase"], rate)
@@ -359,6 +367,7 @@ def write_take_eaf(
     labels: Sequence[str] = LABELS,
     participant: str | None = None,
     absolute_media_url: bool = False,
+    review_confidence: Sequence[float] | np.ndarray | None = None,
 ) -> dict[str, pd.DataFrame]:
     """Write one take's ELAN 3.0 file (tiers described in the module docstring).
 
@@ -387,6 +396,8 @@ def write_take_eaf(
     absolute_media_url : bool
         Write ``MEDIA_URL`` as an absolute ``file://`` URI (ELAN's own habit) instead of
         the relative path; the bytes then depend on the checkout location.
+    review_confidence : (n_frames,) float, optional
+        What the review tier thresholds (see :func:`take_eaf_tiers`).
 
     Returns
     -------
@@ -412,7 +423,7 @@ def write_take_eaf(
     manual = None if label_manual is None else _frame_labels(label_manual, "label_manual")
     prefilled = not _has_labels(manual)
     tiers = take_eaf_tiers(rate, auto, label_confidence, phase, manual, review_below, labels,
-                           manual_tier=manual_tier)
+                           manual_tier=manual_tier, review_confidence=review_confidence)
     labels = [str(x) for x in labels]
     vocab = {manual_tier: labels, AUTO_TIER: labels, PHASE_TIER: list(PHASES),
              REVIEW_TIER: [_REVIEW_VALUE]}

@@ -163,6 +163,21 @@ properties:
       normalise: {type: string, enum: [none, neutral, range], default: range, description: "Per-actor normalisation of the coefficients before every model (results/features/<actor>.npz, from the actor's IE takes and their segmentation, no labels): none; neutral = subtract the actor's neutral pose (median of its neutral frames); range = also divide each shape by the actor's expression range (range_quantile-th percentile of its peak frames' distance to neutral)."}
       range_quantile: {type: number, exclusiveMinimum: 0, maximum: 100, default: 95, description: Percentile of the peak frames' distance to neutral taken as an actor's expression range per shape (normalise range).}
       range_floor: {type: number, exclusiveMinimum: 0, default: 0.05, description: "Smallest expression range of a shape (coefficient units): a shape an actor barely moves is not blown up to the scale of the others."}
+      covariance: {type: string, enum: [diag, full, spherical], default: diag, description: "Covariance type of the class models' Gaussians (model_choice fixed; the paper's models are diagonal)."}
+      model_choice:
+        type: object
+        additionalProperties: false
+        default: {}
+        description: "How the class models' size (states, mixture components, covariance type) is chosen: fixed (n_states, n_mix, covariance above; the paper's 5 x 20) or by cross-validation over the model set's IE takes (results/models/<set>/model_choice.csv)."
+        properties:
+          mode: {type: string, enum: [fixed, cv], default: fixed, description: "fixed: n_states x n_mix, covariance. cv: every candidate of the grid below is trained on part of the IE takes (whole takes held out when each emotion has two or more, else contiguous blocks of every take) and scored on the rest; the best one trains the final models."}
+          states: {type: array, items: {type: integer, minimum: 1}, minItems: 1, default: [3, 5], description: Hidden states per class model tried (mode cv).}
+          mixtures: {type: array, items: {type: integer, minimum: 1}, minItems: 1, default: [1, 2, 4], description: Mixture components per state tried (mode cv).}
+          covariance: {type: array, items: {type: string, enum: [diag, full, spherical]}, minItems: 1, default: [diag, full], description: Covariance types tried (mode cv).}
+          criterion: {type: string, enum: [accuracy, loglik], default: accuracy, description: "What the held-out IE frames judge: the composite's frame accuracy against their manual labels (else their segmentation), or the class models' log-likelihood per frame of their own phase runs."}
+          folds: {type: integer, minimum: 2, default: 2, description: Cross-validation folds (at most the number of IE takes of the rarest emotion when whole takes are held out).}
+          frame_step: {type: integer, minimum: 1, default: 8, description: "Every n-th frame trains and is scored inside the cross-validation (coarser than train.frame_step, for time)."}
+          n_iter: {type: integer, minimum: 1, default: 10, description: EM iterations per class model inside the cross-validation (one seed).}
   composite:
     type: object
     additionalProperties: false
@@ -182,4 +197,5 @@ properties:
         enum: [auto, true, false]
         default: auto
         description: "Label the frames with emotions (segment, train, composite, annotate, evaluate, ELAN files). auto: when at least one IE take has a manual annotation; every emotion then needs an annotated IE take and at least one SE take must be annotated (to score). false: a synthesis-only corpus (coefficients, glTF/CSV, quality, report; label columns empty)."
-      review_confidence: {type: number, minimum: 0, maximum: 1, default: 0.6, description: Spans whose confidence falls below this are marked for review in ELAN.}
+      review_confidence: {type: number, minimum: 0, maximum: 1, default: 0.6, description: "Spans whose confidence falls below this are marked for review in ELAN, when the models have no review calibration (annotate without --calibration)."}
+      review_fraction: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.15, description: "The review tier (ELAN review spans, evaluation): frames whose review confidence (the calibrated posterior and the distance to the nearest predicted boundary, in a logistic model fitted on held-out IE takes by the calibrate stage) falls below a threshold chosen on those takes to flag at most this fraction of their frames."}
