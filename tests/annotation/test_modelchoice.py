@@ -129,6 +129,14 @@ def test_model_choice_cli_then_train_records_the_choice(tmp_path):
     chosen = table[table["chosen"]].iloc[0]
     assert chosen["accuracy"] == table["accuracy"].max()
     assert choice.n_states == chosen["n_states"] and choice.scheme == "blocks"
+    # the report shows the table of every model set that has one
+    from lsfcorpus.report.html import _model_choice
+
+    (tmp_path / "results/models/loao-b").mkdir(parents=True)
+    table.to_csv(tmp_path / "results/models/loao-b/model_choice.csv", index=False)
+    html = "".join(_model_choice(tmp_path / "results"))
+    assert "<h3>Model choice</h3>" in html and html.count("<td>loao-b</td>") == 2
+    assert _model_choice(tmp_path / "nothing") == []
     # train takes its size from the choice (not from --n-states / --n-mix) and records it
     p = subprocess.run([*RUN, "train", "--class", "joy", *common, "--n-states", "4",
                         "--n-mix", "3", "--n-seeds", "1", "--n-iter", "3",

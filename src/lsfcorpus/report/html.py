@@ -334,10 +334,14 @@ def _evaluation(results: Path, metrics: dict) -> str:
         "(LDA on the coefficients smoothed by the same transition structure); both decode with "
         "the label durations learned from the IE takes unless composite.decoding is paper. "
         "<b>ECE</b>: expected calibration error of the frames' confidence (10 bins); the "
-        "<b>review tier</b> is the frames below annotate.review_confidence.</p>",
+        "<b>review tier</b>: the frames whose review confidence (the calibrated posterior and "
+        "the distance to the nearest predicted boundary, fitted on held-out IE takes) falls "
+        "below the threshold chosen there to flag at most annotate.review_fraction of the "
+        "frames (without a calibration: the frames below annotate.review_confidence).</p>",
         _table(pd.DataFrame(rows)),
         "<h3>Per-class F1</h3>",
         _table(pd.DataFrame(f1).reset_index(names="label")),
+        *_model_choice(results),
     ]
     for protocol, by_annotator in res.items():
         out.append(
@@ -358,6 +362,23 @@ def _evaluation(results: Path, metrics: dict) -> str:
                     )
         out.append("</div>")
     return "\n".join(out)
+
+
+def _model_choice(results: Path) -> list[str]:
+    """The class models' size chosen by cross-validation, per model set (when chosen so)."""
+    tables = []
+    for path in sorted((results / "models").glob("*/model_choice.csv")):
+        df = pd.read_csv(path)
+        df.insert(0, "model set", path.parent.name)
+        tables.append(df[["model set", "n_states", "n_mix", "covariance", "accuracy",
+                          "loglik_per_frame", "chosen"]])
+    if not tables:
+        return []
+    return ["<h3>Model choice</h3><p>Class model size (states, mixture components, covariance) "
+            "chosen by cross-validation over each model set's IE takes "
+            "(train.model_choice): frame accuracy of the composite on the held-out IE frames "
+            "and the class models' held-out log-likelihood per frame.</p>",
+            _table(pd.concat(tables, ignore_index=True))]
 
 
 def write_report(results: str | Path, metrics_path: str | Path, out: str | Path) -> None:
