@@ -87,7 +87,9 @@ def test_calibrate_then_annotate(tmp_path):
     assert "review_hmm" not in raw  # uncalibrated: no review model
     thr = out["cal"][1]["review_below"]["hmm"]
     assert thr == cal["review"]["hmm"]["threshold"]
-    assert (cal_ann["review_hmm"] == (cal_ann["review_confidence_hmm"] < thr)).all()
+    flagged = cal_ann["review_hmm"].to_numpy(bool)
+    assert (cal_ann["review_confidence_hmm"][flagged] < thr).all()
+    assert flagged.mean() <= 0.15 + 1e-9  # at most review-fraction of the take's frames
     assert cal_ann["review_disc"].dtype == bool
     assert out["cal"][1]["temperature"]["hmm"] == t_hmm
     if t_hmm > 1:

@@ -13,6 +13,7 @@ from lsfcorpus.annotation.review import (
     boundary_distance,
     fit_review,
     review_confidence,
+    review_flags,
 )
 
 
@@ -99,3 +100,16 @@ def test_a_take_without_errors_falls_back_to_the_posterior():
     rc = review_confidence(m, conf, pred, 50.0)
     assert np.all(np.diff(rc[:50]) > 0)  # ordered by the posterior alone
     assert (rc < m.threshold).sum() <= 10
+
+
+def test_flags_keep_at_most_max_fraction_of_a_take_with_dense_boundaries(rng):
+    model = fit_review(*map(list, zip(*_offset_takes(rng), strict=True)), max_fraction=0.15)
+    # a take switching label four times as often as the ones the threshold was chosen on
+    conf, pred, _, rate = _offset_takes(rng, n_takes=1, seg=(40, 75))[0]
+    rc = review_confidence(model, conf, pred, rate)
+    assert (rc < model.threshold).mean() > 0.2  # the threshold alone would flag too many
+    flags = review_flags(model, rc)
+    assert flags.sum() == int(np.floor(0.15 * rc.size))
+    assert rc[flags].max() <= rc[~flags].min()  # the lowest review confidences
+    rc[:10] = np.nan
+    assert not review_flags(model, rc)[:10].any()

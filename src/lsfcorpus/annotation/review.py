@@ -16,8 +16,10 @@ most wrong ones. Here the confidence a reviewer sees combines
 in a logistic model of *P(the label is right)* fitted on held-out takes
 (:func:`fit_review`; the calibrate stage: a leave-one-actor-out set's held-out actor's IE
 takes). The threshold is chosen on the same frames so that at most ``max_fraction`` of them
-are flagged (:attr:`ReviewModel.threshold`); :func:`review_confidence` applies both to a
-take.
+are flagged (:attr:`ReviewModel.threshold`); :func:`review_confidence` applies the model to
+a take and :func:`review_flags` the threshold, with at most ``max_fraction`` of the take's
+frames flagged (SE takes, with more boundaries than the IE takes the threshold was chosen on,
+would otherwise get more).
 """
 
 from __future__ import annotations
@@ -141,6 +143,24 @@ def review_confidence(model: ReviewModel, confidence: np.ndarray, labels: Any,
     out = 1.0 / (1.0 + np.exp(-z))
     out[~np.isfinite(np.asarray(confidence, dtype=float))] = np.nan
     return out
+
+
+def review_flags(model: ReviewModel, review_conf: np.ndarray) -> np.ndarray:
+    """The frames of one take to review: review confidence below the model's threshold, and
+    at most ``max_fraction`` of the take's frames (the lowest ones) when more fall below it.
+
+    The threshold is chosen on held-out IE takes; a take with denser boundaries (an SE take
+    switching between expressions) would otherwise get more of its frames flagged than the
+    held-out takes did, so the cap keeps the reviewer's share of every take."""
+    rc = np.asarray(review_conf, dtype=float)
+    finite = np.isfinite(rc)
+    flags = finite & (rc < model.threshold)
+    k = int(np.floor(model.max_fraction * finite.sum()))
+    if flags.sum() > k:
+        keep = np.argsort(np.where(flags, rc, np.inf), kind="stable")[:k]
+        flags = np.zeros_like(flags)
+        flags[keep] = True
+    return flags
 
 
 def _flag_threshold(score: np.ndarray, max_fraction: float) -> float:

@@ -720,11 +720,11 @@ def cmd_annotate(args: argparse.Namespace) -> None:
     for name, col, ann in (("hmm", "hmm", hmm), ("discriminative", "disc", dis)):
         model = reviews.get(name)
         if model is not None:  # confidence that also weighs the distance to a boundary
-            from lsfcorpus.annotation.review import review_confidence
+            from lsfcorpus.annotation.review import review_confidence, review_flags
 
             rc = review_confidence(model, ann.confidence, ann.label, rate)
             df[f"review_confidence_{col}"] = rc
-            df[f"review_{col}"] = np.isfinite(rc) & (rc < model.threshold)
+            df[f"review_{col}"] = review_flags(model, rc)
             review_below[name] = model.threshold
     write_table(
         args.out,

@@ -254,7 +254,8 @@ def cmd_elan(args: argparse.Namespace) -> None:
     if "review_confidence_hmm" in df and (meta.get("review_below") or {}).get("hmm") is not None:
         # the annotate stage's review confidence and the threshold chosen on held-out takes
         review_below = float(meta["review_below"]["hmm"])
-        review_conf = df["review_confidence_hmm"].to_numpy(float)
+        review_conf = (df["review_confidence_hmm"]  # the flagged (capped) frames only
+                       .where(df["review_hmm"].astype(bool)).to_numpy(float))
     tiers = write_take_eaf(
         args.out,
         meta["rate"],
