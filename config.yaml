@@ -22,8 +22,8 @@ segment:
   n_mix: 20
 
 train:
-  n_states: 5
-  n_mix: 20
+  n_states: 5      # the paper's size, trained as is with model_choice: {mode: fixed};
+  n_mix: 20        # the default (cv) chooses states x components x covariance per model set
 
 composite:
   prob_out: 0.01

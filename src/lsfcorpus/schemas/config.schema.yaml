@@ -153,8 +153,8 @@ properties:
     default: {}
     description: Per-class GMM-HMMs.
     properties:
-      n_states: {type: integer, minimum: 1, default: 5, description: Hidden states per class model.}
-      n_mix: {type: integer, minimum: 1, default: 20, description: Mixture components per state.}
+      n_states: {type: integer, minimum: 1, default: 5, description: "Hidden states per class model (model_choice mode fixed; cv chooses among model_choice.states)."}
+      n_mix: {type: integer, minimum: 1, default: 20, description: "Mixture components per state (model_choice mode fixed; cv chooses among model_choice.mixtures)."}
       n_seeds: {type: integer, minimum: 1, default: 3, description: Random restarts; the best likelihood is kept.}
       n_iter: {type: integer, minimum: 1, default: 30, description: EM iterations per restart.}
       covar_floor: {type: number, exclusiveMinimum: 0, default: 0.01, description: "Variance floor of the class models' Gaussians, in standardised feature units (1 = the pooled training variance of a shape): a shape that never moves inside a class would otherwise make any later movement of it infinitely unlikely. The sparse and temporal solves put exact zeros where the paper's solve put noise, so the floor is what keeps the models from over-confidence: measured on the demo with the temporal solve, SE frame accuracy of the HMM 0.838 at 0.001 and 0.927 at 0.01 (pooled), 0.891 and 0.912 (leave one actor out)."}
@@ -170,7 +170,7 @@ properties:
         default: {}
         description: "How the class models' size (states, mixture components, covariance type) is chosen: fixed (n_states, n_mix, covariance above; the paper's 5 x 20) or by cross-validation over the model set's IE takes (results/models/<set>/model_choice.csv)."
         properties:
-          mode: {type: string, enum: [fixed, cv], default: fixed, description: "fixed: n_states x n_mix, covariance. cv: every candidate of the grid below is trained on part of the IE takes (whole takes held out when each emotion has two or more, else contiguous blocks of every take) and scored on the rest; the best one trains the final models."}
+          mode: {type: string, enum: [fixed, cv], default: cv, description: "fixed: n_states x n_mix, covariance (the paper: 5 x 20, diag). cv: every candidate of the grid below is trained on part of the IE takes (whole takes held out when each emotion has two or more, else contiguous blocks of every take) and scored on the rest; the best one trains the final models."}
           states: {type: array, items: {type: integer, minimum: 1}, minItems: 1, default: [3, 5], description: Hidden states per class model tried (mode cv).}
           mixtures: {type: array, items: {type: integer, minimum: 1}, minItems: 1, default: [1, 2, 4], description: Mixture components per state tried (mode cv).}
           covariance: {type: array, items: {type: string, enum: [diag, full, spherical]}, minItems: 1, default: [diag, full], description: Covariance types tried (mode cv).}
