@@ -157,6 +157,29 @@ def test_model_choice_cli_then_train_records_the_choice(tmp_path):
     assert "Traceback" not in p.stderr and not (tmp_path / "bad.npz").exists()
 
 
+def test_takes_too_short_for_every_candidate_fall_back_to_the_fixed_size(tmp_path):
+    ie = [t for t in make_corpus(seed=4, actors=1, reps=2, nan_runs=False) if t.kind == "IE"]
+    save_model(tmp_path / "scaler.npz", fit_feature_scaler([t.X for t in ie]))
+    coefs, segs = [], []
+    for t in ie:
+        c, s = tmp_path / f"IE_{t.emotion}.parquet", tmp_path / f"seg_{t.emotion}.parquet"
+        _solve_table(c, t.X, t.rate)
+        write_table(s, pd.DataFrame({"phase": _phases(t), "label_manual": t.manual}),
+                    {"rate": t.rate, "emotion": t.emotion})
+        coefs.append(c)
+        segs.append(s)
+    p = subprocess.run([*RUN, "model-choice", "--scaler", tmp_path / "scaler.npz",
+                        "--coefficients", *coefs, "--segments", *segs, "--states", "2",
+                        "--mixtures", "1", "--covariances", "diag", "--cv-frame-step", "40",
+                        "--n-states", "3", "--n-mix", "2", "--out", tmp_path / "c.json"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "warning: no candidate of the model grid could be trained" in p.stderr
+    d = json.loads((tmp_path / "c.json").read_text())
+    assert (d["mode"], d["n_states"], d["n_mix"]) == ("fixed", 3, 2)
+    assert "valid training frames" in d["settings"]["cv_failed"]
+
+
 def test_fixed_mode_records_the_size_without_training(tmp_path):
     p = subprocess.run([*RUN, "model-choice", "--mode", "fixed", "--scaler", "unused.npz",
                         "--coefficients", "unused.parquet", "--n-states", "5", "--n-mix", "20",

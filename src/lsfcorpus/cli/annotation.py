@@ -611,9 +611,12 @@ def cmd_model_choice(args: argparse.Namespace) -> None:
                               criterion=args.criterion)
         try:
             choice = choose_model(cv, grid, settings, threads=args.threads or 1)
-        except ValueError as exc:
-            raise InputError(", ".join(args.segments), "model choice", str(exc),
-                             "add IE takes, or set train.model_choice.mode: fixed") from exc
+        except ValueError as exc:  # a fold too short for every candidate: the fixed size
+            progress("model-choice", f"warning: {exc}; the fixed size is trained instead "
+                     f"({args.n_states} states x {args.n_mix} components, {args.covariance})")
+            choice = ModelChoice(mode="fixed", n_states=args.n_states, n_mix=args.n_mix,
+                                 covariance=args.covariance, criterion="fixed",
+                                 settings={"cv_failed": str(exc)})
     atomic_write_text(Path(args.out), json.dumps(choice.to_dict(), indent=1) + "\n")
     if args.table:
         cols = ["n_states", "n_mix", "covariance", "accuracy", "loglik_per_frame", "n_scored",
