@@ -29,7 +29,8 @@ PIPELINE_ORDER = (
     "check-config", "check-study", "demo", "map-markers",
     "head-frame", "stabilise", "neutral", "thinshell", "retarget", "strengths", "solve",
     "quality", "gate", "quality-table", "synthesise",
-    "segment", "actor-norm", "features", "train", "composite", "train-discriminative",
+    "segment", "actor-norm", "features", "model-choice", "train", "composite",
+    "train-discriminative",
     "model-set", "calibrate", "models-from", "annotate", "evaluate",
     "corpus", "elan", "preview", "export", "manifest", "report", "verify", "diff",
 )

@@ -342,6 +342,12 @@ def cmd_elan(args: argparse.Namespace) -> None:
         seg, _ = read_table(args.segments)
         phase = seg["phase"].to_numpy(object)
     manual = df["label_manual"].to_numpy(object)
+    review_below, review_conf = args.review_below, None
+    if "review_confidence_hmm" in df and (meta.get("review_below") or {}).get("hmm") is not None:
+        # the annotate stage's review confidence and the threshold chosen on held-out takes
+        review_below = float(meta["review_below"]["hmm"])
+        review_conf = (df["review_confidence_hmm"]  # the flagged (capped) frames only
+                       .where(df["review_hmm"].astype(bool)).to_numpy(float))
     tiers = write_take_eaf(
         args.out,
         meta["rate"],
@@ -353,9 +359,10 @@ def cmd_elan(args: argparse.Namespace) -> None:
         manual_tier=args.tier,
         media=args.capture,
         preview=args.preview,
-        review_below=args.review_below,
+        review_below=review_below,
         labels=args.labels,
         participant=args.participant,
+        review_confidence=review_conf,
     )
     progress("elan", f"{args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in tiers.items()))
 
