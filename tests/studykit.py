@@ -25,9 +25,17 @@ TINY = {
     # Every 2nd frame: with the temporal solve, the IE segmentation of these very short takes
     # (0.15 x the demo) left 'joy' of a leave-one-actor-out set 9 training frames at the
     # default step of 4, below the 10 a class needs (a clear TrainingError, measured).
-    "train": {"n_mix": 3, "n_seeds": 1, "n_iter": 15, "frame_step": 2},
-    # A smaller strengths search (the product default is 10 folds, 600 + 1000 frames).
-    "solve": {"cv_folds": 5, "cv_frames": 200, "cv_temporal_frames": 300},
+    # The model size is fixed: these takes are too short for the model choice's held-out
+    # folds to train any candidate (it would fall back to this size with a warning); the
+    # cross-validated choice is tested in tests/annotation/test_modelchoice.py and built by
+    # `make run`.
+    "train": {"n_mix": 3, "n_seeds": 1, "n_iter": 15, "frame_step": 2,
+              "model_choice": {"mode": "fixed"}},
+    # A smaller strengths search (the product default is 10 folds, 600 + 1000 frames), and
+    # temporal_s fixed at the value this study's search chose (0.02): the temporal_s search
+    # was ~85 % of every strengths job, and each new actor of the fault tests runs one. The
+    # search itself is tested by tests/synthesis/test_chain.py and test_strengths.py.
+    "solve": {"cv_folds": 5, "cv_frames": 200, "cv_temporal_frames": 300, "temporal_s": 0.02},
 }
 CAPTURES = "demo/captures"
 

@@ -125,17 +125,22 @@ def test_keep_going_lists_a_bad_file_and_plans_the_rest(demo, tmp_path):
     assert "results/annotate/pooled/actor02/SE_joy.parquet" in planned.stdout
 
 
-def test_any_other_take_is_labelled_in_an_annotated_study(demo, tmp_path):
+def test_any_other_take_is_labelled_in_an_annotated_study(study, tmp_path):
     """The annotated path for a take of no protocol name: synthesised, labelled by the pooled
-    models, given an ELAN file; not scored (no leave-one-actor-out set or evaluation built)."""
-    work = _copy(demo, tmp_path / "study")
-    shutil.copy(work / CAPTURES / "actor01/IE_joy.c3d", work / CAPTURES / "actor01/singing_01.c3d")
-    proc = studykit.snakemake(work, "results/corpus/frames", "results/elan/actor01/singing_01.eaf",
+    models, given an ELAN file; not scored (no leave-one-actor-out set or evaluation built).
+    It comes as a new session (actor folder) of the built study: only its own chain runs."""
+    work = Path(shutil.copytree(study, tmp_path / "study", symlinks=True))  # mtimes kept
+    (work / CAPTURES / "actor03").mkdir()
+    shutil.copy(work / CAPTURES / "actor01/IE_joy.c3d", work / CAPTURES / "actor03/singing_01.c3d")
+    models = sorted(p for p in (work / "results/models").rglob("*") if p.is_file())
+    stamps = [p.stat().st_mtime_ns for p in models]
+    proc = studykit.snakemake(work, "results/corpus/frames", "results/elan/actor03/singing_01.eaf",
                               check=True)
+    assert [p.stat().st_mtime_ns for p in models] == stamps  # no model retrained
     assert "[check-study] annotation: on (annotate.enabled: auto;" in proc.stderr
     frames = pd.read_parquet(work / "results/corpus/frames", filters=[("take", "=", "singing_01")])
     assert len(frames) and set(frames["take_type"]) == {"other"}
     assert frames.loc[frames["valid"], "label_auto"].notna().mean() > 0.9
     assert set(frames["label_auto"].dropna()) <= {"joy", "anger", "neutral"}
     assert frames["label_manual"].isna().all()
-    assert (work / "results/elan/actor01/singing_01.eaf").stat().st_size > 0
+    assert (work / "results/elan/actor03/singing_01.eaf").stat().st_size > 0

@@ -15,7 +15,7 @@ from matplotlib.image import imread
 
 from lsfcorpus import __version__
 from lsfcorpus.config import schema
-from lsfcorpus.corpus.manifest import content_version, corpus_files, file_entry
+from lsfcorpus.corpus.manifest import verify
 from lsfcorpus.report import html as report_html
 from lsfcorpus.report.confusion import plot_confusion, plot_per_class_f1
 from lsfcorpus.report.figures import segmentation_figure, timeline_strip
@@ -83,8 +83,7 @@ def test_build_date_is_not_in_the_corpus_version(study, built, tmp_path, monkeyp
     man = json.loads((corpus / "MANIFEST.json").read_text())
     listed = [e["path"] for e in man["outputs"] + man["other_outputs"]]
     assert not [p for p in listed if p.endswith(".html")]
-    entries = [file_entry(p, corpus) for p in corpus_files(corpus)]
-    assert content_version(entries) == man["corpus_version"]
+    assert verify(corpus, outputs_only=True) == []  # the files still carry that version
 
 
 def test_provenance_never_fails(tmp_path, monkeypatch):
