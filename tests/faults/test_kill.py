@@ -75,9 +75,21 @@ def _resume_and_check(work: Path, study: Path, corpus_version: str) -> str:
     # Re-run jobs rewrote byte-identical files (the manifest records the git commit, which
     # moves if the repository gets a commit during the session).
     assert not removed and not added, (removed, added)
+    # A re-run ELAN file links its media by absolute file:// URL (what ELAN expects), so in
+    # this copy it names the copy's folder: the same file once that folder is named back.
+    moved = {rel for rel in changed if rel.endswith(".eaf") and (work / "results" / rel)
+             .read_text().replace(work.as_uri(), study.as_uri())
+             == (study / "results" / rel).read_text()}
+    changed -= moved
     if "corpus/MANIFEST.json" in changed:
         old = json.loads((study / "results/corpus/MANIFEST.json").read_text())
-        assert {**man, "git_commit": None} == {**old, "git_commit": None}
+
+        def same(m: dict) -> dict:
+            others = [e for e in m["other_outputs"] if e["path"].removeprefix("results/")
+                      not in moved]
+            return {**m, "git_commit": None, "other_outputs": others}
+
+        assert same(man) == same(old)
         changed.discard("corpus/MANIFEST.json")
     assert not changed, changed
     return proc.stderr
@@ -150,7 +162,7 @@ def test_sigkill_after_the_frames_are_in_place(study, corpus_version, tmp_path):
     corpus = work / "results/corpus"
     # Still running when killed: Snakemake has not yet cleared the job's "incomplete" mark.
     assert _kill_corpus_when(
-        work, lambda p: any((corpus / "frames").glob("actor=*")) and _running(p, "corpus")
+        work, lambda p: any((corpus / "frames").glob("*.parquet")) and _running(p, "corpus")
     ), "never caught it"
     frames = visible(snapshot(corpus / "frames"))
     assert frames == visible(snapshot(study / "results/corpus/frames"))
