@@ -308,3 +308,27 @@ def test_existing_file_replaced_atomically(tmp_path):
     assert read_annotations(path, tier="auto_emotion")["label"].tolist()[0] == "neutral"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.eaf"]  # no .bak, no temp file
 
+
+
+def test_cli_labels_outside_the_vocabulary_are_one_line(tmp_path):
+    """An annotate table with a label --labels does not list: exit 2, one line naming the
+    table, the labels and the fix; no .eaf written."""
+    import subprocess
+    import sys
+
+    from lsfcorpus.io.tables import write_table
+
+    n = 40
+    table = tmp_path / "IE_joy.parquet"
+    write_table(table, pd.DataFrame({
+        "label_hmm": np.array(["neutral"] * 20 + ["fear"] * 20, dtype=object),
+        "confidence_hmm": np.full(n, 0.9),
+        "label_manual": np.full(n, None, dtype=object)}), {"rate": 100.0})
+    out = tmp_path / "IE_joy.eaf"
+    proc = subprocess.run([sys.executable, "-m", "lsfcorpus", "elan", str(table), "--labels",
+                           "neutral", "joy", "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"{table}: labels: labels ['fear'] are not in --labels ['neutral', 'joy']" in lines[0]
+    assert not out.exists()

@@ -333,6 +333,8 @@ def cmd_report(args: argparse.Namespace) -> None:
 
 def cmd_elan(args: argparse.Namespace) -> None:
     """ELAN tiers: automatic labels, confidence, review spans, IE segmentation, manual labels."""
+    import pandas as pd
+
     from lsfcorpus.corpus.elan import write_take_eaf
     from lsfcorpus.io.tables import read_table
 
@@ -348,6 +350,13 @@ def cmd_elan(args: argparse.Namespace) -> None:
         review_below = float(meta["review_below"]["hmm"])
         review_conf = (df["review_confidence_hmm"]  # the flagged (capped) frames only
                        .where(df["review_hmm"].astype(bool)).to_numpy(float))
+    labels = {str(x) for x in pd.unique(pd.Series([*df["label_hmm"], *manual]).dropna())}
+    unknown = sorted(labels - set(args.labels))
+    if unknown:
+        raise InputError(args.annotations, "labels",
+                         f"labels {unknown} are not in --labels {list(args.labels)}",
+                         "give every emotion of the study and neutral to --labels (the "
+                         "workflow passes the config's emotions)")
     tiers = write_take_eaf(
         args.out,
         meta["rate"],
