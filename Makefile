@@ -25,7 +25,7 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(CORES) --dist loadscope
 
 # The cluster path on a real scheduler: installs the executor plugin (the 'slurm' extra) and, as
 # root with apt-get, Debian's slurm-wlm and munge; starts a single-node SLURM without accounting

@@ -37,10 +37,29 @@ def study(tmp_path_factory) -> Path:
     """The tiny demo study built once per test session by the README's own-captures command,
     typed as a user would (no venv on PATH). Shared read-only by the workflow and fault
     tests: each test copies what it changes (one build instead of one per module)."""
+    import fcntl
+
     import studykit
 
-    work = studykit.make_study(tmp_path_factory.mktemp("study") / "study")
-    studykit.snakemake_as_readme(work)
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        work = studykit.make_study(tmp_path_factory.mktemp("study") / "study")
+        studykit.snakemake_as_readme(work)
+        return work
+    # pytest-xdist: the workers share one build (the first to arrive builds it under a lock,
+    # the others wait for it) in the run's common temporary folder.
+    shared = tmp_path_factory.getbasetemp().parent / "study-shared"
+    shared.mkdir(exist_ok=True)
+    work, done = shared / "study", shared / "built"
+    with open(shared / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            if work.exists():  # a worker died mid-build: start again
+                import shutil
+
+                shutil.rmtree(work)
+            studykit.make_study(work)
+            studykit.snakemake_as_readme(work)
+            done.touch()
     return work
 
 
