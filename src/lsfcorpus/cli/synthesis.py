@@ -33,17 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True,
                    help="stabilised take table to write (Parquet, mm, with the rigid transform "
                         "per frame)")
-    p.add_argument("--max-gap-s", type=float, default=0.1,
-                   help="longest occlusion gap filled by interpolation, s; longer gaps stay "
-                        "missing (default: %(default)s)")
-    p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
-    p.add_argument("--filter-order", type=int, default=4,
-                   help="Butterworth order of the low-pass filter (with --lowpass-hz; default: "
-                        "%(default)s)")
-    p.add_argument("--n-rigid", type=int, default=6,
-                   help="markers chosen (the least-moving ones) as the rigid set when the marker "
-                        "map has fewer than 3 head markers (default: %(default)s)")
-    _rigid_spread_arg(p)
+    _stabilise_args(p)
     p.add_argument(
         "--head-frame",
         default=None,
@@ -225,17 +215,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv-units", default="mm",
                    help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
                         "their own; default: %(default)s)")
-    p.add_argument("--max-gap-s", type=float, default=0.1,
-                   help="longest occlusion gap filled by interpolation, s; longer gaps stay "
-                        "missing (default: %(default)s)")
-    p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
-    p.add_argument("--filter-order", type=int, default=4,
-                   help="Butterworth order of the low-pass filter (with --lowpass-hz; default: "
-                        "%(default)s)")
-    p.add_argument("--n-rigid", type=int, default=6,
-                   help="markers chosen (the least-moving ones) as the rigid set when the marker "
-                        "map has fewer than 3 head markers (default: %(default)s)")
-    _rigid_spread_arg(p)
+    _stabilise_args(p)
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
                    help="solve mode (default: the SolveParams default, 'temporal')")
     _solve_args(p)
@@ -314,6 +294,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "<stem>.png)")
     p.add_argument("--no-picture", action="store_true", help="do not draw the picture")
     p.set_defaults(func=cmd_map_markers)
+
+
+def _stabilise_args(p: argparse.ArgumentParser) -> None:
+    """Gap filling, low-pass and rigid-set options shared by ``stabilise`` and ``synthesise``."""
+    p.add_argument("--max-gap-s", type=float, default=0.1,
+                   help="longest occlusion gap filled by interpolation, s; longer gaps stay "
+                        "missing (default: %(default)s)")
+    p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
+    p.add_argument("--filter-order", type=int, default=4,
+                   help="Butterworth order of the low-pass filter (with --lowpass-hz; default: "
+                        "%(default)s)")
+    p.add_argument("--n-rigid", type=int, default=6,
+                   help="markers chosen (the least-moving ones) as the rigid set when the marker "
+                        "map has fewer than 3 head markers (default: %(default)s)")
+    _rigid_spread_arg(p)
 
 
 def _rigid_spread_arg(p: argparse.ArgumentParser) -> None:
