@@ -98,12 +98,10 @@ def test_without_flock_a_dead_holder_is_stale_and_a_live_one_refuses(tmp_path, m
 def test_second_workflow_run_stops_at_once_and_the_first_completes(study, corpus_version,
                                                                    tmp_path):
     work = copy_study(study, tmp_path / "study")
-    # The SE takes' solves and what follows them (quality, gates, annotate, ELAN, export,
-    # evaluate, corpus, report: 32 jobs, no training): the first run must still have jobs to
-    # start when the second has parsed the workflow (tens of seconds on a busy machine); a
-    # run with nothing left to do never reaches onstart, where the lock is taken.
-    _remove(work, [f"results/solve/{a}/{t}.parquet" for a in ("actor01", "actor02")
-                   for t in ("SE_anger", "SE_joy")] + CORPUS_AND_AFTER)
+    # Every take's solve and what follows: the first run must still have jobs to start when
+    # the second has parsed the workflow (tens of seconds on a busy machine); a run with
+    # nothing left to do never reaches onstart, where the lock is taken.
+    _remove(work, ["results/solve", "results/animation", *CORPUS_AND_AFTER])
     first = start_snakemake(work)
     try:
         assert wait_for(lambda: _running(first, "solve"), timeout=120, interval=0.01), (
