@@ -19,7 +19,7 @@ from lsfcorpus.corpus.elan import (
     take_eaf_tiers,
     write_take_eaf,
 )
-from lsfcorpus.io.annotations import read_annotations, segments_to_frames, write_eaf
+from lsfcorpus.io.annotations import manual_labels, read_annotations, segments_to_frames, write_eaf
 
 RATE = 100.0
 N = 200
@@ -217,6 +217,9 @@ def test_prefilled_then_corrected_loop(tmp_path):
     assert "uncorrected" in eaf.tiers["emotion"][2]["ANNOTATOR"]
     assert dict(eaf.properties)["lsfcorpus:manual_tier_source"] == "prefilled from auto_emotion"
     assert manual_tier_status(path) == "prefilled"
+    said: list[str] = []
+    got = manual_labels(str(path), "emotion", N, RATE, warn=said.append)
+    assert (got == None).all() and "uncorrected automatic labels" in said[0]  # noqa: E711
 
     # The user relabels the second annotation (joy -> surprise), moves its start from 1600 to
     # 1550 ms, and saves; the file goes back beside the capture.

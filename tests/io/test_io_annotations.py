@@ -374,7 +374,7 @@ def test_annotation_ending_at_the_media_end_is_clipped_to_the_take(tmp_path):
 
 
 def test_manual_labels_accept_the_media_end(tmp_path):
-    from lsfcorpus.cli.annotation import manual_labels
+    from lsfcorpus.io.annotations import manual_labels
 
     path = tmp_path / "take.csv"
     path.write_text("start_s,end_s,label\n0,0.5,neutral\n0.5,1.01,joy\n")  # 100 frames at 100 Hz

@@ -130,5 +130,10 @@ def progress(
     print(", ".join(parts), file=sys.stderr, flush=True)
 
 
+def annotation_warning(message: str) -> None:
+    """Where the io wing's annotation warnings go on the command line: a progress line."""
+    progress("annotations", message)
+
+
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())

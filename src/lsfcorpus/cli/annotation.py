@@ -9,8 +9,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lsfcorpus.cli import naming, progress
+from lsfcorpus.cli import annotation_warning, naming, progress
 from lsfcorpus.errors import InputError
+from lsfcorpus.io.annotations import manual_labels
 
 if TYPE_CHECKING:
     from lsfcorpus.annotation.features import FeatureScaler
@@ -336,46 +337,6 @@ def _coefficients(path: str) -> tuple[np.ndarray, dict]:
     return df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(np.float64), meta
 
 
-def manual_annotation(path: str | None, tier: str) -> str | None:
-    """The annotation file to use as manual labels, or None.
-
-    An ELAN file lsfcorpus wrote and pre-filled from its own automatic labels, put back in
-    the captures folder without correction, is not a manual annotation: it is ignored with a
-    warning instead of being scored as ground truth.
-    """
-    if path and path.endswith(".eaf"):
-        from lsfcorpus.corpus.elan import manual_tier_status
-
-        if manual_tier_status(path, manual_tier=tier) == "prefilled":
-            progress(
-                "annotations",
-                f"warning: {path} holds uncorrected automatic labels on tier "
-                f"'{tier}'; ignored as manual annotation (correct it in ELAN first)",
-            )
-            return None
-    return path
-
-
-def manual_labels(
-    path: str | None, tier: str, n_frames: int, rate: float, labels=None
-) -> np.ndarray:
-    """Manual label of every frame, shape (n_frames,) object, None where unannotated.
-
-    The annotation is checked: tier present, labels in ``labels`` (when given), no overlap,
-    nothing past the end of the take (``n_frames / rate`` s) by more than one frame (such an
-    end, where ELAN puts the media's end, is clipped to the take). A pre-filled, uncorrected
-    lsfcorpus ELAN file counts as no annotation (:func:`manual_annotation`).
-    """
-    from lsfcorpus.io.annotations import check_annotations, read_annotations, segments_to_frames
-
-    path = manual_annotation(path, tier)
-    if not path:
-        return np.full(n_frames, None, dtype=object)
-    seg = read_annotations(path, tier=tier, labels=labels)
-    seg = check_annotations(seg, n_frames / rate, path, rate=rate)
-    return segments_to_frames(seg, n_frames, rate)
-
-
 def cmd_segment(args: argparse.Namespace) -> None:
     """Neutral / transition / peak per frame of one IE take, scored against the manual labels."""
     import pandas as pd
@@ -386,7 +347,8 @@ def cmd_segment(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     X, meta = _coefficients(args.coefficients)
     rate = meta["rate"]
-    manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels)
+    manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels,
+                           warn=annotation_warning)
     with naming(args.coefficients):
         seg = segment_take(
             X,
@@ -789,7 +751,8 @@ def cmd_annotate(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     X, meta = _coefficients(args.coefficients)
     rate = meta["rate"]
-    manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels)
+    manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels,
+                           warn=annotation_warning)
     comp = load_model(args.composite, inference=True)
     norm = load_model(args.actor_norm) if args.actor_norm else None
     if norm is None and comp.scaler is not None and comp.scaler.normalise != "none":

@@ -403,13 +403,15 @@ def _neutral_mask(
 ) -> np.ndarray | None:
     """The actor's neutral frames in a take, as ``cmd_neutral`` finds them: every frame of
     the neutral take, else the frames manually labelled ``neutral``; None when unknown."""
-    from lsfcorpus.cli.annotation import manual_labels
+    from lsfcorpus.cli import annotation_warning
+    from lsfcorpus.io.annotations import manual_labels
 
     if take == neutral_take:
         return np.ones(n_frames, dtype=bool)
     if not annotation:
         return None
-    frames = manual_labels(annotation, tier, n_frames, rate, labels=labels)
+    frames = manual_labels(annotation, tier, n_frames, rate, labels=labels,
+                           warn=annotation_warning)
     if all(lab is None for lab in frames):
         return None  # a pre-filled, uncorrected ELAN file: no manual labels
     return np.array([lab == "neutral" for lab in frames], dtype=bool)
@@ -701,7 +703,8 @@ def _nanmedian(x: np.ndarray) -> float:
 
 def cmd_neutral(args: argparse.Namespace) -> None:
     """Pick the actor's neutral pose from a neutral take, neutral annotations or quiet frames."""
-    from lsfcorpus.cli.annotation import manual_annotation, manual_labels
+    from lsfcorpus.cli import annotation_warning
+    from lsfcorpus.io.annotations import manual_annotation, manual_labels
     from lsfcorpus.io.tables import frame_to_markers, read_table
     from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
 
@@ -727,8 +730,9 @@ def cmd_neutral(args: argparse.Namespace) -> None:
         pos = frame_to_markers(df, labels)
         sources.append(str(meta.get("source") or path))
         mask = None
-        if manual_annotation(ann or None, args.tier):
-            frames = manual_labels(ann, args.tier, len(df), meta["rate"], labels=args.labels)
+        if manual_annotation(ann or None, args.tier, annotation_warning):
+            frames = manual_labels(ann, args.tier, len(df), meta["rate"], labels=args.labels,
+                                   warn=annotation_warning)
             mask = np.array([lab == "neutral" for lab in frames])
         if name == args.neutral_take:
             take_type = "neutral"

@@ -51,7 +51,6 @@ import mimetypes
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -59,9 +58,10 @@ import pandas as pd
 from lsfcorpus import __version__
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.annotations import (
+    AUTO_TIER,
     empty_segments,
     frames_to_segments,
-    read_annotations,
+    manual_tier_status,
     validate_segments,
 )
 from lsfcorpus.io.atomic import atomic_path
@@ -88,7 +88,6 @@ LABELS: tuple[str, ...] = ("neutral", *EMOTIONS)
 #: Vocabulary of the IE segmentation tier.
 PHASES: tuple[str, ...] = ("neutral", "transition", "peak")
 
-AUTO_TIER = "auto_emotion"
 CONFIDENCE_TIER = "auto_confidence"
 REVIEW_TIER = "review"
 PHASE_TIER = "ie_segmentation"
@@ -523,63 +522,3 @@ def write_take_eaf(
     with atomic_path(path) as tmp:
         pympi.Elan.to_eaf(str(tmp), eaf)
     return checked
-
-
-# --------------------------------------------------------------------------------------
-# Reading back: was the manual tier corrected?
-# --------------------------------------------------------------------------------------
-
-def _read_tier(path: Path, tier: str) -> pd.DataFrame | None:
-    """A tier's segments, or None when the file has no such tier."""
-    try:
-        return read_annotations(path, tier=tier)
-    except InputError as exc:
-        if exc.field == f"tier {tier!r}" and exc.problem.startswith("no such tier"):
-            return None
-        raise
-
-
-def manual_tier_status(
-    path: str | Path,
-    manual_tier: str = "emotion",
-    auto_tier: str = AUTO_TIER,
-    tol_s: float = 0.0005,
-) -> Literal["absent", "prefilled", "manual"]:
-    """Whether an ELAN file's manual tier holds a human annotation.
-
-    The file is parsed only through :func:`lsfcorpus.io.annotations.read_annotations`.
-
-    Parameters
-    ----------
-    path : str or Path
-        An ``.eaf`` file (e.g. one written by :func:`write_take_eaf`, corrected or not).
-    manual_tier, auto_tier : str
-        Names of the manual tier and of the automatic-label tier.
-    tol_s : float
-        Boundaries closer than this (s) count as equal (ELAN stores whole ms).
-
-    Returns
-    -------
-    {"absent", "prefilled", "manual"}
-        ``absent``: no manual tier, or an empty one. ``prefilled``: the manual tier is
-        identical (same labels, boundaries within ``tol_s``) to ``auto_tier``, i.e. the
-        automatic pre-fill put back uncorrected (or a correction that changed nothing).
-        ``manual``: anything else.
-
-    Raises
-    ------
-    InputError
-        Unsafe, malformed or invalid annotation files (see ``read_annotations``).
-    """
-    path = Path(path)
-    manual = _read_tier(path, manual_tier)
-    if manual is None or not len(manual):
-        return "absent"
-    auto = _read_tier(path, auto_tier)
-    if auto is None or len(auto) != len(manual):
-        return "manual"
-    same = (manual["label"].tolist() == auto["label"].tolist()
-            and np.allclose(manual[["start_s", "end_s"]].to_numpy(),
-                            auto[["start_s", "end_s"]].to_numpy(), rtol=0.0, atol=tol_s))
-    return "prefilled" if same else "manual"
-

@@ -10,8 +10,9 @@ from __future__ import annotations
 import mimetypes
 import os
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -21,10 +22,14 @@ from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 from lsfcorpus.io.xmlsafe import parse_xml_safely
 
 __all__ = [
+    "AUTO_TIER",
     "SEGMENT_COLUMNS",
     "check_annotations",
     "empty_segments",
     "frames_to_segments",
+    "manual_annotation",
+    "manual_labels",
+    "manual_tier_status",
     "read_annotations",
     "segments_to_frames",
     "validate_segments",
@@ -33,6 +38,7 @@ __all__ = [
 ]
 
 SEGMENT_COLUMNS = ("start_s", "end_s", "label")
+AUTO_TIER = "auto_emotion"  # the tier of lsfcorpus's automatic labels in the ELAN files it writes
 
 _EAF_VERSION = "3.0"
 _EAF_XSD = "http://www.mpi.nl/tools/elan/EAFv3.0.xsd"
@@ -504,3 +510,106 @@ def frames_to_segments(labels: Sequence[object] | np.ndarray, rate: float) -> pd
         "end_s": ends / rate,
         "label": pd.Series([str(x) for x in key[starts]], dtype=object),
     })
+
+
+# --------------------------------------------------------------------------------------
+# Reading back: was the manual tier corrected?
+# --------------------------------------------------------------------------------------
+
+def _read_tier(path: Path, tier: str) -> pd.DataFrame | None:
+    """A tier's segments, or None when the file has no such tier."""
+    try:
+        return read_annotations(path, tier=tier)
+    except InputError as exc:
+        if exc.field == f"tier {tier!r}" and exc.problem.startswith("no such tier"):
+            return None
+        raise
+
+
+def manual_tier_status(
+    path: str | Path,
+    manual_tier: str = "emotion",
+    auto_tier: str = AUTO_TIER,
+    tol_s: float = 0.0005,
+) -> Literal["absent", "prefilled", "manual"]:
+    """Whether an ELAN file's manual tier holds a human annotation.
+
+    The file is parsed only through :func:`lsfcorpus.io.annotations.read_annotations`.
+
+    Parameters
+    ----------
+    path : str or Path
+        An ``.eaf`` file (e.g. one written by :func:`write_take_eaf`, corrected or not).
+    manual_tier, auto_tier : str
+        Names of the manual tier and of the automatic-label tier.
+    tol_s : float
+        Boundaries closer than this (s) count as equal (ELAN stores whole ms).
+
+    Returns
+    -------
+    {"absent", "prefilled", "manual"}
+        ``absent``: no manual tier, or an empty one. ``prefilled``: the manual tier is
+        identical (same labels, boundaries within ``tol_s``) to ``auto_tier``, i.e. the
+        automatic pre-fill put back uncorrected (or a correction that changed nothing).
+        ``manual``: anything else.
+
+    Raises
+    ------
+    InputError
+        Unsafe, malformed or invalid annotation files (see ``read_annotations``).
+    """
+    path = Path(path)
+    manual = _read_tier(path, manual_tier)
+    if manual is None or not len(manual):
+        return "absent"
+    auto = _read_tier(path, auto_tier)
+    if auto is None or len(auto) != len(manual):
+        return "manual"
+    same = (manual["label"].tolist() == auto["label"].tolist()
+            and np.allclose(manual[["start_s", "end_s"]].to_numpy(),
+                            auto[["start_s", "end_s"]].to_numpy(), rtol=0.0, atol=tol_s))
+    return "prefilled" if same else "manual"
+
+
+def manual_annotation(
+    path: str | None, tier: str, warn: Callable[[str], None] | None = None
+) -> str | None:
+    """The annotation file to use as manual labels, or None.
+
+    An ELAN file lsfcorpus wrote and pre-filled from its own automatic labels, put back in
+    the captures folder without correction, is not a manual annotation: it is ignored (with
+    a message to ``warn``, default :func:`warnings.warn`) instead of being scored as truth.
+    """
+    if path and str(path).endswith(".eaf") and manual_tier_status(path, manual_tier=tier) == \
+            "prefilled":
+        message = (f"warning: {path} holds uncorrected automatic labels on tier '{tier}'; "
+                   "ignored as manual annotation (correct it in ELAN first)")
+        if warn is None:
+            warnings.warn(message, stacklevel=2)
+        else:
+            warn(message)
+        return None
+    return path
+
+
+def manual_labels(
+    path: str | None,
+    tier: str,
+    n_frames: int,
+    rate: float,
+    labels: Sequence[str] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> np.ndarray:
+    """Manual label of every frame, shape (n_frames,) object, None where unannotated.
+
+    The annotation is checked: tier present, labels in ``labels`` (when given), no overlap,
+    nothing past the end of the take (``n_frames / rate`` s) by more than one frame (such an
+    end, where ELAN puts the media's end, is clipped to the take). A pre-filled, uncorrected
+    lsfcorpus ELAN file counts as no annotation (:func:`manual_annotation`).
+    """
+    path = manual_annotation(path, tier, warn)
+    if not path:
+        return np.full(n_frames, None, dtype=object)
+    seg = read_annotations(path, tier=tier, labels=labels)
+    seg = check_annotations(seg, n_frames / rate, path, rate=rate)
+    return segments_to_frames(seg, n_frames, rate)
