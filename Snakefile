@@ -10,11 +10,11 @@ if os.path.exists("config.yaml"):
 report: "workflow/report/workflow.rst"
 
 
+include: "workflow/rules/runlock.smk"  # first: before anything reads the study
 include: "workflow/rules/common.smk"
 include: "workflow/rules/synthesis.smk"
 include: "workflow/rules/annotation.smk"
 include: "workflow/rules/corpus.smk"
-include: "workflow/rules/runlock.smk"
 
 
 rule all:

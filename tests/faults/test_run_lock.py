@@ -98,10 +98,13 @@ def test_without_flock_a_dead_holder_is_stale_and_a_live_one_refuses(tmp_path, m
 def test_second_workflow_run_stops_at_once_and_the_first_completes(study, corpus_version,
                                                                    tmp_path):
     work = copy_study(study, tmp_path / "study")
-    # Every take's solve and what follows: the first run must still have jobs to start when
-    # the second has parsed the workflow (tens of seconds on a busy machine); a run with
-    # nothing left to do never reaches onstart, where the lock is taken.
-    _remove(work, ["results/solve", "results/animation", *CORPUS_AND_AFTER])
+    # The SE takes' solves and what follows them (quality, gates, annotate, ELAN, export,
+    # evaluate, corpus, report: 32 jobs, no training). The first run holds the lock from the
+    # moment it reads the Snakefile, so the second stops before it builds its job graph: it
+    # never sees the first run's half-written, write-protected outputs (which once made it
+    # stop with Snakemake's ProtectedOutputException instead of this message).
+    _remove(work, [f"results/solve/{a}/{t}.parquet" for a in ("actor01", "actor02")
+                   for t in ("SE_anger", "SE_joy")] + CORPUS_AND_AFTER)
     first = start_snakemake(work)
     try:
         assert wait_for(lambda: _running(first, "solve"), timeout=120, interval=0.01), (
@@ -114,7 +117,8 @@ def test_second_workflow_run_stops_at_once_and_the_first_completes(study, corpus
         lines = [ln for ln in second.stderr.splitlines() if "lsfcorpus workflow: error:" in ln]
         assert len(lines) == 1, second.stderr[-3000:]
         assert f"another workflow run is using it (pid {first.pid} on " in lines[0]
-        assert "Traceback" not in second.stderr
+        assert "Traceback" not in second.stderr and "Exception" not in second.stderr
+        assert "Building DAG" not in second.stderr  # refused before the job graph
         assert first.wait(timeout=600) == 0, (work / "run.log").read_text()[-3000:]
     finally:
         if first.poll() is None:

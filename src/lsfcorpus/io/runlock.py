@@ -2,17 +2,18 @@
 
 The workflow profile turns Snakemake's own lock off (``nolock``: a SIGKILLed run would leave
 it blocking until ``snakemake --unlock``), so without this two runs on one study delete each
-other's outputs and fail minutes later. The Snakefile's ``onstart`` handler calls
-:func:`acquire_run_lock`, which takes an exclusive ``flock`` on ``.snakemake/lsfcorpus-run.lock``
-and writes who holds it (pid, host, start time, command). The lock belongs to the
-Snakemake process: the kernel drops it when that process ends in any way, SIGKILL
-included, so a killed run never leaves it blocking. Where ``flock`` is not supported the
-lock file is created exclusively instead, and a lock whose process (on this host) is gone
-is taken over.
+other's outputs and fail minutes later. The Snakefile calls :func:`acquire_run_lock` while
+it is read (before the job graph is built), which takes an exclusive ``flock`` on
+``.snakemake/lsfcorpus-run.lock`` and writes who holds it (pid, host, start time, command).
+The lock belongs to the Snakemake process: the kernel drops it when that process ends in
+any way, SIGKILL included, so a killed run never leaves it blocking. Where ``flock`` is not
+supported the lock file is created exclusively instead, and a lock whose process (on this
+host) is gone is taken over.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import datetime as dt
 import errno
@@ -104,6 +105,7 @@ def acquire_run_lock(folder: str | Path = ".", command: list[str] | None = None)
     os.write(fd, json.dumps(me).encode())
     os.fsync(fd)
     _held[str(path)] = fd
+    atexit.register(release_run_lock, folder)  # a normal exit (dry run, error) empties it
     return path
 
 
@@ -123,6 +125,7 @@ def _acquire_by_creation(folder: Path, path: Path, me: dict) -> Path:
         os.write(fd, json.dumps(me).encode())
         os.close(fd)
         _held[str(path)] = -1
+        atexit.register(release_run_lock, folder)
         return path
     raise _refuse(folder, run_lock_holder(folder))
 
