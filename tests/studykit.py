@@ -66,8 +66,11 @@ def snakemake_cmd(work: Path, *extra: str) -> list[str]:
 
 
 def snakemake(work: Path, *extra: str, check: bool = False,
-              timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run the workflow to the end; with ``check`` a failure raises with its output."""
+              timeout: float = 1800) -> subprocess.CompletedProcess:
+    """Run the workflow to the end; with ``check`` a failure raises with its output.
+
+    ``timeout`` only guards against a hang: it is far above a build's time on a quiet
+    machine (1–3 min), since a 2-core machine shared with other builds runs 5–10× slower."""
     proc = subprocess.run(
         snakemake_cmd(work, *extra), cwd=REPO.parent, capture_output=True, text=True,
         env=env(work), timeout=timeout,

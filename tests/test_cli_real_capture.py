@@ -68,7 +68,7 @@ def test_facial_sing_map_check_and_one_take_synthesis(shared_dir, tmp_path):
     mmap = tmp_path / "marker_map.csv"
     lsf = [sys.executable, "-m", "lsfcorpus"]
     proc = subprocess.run([*lsf, "map-markers", str(capture), *rig, "--out", str(mmap)],
-                          capture_output=True, text=True, timeout=600)
+                          capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr
     table = pd.read_csv(tmp_path / "marker_map.report.csv")
     assert len(table) == 38  # 37 mapped, Unlabeled1 dropped (seen in 1% of frames)

@@ -119,7 +119,7 @@ def test_second_workflow_run_stops_at_once_and_the_first_completes(study, corpus
         assert f"another workflow run is using it (pid {first.pid} on " in lines[0]
         assert "Traceback" not in second.stderr and "Exception" not in second.stderr
         assert "Building DAG" not in second.stderr  # refused before the job graph
-        assert first.wait(timeout=600) == 0, (work / "run.log").read_text()[-3000:]
+        assert first.wait(timeout=1800) == 0, (work / "run.log").read_text()[-3000:]
     finally:
         if first.poll() is None:
             kill_group(first)

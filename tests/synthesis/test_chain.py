@@ -37,7 +37,7 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
     out = tmp_path / "quick"
     cmd = [sys.executable, "-m", "lsfcorpus", "synthesise", str(take), *_rig(demo, tmp_path),
            "--marker-map", str(demo / "marker_map.csv"), "--out", str(out), *CV]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr
     err = proc.stderr
     # One progress line per stage, in the chain's order, then the gates' numbers.
