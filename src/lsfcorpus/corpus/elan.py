@@ -47,16 +47,15 @@ place gives the same bytes.
 
 from __future__ import annotations
 
-import mimetypes
-import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
 from lsfcorpus import __version__
-from lsfcorpus.errors import InputError
+from lsfcorpus.arrays import true_runs
 from lsfcorpus.io.annotations import (
     AUTO_TIER,
     empty_segments,
@@ -64,7 +63,19 @@ from lsfcorpus.io.annotations import (
     manual_tier_status,
     validate_segments,
 )
-from lsfcorpus.io.atomic import atomic_path
+from lsfcorpus.io.eaf import (
+    EAF_DATE,
+    UND_LANG,
+    add_vocabulary,
+    linked_file,
+    media_descriptor,
+    new_document,
+    save_eaf,
+    segments_ms,
+)
+
+if TYPE_CHECKING:
+    import pympi
 
 __all__ = [
     "AUTO_TIER",
@@ -94,11 +105,6 @@ PHASE_TIER = "ie_segmentation"
 _REVIEW_VALUE = "review"
 _NO_CONFIDENCE = "n/a"
 
-#: Document date written in every file (pympi would write the current time).
-EAF_DATE = "1970-01-01T00:00:00+00:00"
-_EAF_VERSION = "3.0"
-_EAF_XSD = "http://www.mpi.nl/tools/elan/EAFv3.0.xsd"
-_UND_LANG = ("und", "http://cdb.iso.org/lg/CDB-00130975-001", "undetermined (und)")
 _AUTO_ANNOTATOR = f"lsfcorpus {__version__} (automatic)"
 _PREFILL_SOURCE = f"prefilled from {AUTO_TIER}"
 _PREFILL_ANNOTATOR = (f"lsfcorpus {__version__}: {_PREFILL_SOURCE}, uncorrected "
@@ -131,12 +137,6 @@ def _check_vocabulary(labels: np.ndarray, allowed: Sequence[str], name: str) -> 
     unknown = sorted(present - {str(a) for a in allowed})
     if unknown:
         raise ValueError(f"{name} has labels {unknown} outside the vocabulary {list(allowed)}")
-
-
-def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Start (inclusive) and stop (exclusive) frame indices of the True runs of ``mask``."""
-    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
 
 
 def review_spans(
@@ -179,7 +179,7 @@ def review_spans(
     """
     conf = np.asarray(confidence, dtype=np.float64)
     low = np.asarray(labelled, dtype=bool) & np.isfinite(conf) & (conf < float(review_below))
-    start, stop = _runs(low)
+    start, stop = true_runs(low)
     if start.size:
         gap = start[1:] - stop[:-1]  # frames between consecutive runs
         merge = gap < float(merge_gap_s) * float(rate)
@@ -326,45 +326,6 @@ def take_eaf_tiers(
 # Writing
 # --------------------------------------------------------------------------------------
 
-def _media_descriptor(media: str | Path, eaf_path: Path, absolute: bool) -> dict[str, str]:
-    """MEDIA_DESCRIPTOR attributes for ``media`` (a path, relative to the working directory);
-    a secondary file's LINKED_FILE_DESCRIPTOR takes the same URLs (:func:`_linked_file`)."""
-    target = Path(os.path.abspath(media))
-    rel = Path(os.path.relpath(target, os.path.abspath(eaf_path.parent))).as_posix()
-    rel = rel if rel.startswith("../") else f"./{rel}"
-    mime = mimetypes.guess_type(target.name)[0] or ""
-    if not mime.startswith(("video/", "audio/")):  # e.g. .c3d, which mimetypes calls chem3d
-        mime = "application/octet-stream"
-    return {"MEDIA_URL": target.as_uri() if absolute else rel,
-            "RELATIVE_MEDIA_URL": rel, "MIME_TYPE": mime}
-
-
-def _linked_file(media: str | Path, eaf_path: Path, absolute: bool,
-                 associated_with: str | None) -> dict[str, str | None]:
-    """LINKED_FILE_DESCRIPTOR attributes of a secondary file (EAF 3.0: LINK_URL and
-    MIME_TYPE required; RELATIVE_LINK_URL, ASSOCIATED_WITH, the media URL, optional)."""
-    md = _media_descriptor(media, eaf_path, absolute)
-    return {"LINK_URL": md["MEDIA_URL"], "RELATIVE_LINK_URL": md["RELATIVE_MEDIA_URL"],
-            "MIME_TYPE": md["MIME_TYPE"], "ASSOCIATED_WITH": associated_with}
-
-
-def _to_ms(seconds: pd.Series) -> np.ndarray:
-    return np.rint(seconds.to_numpy(dtype=np.float64) * 1000.0).astype(np.int64)
-
-
-def _vocabulary(eaf, cv_id: str, values: Sequence[str], description: str) -> str:
-    """Add a controlled vocabulary and the linguistic type using it; return the type id."""
-    eaf.add_controlled_vocabulary(cv_id)
-    eaf.add_cv_description(cv_id, _UND_LANG[0], description)
-    for k, value in enumerate(dict.fromkeys(str(v) for v in values)):
-        eaf.add_cv_entry(cv_id, f"{cv_id}-{k}", [(value, _UND_LANG[0], None)])
-    ling = cv_id.removesuffix("-cv") + "-lt"
-    eaf.add_linguistic_type(ling, param_dict={
-        "LINGUISTIC_TYPE_ID": ling, "TIME_ALIGNABLE": "true", "GRAPHIC_REFERENCES": "false",
-        "CONTROLLED_VOCABULARY_REF": cv_id})
-    return ling
-
-
 def write_take_eaf(
     path: str | Path,
     rate: float,
@@ -430,16 +391,47 @@ def write_take_eaf(
     InputError
         A segment shorter than 1 ms (frame rates above 1 kHz).
     """
-    import pympi
-
     path = Path(path)
     n_frames = int(n_frames)
+    checked, prefilled, labels = _checked_tiers(
+        path, rate, n_frames, label_auto, label_confidence, phase, label_manual, manual_tier,
+        review_below, labels, review_confidence)
+    eaf, ling = _document(labels, manual_tier)
+    n_annotations = _add_tiers(eaf, path, checked, ling, manual_tier, prefilled, participant)
+    eaf.properties = [
+        ("lastUsedAnnotation", n_annotations),
+        ("lsfcorpus:version", __version__),
+        ("lsfcorpus:manual_tier", manual_tier),
+        ("lsfcorpus:manual_tier_source", _PREFILL_SOURCE if prefilled else "manual"),
+        ("lsfcorpus:frame_rate_hz", repr(float(rate))),
+        ("lsfcorpus:n_frames", n_frames),
+        ("lsfcorpus:review_below", repr(float(review_below))),
+    ]
+    _link_media(eaf, path, media, preview, absolute_media_url)
+    save_eaf(path, eaf)
+    return checked
+
+
+def _checked_tiers(
+    path: Path,
+    rate: float,
+    n_frames: int,
+    label_auto: Sequence[object] | np.ndarray,
+    label_confidence: Sequence[float] | np.ndarray,
+    phase: Sequence[object] | np.ndarray | None,
+    label_manual: Sequence[object] | np.ndarray | None,
+    manual_tier: str,
+    review_below: float,
+    labels: Sequence[str],
+    review_confidence: Sequence[float] | np.ndarray | None,
+) -> tuple[dict[str, pd.DataFrame], bool, list[str]]:
+    """The take's tiers checked against their vocabularies, whether the manual tier is
+    pre-filled, and the emotion vocabulary as str."""
     auto = _frame_labels(label_auto, "label_auto")
     if auto.size != n_frames:
         raise ValueError(f"label_auto must be ({n_frames},) for n_frames={n_frames}, "
                          f"got ({auto.size},)")
     manual = None if label_manual is None else _frame_labels(label_manual, "label_manual")
-    prefilled = not _has_labels(manual)
     tiers = take_eaf_tiers(rate, auto, label_confidence, phase, manual, review_below, labels,
                            manual_tier=manual_tier, review_confidence=review_confidence)
     labels = [str(x) for x in labels]
@@ -447,39 +439,37 @@ def write_take_eaf(
              REVIEW_TIER: [_REVIEW_VALUE]}
     checked = {name: validate_segments(seg, path, name, vocab.get(name))
                for name, seg in tiers.items()}
+    return checked, not _has_labels(manual), labels
 
-    eaf = pympi.Elan.Eaf(author="lsfcorpus")
-    eaf.adocument = {
-        "AUTHOR": "lsfcorpus", "DATE": EAF_DATE, "VERSION": _EAF_VERSION,
-        "FORMAT": _EAF_VERSION, "xmlns:xsi": "http://www.w3.org/2001/XMLSchema-instance",
-        "xsi:noNamespaceSchemaLocation": _EAF_XSD}
-    eaf.header = {"MEDIA_FILE": "", "TIME_UNITS": "milliseconds"}
+
+def _document(labels: Sequence[str], manual_tier: str) -> tuple[pympi.Elan.Eaf, dict[str, str]]:
+    """An empty take document with its vocabularies, and the linguistic type of each tier."""
+    eaf = new_document(EAF_DATE)
     eaf.tiers.clear()
     eaf.timeslots.clear()
     eaf.annotations.clear()
-    eaf.add_language(*_UND_LANG)
+    eaf.add_language(*UND_LANG)
     ling = {
-        manual_tier: _vocabulary(eaf, "emotion-cv", labels, "emotion labels (neutral + emotions)"),
-        PHASE_TIER: _vocabulary(eaf, "phase-cv", PHASES, "IE segmentation phases"),
-        REVIEW_TIER: _vocabulary(eaf, "review-cv", [_REVIEW_VALUE], "low-confidence spans"),
+        manual_tier: add_vocabulary(eaf, "emotion-cv", labels,
+                                    "emotion labels (neutral + emotions)"),
+        PHASE_TIER: add_vocabulary(eaf, "phase-cv", PHASES, "IE segmentation phases"),
+        REVIEW_TIER: add_vocabulary(eaf, "review-cv", [_REVIEW_VALUE], "low-confidence spans"),
     }
     ling[AUTO_TIER] = ling[manual_tier]
     eaf.add_linguistic_type("confidence-lt", timealignable=True, graphicreferences=False)
     del eaf.linguistic_types["default-lt"]
     ling[CONFIDENCE_TIER] = "confidence-lt"
+    return eaf, ling
 
-    # Time slots: one per annotation boundary, numbered in time order across all tiers.
-    ms = {}
-    for name, seg in checked.items():
-        start, end = _to_ms(seg["start_s"]), _to_ms(seg["end_s"])
-        bad = np.flatnonzero(end <= start)
-        if bad.size:
-            i = int(bad[0])
-            raise InputError(path, f"tier {name!r}",
-                             f"annotation {seg['label'].iloc[i]!r} at "
-                             f"{seg['start_s'].iloc[i]:.4f} s is shorter than 1 ms",
-                             "use a frame rate of at most 1000 Hz for ELAN export")
-        ms[name] = (start, end)
+
+def _add_tiers(eaf: pympi.Elan.Eaf, path: Path, checked: dict[str, pd.DataFrame],
+               ling: dict[str, str], manual_tier: str, prefilled: bool,
+               participant: str | None) -> int:
+    """Add the tiers and their annotations, each with its own two time slots, the slots
+    numbered in time order across all tiers; return the number of annotations."""
+    ms = {name: segments_ms(seg, path, name,
+                            "use a frame rate of at most 1000 Hz for ELAN export", ".4f")
+          for name, seg in checked.items()}
     bounds = np.concatenate([np.column_stack(v).ravel() for v in ms.values()] or
                             [np.zeros(0, np.int64)])
     order = np.argsort(bounds, kind="stable")
@@ -502,23 +492,18 @@ def write_take_eaf(
             eaf.annotations[a] = name
             pos += 2
     eaf.maxaid, eaf.maxts = aid, bounds.size
-    eaf.properties = [
-        ("lastUsedAnnotation", aid),
-        ("lsfcorpus:version", __version__),
-        ("lsfcorpus:manual_tier", manual_tier),
-        ("lsfcorpus:manual_tier_source", _PREFILL_SOURCE if prefilled else "manual"),
-        ("lsfcorpus:frame_rate_hz", repr(float(rate))),
-        ("lsfcorpus:n_frames", n_frames),
-        ("lsfcorpus:review_below", repr(float(review_below))),
-    ]
+    return aid
+
+
+def _link_media(eaf: pympi.Elan.Eaf, path: Path, media: str | Path | None,
+                preview: str | Path | None, absolute: bool) -> None:
+    """The preview video as the media and the capture as a file linked to it; without a
+    preview, the capture as the media."""
     if preview is not None:
-        video = _media_descriptor(preview, path, absolute_media_url)
+        video = media_descriptor(preview, path, absolute)
         eaf.media_descriptors.append(video)
         if media is not None:
             eaf.linked_file_descriptors.append(
-                _linked_file(media, path, absolute_media_url, video["MEDIA_URL"]))
+                linked_file(media, path, absolute, video["MEDIA_URL"]))
     elif media is not None:
-        eaf.media_descriptors.append(_media_descriptor(media, path, absolute_media_url))
-    with atomic_path(path) as tmp:
-        pympi.Elan.to_eaf(str(tmp), eaf)
-    return checked
+        eaf.media_descriptors.append(media_descriptor(media, path, absolute))

@@ -173,12 +173,20 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 class _Blob:
-    """The binary chunk under construction: 4-byte aligned buffer views."""
+    """The binary chunk under construction: 4-byte aligned buffer views, and the accessors."""
 
     def __init__(self) -> None:
         self.parts: list[bytes] = []
         self.views: list = []
+        self.accessors: list = []
         self.size = 0
+
+    def accessor(self, **kw) -> int:
+        """Add a ``pygltflib.Accessor(**kw)``; its index."""
+        import pygltflib
+
+        self.accessors.append(pygltflib.Accessor(**kw))
+        return len(self.accessors) - 1
 
     def add(self, arr: np.ndarray, target: int | None = None) -> int:
         import pygltflib
@@ -249,8 +257,27 @@ def write_glb(
         Shapes that do not agree (expected and received shapes named), face indices out of
         range, no faces, no blendshapes, or a non-positive rate.
     """
-    import pygltflib
+    v, f, d, names, rate = _checked_mesh(neutral_mm, faces, deltas_mm, shape_names, rate)
+    w, held = hold_last_valid(_check_weights(weights, d.shape[0], rate))
+    if not (np.isfinite(v).all() and np.isfinite(d).all()):
+        raise ValueError("neutral_mm and deltas_mm must be finite")
+    blob = _Blob()
+    a_pos, a_nrm, a_idx = _mesh_accessors(blob, v, f)
+    targets, n_sparse = _morph_targets(blob, v, f, d)
+    a_t, a_w = _animation_accessors(blob, w, rate)
+    data = blob.bytes()
+    gltf = _document(blob, data, name, animation_name or name, names, rate, held,
+                     a_pos, a_nrm, a_idx, targets, a_t, a_w)
+    gltf.set_binary_blob(data)
+    out = b"".join(gltf.save_to_bytes())
+    atomic_write_bytes(path, out)
+    return {"bytes": len(out), "sparse_targets": n_sparse, "held_frames": held}
 
+
+def _checked_mesh(neutral_mm: np.ndarray, faces: np.ndarray, deltas_mm: np.ndarray,
+                  shape_names: Sequence[str], rate: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str], float]:
+    """The mesh as float64 / integer arrays, the names as str; ValueError on a bad shape."""
     v = np.asarray(neutral_mm, dtype=np.float64)
     f = np.asarray(faces)
     d = np.asarray(deltas_mm, dtype=np.float64)
@@ -266,32 +293,36 @@ def write_glb(
         raise ValueError(f"faces index vertices {f.min()}..{f.max()}, outside 0..{n - 1}")
     if d.ndim != 3 or d.shape[1:] != (n, 3) or d.shape[0] < 1:
         raise ValueError(f"deltas_mm must be (n_shapes >= 1, {n}, 3), got {d.shape}")
-    b = d.shape[0]
-    if len(names) != b:
-        raise ValueError(f"{len(names)} shape names for {b} blendshapes")
-    w, held = hold_last_valid(_check_weights(weights, b, rate))
-    if not (np.isfinite(v).all() and np.isfinite(d).all()):
-        raise ValueError("neutral_mm and deltas_mm must be finite")
+    if len(names) != d.shape[0]:
+        raise ValueError(f"{len(names)} shape names for {d.shape[0]} blendshapes")
+    return v, f, d, names, rate
 
-    blob = _Blob()
-    accessors: list = []
 
-    def accessor(**kw) -> int:
-        accessors.append(pygltflib.Accessor(**kw))
-        return len(accessors) - 1
-
+def _mesh_accessors(blob: _Blob, v: np.ndarray, f: np.ndarray) -> tuple[int, int, int]:
+    """Accessors of the neutral positions (m), normals and triangle indices."""
+    n = v.shape[0]
     pos = (v / 1000.0).astype(np.float32)
     lo, hi = _minmax(pos)
-    a_pos = accessor(bufferView=blob.add(pos, _ARRAY_BUFFER), componentType=_FLOAT, count=n,
-                     type="VEC3", min=lo, max=hi)
+    a_pos = blob.accessor(bufferView=blob.add(pos, _ARRAY_BUFFER), componentType=_FLOAT,
+                          count=n, type="VEC3", min=lo, max=hi)
     nrm = vertex_normals(v, f).astype(np.float32)
-    a_nrm = accessor(bufferView=blob.add(nrm, _ARRAY_BUFFER), componentType=_FLOAT, count=n,
-                     type="VEC3")
+    a_nrm = blob.accessor(bufferView=blob.add(nrm, _ARRAY_BUFFER), componentType=_FLOAT,
+                          count=n, type="VEC3")
     idx_dtype, idx_type = (np.uint16, _USHORT) if n <= 65535 else (np.uint32, _UINT)
-    a_idx = accessor(bufferView=blob.add(f.astype(idx_dtype).ravel(), _ELEMENT_ARRAY_BUFFER),
-                     componentType=idx_type, count=int(f.size), type="SCALAR")
+    a_idx = blob.accessor(
+        bufferView=blob.add(f.astype(idx_dtype).ravel(), _ELEMENT_ARRAY_BUFFER),
+        componentType=idx_type, count=int(f.size), type="SCALAR")
+    return a_pos, a_nrm, a_idx
 
-    # Morph targets: sparse when the moved vertices are few enough to make it smaller.
+
+def _morph_targets(blob: _Blob, v: np.ndarray, f: np.ndarray, d: np.ndarray) -> tuple[list, int]:
+    """One morph target (position and normal deltas) per shape; the number stored sparse.
+
+    A target is sparse when the moved vertices are few enough to make it smaller.
+    """
+    import pygltflib
+
+    n = v.shape[0]
     d32 = (d / 1000.0).astype(np.float32)
     sp_dtype, sp_type = (np.uint16, _USHORT) if n <= 65536 else (np.uint32, _UINT)
     sp_bytes = np.dtype(sp_dtype).itemsize
@@ -311,26 +342,38 @@ def write_glb(
         else:
             kw = {"bufferView": blob.add(delta, _ARRAY_BUFFER)}
         sparse = "bufferView" in kw and kw["bufferView"] is None
-        return accessor(componentType=_FLOAT, count=n, type="VEC3", **mm, **kw), sparse
+        return blob.accessor(componentType=_FLOAT, count=n, type="VEC3", **mm, **kw), sparse
 
     targets = []
     n_sparse = 0
-    for j in range(b):
+    for j in range(d.shape[0]):
         a_dp, sparse = target_accessor(d32[j], bounds=True)
         n_sparse += sparse
         dn = (vertex_normals(v + d[j], f) - vertex_normals(v, f)).astype(np.float32)
         a_dn, _ = target_accessor(dn, bounds=False)
         targets.append(pygltflib.Attributes(POSITION=a_dp, NORMAL=a_dn))
+    return targets, n_sparse
 
-    n_frames = w.shape[0]
+
+def _animation_accessors(blob: _Blob, w: np.ndarray, rate: float) -> tuple[int, int]:
+    """Accessors of the keyframe times (``i / rate`` s) and of the weights."""
+    n_frames, b = w.shape
     t = (np.arange(n_frames, dtype=np.float64) / rate).astype(np.float32)
-    a_t = accessor(bufferView=blob.add(t), componentType=_FLOAT, count=n_frames, type="SCALAR",
-                   min=[float(t[0])], max=[float(t[-1])])
-    a_w = accessor(bufferView=blob.add(w.astype(np.float32).ravel()), componentType=_FLOAT,
-                   count=n_frames * b, type="SCALAR")
+    a_t = blob.accessor(bufferView=blob.add(t), componentType=_FLOAT, count=n_frames,
+                        type="SCALAR", min=[float(t[0])], max=[float(t[-1])])
+    a_w = blob.accessor(bufferView=blob.add(w.astype(np.float32).ravel()), componentType=_FLOAT,
+                        count=n_frames * b, type="SCALAR")
+    return a_t, a_w
 
-    data = blob.bytes()
-    gltf = pygltflib.GLTF2(
+
+def _document(blob: _Blob, data: bytes, name: str, animation_name: str, names: list[str],
+              rate: float, held: int, a_pos: int, a_nrm: int, a_idx: int, targets: list,
+              a_t: int, a_w: int):
+    """The glTF document: one node and mesh with its morph targets, the skin material and
+    the weights animation."""
+    import pygltflib
+
+    return pygltflib.GLTF2(
         asset=pygltflib.Asset(generator=f"lsfcorpus {__version__}", version="2.0"),
         scene=0,
         scenes=[pygltflib.Scene(nodes=[0])],
@@ -340,26 +383,22 @@ def write_glb(
             primitives=[pygltflib.Primitive(
                 attributes=pygltflib.Attributes(POSITION=a_pos, NORMAL=a_nrm),
                 indices=a_idx, mode=_TRIANGLES, material=0, targets=targets)],
-            weights=[0.0] * b,
+            weights=[0.0] * len(names),
             extras={"targetNames": names})],
         materials=[pygltflib.Material(
             name="skin", doubleSided=False,
             pbrMetallicRoughness=pygltflib.PbrMetallicRoughness(
                 baseColorFactor=list(SKIN_RGBA), metallicFactor=0.0, roughnessFactor=0.6))],
         animations=[pygltflib.Animation(
-            name=animation_name or name,
+            name=animation_name,
             samplers=[pygltflib.AnimationSampler(input=a_t, output=a_w, interpolation="LINEAR")],
             channels=[pygltflib.AnimationChannel(
                 sampler=0, target=pygltflib.AnimationChannelTarget(node=0, path="weights"))],
             extras={"frame_rate_hz": rate, "held_invalid_frames": held})],
-        accessors=accessors,
+        accessors=blob.accessors,
         bufferViews=blob.views,
         buffers=[pygltflib.Buffer(byteLength=len(data))],
     )
-    gltf.set_binary_blob(data)
-    out = b"".join(gltf.save_to_bytes())
-    atomic_write_bytes(path, out)
-    return {"bytes": len(out), "sparse_targets": n_sparse, "held_frames": held}
 
 
 # --------------------------------------------------------------------------------------

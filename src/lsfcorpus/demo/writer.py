@@ -9,7 +9,6 @@ off leaves the others as they were.
 
 from __future__ import annotations
 
-import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,6 @@ from lsfcorpus.demo.schedules import (
     take_coefficients,
 )
 from lsfcorpus.io.annotations import write_eaf
-from lsfcorpus.io.atomic import atomic_write_bytes
 from lsfcorpus.io.markermap import MarkerMap
 from lsfcorpus.io.markers import Markers, write_c3d
 from lsfcorpus.io.tables import write_table
@@ -53,7 +51,8 @@ __all__ = [
     "write_take",
 ]
 
-#: A fixed date for the EAF header, so that files are byte-identical run after run.
+#: The DATE of the demo's EAF files (the corpus' recording date), fixed so that the files are
+#: byte-identical run after run.
 EAF_DATE = "2016-11-16T00:00:00+01:00"
 
 
@@ -241,8 +240,8 @@ def write_take(actor_dir: Path, actor: str, take_type: str, emotion: str, data: 
     stem = actor_dir / take
     c3d, eaf, truth = (Path(f"{stem}.c3d"), Path(f"{stem}.eaf"), Path(f"{stem}.truth.parquet"))
     write_c3d(c3d, Markers(data.markers, labels, rate))
-    write_eaf(eaf, {"emotion": data.annotation}, vocabularies={"emotion": [NEUTRAL, *EMOTIONS]})
-    _fix_eaf_date(eaf)
+    write_eaf(eaf, {"emotion": data.annotation}, vocabularies={"emotion": [NEUTRAL, *EMOTIONS]},
+              date=EAF_DATE)
     meta = {"actor": actor, "take": take, "take_type": take_type, "emotion": emotion,
             "rate": rate, "shape_names": list(SHAPE_NAMES), "marker_units": "mm",
             "pose": "lab = R(q) @ actor + t, mm", "label_rule": "activation >= 0.5"}
@@ -269,10 +268,3 @@ def _truth_table(data: TakeData) -> pd.DataFrame:
                  "head_tz": trans[:, 2]})
     return pd.DataFrame(cols)
 
-
-def _fix_eaf_date(path: Path) -> None:
-    """Replace the EAF header's creation DATE by :data:`EAF_DATE` (pympi stamps the clock)."""
-    data = path.read_bytes()
-    fixed = re.sub(rb'DATE="[^"]*"', f'DATE="{EAF_DATE}"'.encode(), data, count=1)
-    if fixed != data:
-        atomic_write_bytes(path, fixed)

@@ -7,8 +7,6 @@ stores milliseconds; the conversion happens here, on entry and exit.
 
 from __future__ import annotations
 
-import mimetypes
-import os
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
@@ -17,8 +15,18 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
+from lsfcorpus.arrays import label_runs
 from lsfcorpus.errors import InputError, cap
-from lsfcorpus.io.atomic import atomic_path, atomic_write_text
+from lsfcorpus.io.atomic import atomic_write_text
+from lsfcorpus.io.eaf import (
+    EAF_DATE,
+    UND_LANG,
+    add_vocabulary,
+    media_descriptor,
+    new_document,
+    save_eaf,
+    segments_ms,
+)
 from lsfcorpus.io.xmlsafe import parse_xml_safely
 
 __all__ = [
@@ -40,8 +48,6 @@ __all__ = [
 SEGMENT_COLUMNS = ("start_s", "end_s", "label")
 AUTO_TIER = "auto_emotion"  # the tier of lsfcorpus's automatic labels in the ELAN files it writes
 
-_EAF_VERSION = "3.0"
-_EAF_XSD = "http://www.mpi.nl/tools/elan/EAFv3.0.xsd"
 
 
 def empty_segments() -> pd.DataFrame:
@@ -319,15 +325,13 @@ def read_annotations(
 # Writing
 # --------------------------------------------------------------------------------------
 
-def _to_ms(seconds: np.ndarray) -> np.ndarray:
-    return np.rint(np.asarray(seconds, dtype=np.float64) * 1000.0).astype(np.int64)
-
-
 def write_eaf(
     path: str | Path,
     tiers: Mapping[str, pd.DataFrame],
     media: str | None = None,
     vocabularies: Mapping[str, Sequence[str]] | None = None,
+    *,
+    date: str = EAF_DATE,
 ) -> None:
     """Write an ELAN 3.0 annotation file, one tier per entry of ``tiers``.
 
@@ -339,11 +343,14 @@ def write_eaf(
         Tier name -> segments (``start_s``, ``end_s``, ``label``, s); times are
         rounded to whole milliseconds.
     media : str, optional
-        Media file to link (MEDIA_DESCRIPTOR); a relative URL is written too.
+        Media file to link (MEDIA_DESCRIPTOR), a path relative to the ``.eaf``'s folder or
+        a URL; a relative URL is written too (:func:`lsfcorpus.io.eaf.media_descriptor`).
     vocabularies : mapping str -> list of str, optional
         Tier name -> allowed labels; each becomes a controlled vocabulary linked
         to the tier through its own linguistic type. Labels outside the
         vocabulary raise.
+    date : str
+        The document's DATE (default :data:`lsfcorpus.io.eaf.EAF_DATE`, never the clock).
 
     Raises
     ------
@@ -351,44 +358,26 @@ def write_eaf(
         Invalid segments (see :func:`validate_segments`), or segments that
         collapse to zero length at millisecond resolution.
     """
-    import pympi
-
     path = Path(path)
     vocabularies = dict(vocabularies or {})
     unknown = [t for t in vocabularies if t not in tiers]
     if unknown:
         raise InputError(path, "vocabularies", f"vocabularies for tiers {unknown} not written",
                          f"give vocabularies only for the tiers {list(tiers)}")
-    eaf = pympi.Elan.Eaf(author="lsfcorpus")
-    eaf.adocument.update({"VERSION": _EAF_VERSION, "FORMAT": _EAF_VERSION,
-                          "xsi:noNamespaceSchemaLocation": _EAF_XSD})
-    eaf.header.update({"MEDIA_FILE": "", "TIME_UNITS": "milliseconds"})
+    eaf = new_document(date)
     if "default" not in tiers:
         eaf.remove_tier("default")
     if vocabularies:
-        eaf.add_language("und", "http://cdb.iso.org/lg/CDB-00130975-001", "undetermined (und)")
+        eaf.add_language(*UND_LANG)
     n_annotations = 0
     for name, segs in tiers.items():
         allowed = vocabularies.get(name)
         df = validate_segments(segs, path, name, allowed)
-        start, end = _to_ms(df["start_s"]), _to_ms(df["end_s"])
-        bad = np.nonzero(end <= start)[0]
-        if bad.size:
-            i = int(bad[0])
-            raise InputError(path, f"tier {name!r}",
-                             f"annotation {df['label'].iloc[i]!r} at {df['start_s'].iloc[i]} s "
-                             "is shorter than 1 ms", "drop or lengthen the annotation")
+        start, end = segments_ms(df, path, name, "drop or lengthen the annotation")
         ling = "default-lt"
         if allowed is not None:
-            cv_id = f"{name}-cv"
-            ling = f"{name}-lt" if name != "default" else "default-cv-lt"
-            eaf.add_controlled_vocabulary(cv_id)
-            eaf.add_cv_description(cv_id, "und", f"labels of tier {name}")
-            for k, value in enumerate(dict.fromkeys(str(v) for v in allowed)):
-                eaf.add_cv_entry(cv_id, f"{cv_id}-{k}", [(value, "und", None)])
-            eaf.add_linguistic_type(ling, param_dict={
-                "LINGUISTIC_TYPE_ID": ling, "TIME_ALIGNABLE": "true",
-                "GRAPHIC_REFERENCES": "false", "CONTROLLED_VOCABULARY_REF": cv_id})
+            ling = add_vocabulary(eaf, f"{name}-cv", allowed, f"labels of tier {name}",
+                                  ling=None if name != "default" else "default-cv-lt")
         if name not in eaf.tiers:
             eaf.add_tier(name, ling=ling)
         else:
@@ -400,22 +389,8 @@ def write_eaf(
         del eaf.linguistic_types["default-lt"]
     eaf.properties = [("lastUsedAnnotation", n_annotations)]
     if media is not None:
-        eaf.add_linked_file(*_media_urls(str(media), path))
-    with atomic_path(path) as tmp:
-        pympi.Elan.to_eaf(str(tmp), eaf)
-
-
-def _media_urls(media: str, eaf_path: Path) -> tuple[str, str | None, str]:
-    """(MEDIA_URL, RELATIVE_MEDIA_URL, MIME_TYPE) for a media file linked from ``eaf_path``."""
-    mime = mimetypes.guess_type(media)[0] or "application/octet-stream"
-    if "://" in media or media.startswith("file:"):
-        return media, None, mime
-    target = Path(media)
-    if not target.is_absolute():
-        target = (eaf_path.parent / target)
-    target = Path(os.path.abspath(target))
-    rel = os.path.relpath(target, os.path.abspath(eaf_path.parent))
-    return target.as_uri(), "./" + Path(rel).as_posix(), mime
+        eaf.media_descriptors.append(media_descriptor(str(media), path, base=path.parent))
+    save_eaf(path, eaf)
 
 
 def write_annotation_csv(path: str | Path, segments: pd.DataFrame) -> None:
@@ -496,19 +471,12 @@ def frames_to_segments(labels: Sequence[object] | np.ndarray, rate: float) -> pd
         raise ValueError(f"labels must be 1-D (n_frames,), got {lab.shape}")
     if lab.size == 0:
         return empty_segments()
-    missing = pd.isna(lab)
-    key = np.where(missing, None, lab).astype(object)
-    change = np.ones(lab.size, dtype=bool)
-    change[1:] = key[1:] != key[:-1]
-    starts = np.nonzero(change)[0]
-    ends = np.append(starts[1:], lab.size)  # exclusive
-    keep = ~missing[starts]
-    starts, ends = starts[keep], ends[keep]
+    starts, ends, values = label_runs(lab)  # ends exclusive
     rate = float(rate)
     return pd.DataFrame({
         "start_s": starts / rate,
         "end_s": ends / rate,
-        "label": pd.Series([str(x) for x in key[starts]], dtype=object),
+        "label": pd.Series([str(x) for x in values], dtype=object),
     })
 
 
