@@ -9,6 +9,7 @@ import pytest
 
 MODULES = [
     "lsfcorpus.io.markers",
+    "lsfcorpus.io.markertake",
     "lsfcorpus.io.c3dfallback",
     "lsfcorpus.io.rig",
     "lsfcorpus.io.markermap",

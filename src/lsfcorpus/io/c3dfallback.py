@@ -28,6 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from lsfcorpus.errors import InputError
+from lsfcorpus.io.markertake import (
+    C3D_UNITS_HINT,
+    Markers,
+    check_rate,
+    finish_markers,
+    unit_factor,
+)
 
 __all__ = [
     "C3DLayout",
@@ -420,11 +427,28 @@ def c3d_layout(buf: bytes, path: str | Path | None = None, size: int | None = No
         Not a C3D, no points, zero frames, no valid rate, unknown units, or a data
         section shorter than the frames it announces (truncated file).
     """
-    from lsfcorpus.io.markers import MAX_RATE_HZ, MIN_RATE_HZ, unit_factor
-
     p = read_c3d_parameters(buf, path)
-    h = p.header
+    n_points, scale, rate, to_mm = _point_format(p, path)
+    offset = _data_offset(p, path)
+    word = 4 if scale < 0 else 2
+    point_bytes = n_points * 4 * word
+    available = max((len(buf) if size is None else size) - offset, 0)
+    n_frames, frames_param = _frame_count(p, path)
+    analog_words, candidates = _analog_words(p, rate, point_bytes, word, n_frames, available)
+    frame_bytes = point_bytes + analog_words * word
+    if frame_bytes * n_frames > available:
+        got = available // frame_bytes if frame_bytes else 0
+        raise InputError(path, "data",
+                         f"truncated: the file holds {got} of {n_frames} frames",
+                         "re-export or re-copy the C3D file")
+    strict_ok = _strict_ok(p, n_points, rate, frames_param, analog_words, candidates)
+    return C3DLayout(p, n_points, n_frames, scale < 0, float(scale), float(rate), to_mm,
+                     offset, frame_bytes, point_bytes, _labels(p, n_points), strict_ok)
 
+
+def _point_format(p: C3DParameters, path: str | Path | None) -> tuple[int, float, float, float]:
+    """``(n_points, scale, rate, to_mm)`` from the POINT group, the header filling gaps."""
+    h = p.header
     n_points = _as_int(p.get("POINT", "USED"), None)
     n_points = h["n_points"] if n_points is None else n_points & 0xFFFF
     if n_points <= 0:
@@ -435,18 +459,13 @@ def c3d_layout(buf: bytes, path: str | Path | None = None, size: int | None = No
     if not np.isfinite(scale) or scale == 0:
         raise InputError(path, "POINT:SCALE", f"invalid scale factor {scale!r}",
                          "re-export the C3D")
-    is_float = scale < 0
     rate = _as_float(p.get("POINT", "RATE"), None)
     rate = h["rate"] if rate is None or not rate > 0 else rate
     if not (np.isfinite(rate) and rate > 0):
         raise InputError(path, "POINT:RATE", f"no valid frame rate ({rate!r})",
                          "set POINT:RATE in the capture software's export")
-    if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
-        raise InputError(path, "POINT:RATE",
-                         f"frame rate {rate:.6g} Hz is outside {MIN_RATE_HZ:g}-"
-                         f"{MAX_RATE_HZ:,.0f} Hz",
-                         "set POINT:RATE in the capture software's export (the file may be "
-                         "corrupt)")
+    check_rate(rate, path, "POINT:RATE",
+               "set POINT:RATE in the capture software's export (the file may be corrupt)")
     if h["n_points"] and h["n_points"] != n_points:
         raise InputError(path, "POINT:USED",
                          f"{n_points} points, but the header says {h['n_points']}",
@@ -456,19 +475,22 @@ def c3d_layout(buf: bytes, path: str | Path | None = None, size: int | None = No
         units = units[0] if units else "mm"
     if not isinstance(units, str):
         units = "mm"
-    factor = unit_factor(units.strip() or "mm", path, "POINT:UNITS")
+    return n_points, scale, rate, unit_factor(units.strip() or "mm", path, "POINT:UNITS")
 
+
+def _data_offset(p: C3DParameters, path: str | Path | None) -> int:
+    """Byte offset of the data section (``POINT:DATA_START``, else the header's block)."""
     data_start = _as_int(p.get("POINT", "DATA_START"), None)
-    data_start = data_start & 0xFFFF if data_start else h["data_start"]
+    data_start = data_start & 0xFFFF if data_start else p.header["data_start"]
     if data_start < 2:
         raise InputError(path, "POINT:DATA_START", f"invalid data start block {data_start}",
                          "re-export the C3D")
-    offset = (data_start - 1) * _BLOCK
+    return (data_start - 1) * _BLOCK
 
-    word = 4 if is_float else 2
-    point_bytes = n_points * 4 * word
-    available = max((len(buf) if size is None else size) - offset, 0)
 
+def _frame_count(p: C3DParameters, path: str | Path | None) -> tuple[int, int | None]:
+    """Number of frames (header, or ``POINT:FRAMES`` for long takes) and ``POINT:FRAMES``."""
+    h = p.header
     n_frames = h["last_frame"] - h["first_frame"] + 1
     frames_param = _as_int(p.get("POINT", "FRAMES"), None)
     if frames_param is not None and frames_param < 0:
@@ -483,25 +505,32 @@ def c3d_layout(buf: bytes, path: str | Path | None = None, size: int | None = No
     if n_frames <= 0:
         raise InputError(path, "header", "the file holds zero frames",
                          "export the take with its frames")
+    return n_frames, frames_param
 
-    # Analog words per frame: the header's count, or ANALOG:USED x samples per frame;
-    # take the first that fits the file.
-    candidates = [h["analog_words"]]
+
+def _analog_words(p: C3DParameters, rate: float, point_bytes: int, word: int, n_frames: int,
+                  available: int) -> tuple[int, list[int]]:
+    """Analog words per frame, and the candidates tried.
+
+    The candidates are the header's count and ``ANALOG:USED`` × samples per frame; the first
+    that fits the file is taken (the header's when none does).
+    """
+    candidates = [p.header["analog_words"]]
     a_used = _as_int(p.get("ANALOG", "USED"), None)
     a_rate = _as_float(p.get("ANALOG", "RATE"), None)
     if a_used and a_used > 0 and a_rate and a_rate > 0:
         candidates.append(int(a_used * round(a_rate / rate)))
-    analog_words = candidates[0]
     for cand in candidates:
         if (point_bytes + cand * word) * n_frames <= available:
-            analog_words = cand
-            break
-    frame_bytes = point_bytes + analog_words * word
-    if frame_bytes * n_frames > available:
-        got = available // frame_bytes if frame_bytes else 0
-        raise InputError(path, "data",
-                         f"truncated: the file holds {got} of {n_frames} frames",
-                         "re-export or re-copy the C3D file")
+            return cand, candidates
+    return candidates[0], candidates
+
+
+def _strict_ok(p: C3DParameters, n_points: int, rate: float, frames_param: int | None,
+               analog_words: int, candidates: list[int]) -> bool:
+    """Whether a strict reader (ezc3d) can be given the file: the parameters are clean, well
+    formed and agree with the header (see :attr:`C3DLayout.strict_ok`)."""
+    h = p.header
     n_labels = sum(len(v) if isinstance(v, list) else 1
                    for k, v in p.groups.get("POINT", {}).items()
                    if k == "LABELS" or (k.startswith("LABELS") and k[6:].isdigit()))
@@ -537,7 +566,7 @@ def c3d_layout(buf: bytes, path: str | Path | None = None, size: int | None = No
         analog_ok = analog_ok and 0 <= a_ratio <= MAX_ANALOG_PER_FRAME
     others_ok = all(_as_int(p.get(g, "USED"), 0) == 0 and scalar(g, "USED", False)
                     for g in ("ROTATION", "FORCE_PLATFORM"))
-    strict_ok = bool(
+    return bool(
         p.clean
         and point_ok
         and analog_ok
@@ -552,8 +581,6 @@ def c3d_layout(buf: bytes, path: str | Path | None = None, size: int | None = No
         and analog_words == h["analog_words"]
         and (len(candidates) == 1 or candidates[1] == h["analog_words"])
     )
-    return C3DLayout(p, n_points, n_frames, is_float, float(scale), float(rate), factor,
-                     offset, frame_bytes, point_bytes, _labels(p, n_points), strict_ok)
 
 
 def decode_points(buf: bytes, layout: C3DLayout) -> np.ndarray:
@@ -590,7 +617,7 @@ def _decode_points(buf: bytes, layout: C3DLayout) -> np.ndarray:
     return positions
 
 
-def read_c3d_fallback(path: str | Path, buf: bytes | None = None):
+def read_c3d_fallback(path: str | Path, buf: bytes | None = None) -> Markers:
     """Read the 3D points of a C3D file without ezc3d.
 
     Parameters
@@ -613,8 +640,6 @@ def read_c3d_fallback(path: str | Path, buf: bytes | None = None):
     InputError
         If the file is not a C3D, is truncated, or holds no points or frames.
     """
-    from lsfcorpus.io.markers import _finish
-
     path = Path(path)
     if buf is None:
         try:
@@ -623,5 +648,5 @@ def read_c3d_fallback(path: str | Path, buf: bytes | None = None):
             raise InputError(path, None, f"cannot read the file ({exc.strerror})",
                              "check the path and permissions") from None
     layout = c3d_layout(buf, path)
-    return _finish(decode_points(buf, layout), layout.labels, layout.rate, path,
-                   rate_field="POINT:RATE", units_hint="POINT:UNITS and POINT:SCALE")
+    return finish_markers(decode_points(buf, layout), layout.labels, layout.rate, path,
+                          rate_field="POINT:RATE", units_hint=C3D_UNITS_HINT)
