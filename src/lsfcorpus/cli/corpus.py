@@ -107,28 +107,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "preview", help="a take's preview video for ELAN: the avatar posed by its coefficients, "
                         "on the .eaf's clock (MP4, H.264)")
-    p.add_argument("coefficients", help="solve table of the take")
-    p.add_argument("--rig", required=True, help="the rig folder the take was solved with")
-    p.add_argument("--rig-neutral", default="neutral.obj", help="neutral OBJ in the rig folder")
-    p.add_argument("--rig-units", default="cm", help="units of the rig's OBJ files")
-    p.add_argument("--cache-dir", default="results/cache/rig", help="parsed-rig cache folder")
+    _take_rig_args(p)
     p.add_argument("--fps", type=float, default=25.0, help="video frames per second")
     p.add_argument("--size", type=int, default=480, help="video height in pixels (even)")
     p.add_argument("--out", required=True, help="output .mp4")
     p.set_defaults(func=cmd_preview)
 
     p = sub.add_parser("export", help="a take's animation as glTF (.glb) and ARKit-style CSV")
-    p.add_argument("coefficients", help="solve table of the take")
-    p.add_argument("--rig", required=True, help="the rig folder the take was solved with")
-    p.add_argument("--rig-neutral", default="neutral.obj",
-                   help="file name of the neutral mesh inside the rig folder (default: "
-                        "%(default)s)")
-    p.add_argument("--rig-units", default="cm",
-                   help="length unit of the rig's OBJ files (mm, cm, m); the rig is read into mm "
-                        "(default: %(default)s)")
-    p.add_argument("--cache-dir", default="results/cache/rig",
-                   help="cache folder of the parsed rig, reused while the rig files are unchanged "
-                        "(default: %(default)s)")
+    _take_rig_args(p)
     p.add_argument("--glb", required=True,
                    help="glTF binary to write (.glb): the rig with one morph target per shape, "
                         "animated by the coefficients")
@@ -169,10 +155,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_models_from)
 
 
+def _take_rig_args(p: argparse.ArgumentParser) -> None:
+    """The take and rig arguments of preview and export: the solve table and its rig."""
+    p.add_argument("coefficients", help="solve table of the take")
+    p.add_argument("--rig", required=True, help="the rig folder the take was solved with")
+    p.add_argument("--rig-neutral", default="neutral.obj",
+                   help="file name of the neutral mesh inside the rig folder (default: "
+                        "%(default)s)")
+    p.add_argument("--rig-units", default="cm",
+                   help="length unit of the rig's OBJ files (mm, cm, m); the rig is read into mm "
+                        "(default: %(default)s)")
+    p.add_argument("--cache-dir", default="results/cache/rig",
+                   help="cache folder of the parsed rig, reused while the rig files are unchanged "
+                        "(default: %(default)s)")
+
+
 def cmd_corpus(args: argparse.Namespace) -> None:
     """Gather every take's coefficients and labels into the corpus."""
-    from lsfcorpus.corpus.dataset import TakeFrames, corpus_metadata, unlabelled, write_corpus
-    from lsfcorpus.io.tables import read_table
+    from lsfcorpus.corpus.stages import build_corpus
 
     if bool(args.annotations) == bool(args.annotation_skipped):
         raise InputError(
@@ -190,63 +190,19 @@ def cmd_corpus(args: argparse.Namespace) -> None:
             "give one of each per take",
         )
     t0 = time.perf_counter()
-    flags = _gate_flags(args.gates)
-    takes, shapes, rates = [], None, {}
-    for coef, ann, spec in zip(args.coefficients, annotations, args.specs, strict=True):
-        actor, take, take_type, emotion = spec.split(":")
-        if args.gates and (actor, take) not in flags:
-            raise InputError(
-                args.gates[0],
-                "take",
-                f"no quality gate row for {actor}/{take}",
-                "rerun 'gate' for the actor's current takes",
-            )
-        c, meta = read_table(coef)
-        a = unlabelled(len(c)) if ann is None else read_table(ann)[0]
-        shapes = shapes or meta["shapes"]
-        if meta["shapes"] != shapes:
-            raise InputError(
-                coef,
-                "shapes",
-                "takes were solved with different rigs",
-                "rebuild every take with one rig",
-            )
-        rates[f"{actor}/{take}"] = meta["rate"]
-        takes.append(
-            TakeFrames(
-                actor, take, take_type, emotion or None, c, a, meta["rate"],
-                quality_flag=flags.get((actor, take)),
-            )
-        )
-    flagged = {f"{t.actor}/{t.take}": t.quality_flag for t in takes if t.quality_flag}
-    meta = corpus_metadata(
-        shapes,
-        rig=str(args.rig),
-        rates=rates,
-        rig_units=args.rig_units,
-        rig_neutral=args.rig_neutral,
-        quality_flags=dict(sorted(flagged.items())),
-        **({"annotation_skipped": args.annotation_skipped} if args.annotation_skipped else {}),
-    )
-    counts = write_corpus(args.frames, args.segments, takes, shapes, meta)
-    n = sum(counts.values())
+    built = build_corpus(
+        args.frames, args.segments, args.coefficients, annotations, args.specs, rig=args.rig,
+        rig_units=args.rig_units, rig_neutral=args.rig_neutral, gates=args.gates,
+        annotation_skipped=args.annotation_skipped)
+    flagged = built.flagged
+    n = sum(built.counts.values())
     note = f", {len(flagged)} flagged by the quality gates: {sorted(flagged)}" if flagged else ""
     if args.annotation_skipped:
         note += f"; not labelled: annotation skipped: {args.annotation_skipped}"
     progress(
-        "corpus", f"{len(takes)} takes of {len(counts)} actors{note}", n, time.perf_counter() - t0
+        "corpus", f"{built.n_takes} takes of {len(built.counts)} actors{note}", n,
+        time.perf_counter() - t0
     )
-
-
-def _gate_flags(paths: list[str]) -> dict[tuple[str, str], str | None]:
-    """``(actor, take) -> quality_flag`` (None when the take passed) from gate tables."""
-    from lsfcorpus.corpus.manifest import read_gates
-
-    table = read_gates(paths)
-    return {
-        (a, t): (f or None)
-        for a, t, f in table[["actor", "take", "quality_flag"]].itertuples(index=False)
-    }
 
 
 def cmd_manifest(args: argparse.Namespace) -> None:
@@ -333,51 +289,21 @@ def cmd_report(args: argparse.Namespace) -> None:
 
 def cmd_elan(args: argparse.Namespace) -> None:
     """ELAN tiers: automatic labels, confidence, review spans, IE segmentation, manual labels."""
-    import pandas as pd
-
-    from lsfcorpus.corpus.elan import write_take_eaf
+    from lsfcorpus.corpus.stages import annotated_take_eaf
     from lsfcorpus.io.tables import read_table
 
     df, meta = read_table(args.annotations)
-    phase = None
-    if args.segments:
-        seg, _ = read_table(args.segments)
-        phase = seg["phase"].to_numpy(object)
-    manual = df["label_manual"].to_numpy(object)
-    review_below, review_conf = args.review_below, None
-    if "review_confidence_hmm" in df and (meta.get("review_below") or {}).get("hmm") is not None:
-        # the annotate stage's review confidence and the threshold chosen on held-out takes
-        review_below = float(meta["review_below"]["hmm"])
-        review_conf = (df["review_confidence_hmm"]  # the flagged (capped) frames only
-                       .where(df["review_hmm"].astype(bool)).to_numpy(float))
-    labels = {str(x) for x in pd.unique(pd.Series([*df["label_hmm"], *manual]).dropna())}
-    unknown = sorted(labels - set(args.labels))
-    if unknown:
-        raise InputError(args.annotations, "labels",
-                         f"labels {unknown} are not in --labels {list(args.labels)}",
-                         "give every emotion of the study and neutral to --labels (the "
-                         "workflow passes the config's emotions)")
-    tiers = write_take_eaf(
-        args.out,
-        meta["rate"],
-        len(df),
-        df["label_hmm"].to_numpy(object),
-        df["confidence_hmm"].to_numpy(float),
-        phase=phase,
-        label_manual=manual if any(m is not None for m in manual) else None,
-        manual_tier=args.tier,
-        media=args.capture,
-        preview=args.preview,
-        review_below=review_below,
-        labels=args.labels,
-        participant=args.participant,
-        review_confidence=review_conf,
-    )
+    phase = read_table(args.segments)[0]["phase"].to_numpy(object) if args.segments else None
+    tiers = annotated_take_eaf(
+        args.out, df, meta, phase=phase, labels=args.labels, source=args.annotations,
+        review_below=args.review_below, manual_tier=args.tier, media=args.capture,
+        preview=args.preview, participant=args.participant)
     progress("elan", f"{args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in tiers.items()))
 
 
-def _take_and_rig(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, Rig]:
-    """A take's solve table, its metadata and the rig it was solved with (``--rig``)."""
+def _take_and_rig(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, Rig, np.ndarray]:
+    """A take's solve table, its metadata, the rig it was solved with (``--rig``) and the
+    coefficients ``(n_frames, n_shapes)`` (float64, a copy)."""
     from lsfcorpus.io.rig import load_rig
     from lsfcorpus.io.tables import read_table
 
@@ -392,7 +318,7 @@ def _take_and_rig(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, Rig]:
             "solved with another rig than --rig",
             "rerun 'solve' with this rig",
         )
-    return df, meta, rig
+    return df, meta, rig, df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(float, copy=True)
 
 
 def cmd_preview(args: argparse.Namespace) -> None:
@@ -402,8 +328,7 @@ def cmd_preview(args: argparse.Namespace) -> None:
 
     t0 = time.perf_counter()
     ffmpeg_exe()  # before any work, and not blamed on the take
-    df, meta, rig = _take_and_rig(args)
-    X = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(float, copy=True)
+    df, meta, rig, X = _take_and_rig(args)
     if "valid" in df:
         X[~df["valid"].to_numpy(bool)] = float("nan")  # bridged, not drawn
     with naming(args.coefficients):
@@ -423,8 +348,7 @@ def cmd_export(args: argparse.Namespace) -> None:
     from lsfcorpus.corpus.gltf import write_arkit_csv, write_glb
 
     t0 = time.perf_counter()
-    df, meta, rig = _take_and_rig(args)
-    weights = df[[f"bs_{s}" for s in meta["shapes"]]].to_numpy(float)
+    df, meta, rig, weights = _take_and_rig(args)
     head = _export_head(args, len(df), rig.neutral) if args.stabilised else None
     info = write_glb(
         args.glb,
