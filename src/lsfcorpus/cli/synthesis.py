@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -547,23 +546,6 @@ def _head_frame_warnings(stage: str, where: str, hf) -> None:
         progress(stage, f"{where}: warning: {w}")
 
 
-def _rigid_error(exc: InputError, where: str, labels, roles, takes, marker_map: str):
-    """A 'rigid markers' error with how often each head marker was seen; others unchanged."""
-    if exc.field != "rigid markers":
-        return exc
-    cand = np.flatnonzero(np.asarray(roles) == "head")
-    cand = cand if cand.size >= 3 else np.arange(len(labels))
-    seen = 1.0 - np.concatenate([np.isnan(t[:, cand, 0]) for t in takes]).mean(axis=0)
-    shown = ", ".join(f"{labels[i]} {f:.0%}" for i, f in zip(cand, seen, strict=True))
-    return InputError(
-        where,
-        exc.field,
-        f"{exc.problem} (seen in this fraction of frames: {shown})",
-        f"{exc.fix}; if they were not captured, remove them from {marker_map} "
-        "(the least-moving markers then stabilise the takes)",
-    )
-
-
 def cmd_stabilise(args: argparse.Namespace) -> None:
     """Read a take, keep the mapped markers, stabilise, fill short gaps, filter.
 
@@ -571,13 +553,8 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
     actor's rigid markers; without it, the take is its own head frame (single-take use)."""
     from lsfcorpus.io.markers import read_markers
     from lsfcorpus.io.tables import markers_to_frame, write_table
-    from lsfcorpus.synthesis.headframe import head_frame
-    from lsfcorpus.synthesis.stabilise import (
-        fill_gaps,
-        lowpass,
-        rigid_transform_columns,
-        stabilise,
-    )
+    from lsfcorpus.synthesis.headframe import explain_rigid_error
+    from lsfcorpus.synthesis.stabilise import rigid_transform_columns, stabilise_take
 
     t0 = time.perf_counter()
     take = read_markers(args.capture, csv_units=args.csv_units)
@@ -585,42 +562,33 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
     take = take.select(mm.markers)
     pos = take.positions
     labels = list(take.labels)
+    hf = None
+    if args.head_frame:
+        hf = _read_head_frame(args.head_frame)
+        absent = [lab for lab in hf.rigid if lab not in labels]
+        if absent:
+            raise InputError(
+                args.head_frame,
+                "rigid_markers",
+                f"rigid markers {absent} are not in {args.marker_map}",
+                "rebuild the head frame with this marker map",
+            )
     with naming(args.capture):
         try:
-            if args.head_frame:
-                hf = _read_head_frame(args.head_frame)
-                absent = [lab for lab in hf.rigid if lab not in labels]
-                if absent:
-                    raise InputError(
-                        args.head_frame,
-                        "rigid_markers",
-                        f"rigid markers {absent} are not in {args.marker_map}",
-                        "rebuild the head frame with this marker map",
-                    )
-            else:
-                hf = head_frame(
-                    [pos],
-                    labels,
-                    mm.roles,
-                    rigid_spread_mm=args.rigid_spread_mm,
-                    n_rigid=args.n_rigid,
-                    max_frames=max(take.n_frames, 1),
-                )
-                _head_frame_warnings("stabilise", args.capture, hf)
-            rigid = np.array([labels.index(lab) for lab in hf.rigid], dtype=np.int64)
-            how = hf.rigid_from
-            st = stabilise(pos, rigid, reference=hf.reference_mm)
+            st = stabilise_take(
+                pos, labels, mm.roles, take.rate, head_frame=hf, max_gap_s=args.max_gap_s,
+                lowpass_hz=args.lowpass_hz, filter_order=args.filter_order,
+                n_rigid=args.n_rigid, rigid_spread_mm=args.rigid_spread_mm,
+            )
         except InputError as exc:
-            mmap = args.marker_map
-            raise _rigid_error(exc, args.capture, labels, mm.roles, [pos], mmap) from None
-        out = fill_gaps(st.positions, take.rate, args.max_gap_s)
-        if args.lowpass_hz > 0:
-            out = lowpass(out, take.rate, args.lowpass_hz, order=args.filter_order)
-    df = markers_to_frame(out, take.labels, take.rate)
-    df.insert(2, "rigid_residual_mm", st.residual_mm)
-    df = df.assign(**rigid_transform_columns(st.rotation, st.translation))
-    missing_before = float(np.isnan(pos[..., 0]).mean())
-    missing_after = float(np.isnan(out[..., 0]).mean())
+            raise explain_rigid_error(exc, args.capture, labels, mm.roles, [pos],
+                                      args.marker_map) from None
+    if hf is None:
+        _head_frame_warnings("stabilise", args.capture, st.head_frame)
+    hf = st.head_frame
+    df = markers_to_frame(st.positions, take.labels, take.rate)
+    df.insert(2, "rigid_residual_mm", st.fit.residual_mm)
+    df = df.assign(**rigid_transform_columns(st.fit.rotation, st.fit.translation))
     meta = {
         "stage": "stabilise",
         "source": str(args.capture),
@@ -629,23 +597,23 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
         "roles": list(mm.roles),
         "units": "mm",
         "rigid_markers": list(hf.rigid),
-        "rigid_from": how,
+        "rigid_from": hf.rigid_from,
         "rigid_dropped": list(hf.dropped),
         "rigid_spread_mm": {k: (v if np.isfinite(v) else None) for k, v in hf.spread_mm.items()},
         "head_frame": str(args.head_frame) if args.head_frame else "this take",
         "max_gap_s": args.max_gap_s,
         "lowpass_hz": args.lowpass_hz,
-        "missing_fraction_raw": missing_before,
-        "missing_fraction_filled": missing_after,
-        "rigid_residual_mm_median": _nanmedian(st.residual_mm),
+        "missing_fraction_raw": st.missing_fraction_raw,
+        "missing_fraction_filled": st.missing_fraction_filled,
+        "rigid_residual_mm_median": st.rigid_residual_mm_median,
     }
     write_table(args.out, df, meta)
     progress(
         "stabilise",
         f"{args.capture}: rigid residual median "
-        f"{meta['rigid_residual_mm_median']:.2f} mm ({how}: {', '.join(hf.rigid)}; head frame "
-        f"{meta['head_frame']}), missing "
-        f"{100 * missing_before:.1f}% -> {100 * missing_after:.1f}%",
+        f"{meta['rigid_residual_mm_median']:.2f} mm ({hf.rigid_from}: {', '.join(hf.rigid)}; "
+        f"head frame {meta['head_frame']}), missing "
+        f"{100 * st.missing_fraction_raw:.1f}% -> {100 * st.missing_fraction_filled:.1f}%",
         take.n_frames,
         time.perf_counter() - t0,
     )
@@ -654,7 +622,7 @@ def cmd_stabilise(args: argparse.Namespace) -> None:
 def cmd_head_frame(args: argparse.Namespace) -> None:
     """One rigid marker set and one reference shape for every take of an actor."""
     from lsfcorpus.io.markers import read_markers
-    from lsfcorpus.synthesis.headframe import head_frame, pool_frames
+    from lsfcorpus.synthesis.headframe import explain_rigid_error, head_frame, pool_frames
 
     t0 = time.perf_counter()
     takes, n_total, mm = [], 0, None
@@ -676,7 +644,8 @@ def cmd_head_frame(args: argparse.Namespace) -> None:
                 max_frames=args.max_frames,
             )
         except InputError as exc:
-            raise _rigid_error(exc, actor, mm.markers, mm.roles, takes, args.marker_map) from None
+            raise explain_rigid_error(exc, actor, mm.markers, mm.roles, takes,
+                                      args.marker_map) from None
     doc = {
         "stage": "head-frame",
         "captures": [str(p) for p in args.captures],
@@ -696,17 +665,12 @@ def cmd_head_frame(args: argparse.Namespace) -> None:
     )
 
 
-def _nanmedian(x: np.ndarray) -> float:
-    x = np.asarray(x, dtype=float)
-    return float(np.nanmedian(x)) if np.isfinite(x).any() else float("nan")
-
-
 def cmd_neutral(args: argparse.Namespace) -> None:
     """Pick the actor's neutral pose from a neutral take, neutral annotations or quiet frames."""
     from lsfcorpus.cli import annotation_warning
     from lsfcorpus.io.annotations import manual_annotation, manual_labels
     from lsfcorpus.io.tables import frame_to_markers, read_table
-    from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
+    from lsfcorpus.synthesis.neutral import NeutralTake, actor_neutral
 
     if len(args.specs) != len(args.takes):
         raise InputError(
@@ -734,22 +698,11 @@ def cmd_neutral(args: argparse.Namespace) -> None:
             frames = manual_labels(ann, args.tier, len(df), meta["rate"], labels=args.labels,
                                    warn=annotation_warning)
             mask = np.array([lab == "neutral" for lab in frames])
-        if name == args.neutral_take:
-            take_type = "neutral"
         takes.append(NeutralTake(name=name, take_type=take_type, positions=pos, neutral_mask=mask))
     actor_folder = str(Path(sources[0]).parent) if sources else None
     with naming(actor_folder):
-        ref = neutral_reference(
-            takes, neutral_take=args.neutral_take, quiet_fraction=args.quiet_fraction
-        )
-    if len(ref.missing):
-        raise InputError(
-            actor_folder,
-            "neutral pose",
-            f"markers {[labels[i] for i in ref.missing]} are missing in every neutral frame",
-            "check these markers in the captures, or remove them from the marker map",
-        )
-
+        ref = actor_neutral(takes, labels, neutral_take=args.neutral_take,
+                            quiet_fraction=args.quiet_fraction, where=actor_folder)
     doc = {
         "labels": labels,
         "pose_mm": np.asarray(ref.pose).tolist(),
@@ -839,20 +792,15 @@ def _rig_basis(rig, mm) -> tuple[np.ndarray, np.ndarray]:
     return rig.neutral[mm.vertices], rig.deltas[:, mm.vertices, :]
 
 
-def cmd_solve(args: argparse.Namespace) -> None:
-    """Per-frame coefficients for one retargeted take."""
-    from lsfcorpus.io.tables import frame_to_markers, read_table, write_table
-    from lsfcorpus.synthesis.solve import solve_frames, solve_table
+def _solve_inputs(args: argparse.Namespace):
+    """What ``solve`` and ``quality`` read: the retargeted take, the rig, its face map, G
+    (checked against the rig's shapes), the targets and the rig basis at the markers."""
+    from lsfcorpus.io.tables import frame_to_markers, read_table
 
-    t0 = time.perf_counter()
     df, meta = read_table(args.retargeted)
     rig = _load_rig(args)
     mm = _face_map(args.marker_map, rig=rig).face()
     G = np.load(args.gram)["G"]
-    targets = frame_to_markers(df, list(mm.markers))
-    rest, basis = _rig_basis(rig, mm)
-    strengths = _read_strengths(args.strengths)
-    params = _solve_params(args, args.mode, strengths)
     if G.shape != (len(rig.shape_names),) * 2:
         raise InputError(
             args.gram,
@@ -860,26 +808,33 @@ def cmd_solve(args: argparse.Namespace) -> None:
             f"thin-shell matrix is {G.shape} for a rig of {len(rig.shape_names)} shapes",
             "rerun 'thinshell' with this rig",
         )
+    targets = frame_to_markers(df, list(mm.markers))
+    rest, basis = _rig_basis(rig, mm)
+    return df, meta, rig, mm, G, targets, rest, basis
+
+
+def cmd_solve(args: argparse.Namespace) -> None:
+    """Per-frame coefficients for one retargeted take."""
+    from lsfcorpus.arrays import nanmedian
+    from lsfcorpus.io.tables import write_table
+    from lsfcorpus.synthesis.solve import solve_frames, solve_metadata, solve_table
+
+    t0 = time.perf_counter()
+    df, meta, rig, mm, G, targets, rest, basis = _solve_inputs(args)
+    strengths = _read_strengths(args.strengths)
+    params = _solve_params(args, args.mode, strengths)
     with naming(args.retargeted):
         res = solve_frames(targets, rest, basis, G, params, rate=meta["rate"])
-    out_meta = {
-        "stage": "solve",
-        "rate": meta["rate"],
-        "source": meta.get("source"),
-        "shapes": list(rig.shape_names),
-        "units": "mm",
-        "params": {k: getattr(params, k) for k in params.__dataclass_fields__},
-        "n_markers": len(mm.markers),
-        "strengths": _strengths_record(params, strengths, args),
-        "converged_fraction": float(res.converged[res.valid].mean()) if res.valid.any() else 0.0,
-        "iterations_mean": float(res.iterations[res.valid].mean()) if res.valid.any() else 0.0,
-    }
+    out_meta = solve_metadata(
+        res, params, rig.shape_names, rate=meta["rate"], source=meta.get("source"),
+        n_markers=len(mm.markers), strengths=_strengths_record(params, strengths, args),
+    )
     write_table(args.out, solve_table(res, rig.shape_names, df["time_s"].to_numpy()), out_meta)
     n_invalid = int((~res.valid).sum())
     progress(
         "solve",
         f"{args.retargeted}: mode {params.mode}, median residual "
-        f"{_nanmedian(res.residual_mm):.2f} mm, {n_invalid} frames flagged invalid",
+        f"{nanmedian(res.residual_mm):.2f} mm, {n_invalid} frames flagged invalid",
         len(df),
         time.perf_counter() - t0,
     )
@@ -891,14 +846,10 @@ def _solved_table(path: str | None, rig, meta: dict):
     if not path or not meta.get("params"):
         return {}
     from lsfcorpus.io.tables import read_table
-    from lsfcorpus.synthesis.solve import SolveParams, SolveResult
+    from lsfcorpus.synthesis.solve import SolveParams, solve_result_from_table
 
     df, _ = read_table(path)
-    X = df[[f"bs_{n}" for n in rig.shape_names]].to_numpy(dtype=np.float64)
-    valid = df["valid"].to_numpy(bool)
-    iters = np.where(valid, round(float(meta.get("iterations_mean", 0.0))), 0).astype(np.int64)
-    res = SolveResult(X, df["marker_rmse_mm"].to_numpy(float), df["n_visible"].to_numpy(np.int64),
-                      valid, iters, valid.copy())
+    res = solve_result_from_table(df, rig.shape_names, meta.get("iterations_mean", 0.0))
     return {SolveParams(mode=meta["params"]["mode"]).mode: res}
 
 
@@ -950,22 +901,13 @@ def cmd_strengths(args: argparse.Namespace) -> None:
 
 def cmd_quality(args: argparse.Namespace) -> None:
     """Solve one take in every mode and measure each against the truth when known."""
-    from lsfcorpus.io.tables import frame_to_markers, read_meta, read_table
-    from lsfcorpus.synthesis.quality import (
-        compare_modes,
-        mark_default,
-        peak_frame,
-        solve_quality,
-    )
-    from lsfcorpus.synthesis.solve import SolveParams
+    from dataclasses import replace
+
+    from lsfcorpus.io.tables import read_meta, read_table
+    from lsfcorpus.synthesis.quality import production_mode, take_quality
 
     t0 = time.perf_counter()
-    df, meta = read_table(args.retargeted)
-    rig = _load_rig(args)
-    mm = _face_map(args.marker_map, rig=rig).face()
-    G = np.load(args.gram)["G"]
-    targets = frame_to_markers(df, list(mm.markers))
-    rest, basis = _rig_basis(rig, mm)
+    df, meta, rig, _mm, G, targets, rest, basis = _solve_inputs(args)
     truth = None
     if args.truth:
         tdf, _ = read_table(args.truth)
@@ -974,92 +916,29 @@ def cmd_quality(args: argparse.Namespace) -> None:
             truth = tdf[names].to_numpy(dtype=float)
     actor, take = Path(args.retargeted).parent.name, Path(args.retargeted).stem
     solve_meta = read_meta(args.solve) if args.solve else {}
-    # Every mode shares the production solve's parameters (strengths chosen by
-    # cross-validation included), so the comparison is of the modes, not of their settings.
-    used = {
-        k: v
-        for k, v in (solve_meta.get("params") or {}).items()
-        if k in SolveParams.__dataclass_fields__
-    }
-    default_mode = used.pop("mode", None) or args.mode or SolveParams().mode
+    default_mode, used = production_mode(solve_meta.get("params"), args.mode)
     base = _solve_params(args, default_mode)
     if used:
-        from dataclasses import replace
-
         base = replace(base, **used)
     neutral = _neutral_mask(
         take, args.annotation, len(df), meta["rate"], args.tier, args.labels, args.neutral_take
     )
-    table, results = compare_modes(
-        take, targets, rest, basis, G, base, X_true=truth, return_results=True,
+    q = take_quality(
+        actor, take, targets, rest, basis, G, base, default_mode, X_true=truth,
         neutral=neutral, rate=meta["rate"], solved=_solved_table(args.solve, rig, solve_meta),
+        strengths=solve_meta.get("strengths"),
     )
-    table = mark_default(table, default_mode, solve_meta.get("strengths"))
-    table.insert(0, "actor", actor)
-    # Wall times go to the log, not the table: the table is listed in the manifest, and a
-    # rerun (e.g. after an interrupted solve) must rewrite it byte for byte.
-    seconds = dict(zip(table["mode"], table.pop("solve_s"), strict=True))
     with atomic_path(args.out) as tmp:
-        table.to_csv(tmp, index=False, float_format="%.6g")
-    # The fig.-2 frame: the most expressive one (ground truth when known, else the
-    # production mode's solve).
-    if truth is not None:
-        ref = truth
-    else:
-        ref = results[default_mode if default_mode in results else next(iter(results))].X
-    frame = peak_frame(ref)
-    coeffs, captions = {}, {}
-    for mode, res in results.items():
-        x = res.X[frame : frame + 1]
-        q = solve_quality(
-            x,
-            None if truth is None else truth[frame : frame + 1],
-            targets[frame : frame + 1],
-            rest,
-            basis,
-            G,
-            replace_mode(base, mode),
-        )
-        coeffs[mode] = res.X[frame].tolist()
-        captions[mode] = _caption(q)
-    peak = {
-        "actor": actor,
-        "take": take,
-        "frame": int(frame),
-        "activation": float(np.abs(ref[frame]).sum()),
-        "coefficients": coeffs,
-        "captions": captions,
-        # The frame's ground truth (demo takes): the report's per-vertex error map.
-        "truth": None if truth is None else truth[frame].tolist(),
-    }
-    atomic_write_text(args.peak_out, json.dumps(peak))
+        q.table.to_csv(tmp, index=False, float_format="%.6g")
+    atomic_write_text(args.peak_out, json.dumps(q.peak))
     progress(
         "quality",
-        f"{args.retargeted}: {len(results)} modes (solve s: "
-        + ", ".join(f"{m} {t:.2f}" for m, t in seconds.items())
+        f"{args.retargeted}: {len(q.results)} modes (solve s: "
+        + ", ".join(f"{m} {t:.2f}" for m, t in q.seconds.items())
         + ")",
-        len(df) * len(results),
+        len(df) * len(q.results),
         time.perf_counter() - t0,
     )
-
-
-def replace_mode(params, mode: str):
-    """The same solve parameters in another mode."""
-    from dataclasses import replace
-
-    return replace(params, mode=mode)
-
-
-def _caption(q: dict) -> str:
-    # Short lines (<= 20 characters): legible at the report's size under five panels.
-    parts = [q["mode"]]
-    if np.isfinite(q["coef_rmse"]):
-        parts.append(f"coef. RMSE {q['coef_rmse']:.3f}")
-    parts.append(f"residual {q['marker_residual_mm']:.2f} mm")
-    parts.append(f"outside bounds {100 * q['fraction_outside']:.0f}%")
-    if np.isfinite(q["thinshell_energy"]):
-        parts.append(f"thin-shell {q['thinshell_energy']:.3g}")
-    return "\n".join(parts)
 
 
 def cmd_quality_table(args: argparse.Namespace) -> None:
@@ -1067,26 +946,16 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
     import pandas as pd
 
     from lsfcorpus.report.meshrender import render_modes, vertex_errors
+    from lsfcorpus.synthesis.quality import error_reference, figure_peak
 
     table = pd.concat([pd.read_csv(p) for p in args.tables], ignore_index=True)
     with atomic_path(args.out) as tmp:
         table.to_csv(tmp, index=False, float_format="%.6g")
-    peaks = [json.loads(Path(p).read_text()) for p in args.peaks]
-    # The figure shows the IE take whose peak is the most expressive: a fixed, data-driven choice.
-    best = max(peaks, key=lambda p: (p["take"].startswith("IE_"), p["activation"]))
+    best = figure_peak([json.loads(Path(p).read_text()) for p in args.peaks])
     rig = _load_rig(args)
     coeffs = {mode: np.asarray(c) for mode, c in best["coefficients"].items()}
     captions = {mode: best["captions"][mode] for mode in coeffs}
-    # The error map: each mode's mesh against the one the ground truth poses (demo takes),
-    # else against the mode the corpus is solved in.
-    if best.get("truth") is not None:
-        reference, against = np.asarray(best["truth"]), "the ground truth"
-    else:
-        default = table.get("default", pd.Series(False, index=table.index)).astype(str)
-        chosen = table.loc[(table["take"] == best["take"]) & (table["actor"] == best["actor"])
-                           & (default == "True"), "mode"]
-        mode = str(chosen.iloc[0]) if len(chosen) else next(iter(coeffs))
-        reference, against = coeffs[mode], f"the {mode} mode"
+    reference, against = error_reference(best, table)
     with atomic_path(args.figure) as tmp:
         render_modes(
             rig.neutral,
@@ -1112,7 +981,7 @@ def cmd_gate(args: argparse.Namespace) -> None:
     from lsfcorpus.io.tables import read_table
     from lsfcorpus.synthesis.gates import (
         GateThresholds,
-        failure_message,
+        failure_summary,
         gate_takes,
         take_gate_stats,
     )
@@ -1150,20 +1019,13 @@ def cmd_gate(args: argparse.Namespace) -> None:
         paths[(actor, take)] = path
     table = gate_takes(stats, thresholds)
     failed = table[~table["passed"]]
-    messages = [failure_message(row, thresholds) for _, row in failed.iterrows()]
+    messages, summary = failure_summary(table, thresholds)
     if len(failed) and thresholds.on_fail == "stop":
         first = failed.iloc[0]
-        more = (
-            f" ({len(failed) - 1} more failing: "
-            + ", ".join(f"{a}/{t}" for a, t in failed[["actor", "take"]].to_numpy()[1:])
-            + ")"
-            if len(failed) > 1
-            else ""
-        )
         raise InputError(
             paths[(first["actor"], first["take"])],
             "quality gate",
-            messages[0] + more,
+            summary,
             "fix the cause and run again; to keep going with the take flagged in the corpus "
             "and the report, set quality_gates: {on_fail: flag}",
         )
@@ -1284,6 +1146,7 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
     """One take through head frame, stabilise, neutral, retarget, strengths, solve and the
     gates (lsfcorpus.synthesis.chain); writes the solve table, .glb, ARKit CSV and a
     contact sheet into --out."""
+    from lsfcorpus.arrays import nanmedian
     from lsfcorpus.corpus.gltf import (
         head_angles,
         head_to_rig_rotation,
@@ -1295,7 +1158,7 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
     from lsfcorpus.report.meshrender import render_contact_sheet
     from lsfcorpus.synthesis.chain import synthesise_take
     from lsfcorpus.synthesis.gates import GateThresholds, failure_message
-    from lsfcorpus.synthesis.solve import solve_table
+    from lsfcorpus.synthesis.solve import solve_metadata, solve_table
     from lsfcorpus.synthesis.stabilise import TRANSFORM_COLUMNS, rigid_transform_columns
     from lsfcorpus.synthesis.thinshell import thinshell_gram_cached
 
@@ -1327,16 +1190,8 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
         )
     res, params = syn.result, syn.params
     meta = {
-        "stage": "solve",
-        "rate": syn.rate,
-        "source": str(args.capture),
-        "shapes": list(rig.shape_names),
-        "units": "mm",
-        "params": {k: getattr(params, k) for k in params.__dataclass_fields__},
-        "n_markers": len(mm.face().markers),
-        "strengths": syn.strengths_record(),
-        "converged_fraction": float(res.converged[res.valid].mean()) if res.valid.any() else 0.0,
-        "iterations_mean": float(res.iterations[res.valid].mean()) if res.valid.any() else 0.0,
+        **solve_metadata(res, params, rig.shape_names, rate=syn.rate, source=str(args.capture),
+                         n_markers=len(mm.face().markers), strengths=syn.strengths_record()),
         "chain": {
             "command": "synthesise",
             "marker_map": str(args.marker_map),
@@ -1354,9 +1209,7 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
     info = write_glb(paths[".glb"], rig.neutral, rig.faces, rig.deltas, rig.shape_names,
                      weights, syn.rate, name=name)
     quat = rigid_transform_columns(syn.rotation, np.zeros((len(syn.rotation), 3)))
-    with warnings.catch_warnings():  # a marker never seen has weight 0 in the alignment
-        warnings.simplefilter("ignore", RuntimeWarning)
-        median = np.nanmedian(syn.stabilised, axis=0)
+    median = nanmedian(syn.stabilised, axis=0)  # a marker never seen: weight 0 in the fit
     rig_axes = head_to_rig_rotation(median, rig.neutral[mm.vertices])
     head = head_angles(np.column_stack([quat[c] for c in TRANSFORM_COLUMNS[:4]]), rig_axes)
     write_arkit_csv(paths[".arkit.csv"], take.time_s, weights, rig.shape_names, syn.rate,

@@ -26,16 +26,16 @@ from lsfcorpus.io.markermap import MarkerMap
 from lsfcorpus.io.markers import Markers
 from lsfcorpus.io.rig import Rig
 from lsfcorpus.synthesis.gates import GateThresholds, gate_takes, take_gate_stats
-from lsfcorpus.synthesis.headframe import RIGID_SPREAD_MM, HeadFrame, head_frame
+from lsfcorpus.synthesis.headframe import RIGID_SPREAD_MM, HeadFrame
 from lsfcorpus.synthesis.neutral import (
     NeutralReference,
     NeutralTake,
-    neutral_reference,
+    actor_neutral,
     quietest_frames,
 )
 from lsfcorpus.synthesis.retarget import check_scale, fit_retarget
 from lsfcorpus.synthesis.solve import SPARSE_MODES, SolveParams, SolveResult, solve_frames
-from lsfcorpus.synthesis.stabilise import fill_gaps, lowpass, stabilise
+from lsfcorpus.synthesis.stabilise import stabilise_take
 from lsfcorpus.synthesis.strengths import StrengthChoice, choose_strengths
 
 __all__ = ["STAGES", "TakeSynthesis", "synthesise_take"]
@@ -183,28 +183,20 @@ def synthesise_take(
     take = take.select(marker_map.markers)
     labels = list(take.labels)
 
-    hf = head_frame([take.positions], labels, marker_map.roles, rigid_spread_mm=rigid_spread_mm,
-                    n_rigid=n_rigid, max_frames=max(take.n_frames, 1))
+    st = stabilise_take(take.positions, labels, marker_map.roles, take.rate,
+                        max_gap_s=max_gap_s, lowpass_hz=lowpass_hz, filter_order=filter_order,
+                        n_rigid=n_rigid, rigid_spread_mm=rigid_spread_mm)
+    hf, pos = st.head_frame, st.positions
     for w in hf.warnings:
         say(f"warning: {w}")
     say(f"head-frame: {len(hf.rigid)} rigid markers ({hf.rigid_from}: {', '.join(hf.rigid)}), "
         f"dropped {list(hf.dropped) or 'none'}")
+    say(f"stabilise: rigid residual median {st.rigid_residual_mm_median:.2f} mm, missing "
+        f"{100 * st.missing_fraction_raw:.1f}% -> {100 * st.missing_fraction_filled:.1f}%")
 
-    rigid = np.array([labels.index(lab) for lab in hf.rigid], dtype=np.int64)
-    st = stabilise(take.positions, rigid, reference=hf.reference_mm)
-    pos = fill_gaps(st.positions, take.rate, max_gap_s)
-    if lowpass_hz > 0:
-        pos = lowpass(pos, take.rate, lowpass_hz, order=filter_order)
-    missing = (float(np.isnan(take.positions[..., 0]).mean()), float(np.isnan(pos[..., 0]).mean()))
-    say(f"stabilise: rigid residual median {np.nanmedian(st.residual_mm):.2f} mm, missing "
-        f"{100 * missing[0]:.1f}% -> {100 * missing[1]:.1f}%")
-
-    ref = neutral_reference([NeutralTake(name, "other", pos)])
-    if len(ref.missing):
-        raise InputError(None, "neutral pose",
-                         f"markers {[labels[i] for i in ref.missing]} are missing in every "
-                         "neutral frame",
-                         "check these markers in the capture, or remove them from the marker map")
+    ref = actor_neutral([NeutralTake(name, "other", pos)], labels,
+                        fix="check these markers in the capture, or remove them from the "
+                            "marker map")
     neutral_frames = (np.ones(take.n_frames, dtype=bool) if ref.method == "neutral-take"
                       else quietest_frames([pos])[0])
     say(f"neutral: {ref.method}, {ref.n_frames} frames")
@@ -243,7 +235,7 @@ def synthesise_take(
     gates = gate_takes([stats], thresholds)
     return TakeSynthesis(
         take=name, rate=float(take.rate), head_frame=hf, stabilised=pos,
-        rigid_residual_mm=st.residual_mm, neutral=ref, neutral_frames=neutral_frames,
+        rigid_residual_mm=st.fit.residual_mm, neutral=ref, neutral_frames=neutral_frames,
         targets=targets, strengths=choice, params=params, result=res, gates=gates,
-        rotation=st.rotation,
+        rotation=st.fit.rotation,
     )

@@ -22,6 +22,7 @@ __all__ = [
     "GATE_COLUMNS",
     "GateThresholds",
     "failure_message",
+    "failure_summary",
     "gate_takes",
     "take_gate_stats",
 ]
@@ -258,3 +259,20 @@ def failure_message(row: pd.Series | dict, thresholds: GateThresholds) -> str:
             limit = f"{getattr(thresholds, key):g}{unit}"
         parts.append(f"{what} {value:.3g}{unit} > {limit} (quality_gates.{key})")
     return f"{row['actor']}/{row['take']}: {'; '.join(parts)}; likely cause: {row['cause']}"
+
+
+def failure_summary(table: pd.DataFrame, thresholds: GateThresholds) -> tuple[list[str], str]:
+    """The failing rows' messages, and the one line a ``stop`` gate raises with: the first
+    failing take's message and the other failing takes named."""
+    failed = table[~table["passed"]]
+    messages = [failure_message(row, thresholds) for _, row in failed.iterrows()]
+    if not messages:
+        return messages, ""
+    more = (
+        f" ({len(failed) - 1} more failing: "
+        + ", ".join(f"{a}/{t}" for a, t in failed[["actor", "take"]].to_numpy()[1:])
+        + ")"
+        if len(failed) > 1
+        else ""
+    )
+    return messages, messages[0] + more

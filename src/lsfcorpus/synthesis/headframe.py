@@ -44,6 +44,7 @@ __all__ = [
     "RIGID_SPREAD_MM",
     "HeadFrame",
     "distance_spreads",
+    "explain_rigid_error",
     "head_frame",
     "pool_frames",
     "rigidity_check",
@@ -367,4 +368,32 @@ def head_frame(
         n_takes=len(takes),
         n_frames=int(pool.shape[0]),
         warnings=tuple(notes),
+    )
+
+
+def explain_rigid_error(
+    exc: InputError,
+    where: str | None,
+    labels: Sequence[str],
+    roles: Sequence[str],
+    takes: Sequence[np.ndarray],
+    marker_map: str,
+) -> InputError:
+    """A 'rigid markers' error with how often each head marker was seen; others unchanged.
+
+    ``takes`` are the positions the rigid set was looked for in, ``marker_map`` the map's
+    path (named in the fix).
+    """
+    if exc.field != "rigid markers":
+        return exc
+    cand = np.flatnonzero(np.asarray(roles) == "head")
+    cand = cand if cand.size >= 3 else np.arange(len(labels))
+    seen = 1.0 - np.concatenate([np.isnan(t[:, cand, 0]) for t in takes]).mean(axis=0)
+    shown = ", ".join(f"{labels[i]} {f:.0%}" for i, f in zip(cand, seen, strict=True))
+    return InputError(
+        where,
+        exc.field,
+        f"{exc.problem} (seen in this fraction of frames: {shown})",
+        f"{exc.fix}; if they were not captured, remove them from {marker_map} "
+        "(the least-moving markers then stabilise the takes)",
     )

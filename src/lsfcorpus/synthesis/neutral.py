@@ -33,7 +33,7 @@ from __future__ import annotations
 import re
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -42,6 +42,7 @@ from lsfcorpus.errors import InputError
 __all__ = [
     "NeutralReference",
     "NeutralTake",
+    "actor_neutral",
     "is_neutral_take",
     "neutral_reference",
     "quietest_frames",
@@ -285,3 +286,31 @@ def neutral_reference(
     sources = tuple((takes[i].name, int(mk.sum())) for i, mk in masks.items())
     return NeutralReference(pose=pose, method=method, n_frames=int(frames.shape[0]),
                             sources=sources, missing=missing)
+
+
+def actor_neutral(
+    takes: Sequence[NeutralTake],
+    labels: Sequence[str],
+    *,
+    neutral_take: str | None = None,
+    quiet_fraction: float = 0.1,
+    where: str | None = None,
+    fix: str = "check these markers in the captures, or remove them from the marker map",
+) -> NeutralReference:
+    """The neutral stage: :func:`neutral_reference` over an actor's takes, every marker placed.
+
+    A take named ``neutral_take`` counts as the neutral take whatever its type. Raises
+    InputError (file ``where``, with ``fix``) naming the ``labels`` of markers missing in
+    every neutral frame.
+    """
+    takes = [replace(t, take_type="neutral") if neutral_take is not None
+             and t.name == neutral_take else t for t in takes]
+    ref = neutral_reference(takes, neutral_take=neutral_take, quiet_fraction=quiet_fraction)
+    if len(ref.missing):
+        raise InputError(
+            where,
+            "neutral pose",
+            f"markers {[labels[i] for i in ref.missing]} are missing in every neutral frame",
+            fix,
+        )
+    return ref

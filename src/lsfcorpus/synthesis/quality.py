@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -23,11 +23,17 @@ from lsfcorpus.synthesis.metrics import cardinality, rest_coef_sum, roughness
 from lsfcorpus.synthesis.solve import MODES, SolveParams, SolveResult, solve_frames
 
 __all__ = [
+    "TakeQuality",
+    "caption",
     "compare_modes",
+    "error_reference",
+    "figure_peak",
     "mark_default",
     "marker_residual_mm",
     "peak_frame",
+    "production_mode",
     "solve_quality",
+    "take_quality",
 ]
 
 _OUTSIDE_EPS = 1e-9  # coefficients this close to a bound count as inside
@@ -232,3 +238,131 @@ def peak_frame(X: np.ndarray) -> int:
     if not np.isfinite(score).any():
         raise ValueError("no valid frame")
     return int(np.argmax(score))
+
+
+def production_mode(production_params: Mapping | None, mode: str | None = None
+                    ) -> tuple[str, dict]:
+    """The quality stage's default mode and the production solve's parameters every mode
+    shares (strengths chosen by cross-validation included), so the comparison is of the
+    modes, not of their settings.
+
+    ``production_params`` is the ``params`` metadata of the take's solve table; its mode
+    wins over ``mode``, which wins over the SolveParams default.
+    """
+    used = {k: v for k, v in (production_params or {}).items()
+            if k in SolveParams.__dataclass_fields__}
+    return used.pop("mode", None) or mode or SolveParams().mode, used
+
+
+def caption(q: Mapping) -> str:
+    """A mode's panel caption from its :func:`solve_quality` row."""
+    # Short lines (<= 20 characters): legible at the report's size under five panels.
+    parts = [q["mode"]]
+    if np.isfinite(q["coef_rmse"]):
+        parts.append(f"coef. RMSE {q['coef_rmse']:.3f}")
+    parts.append(f"residual {q['marker_residual_mm']:.2f} mm")
+    parts.append(f"outside bounds {100 * q['fraction_outside']:.0f}%")
+    if np.isfinite(q["thinshell_energy"]):
+        parts.append(f"thin-shell {q['thinshell_energy']:.3g}")
+    return "\n".join(parts)
+
+
+@dataclass(frozen=True, eq=False)
+class TakeQuality:
+    """The quality stage of one take (:func:`take_quality`).
+
+    Attributes
+    ----------
+    table : DataFrame
+        One row per mode: ``actor, take, mode``, the metrics, ``default`` and
+        ``cv_error_mm`` (no wall times: a rerun rewrites it byte for byte).
+    seconds : dict of str to float
+        Wall time of each mode's solve, s.
+    peak : dict
+        The most expressive frame solved in every mode: actor, take, frame, activation,
+        coefficients and captions per mode, and the frame's ground truth (or None).
+    results : dict of str to SolveResult
+    """
+
+    table: pd.DataFrame
+    seconds: dict[str, float]
+    peak: dict
+    results: dict[str, SolveResult]
+
+
+def take_quality(
+    actor: str,
+    take: str,
+    targets: np.ndarray,
+    rest: np.ndarray,
+    basis: np.ndarray,
+    G: np.ndarray | None,
+    params: SolveParams,
+    default_mode: str,
+    *,
+    X_true: np.ndarray | None = None,
+    neutral: np.ndarray | None = None,
+    rate: float | None = None,
+    solved: Mapping[str, SolveResult] | None = None,
+    strengths: Mapping | None = None,
+) -> TakeQuality:
+    """The quality stage: one take solved in every mode, measured, and its peak frame.
+
+    ``params`` is shared by every mode (:func:`production_mode`); ``default_mode`` is the
+    production mode, marked in the table and the reference of the peak frame when there
+    is no ground truth; ``strengths`` is the production solve's strengths record (its
+    cross-validated error goes to the default row). Other arguments as for
+    :func:`compare_modes`.
+    """
+    table, results = compare_modes(
+        take, targets, rest, basis, G, params, X_true=X_true, return_results=True,
+        neutral=neutral, rate=rate, solved=solved,
+    )
+    table = mark_default(table, default_mode, strengths)
+    table.insert(0, "actor", actor)
+    seconds = dict(zip(table["mode"], table.pop("solve_s"), strict=True))
+    # The fig.-2 frame: the most expressive one (ground truth when known, else the
+    # production mode's solve).
+    if X_true is not None:
+        ref = X_true
+    else:
+        ref = results[default_mode if default_mode in results else next(iter(results))].X
+    frame = peak_frame(ref)
+    coeffs, captions = {}, {}
+    one = slice(frame, frame + 1)
+    for mode, res in results.items():
+        q = solve_quality(res.X[one], None if X_true is None else X_true[one], targets[one],
+                          rest, basis, G, replace(params, mode=mode))
+        coeffs[mode] = res.X[frame].tolist()
+        captions[mode] = caption(q)
+    peak = {
+        "actor": actor,
+        "take": take,
+        "frame": int(frame),
+        "activation": float(np.abs(ref[frame]).sum()),
+        "coefficients": coeffs,
+        "captions": captions,
+        # The frame's ground truth (demo takes): the report's per-vertex error map.
+        "truth": None if X_true is None else X_true[frame].tolist(),
+    }
+    return TakeQuality(table=table, seconds=seconds, peak=peak, results=results)
+
+
+def figure_peak(peaks: Sequence[Mapping]) -> Mapping:
+    """The peak record the solve-mode figure shows: the IE take whose peak is the most
+    expressive (a fixed, data-driven choice)."""
+    return max(peaks, key=lambda p: (p["take"].startswith("IE_"), p["activation"]))
+
+
+def error_reference(peak: Mapping, table: pd.DataFrame) -> tuple[np.ndarray, str]:
+    """The coefficients the figure's error map measures each mode against, and what they
+    are: the peak's ground truth (demo takes), else the mode the corpus is solved in
+    (the ``default`` row of ``table`` for the peak's take)."""
+    if peak.get("truth") is not None:
+        return np.asarray(peak["truth"]), "the ground truth"
+    coeffs = {mode: np.asarray(c) for mode, c in peak["coefficients"].items()}
+    default = table.get("default", pd.Series(False, index=table.index)).astype(str)
+    chosen = table.loc[(table["take"] == peak["take"]) & (table["actor"] == peak["actor"])
+                       & (default == "True"), "mode"]
+    mode = str(chosen.iloc[0]) if len(chosen) else next(iter(coeffs))
+    return coeffs[mode], f"the {mode} mode"

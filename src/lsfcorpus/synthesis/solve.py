@@ -124,6 +124,9 @@ __all__ = [
     "roughness_energy",
     "roughness_weight",
     "solve_frames",
+    "solve_metadata",
+    "solve_result_from_table",
+    "solve_table",
     "take_objective",
     "temporal_chains",
 ]
@@ -316,6 +319,36 @@ def solve_table(result: SolveResult, shape_names, time_s: np.ndarray) -> pd.Data
     cols["n_visible"] = result.n_visible.astype(np.int32)
     cols["valid"] = result.valid
     return pd.DataFrame(cols)
+
+
+def solve_result_from_table(table: pd.DataFrame, shape_names, iterations_mean: float = 0.0
+                            ) -> SolveResult:
+    """A solve table (:func:`solve_table`) back as a SolveResult; the per-frame iterations
+    are the table's recorded mean (rounded) on valid frames, every valid frame converged."""
+    X = table[[f"bs_{n}" for n in shape_names]].to_numpy(dtype=np.float64)
+    valid = table["valid"].to_numpy(bool)
+    iters = np.where(valid, round(float(iterations_mean)), 0).astype(np.int64)
+    return SolveResult(X, table["marker_rmse_mm"].to_numpy(float),
+                       table["n_visible"].to_numpy(np.int64), valid, iters, valid.copy())
+
+
+def solve_metadata(result: SolveResult, params: SolveParams, shape_names, *, rate: float,
+                   source: str | None, n_markers: int, strengths: dict) -> dict:
+    """The metadata of a solve table: stage, rate, source, shapes, the parameters solved
+    with, the strengths record and how well the frames converged."""
+    ok = result.valid.any()
+    return {
+        "stage": "solve",
+        "rate": rate,
+        "source": source,
+        "shapes": list(shape_names),
+        "units": "mm",
+        "params": {k: getattr(params, k) for k in params.__dataclass_fields__},
+        "n_markers": n_markers,
+        "strengths": strengths,
+        "converged_fraction": float(result.converged[result.valid].mean()) if ok else 0.0,
+        "iterations_mean": float(result.iterations[result.valid].mean()) if ok else 0.0,
+    }
 
 
 def bounds_energy(X: np.ndarray, l_inf: float, l_sup: float, s: float) -> np.ndarray:

@@ -32,13 +32,18 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from lsfcorpus.errors import InputError
 
+if TYPE_CHECKING:
+    from lsfcorpus.synthesis.headframe import HeadFrame
+
 __all__ = [
     "Stabilised",
+    "StabilisedTake",
     "canonical_frame",
     "choose_rigid_markers",
     "fill_gaps",
@@ -47,6 +52,7 @@ __all__ = [
     "rigid_reference",
     "rigid_transform_columns",
     "stabilise",
+    "stabilise_take",
 ]
 
 #: Columns of the stabilised table holding each frame's rigid transform: the rotation
@@ -629,3 +635,92 @@ def lowpass(
         cols = col[grp]
         pos[a:b, cols] = signal.sosfiltfilt(sos, pos[a:b, cols], axis=0)
     return pos
+
+
+@dataclass(frozen=True, eq=False)
+class StabilisedTake:
+    """A take through the stabilise stage (:func:`stabilise_take`).
+
+    Attributes
+    ----------
+    positions : ndarray, shape (n_frames, n_markers, 3)
+        Markers in the head-fixed frame, mm, short gaps filled, low-passed when asked.
+    fit : Stabilised
+        The rigid fit (per-frame residual and transforms).
+    head_frame : HeadFrame
+        The rigid markers and reference shape used (given, or built from this take).
+    missing_fraction_raw, missing_fraction_filled : float
+        Fraction of marker samples missing before and after gap filling.
+    """
+
+    positions: np.ndarray
+    fit: Stabilised
+    head_frame: HeadFrame
+    missing_fraction_raw: float
+    missing_fraction_filled: float
+
+    @property
+    def rigid_residual_mm_median(self) -> float:
+        """Median per-frame rigid residual, mm (NaN when no frame was fitted)."""
+        from lsfcorpus.arrays import nanmedian
+
+        return nanmedian(self.fit.residual_mm)
+
+
+def stabilise_take(
+    positions: np.ndarray,
+    labels: Sequence[str],
+    roles: Sequence[str],
+    rate: float,
+    *,
+    head_frame: HeadFrame | None = None,
+    max_gap_s: float = 0.1,
+    lowpass_hz: float = 0.0,
+    filter_order: int = 4,
+    n_rigid: int = 6,
+    rigid_spread_mm: float = 2.5,
+) -> StabilisedTake:
+    """The stabilise stage of one take: rigid set, rigid fit, gap filling, low-pass.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (n_frames, n_markers, 3)
+        The mapped markers of the raw take, mm, NaN where occluded.
+    labels, roles : sequence of str
+        The markers' labels and marker-map roles (``head`` markers are the rigid
+        candidates).
+    rate : float
+        Frame rate, Hz.
+    head_frame : HeadFrame, optional
+        The actor's head frame (its rigid labels must be among ``labels``); default: the
+        take is its own head frame
+        (:func:`lsfcorpus.synthesis.headframe.head_frame` over all its frames, with
+        ``n_rigid`` and ``rigid_spread_mm``).
+    max_gap_s : float
+        Longest gap filled (:func:`fill_gaps`).
+    lowpass_hz, filter_order
+        :func:`lowpass` cutoff (0: no filter) and order.
+
+    Returns
+    -------
+    StabilisedTake
+    """
+    pos = _check_positions(positions)
+    labels = list(labels)
+    hf = head_frame
+    if hf is None:
+        # Imported here: headframe builds on this module.
+        from lsfcorpus.synthesis.headframe import head_frame as build_head_frame
+
+        hf = build_head_frame([pos], labels, roles, rigid_spread_mm=rigid_spread_mm,
+                              n_rigid=n_rigid, max_frames=max(pos.shape[0], 1))
+    rigid = np.array([labels.index(lab) for lab in hf.rigid], dtype=np.int64)
+    st = stabilise(pos, rigid, reference=hf.reference_mm)
+    out = fill_gaps(st.positions, rate, max_gap_s)
+    if lowpass_hz > 0:
+        out = lowpass(out, rate, lowpass_hz, order=filter_order)
+    return StabilisedTake(
+        positions=out, fit=st, head_frame=hf,
+        missing_fraction_raw=float(np.isnan(pos[..., 0]).mean()),
+        missing_fraction_filled=float(np.isnan(out[..., 0]).mean()),
+    )
