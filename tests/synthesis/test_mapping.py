@@ -10,18 +10,18 @@ from lsfcorpus.synthesis.mapping import (
     capture_axes,
     largest_component,
     propose_marker_map,
-    umeyama,
     vertex_normals,
 )
+from lsfcorpus.synthesis.stabilise import kabsch
 
 
 def test_umeyama_recovers_a_similarity(rng, rotations):
     p = rng.normal(size=(10, 3))
     R = rotations(rng)
-    s, Rk, t = umeyama(p, 1.7 * p @ R.T + [1.0, 2.0, 3.0])
-    assert s == pytest.approx(1.7) and np.allclose(Rk, R) and np.allclose(t, [1, 2, 3])
-    _, Rm, _ = umeyama(p, p * [-1, 1, 1])  # a mirror image: still a proper rotation
-    assert np.linalg.det(Rm) == pytest.approx(1.0)
+    Rk, t, s = kabsch(p[None], 1.7 * p @ R.T + [1.0, 2.0, 3.0], with_scale=True)
+    assert s[0] == pytest.approx(1.7) and np.allclose(Rk[0], R) and np.allclose(t[0], [1, 2, 3])
+    Rm, _, _ = kabsch(p[None], p * [-1, 1, 1], with_scale=True)  # a mirror: still a rotation
+    assert np.linalg.det(Rm[0]) == pytest.approx(1.0)
 
 
 def _markers_on_mesh(rng, rotations, mesh, n=20):

@@ -158,3 +158,35 @@ def test_lowpass_is_zero_phase_and_keeps_nan(rng):
     np.testing.assert_array_equal(out[985:990, 1], pos[985:990, 1])
     with pytest.raises(InputError, match="cutoff"):
         lowpass(pos, rate, cutoff_hz=60.0)
+
+
+def _umeyama_reference(src, dst, weights=None):
+    """The former mapping.umeyama (single frame, normalised weights), kept as the check."""
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    ma, mb = w @ src, w @ dst
+    ac, bc = src - ma, dst - mb
+    U, S, Vt = np.linalg.svd((bc * w[:, None]).T @ ac)
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    Dm = np.diag([1.0, 1.0, d])
+    R = U @ Dm @ Vt
+    scale = float(np.trace(np.diag(S) @ Dm) / float(w @ np.sum(ac**2, axis=1)))
+    return scale, R, mb - scale * R @ ma
+
+
+def test_kabsch_with_scale_matches_umeyama_on_random_data(rng, rotations):
+    for i in range(50):
+        k = int(rng.integers(3, 30))
+        p = rng.normal(size=(k, 3)) * 50
+        q = rng.uniform(0.5, 2) * p @ rotations(rng).T + rng.normal(size=3) * 100
+        q = q + rng.normal(size=(k, 3)) * (1 + 10 * (i % 2))
+        if i % 3 == 0:
+            q = q * [-1, 1, 1]  # a mirror image: the best proper rotation
+        w = rng.uniform(0.1, 2.0, k) if i % 4 == 0 else None
+        s1, R1, t1 = _umeyama_reference(p, q, w)
+        R2, t2, s2 = kabsch(p[None], q, w, with_scale=True)
+        np.testing.assert_allclose(s2[0], s1, rtol=1e-10)
+        np.testing.assert_allclose(R2[0], R1, atol=1e-10)
+        np.testing.assert_allclose(t2[0], t1, atol=1e-8)
+        R3, _ = kabsch(p[None], q, w)  # without scale: the same rotation
+        np.testing.assert_allclose(R3[0], R1, atol=1e-10)

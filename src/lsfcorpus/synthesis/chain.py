@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from lsfcorpus.arrays import nanmedian
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.markermap import MarkerMap
 from lsfcorpus.io.markers import Markers
@@ -226,7 +227,7 @@ def synthesise_take(
     G = gram(face.vertices) if gram is not None and params.effective_alphas[1] > 0 else None
     res = solve_frames(targets, rest, basis, G, params, rate=take.rate)
     say(f"solve: mode {params.mode}, median residual "
-        f"{np.nanmedian(res.residual_mm) if res.valid.any() else float('nan'):.2f} mm, "
+        f"{nanmedian(res.residual_mm):.2f} mm, "
         f"{int((~res.valid).sum())} frames invalid")
 
     thresholds = GateThresholds(on_fail="flag") if thresholds is None else thresholds

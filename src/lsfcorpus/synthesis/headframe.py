@@ -31,12 +31,12 @@ memory of a many-take actor small.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from lsfcorpus.arrays import nanmedian
 from lsfcorpus.errors import InputError
 from lsfcorpus.synthesis.stabilise import choose_rigid_markers, nanpercentiles, rigid_reference
 
@@ -150,9 +150,7 @@ def distance_spreads(
 def _marker_spread(pair: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """Per marker: median of its pair spreads to the kept markers other than itself."""
     sub = np.where(keep[None, :], pair, np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(sub, axis=1)
+    return nanmedian(sub, axis=1)
 
 
 def rigidity_check(

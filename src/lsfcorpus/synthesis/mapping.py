@@ -53,7 +53,7 @@ from lsfcorpus.errors import InputError
 from lsfcorpus.io.markers import Markers
 from lsfcorpus.synthesis.headframe import RIGID_SPREAD_MM, rigidity_check
 from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
-from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
+from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, kabsch, stabilise
 
 __all__ = [
     "ALIGNMENT_ROW",
@@ -65,58 +65,11 @@ __all__ = [
     "largest_component",
     "map_take",
     "propose_marker_map",
-    "umeyama",
     "vertex_normals",
 ]
 
 #: Labels matching this are head (rigid) markers unless ``head_labels`` is given.
 HEAD_PATTERN = re.compile(r"root|(?<!fore)head", re.IGNORECASE)
-
-
-def umeyama(
-    src: np.ndarray, dst: np.ndarray, *, with_scale: bool = True,
-    weights: np.ndarray | None = None,
-) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity ``dst ≈ scale · R @ src + t`` (Umeyama 1991), no reflection.
-
-    Parameters
-    ----------
-    src, dst : ndarray, shape (k, 3)
-        Corresponding points (k >= 3, not collinear).
-    with_scale : bool
-        Estimate the scale (else 1).
-    weights : ndarray, shape (k,), optional
-        Non-negative pair weights.
-
-    Returns
-    -------
-    scale : float
-    R : ndarray, shape (3, 3)
-    t : ndarray, shape (3,)
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> p = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
-    >>> s, R, t = umeyama(p, 2 * p + 1)
-    >>> round(s, 6), bool(np.allclose(R, np.eye(3))), t.round(6).tolist()
-    (2.0, True, [1.0, 1.0, 1.0])
-    """
-    a = np.asarray(src, dtype=np.float64)
-    b = np.asarray(dst, dtype=np.float64)
-    w = np.ones(len(a)) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / w.sum()
-    ma, mb = w @ a, w @ b
-    ac, bc = a - ma, b - mb
-    cov = (bc * w[:, None]).T @ ac
-    U, S, Vt = np.linalg.svd(cov)
-    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    Dm = np.diag([1.0, 1.0, d])
-    R = U @ Dm @ Vt
-    var = float(w @ np.sum(ac**2, axis=1))
-    scale = float(np.trace(np.diag(S) @ Dm) / var) if with_scale and var > 0 else 1.0
-    t = mb - scale * R @ ma
-    return scale, R, t
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -291,7 +244,8 @@ def _icp(
             if anchors is not None:
                 src = np.vstack([src, anchors[0]])
                 dst = np.vstack([dst, anchors[1]])
-            s_new, R_new, t_new = umeyama(src, dst, with_scale=True)
+            R_new, t_new, s_new = (a[0] for a in kabsch(src[None], dst, with_scale=True))
+            s_new = float(s_new)
         else:
             qk, nk = q[keep], surf.normals[j[keep]]
             r = np.sum((qk - surf.points[j[keep]]) * nk, axis=1) - offset
@@ -581,7 +535,8 @@ def propose_marker_map(
                              "name at least 3 (e.g. nose tip, chin, both mouth corners)")
         src = P[[idx[lab] for lab in correspondences]]
         dst = V[vtx]
-        s, R, t = umeyama(src, dst, with_scale=True)
+        R, t, s = (a[0] for a in kabsch(src[None], dst, with_scale=True))
+        s = float(s)
         s, R, t, cost = _icp(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
                              anchors=(src, dst), with_scale=True, offset=marker_offset_mm)
         report.update(method="correspondences", n_correspondences=len(vtx))

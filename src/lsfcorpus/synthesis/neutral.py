@@ -31,12 +31,12 @@ Positions must be stabilised (same head-fixed frame in every take: see
 from __future__ import annotations
 
 import re
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from lsfcorpus.arrays import nanmedian
 from lsfcorpus.errors import InputError
 
 __all__ = [
@@ -110,12 +110,6 @@ def is_neutral_take(name: str, take_type: str) -> bool:
     return take_type.strip().lower() == "neutral" or bool(_NEUTRAL_NAME.search(name))
 
 
-def _nanmedian(x: np.ndarray, axis: int) -> np.ndarray:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(x, axis=axis)
-
-
 def _speed(pos: np.ndarray) -> np.ndarray:
     """(f,) RMS over markers of the central displacement (mm/frame); NaN at the ends."""
     f = pos.shape[0]
@@ -183,7 +177,7 @@ def quietest_frames(
     owner = np.concatenate([np.full(int(m.sum()), i) for i, m in enumerate(still)])
     index = np.concatenate([np.nonzero(m)[0] for m in still])
     keep = np.ones(pooled.shape[0], dtype=bool)
-    pose = _nanmedian(pooled, axis=0)
+    pose = nanmedian(pooled, axis=0)
     n_total = sum(pos.shape[0] for pos in positions)
     n_keep = min(pooled.shape[0], max(1, int(np.ceil(quiet_fraction * n_total))))
     for _ in range(max(1, n_iter)):
@@ -191,7 +185,7 @@ def quietest_frames(
         dist = np.where(np.isnan(dist), np.inf, dist)
         keep = np.zeros(pooled.shape[0], dtype=bool)
         keep[np.argsort(dist, kind="stable")[:n_keep]] = True
-        pose = _nanmedian(pooled[keep], axis=0)
+        pose = nanmedian(pooled[keep], axis=0)
     out = [np.zeros(pos.shape[0], dtype=bool) for pos in positions]
     for i in np.unique(owner[keep]):
         out[int(i)][index[keep & (owner == i)]] = True
@@ -281,7 +275,7 @@ def neutral_reference(
                                  "a neutral candidate",
                                  "fill marker gaps first, or lower min_visible")
     frames = np.concatenate([pos[i][mk] for i, mk in masks.items()])
-    pose = _nanmedian(frames, axis=0)
+    pose = nanmedian(frames, axis=0)
     missing = np.nonzero(np.isnan(pose).any(axis=1))[0].astype(np.int64)
     sources = tuple((takes[i].name, int(mk.sum())) for i, mk in masks.items())
     return NeutralReference(pose=pose, method=method, n_frames=int(frames.shape[0]),

@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lsfcorpus.arrays import column_runs, nanmedian
 from lsfcorpus.errors import InputError
 
 if TYPE_CHECKING:
@@ -69,13 +70,6 @@ def _check_positions(positions: np.ndarray, name: str = "positions") -> np.ndarr
     return pos
 
 
-def _nanmedian(x: np.ndarray, axis: int | None = None) -> np.ndarray:
-    """``np.nanmedian`` that returns NaN for all-NaN slices without warning."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(x, axis=axis)
-
-
 def nanpercentiles(x: np.ndarray, q: Sequence[float]) -> np.ndarray:
     """Percentiles along axis 0 ignoring NaN, as ``np.nanpercentile(x, q, axis=0)`` (linear
     interpolation) but vectorised: numpy loops over the columns in Python when NaN are
@@ -105,12 +99,16 @@ def kabsch(
     weights: np.ndarray | None = None,
     *,
     min_points: int = 3,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted least-squares rigid fit of every frame onto a reference, no reflections.
+    with_scale: bool = False,
+) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted least-squares rigid (or similarity) fit of every frame onto a reference.
 
-    For each frame ``i`` finds the rotation ``R_i`` (det +1) and translation ``t_i`` that
-    minimise ``sum_k w_ik ||R_i p_ik + t_i - q_k||^2``, so ``points @ R.transpose(0, 2, 1)
-    + t[:, None]`` is the frame moved onto the reference.
+    For each frame ``i`` finds the rotation ``R_i`` (det +1, no reflections) and
+    translation ``t_i`` that minimise ``sum_k w_ik ||R_i p_ik + t_i - q_k||^2``, so
+    ``points @ R.transpose(0, 2, 1) + t[:, None]`` is the frame moved onto the reference.
+    With ``with_scale`` it is Umeyama's (1991) similarity fit: also a scale ``s_i``, with
+    ``s_i R_i p_ik + t_i`` fitted. The one rigid fit of the synthesis wing (stabilisation
+    and the marker-map alignment).
 
     Parameters
     ----------
@@ -123,12 +121,16 @@ def kabsch(
     min_points : int
         Frames with fewer markers of positive weight (or a degenerate, collinear set) get
         NaN rotation and translation.
+    with_scale : bool
+        Also fit a scale per frame, and return it third.
 
     Returns
     -------
     R : ndarray, shape (n_frames, 3, 3)
     t : ndarray, shape (n_frames, 3)
         mm.
+    scale : ndarray, shape (n_frames,)
+        Only with ``with_scale`` (NaN where the fit failed).
 
     Examples
     --------
@@ -170,11 +172,20 @@ def kabsch(
     D[:, 1, 1] = 1.0
     D[:, 2, 2] = d
     R = V @ D @ U.transpose(0, 2, 1)
-    t = qc - np.einsum("fij,fj->fi", R, pc)
-    scale = np.where(S[:, 0] > 0, S[:, 0], 1.0)
-    bad = (n_used < max(min_points, 3)) | (S[:, 1] <= 1e-10 * scale)
+    if with_scale:  # Umeyama: s = tr(S D) / sum_k w_k |p_k - p_c|^2
+        var = np.einsum("fk,fkc->f", w, pd_**2)
+        s = np.where(var > 0, (S * np.diagonal(D, axis1=1, axis2=2)).sum(axis=1)
+                     / np.where(var > 0, var, 1.0), 1.0)
+        t = qc - s[:, None] * np.einsum("fij,fj->fi", R, pc)
+    else:
+        t = qc - np.einsum("fij,fj->fi", R, pc)
+    top = np.where(S[:, 0] > 0, S[:, 0], 1.0)
+    bad = (n_used < max(min_points, 3)) | (S[:, 1] <= 1e-10 * top)
     R[bad] = np.nan
     t[bad] = np.nan
+    if with_scale:
+        s[bad] = np.nan
+        return R, t, s
     return R, t
 
 
@@ -347,7 +358,7 @@ def rigid_reference(
         R, t = kabsch(pos, ref)
         aligned = _apply(R, t, pos)
         good = ~np.isnan(R[:, 0, 0])
-        new = _nanmedian(aligned[good], axis=0) if good.any() else ref
+        new = nanmedian(aligned[good], axis=0) if good.any() else ref
         new = np.where(np.isnan(new), ref, new)
         # Re-centre on the canonical frame each step so the iteration cannot drift.
         axes, origin, _ = canonical_frame(new)
@@ -457,7 +468,7 @@ def stabilise(
     if robust:
         for _ in range(2):
             res = np.linalg.norm(_apply(R, t, rig) - ref, axis=-1)  # (f, k)
-            med = _nanmedian(res) if np.isfinite(res).any() else 0.0
+            med = nanmedian(res) if np.isfinite(res).any() else 0.0
             c = max(2.5 * 1.4826 * float(med), 0.5)
             w = 1.0 / (1.0 + (np.nan_to_num(res, nan=0.0) / c) ** 2)
             R, t = kabsch(rig, ref, w)
@@ -493,18 +504,6 @@ def rigid_transform_columns(rotation: np.ndarray, translation: np.ndarray
         q[ok] = Rotation.from_matrix(R[ok]).as_quat()
     values = np.hstack([q, t])
     return {c: values[:, j] for j, c in enumerate(TRANSFORM_COLUMNS)}
-
-
-def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Runs of True along axis 0 of a (f, m) mask -> (column, start, stop) arrays."""
-    f, m = mask.shape
-    pad = np.zeros((f + 2, m), dtype=np.int8)
-    pad[1:-1] = mask
-    d = np.diff(pad, axis=0)  # (f + 1, m)
-    s_col, s_row = np.nonzero(d.T == 1)
-    _, e_row = np.nonzero(d.T == -1)
-    # Row-major over the transpose: per column, starts and stops alternate, so they pair up.
-    return s_col, s_row, e_row
 
 
 def fill_gaps(positions: np.ndarray, rate: float, max_gap_s: float) -> np.ndarray:
@@ -543,7 +542,7 @@ def fill_gaps(positions: np.ndarray, rate: float, max_gap_s: float) -> np.ndarra
     if n_max == 0 or not miss.any():
         return pos
     f = pos.shape[0]
-    col, s, e = _runs(miss)
+    col, s, e = column_runs(miss)
     length = e - s
     ok = (s > 0) & (e < f) & (length <= n_max)
     col, s, e, length = col[ok], s[ok], e[ok], length[ok]
@@ -620,7 +619,7 @@ def lowpass(
                                          int((sos[:, 5] == 0).sum())))
     miss = _missing(pos)
     pos[miss] = np.nan
-    col, s, e = _runs(~miss)
+    col, s, e = column_runs(~miss)
     long = (e - s) > padlen
     col, s, e = col[long], s[long], e[long]
     if col.size == 0:
@@ -662,8 +661,6 @@ class StabilisedTake:
     @property
     def rigid_residual_mm_median(self) -> float:
         """Median per-frame rigid residual, mm (NaN when no frame was fitted)."""
-        from lsfcorpus.arrays import nanmedian
-
         return nanmedian(self.fit.residual_mm)
 
 
