@@ -1,0 +1,78 @@
+"""Numba's disk cache for the solver kernels: filled in a child process, checked once.
+
+Numba optimises code compiled in the running process differently from the same code loaded
+from its cache (numba issue #10617), so :func:`ensure_disk_cache` compiles the kernels of
+:mod:`lsfcorpus.synthesis.kernels` and :mod:`lsfcorpus.synthesis.temporal` in a child
+process when the cache lacks them, and every process then loads the same machine code.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from lsfcorpus.synthesis import kernels, temporal
+
+__all__ = ["WARMING", "ensure_disk_cache", "index_file", "warm_up"]
+
+_CACHE_CHECKED = False
+#: Set in the child that fills the cache (it must not start another child).
+WARMING = "LSFCORPUS_NUMBA_WARM_UP"
+#: The kernels solve_frames calls from Python (their callees are cached with them).
+KERNELS = (kernels._solve_smooth, kernels._solve_box, temporal._band_factor,
+           temporal._band_solve, temporal._frame_grad, temporal._box_step, kernels._residuals)
+
+
+def index_file(kernel) -> Path:
+    """The index file of ``kernel`` in numba's disk cache
+    (``<module file stem>.<name>-<line>.pyXY.nbi``)."""
+    f = kernel.py_func
+    code = f.__code__
+    v = f"py{sys.version_info.major}{sys.version_info.minor}"
+    return Path(kernel.stats.cache_path) / (
+        f"{Path(code.co_filename).stem}.{f.__qualname__}-{code.co_firstlineno}.{v}.nbi")
+
+
+def ensure_disk_cache() -> None:
+    """Compile the kernels in a child process when numba's disk cache lacks them.
+
+    Numba optimises code compiled in the running process differently from the same code
+    loaded from its cache (numba issue #10617); with fast-math reassociation the results
+    differ in the last bits (measured on a demo take: residuals by 4e-16, and the corpus
+    version changed). Compiling in a child and then loading from the cache makes every
+    process run the same machine code, so a corpus does not depend on whether the cache
+    existed when a job started. If the cache cannot be written, numba compiles here.
+    """
+    global _CACHE_CHECKED
+    if _CACHE_CHECKED or os.environ.get(WARMING):
+        return
+    _CACHE_CHECKED = True
+    source = max(Path(k.py_func.__code__.co_filename).stat().st_mtime for k in KERNELS)
+    index = [index_file(k) for k in KERNELS]
+    if all(p.is_file() and p.stat().st_mtime >= source for p in index):
+        return
+    code = "from lsfcorpus.synthesis.jit import warm_up; warm_up()"
+    subprocess.run([sys.executable, "-c", code], env={**os.environ, WARMING: "1"},
+                   capture_output=True, check=False)
+    if not all(p.is_file() for p in index):
+        print(f"lsfcorpus: warning: numba could not write its cache in {index[0].parent}; "
+              "the solver is compiled in every process and its results may differ in the "
+              "last bits from a cached run (set NUMBA_CACHE_DIR to a writable folder)",
+              file=sys.stderr)
+
+
+def warm_up() -> None:
+    """Compile every kernel, with the argument types of real use, on a tiny problem."""
+    from lsfcorpus.synthesis.solve import SolveParams, solve_frames  # solve imports this module
+
+    rng = np.random.default_rng(0)
+    basis = rng.normal(size=(3, 4, 3))
+    rest = np.zeros((4, 3))
+    X = rng.uniform(size=(8, 3))
+    targets = rest + (X @ basis.reshape(3, 12)).reshape(8, 4, 3)
+    for mode in ("paper", "box", "temporal"):
+        solve_frames(targets, rest, basis, np.eye(3), SolveParams(mode=mode), rate=100.0)
