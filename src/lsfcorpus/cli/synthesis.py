@@ -16,7 +16,11 @@ from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add the synthesis sub-commands."""
+    """Add the synthesis sub-commands.
+
+    Long but flat: one block of argparse declarations per sub-command, kept as they are
+    until the defaults move to one place (issue 15 §2).
+    """
     p = sub.add_parser("demo", help="write the built-in demo rig, captures and marker map")
     p.add_argument(
         "--config", default=None, help="config whose seed, emotions and demo block to use"
@@ -1057,23 +1061,57 @@ def _axis(name: str) -> tuple[float, float, float]:
     return v[0], v[1], v[2]
 
 
-def cmd_map_markers(args: argparse.Namespace) -> None:
-    """Propose a marker map for a take and a rig; write the map, its check table and picture."""
-    from lsfcorpus.io.markers import read_markers
-    from lsfcorpus.synthesis.mapping import ALIGNMENT_ROW, map_take
-
-    take = read_markers(args.capture, csv_units=args.csv_units)
+def _correspondences(args: argparse.Namespace, labels) -> dict[str, int]:
+    """``--correspondence MARKER=VERTEX`` pairs, checked against the capture's labels."""
     corr = {}
     for item in args.correspondence:
         label, _, vertex = item.partition("=")
-        if not vertex.isdigit() or label not in take.labels:
+        if not vertex.isdigit() or label not in labels:
             raise InputError(
                 args.capture,
                 "--correspondence",
                 f"'{item}' is not MARKER=VERTEX with a marker of the capture",
-                f"write e.g. --correspondence {take.labels[0]}=8123",
+                f"write e.g. --correspondence {labels[0]}=8123",
             )
         corr[label] = int(vertex)
+    return corr
+
+
+def _map_summary(args: argparse.Namespace, tm) -> None:
+    """The progress lines of ``map-markers``: what was mapped and what to check."""
+    from lsfcorpus.synthesis.mapping import ALIGNMENT_ROW
+
+    to_check = [f"{m} ({c})" for m, c in zip(tm.table["marker"], tm.table["check"], strict=True)
+                if c != "ok" and m != ALIGNMENT_ROW]
+    summary = {k: tm.report[k] for k in ("method", "median_mm", "max_mm") if k in tm.report}
+    progress(
+        "map-markers",
+        f"{args.out}: {len(tm.rows)} markers from the {tm.pose_from}; "
+        f"dropped (seen in < {args.min_seen:.0%} of frames): "
+        f"{[lab for lab, _ in tm.dropped] or 'none'}; "
+        f"head: {tm.head} (not rigid: {[f'{m} {s:.2f} mm' for m, s in tm.non_rigid] or 'none'}); "
+        f"{summary}. Check it before use.",
+    )
+    if to_check:
+        progress("map-markers", f"{len(to_check)} markers to check: " + "; ".join(to_check))
+    inside = [m for m, c in zip(tm.table["marker"], tm.table["check"], strict=True)
+              if "inside the avatar" in c]
+    if inside:
+        progress(
+            "map-markers",
+            f"{args.capture}: warning: head markers {inside} lie inside the avatar: the "
+            "automatic alignment is likely upside down or turned. Look at the picture; give "
+            "3 or more --correspondence MARKER=VERTEX pairs (README, Marker map)",
+        )
+
+
+def cmd_map_markers(args: argparse.Namespace) -> None:
+    """Propose a marker map for a take and a rig; write the map, its check table and picture."""
+    from lsfcorpus.io.markers import read_markers
+    from lsfcorpus.synthesis.mapping import map_take
+
+    take = read_markers(args.capture, csv_units=args.csv_units)
+    corr = _correspondences(args, take.labels)
     rig = _load_rig(args)
     with naming(args.capture):
         tm = map_take(
@@ -1117,35 +1155,14 @@ def cmd_map_markers(args: argparse.Namespace) -> None:
             warnings=rep.get("warnings", []),
         )
         written.append(picture)
-    to_check = [f"{m} ({c})" for m, c in zip(tm.table["marker"], tm.table["check"], strict=True)
-                if c != "ok" and m != ALIGNMENT_ROW]
-    summary = {k: tm.report[k] for k in ("method", "median_mm", "max_mm") if k in tm.report}
-    progress(
-        "map-markers",
-        f"{args.out}: {len(tm.rows)} markers from the {tm.pose_from}; "
-        f"dropped (seen in < {args.min_seen:.0%} of frames): "
-        f"{[lab for lab, _ in tm.dropped] or 'none'}; "
-        f"head: {tm.head} (not rigid: {[f'{m} {s:.2f} mm' for m, s in tm.non_rigid] or 'none'}); "
-        f"{summary}. Check it before use.",
-    )
-    if to_check:
-        progress("map-markers", f"{len(to_check)} markers to check: " + "; ".join(to_check))
-    inside = [m for m, c in zip(tm.table["marker"], tm.table["check"], strict=True)
-              if "inside the avatar" in c]
-    if inside:
-        progress(
-            "map-markers",
-            f"{args.capture}: warning: head markers {inside} lie inside the avatar: the "
-            "automatic alignment is likely upside down or turned. Look at the picture; give "
-            "3 or more --correspondence MARKER=VERTEX pairs (README, Marker map)",
-        )
+    _map_summary(args, tm)
     progress("map-markers", "wrote " + ", ".join(written))
 
 
-def cmd_synthesise(args: argparse.Namespace) -> None:
-    """One take through head frame, stabilise, neutral, retarget, strengths, solve and the
-    gates (lsfcorpus.synthesis.chain); writes the solve table, .glb, ARKit CSV and a
-    contact sheet into --out."""
+def _animation_files(args: argparse.Namespace, syn, rig, mm, time_s, name: str, paths: dict
+                     ) -> tuple[dict, list[str]]:
+    """``synthesise``'s .glb, ARKit CSV (with the head angles) and contact sheet; returns
+    write_glb's info and the files written (the solve table first)."""
     from lsfcorpus.arrays import nanmedian
     from lsfcorpus.corpus.gltf import (
         head_angles,
@@ -1153,13 +1170,38 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
         write_arkit_csv,
         write_glb,
     )
+    from lsfcorpus.report.meshrender import render_contact_sheet
+    from lsfcorpus.synthesis.stabilise import TRANSFORM_COLUMNS, rigid_transform_columns
+
+    res = syn.result
+    weights = res.X
+    info = write_glb(paths[".glb"], rig.neutral, rig.faces, rig.deltas, rig.shape_names,
+                     weights, syn.rate, name=name)
+    quat = rigid_transform_columns(syn.rotation, np.zeros((len(syn.rotation), 3)))
+    median = nanmedian(syn.stabilised, axis=0)  # a marker never seen: weight 0 in the fit
+    rig_axes = head_to_rig_rotation(median, rig.neutral[mm.vertices])
+    head = head_angles(np.column_stack([quat[c] for c in TRANSFORM_COLUMNS[:4]]), rig_axes)
+    write_arkit_csv(paths[".arkit.csv"], time_s, weights, rig.shape_names, syn.rate,
+                    head=head)
+    written = [str(paths[k]) for k in (".parquet", ".glb", ".arkit.csv")]
+    if args.contact_frames > 0 and res.valid.any():
+        frames = render_contact_sheet(
+            rig.neutral, rig.faces, rig.deltas, rig.shape_names, res.X, syn.rate,
+            paths[".contact.png"], n_frames=args.contact_frames,
+            title=f"{name} ({args.capture}): mode {syn.params.mode}")
+        written.append(f"{paths['.contact.png']} (frames {', '.join(map(str, frames))})")
+    return info, written
+
+
+def cmd_synthesise(args: argparse.Namespace) -> None:
+    """One take through head frame, stabilise, neutral, retarget, strengths, solve and the
+    gates (lsfcorpus.synthesis.chain); writes the solve table, .glb, ARKit CSV and a
+    contact sheet into --out."""
     from lsfcorpus.io.markers import read_markers
     from lsfcorpus.io.tables import write_table
-    from lsfcorpus.report.meshrender import render_contact_sheet
     from lsfcorpus.synthesis.chain import synthesise_take
     from lsfcorpus.synthesis.gates import GateThresholds, failure_message
     from lsfcorpus.synthesis.solve import solve_metadata, solve_table
-    from lsfcorpus.synthesis.stabilise import TRANSFORM_COLUMNS, rigid_transform_columns
     from lsfcorpus.synthesis.thinshell import thinshell_gram_cached
 
     t0 = time.perf_counter()
@@ -1205,22 +1247,7 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
     table = solve_table(res, rig.shape_names, take.time_s)
     paths = {k: out / f"{name}{k}" for k in (".parquet", ".glb", ".arkit.csv", ".contact.png")}
     write_table(paths[".parquet"], table, meta)
-    weights = res.X
-    info = write_glb(paths[".glb"], rig.neutral, rig.faces, rig.deltas, rig.shape_names,
-                     weights, syn.rate, name=name)
-    quat = rigid_transform_columns(syn.rotation, np.zeros((len(syn.rotation), 3)))
-    median = nanmedian(syn.stabilised, axis=0)  # a marker never seen: weight 0 in the fit
-    rig_axes = head_to_rig_rotation(median, rig.neutral[mm.vertices])
-    head = head_angles(np.column_stack([quat[c] for c in TRANSFORM_COLUMNS[:4]]), rig_axes)
-    write_arkit_csv(paths[".arkit.csv"], take.time_s, weights, rig.shape_names, syn.rate,
-                    head=head)
-    written = [str(paths[k]) for k in (".parquet", ".glb", ".arkit.csv")]
-    if args.contact_frames > 0 and res.valid.any():
-        frames = render_contact_sheet(
-            rig.neutral, rig.faces, rig.deltas, rig.shape_names, res.X, syn.rate,
-            paths[".contact.png"], n_frames=args.contact_frames,
-            title=f"{name} ({args.capture}): mode {params.mode}")
-        written.append(f"{paths['.contact.png']} (frames {', '.join(map(str, frames))})")
+    info, written = _animation_files(args, syn, rig, mm, take.time_s, name, paths)
     g = syn.gates.iloc[0]
     progress(
         "synthesise",

@@ -194,6 +194,12 @@ def _start_ls(Q, c, H, x, b, lo, hi, clip):  # pragma: no cover
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
 def _solve_smooth(Dm, Cm, vis, valid, D, QD, P, kappa, alpha_b, lo, hi, s, max_iter, tol,
                   n_chunks, warm, X, resid, iters, conv):  # pragma: no cover
+    """Damped Newton per frame (module docstring of solve) for the smooth modes.
+
+    One parallel kernel on purpose, though long: its helpers (normal equations, energy,
+    Cholesky) are factored out already; the Newton loop shares its scratch arrays between
+    steps, which calls would have to pass and numba might not inline.
+    """
     f = Dm.shape[0]
     b = D.shape[1]
     for ch in nb.prange(n_chunks):
@@ -298,7 +304,11 @@ def _solve_smooth(Dm, Cm, vis, valid, D, QD, P, kappa, alpha_b, lo, hi, s, max_i
 def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, shift, max_iter, n_chunks, warm, X,
                resid, iters, conv):  # pragma: no cover
     """Primal active-set method for min xᵀQx − 2(c − shift)ᵀx, lo <= x <= hi (Q positive
-    definite); ``shift = l1 / 2`` carries the ℓ1 term of ``sparse`` (linear under x >= 0)."""
+    definite); ``shift = l1 / 2`` carries the ℓ1 term of ``sparse`` (linear under x >= 0).
+
+    One parallel kernel on purpose, though long: the active-set loop updates one Cholesky
+    factor and its scratch arrays in place from step to step (see :func:`_solve_smooth`).
+    """
     f = Dm.shape[0]
     b = D.shape[1]
     for ch in nb.prange(n_chunks):

@@ -294,7 +294,11 @@ def _automatic_fit(
     estimate_scale: bool, prior: np.ndarray | None, prior_max_deg: float,
     ambiguous_ratio: float,
 ) -> tuple[float, np.ndarray, np.ndarray, float, dict[str, Any]]:
-    """Coarse search from seeds, ICP refinement and the up/front prior (module docstring)."""
+    """Coarse search from seeds, ICP refinement and the up/front prior (module docstring).
+
+    Kept in one piece: its steps share the candidate list through two small closures
+    (coarse fits, refinement), and the report it returns is built along the way.
+    """
     cp, ap = _principal_axes(Pf)
     seeds = _farthest(surf.points, n_seeds)
 
@@ -480,6 +484,33 @@ def propose_marker_map(
     labels = [str(x) for x in labels]
     V = np.asarray(rig_neutral, dtype=np.float64)
     F = np.asarray(rig_faces, dtype=np.int64)
+    head = _head_mask(P, labels, head_labels)
+    face = ~head
+    cand = (largest_component(F, V.shape[0]) if candidate_vertices is None
+            else np.unique(np.asarray(candidate_vertices, dtype=np.int64)))
+    if cand.size < 3 or cand.min() < 0 or cand.max() >= V.shape[0]:
+        raise InputError(None, "candidate_vertices",
+                         f"need >= 3 vertex indices in 0..{V.shape[0] - 1}",
+                         "give vertices of the rig's skin")
+    surf = _Surface(V, vertex_normals(V, F), cand)
+    Pf = P[face]
+    prior = _rig_prior(rig_up, rig_front)
+    axes_c = capture_axes(Pf, P[head] if head.any() else None)
+    if correspondences:
+        s, R, t, cost, report = _correspondence_fit(
+            P, labels, V, surf, axes_c, prior, correspondences, face=face, trim=trim,
+            icp_iter=icp_iter, offset=marker_offset_mm, prior_max_deg=prior_max_deg)
+    else:
+        s, R, t, cost, report = _automatic_fit(
+            Pf, axes_c, surf, scale=scale, trim=trim, icp_iter=icp_iter, n_seeds=n_seeds,
+            n_refine=n_refine, offset=marker_offset_mm, estimate_scale=estimate_scale,
+            prior=prior, prior_max_deg=prior_max_deg, ambiguous_ratio=ambiguous_ratio)
+    return _nearest_vertices(P, labels, head, surf, s, R, t, cost, report, far_mm)
+
+
+def _head_mask(P: np.ndarray, labels: list[str], head_labels: Sequence[str] | None
+               ) -> np.ndarray:
+    """Check the neutral markers; which of them are head markers (the rest, >= 3, face)."""
     if P.ndim != 2 or P.shape[1] != 3 or len(labels) != P.shape[0]:
         raise ValueError(f"neutral_markers must be (m, 3) with m labels, got {P.shape}, "
                          f"{len(labels)} labels")
@@ -495,63 +526,68 @@ def propose_marker_map(
             raise InputError(None, "head_labels", f"unknown markers {unknown}",
                              f"use labels of the capture: {labels}")
         head = np.isin(labels, list(head_labels))
-    face = ~head
-    if face.sum() < 3:
-        raise InputError(None, "markers", f"only {int(face.sum())} face markers",
+    if (~head).sum() < 3:
+        raise InputError(None, "markers", f"only {int((~head).sum())} face markers",
                          "a marker map needs at least 3 face markers")
-    cand = (largest_component(F, V.shape[0]) if candidate_vertices is None
-            else np.unique(np.asarray(candidate_vertices, dtype=np.int64)))
-    if cand.size < 3 or cand.min() < 0 or cand.max() >= V.shape[0]:
-        raise InputError(None, "candidate_vertices",
-                         f"need >= 3 vertex indices in 0..{V.shape[0] - 1}",
-                         "give vertices of the rig's skin")
-    surf = _Surface(V, vertex_normals(V, F), cand)
-    Pf = P[face]
-    report: dict[str, Any] = {}
-    prior = None
-    if rig_up is not None and rig_front is not None:
-        fr, up = np.asarray(rig_front, np.float64), np.asarray(rig_up, np.float64)
-        if fr.shape != (3,) or up.shape != (3,) or not 30 <= _angle_deg(fr, up) <= 150 \
-                or not (np.any(fr) and np.any(up)):
-            raise InputError(None, "rig_up/rig_front", f"{up.tolist()} and {fr.tolist()} are "
-                             "not two non-zero, roughly perpendicular 3-vectors",
-                             "give the rig's up and front axes, e.g. +y and +z")
-        prior = _frame(fr, up)
-    axes_c = capture_axes(Pf, P[head] if head.any() else None)
+    return head
 
-    if correspondences:
-        idx = {lab: i for i, lab in enumerate(labels)}
-        unknown = sorted(set(correspondences) - set(idx))
-        if unknown:
-            raise InputError(None, "correspondences", f"unknown markers {unknown}",
-                             f"use labels of the capture: {labels}")
-        vtx = np.array([int(v) for v in correspondences.values()], dtype=np.int64)
-        if (vtx < 0).any() or (vtx >= V.shape[0]).any():
-            raise InputError(None, "correspondences",
-                             f"vertex indices must be in 0..{V.shape[0] - 1}",
-                             "give 0-based vertex indices of the rig")
-        if len(vtx) < 3:
-            raise InputError(None, "correspondences", f"{len(vtx)} correspondences given",
-                             "name at least 3 (e.g. nose tip, chin, both mouth corners)")
-        src = P[[idx[lab] for lab in correspondences]]
-        dst = V[vtx]
-        R, t, s = (a[0] for a in kabsch(src[None], dst, with_scale=True))
-        s = float(s)
-        s, R, t, cost = _icp(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
-                             anchors=(src, dst), with_scale=True, offset=marker_offset_mm)
-        report.update(method="correspondences", n_correspondences=len(vtx))
-        up_deg, front_deg = _prior_angles(R, axes_c, prior)
-        ok = None if prior is None else _prior_ok(up_deg, front_deg, prior_max_deg)
-        report.update(up_angle_deg=up_deg, front_angle_deg=front_deg, prior_ok=ok,
-                      warnings=[] if ok in (True, None) else [
-                          "the correspondences give an orientation against the up/front "
-                          "prior: " + _violation(up_deg, front_deg)])
-    else:
-        s, R, t, cost, auto = _automatic_fit(
-            Pf, axes_c, surf, scale=scale, trim=trim, icp_iter=icp_iter, n_seeds=n_seeds,
-            n_refine=n_refine, offset=marker_offset_mm, estimate_scale=estimate_scale,
-            prior=prior, prior_max_deg=prior_max_deg, ambiguous_ratio=ambiguous_ratio)
-        report.update(auto)
+
+def _rig_prior(rig_up: Sequence[float] | None, rig_front: Sequence[float] | None
+               ) -> np.ndarray | None:
+    """The rig's up/front frame of the orientation prior (None: no prior)."""
+    if rig_up is None or rig_front is None:
+        return None
+    fr, up = np.asarray(rig_front, np.float64), np.asarray(rig_up, np.float64)
+    if fr.shape != (3,) or up.shape != (3,) or not 30 <= _angle_deg(fr, up) <= 150 \
+            or not (np.any(fr) and np.any(up)):
+        raise InputError(None, "rig_up/rig_front", f"{up.tolist()} and {fr.tolist()} are "
+                         "not two non-zero, roughly perpendicular 3-vectors",
+                         "give the rig's up and front axes, e.g. +y and +z")
+    return _frame(fr, up)
+
+
+def _correspondence_fit(
+    P: np.ndarray, labels: list[str], V: np.ndarray, surf: _Surface,
+    axes_c: tuple[np.ndarray, np.ndarray | None], prior: np.ndarray | None,
+    correspondences: Mapping[str, int], *, face: np.ndarray, trim: float, icp_iter: int,
+    offset: float, prior_max_deg: float,
+) -> tuple[float, np.ndarray, np.ndarray, float, dict[str, Any]]:
+    """Similarity fit from named marker-vertex pairs, refined by ICP keeping them fixed;
+    returns (scale, R, t, cost, report)."""
+    idx = {lab: i for i, lab in enumerate(labels)}
+    unknown = sorted(set(correspondences) - set(idx))
+    if unknown:
+        raise InputError(None, "correspondences", f"unknown markers {unknown}",
+                         f"use labels of the capture: {labels}")
+    vtx = np.array([int(v) for v in correspondences.values()], dtype=np.int64)
+    if (vtx < 0).any() or (vtx >= V.shape[0]).any():
+        raise InputError(None, "correspondences",
+                         f"vertex indices must be in 0..{V.shape[0] - 1}",
+                         "give 0-based vertex indices of the rig")
+    if len(vtx) < 3:
+        raise InputError(None, "correspondences", f"{len(vtx)} correspondences given",
+                         "name at least 3 (e.g. nose tip, chin, both mouth corners)")
+    src = P[[idx[lab] for lab in correspondences]]
+    dst = V[vtx]
+    R, t, s = (a[0] for a in kabsch(src[None], dst, with_scale=True))
+    s, R, t, cost = _icp(P[face], surf, float(s), R, t, n_iter=icp_iter, trim=trim,
+                         anchors=(src, dst), with_scale=True, offset=offset)
+    up_deg, front_deg = _prior_angles(R, axes_c, prior)
+    ok = None if prior is None else _prior_ok(up_deg, front_deg, prior_max_deg)
+    report = dict(method="correspondences", n_correspondences=len(vtx), up_angle_deg=up_deg,
+                  front_angle_deg=front_deg, prior_ok=ok,
+                  warnings=[] if ok in (True, None) else [
+                      "the correspondences give an orientation against the up/front "
+                      "prior: " + _violation(up_deg, front_deg)])
+    return s, R, t, cost, report
+
+
+def _nearest_vertices(
+    P: np.ndarray, labels: list[str], head: np.ndarray, surf: _Surface, s: float,
+    R: np.ndarray, t: np.ndarray, cost: float, report: dict[str, Any], far_mm: float,
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Each aligned marker's nearest candidate vertex (the map rows) and the fit report."""
+    face = ~head
     Q = s * P @ R.T + t
     d, j, signed = surf.match(Q)
     vertex = surf.cand[j]
@@ -565,6 +601,7 @@ def propose_marker_map(
     dup: dict[int, list[str]] = {}
     for lab, v in zip(labels, vertex, strict=True):
         dup.setdefault(int(v), []).append(lab)
+    report = dict(report)
     report.update(
         scale=float(s), rotation=R.tolist(), translation=t.tolist(), cost=float(cost),
         rms_mm=float(np.sqrt(np.mean(df**2))), median_mm=float(np.median(df)),

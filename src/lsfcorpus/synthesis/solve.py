@@ -79,6 +79,13 @@ stopped when the copies agree and W moves by less than ``admm_tol``. The chain r
 across invalid frames (their data term is empty, they are output as NaN) and is cut at
 runs of invalid frames longer than ``temporal_gap_s``.
 
+Where the code lives: this module holds the parameters, the result, the energies in numpy
+(``bounds_energy``, ``frame_objective``, ``roughness_energy``, ``take_objective``) and the
+driver :func:`solve_frames`; the compiled per-frame kernels are in
+:mod:`lsfcorpus.synthesis.kernels`, the ``temporal`` ADMM in
+:mod:`lsfcorpus.synthesis.temporal`, numba's disk-cache handling in
+:mod:`lsfcorpus.synthesis.jit`.
+
 The strengths ``tikhonov``, ``l1`` and ``temporal_s`` are rig- and capture-dependent: the
 workflow chooses them per actor by leave-markers-out cross-validation
 (:mod:`lsfcorpus.synthesis.strengths`). The ``paper`` mode's defaults (s = 0.05,
