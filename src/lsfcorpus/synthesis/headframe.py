@@ -31,12 +31,12 @@ memory of a many-take actor small.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from lsfcorpus.arrays import nanmedian
 from lsfcorpus.errors import InputError
 from lsfcorpus.synthesis.stabilise import choose_rigid_markers, nanpercentiles, rigid_reference
 
@@ -44,6 +44,7 @@ __all__ = [
     "RIGID_SPREAD_MM",
     "HeadFrame",
     "distance_spreads",
+    "explain_rigid_error",
     "head_frame",
     "pool_frames",
     "rigidity_check",
@@ -149,9 +150,7 @@ def distance_spreads(
 def _marker_spread(pair: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """Per marker: median of its pair spreads to the kept markers other than itself."""
     sub = np.where(keep[None, :], pair, np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(sub, axis=1)
+    return nanmedian(sub, axis=1)
 
 
 def rigidity_check(
@@ -367,4 +366,32 @@ def head_frame(
         n_takes=len(takes),
         n_frames=int(pool.shape[0]),
         warnings=tuple(notes),
+    )
+
+
+def explain_rigid_error(
+    exc: InputError,
+    where: str | None,
+    labels: Sequence[str],
+    roles: Sequence[str],
+    takes: Sequence[np.ndarray],
+    marker_map: str,
+) -> InputError:
+    """A 'rigid markers' error with how often each head marker was seen; others unchanged.
+
+    ``takes`` are the positions the rigid set was looked for in, ``marker_map`` the map's
+    path (named in the fix).
+    """
+    if exc.field != "rigid markers":
+        return exc
+    cand = np.flatnonzero(np.asarray(roles) == "head")
+    cand = cand if cand.size >= 3 else np.arange(len(labels))
+    seen = 1.0 - np.concatenate([np.isnan(t[:, cand, 0]) for t in takes]).mean(axis=0)
+    shown = ", ".join(f"{labels[i]} {f:.0%}" for i, f in zip(cand, seen, strict=True))
+    return InputError(
+        where,
+        exc.field,
+        f"{exc.problem} (seen in this fraction of frames: {shown})",
+        f"{exc.fix}; if they were not captured, remove them from {marker_map} "
+        "(the least-moving markers then stabilise the takes)",
     )

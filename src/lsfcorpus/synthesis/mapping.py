@@ -53,7 +53,7 @@ from lsfcorpus.errors import InputError
 from lsfcorpus.io.markers import Markers
 from lsfcorpus.synthesis.headframe import RIGID_SPREAD_MM, rigidity_check
 from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
-from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, stabilise
+from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, kabsch, stabilise
 
 __all__ = [
     "ALIGNMENT_ROW",
@@ -65,58 +65,11 @@ __all__ = [
     "largest_component",
     "map_take",
     "propose_marker_map",
-    "umeyama",
     "vertex_normals",
 ]
 
 #: Labels matching this are head (rigid) markers unless ``head_labels`` is given.
 HEAD_PATTERN = re.compile(r"root|(?<!fore)head", re.IGNORECASE)
-
-
-def umeyama(
-    src: np.ndarray, dst: np.ndarray, *, with_scale: bool = True,
-    weights: np.ndarray | None = None,
-) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity ``dst ≈ scale · R @ src + t`` (Umeyama 1991), no reflection.
-
-    Parameters
-    ----------
-    src, dst : ndarray, shape (k, 3)
-        Corresponding points (k >= 3, not collinear).
-    with_scale : bool
-        Estimate the scale (else 1).
-    weights : ndarray, shape (k,), optional
-        Non-negative pair weights.
-
-    Returns
-    -------
-    scale : float
-    R : ndarray, shape (3, 3)
-    t : ndarray, shape (3,)
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> p = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
-    >>> s, R, t = umeyama(p, 2 * p + 1)
-    >>> round(s, 6), bool(np.allclose(R, np.eye(3))), t.round(6).tolist()
-    (2.0, True, [1.0, 1.0, 1.0])
-    """
-    a = np.asarray(src, dtype=np.float64)
-    b = np.asarray(dst, dtype=np.float64)
-    w = np.ones(len(a)) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / w.sum()
-    ma, mb = w @ a, w @ b
-    ac, bc = a - ma, b - mb
-    cov = (bc * w[:, None]).T @ ac
-    U, S, Vt = np.linalg.svd(cov)
-    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    Dm = np.diag([1.0, 1.0, d])
-    R = U @ Dm @ Vt
-    var = float(w @ np.sum(ac**2, axis=1))
-    scale = float(np.trace(np.diag(S) @ Dm) / var) if with_scale and var > 0 else 1.0
-    t = mb - scale * R @ ma
-    return scale, R, t
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -291,7 +244,8 @@ def _icp(
             if anchors is not None:
                 src = np.vstack([src, anchors[0]])
                 dst = np.vstack([dst, anchors[1]])
-            s_new, R_new, t_new = umeyama(src, dst, with_scale=True)
+            R_new, t_new, s_new = (a[0] for a in kabsch(src[None], dst, with_scale=True))
+            s_new = float(s_new)
         else:
             qk, nk = q[keep], surf.normals[j[keep]]
             r = np.sum((qk - surf.points[j[keep]]) * nk, axis=1) - offset
@@ -340,7 +294,11 @@ def _automatic_fit(
     estimate_scale: bool, prior: np.ndarray | None, prior_max_deg: float,
     ambiguous_ratio: float,
 ) -> tuple[float, np.ndarray, np.ndarray, float, dict[str, Any]]:
-    """Coarse search from seeds, ICP refinement and the up/front prior (module docstring)."""
+    """Coarse search from seeds, ICP refinement and the up/front prior (module docstring).
+
+    Kept in one piece: its steps share the candidate list through two small closures
+    (coarse fits, refinement), and the report it returns is built along the way.
+    """
     cp, ap = _principal_axes(Pf)
     seeds = _farthest(surf.points, n_seeds)
 
@@ -526,6 +484,33 @@ def propose_marker_map(
     labels = [str(x) for x in labels]
     V = np.asarray(rig_neutral, dtype=np.float64)
     F = np.asarray(rig_faces, dtype=np.int64)
+    head = _head_mask(P, labels, head_labels)
+    face = ~head
+    cand = (largest_component(F, V.shape[0]) if candidate_vertices is None
+            else np.unique(np.asarray(candidate_vertices, dtype=np.int64)))
+    if cand.size < 3 or cand.min() < 0 or cand.max() >= V.shape[0]:
+        raise InputError(None, "candidate_vertices",
+                         f"need >= 3 vertex indices in 0..{V.shape[0] - 1}",
+                         "give vertices of the rig's skin")
+    surf = _Surface(V, vertex_normals(V, F), cand)
+    Pf = P[face]
+    prior = _rig_prior(rig_up, rig_front)
+    axes_c = capture_axes(Pf, P[head] if head.any() else None)
+    if correspondences:
+        s, R, t, cost, report = _correspondence_fit(
+            P, labels, V, surf, axes_c, prior, correspondences, face=face, trim=trim,
+            icp_iter=icp_iter, offset=marker_offset_mm, prior_max_deg=prior_max_deg)
+    else:
+        s, R, t, cost, report = _automatic_fit(
+            Pf, axes_c, surf, scale=scale, trim=trim, icp_iter=icp_iter, n_seeds=n_seeds,
+            n_refine=n_refine, offset=marker_offset_mm, estimate_scale=estimate_scale,
+            prior=prior, prior_max_deg=prior_max_deg, ambiguous_ratio=ambiguous_ratio)
+    return _nearest_vertices(P, labels, head, surf, s, R, t, cost, report, far_mm)
+
+
+def _head_mask(P: np.ndarray, labels: list[str], head_labels: Sequence[str] | None
+               ) -> np.ndarray:
+    """Check the neutral markers; which of them are head markers (the rest, >= 3, face)."""
     if P.ndim != 2 or P.shape[1] != 3 or len(labels) != P.shape[0]:
         raise ValueError(f"neutral_markers must be (m, 3) with m labels, got {P.shape}, "
                          f"{len(labels)} labels")
@@ -541,62 +526,68 @@ def propose_marker_map(
             raise InputError(None, "head_labels", f"unknown markers {unknown}",
                              f"use labels of the capture: {labels}")
         head = np.isin(labels, list(head_labels))
-    face = ~head
-    if face.sum() < 3:
-        raise InputError(None, "markers", f"only {int(face.sum())} face markers",
+    if (~head).sum() < 3:
+        raise InputError(None, "markers", f"only {int((~head).sum())} face markers",
                          "a marker map needs at least 3 face markers")
-    cand = (largest_component(F, V.shape[0]) if candidate_vertices is None
-            else np.unique(np.asarray(candidate_vertices, dtype=np.int64)))
-    if cand.size < 3 or cand.min() < 0 or cand.max() >= V.shape[0]:
-        raise InputError(None, "candidate_vertices",
-                         f"need >= 3 vertex indices in 0..{V.shape[0] - 1}",
-                         "give vertices of the rig's skin")
-    surf = _Surface(V, vertex_normals(V, F), cand)
-    Pf = P[face]
-    report: dict[str, Any] = {}
-    prior = None
-    if rig_up is not None and rig_front is not None:
-        fr, up = np.asarray(rig_front, np.float64), np.asarray(rig_up, np.float64)
-        if fr.shape != (3,) or up.shape != (3,) or not 30 <= _angle_deg(fr, up) <= 150 \
-                or not (np.any(fr) and np.any(up)):
-            raise InputError(None, "rig_up/rig_front", f"{up.tolist()} and {fr.tolist()} are "
-                             "not two non-zero, roughly perpendicular 3-vectors",
-                             "give the rig's up and front axes, e.g. +y and +z")
-        prior = _frame(fr, up)
-    axes_c = capture_axes(Pf, P[head] if head.any() else None)
+    return head
 
-    if correspondences:
-        idx = {lab: i for i, lab in enumerate(labels)}
-        unknown = sorted(set(correspondences) - set(idx))
-        if unknown:
-            raise InputError(None, "correspondences", f"unknown markers {unknown}",
-                             f"use labels of the capture: {labels}")
-        vtx = np.array([int(v) for v in correspondences.values()], dtype=np.int64)
-        if (vtx < 0).any() or (vtx >= V.shape[0]).any():
-            raise InputError(None, "correspondences",
-                             f"vertex indices must be in 0..{V.shape[0] - 1}",
-                             "give 0-based vertex indices of the rig")
-        if len(vtx) < 3:
-            raise InputError(None, "correspondences", f"{len(vtx)} correspondences given",
-                             "name at least 3 (e.g. nose tip, chin, both mouth corners)")
-        src = P[[idx[lab] for lab in correspondences]]
-        dst = V[vtx]
-        s, R, t = umeyama(src, dst, with_scale=True)
-        s, R, t, cost = _icp(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
-                             anchors=(src, dst), with_scale=True, offset=marker_offset_mm)
-        report.update(method="correspondences", n_correspondences=len(vtx))
-        up_deg, front_deg = _prior_angles(R, axes_c, prior)
-        ok = None if prior is None else _prior_ok(up_deg, front_deg, prior_max_deg)
-        report.update(up_angle_deg=up_deg, front_angle_deg=front_deg, prior_ok=ok,
-                      warnings=[] if ok in (True, None) else [
-                          "the correspondences give an orientation against the up/front "
-                          "prior: " + _violation(up_deg, front_deg)])
-    else:
-        s, R, t, cost, auto = _automatic_fit(
-            Pf, axes_c, surf, scale=scale, trim=trim, icp_iter=icp_iter, n_seeds=n_seeds,
-            n_refine=n_refine, offset=marker_offset_mm, estimate_scale=estimate_scale,
-            prior=prior, prior_max_deg=prior_max_deg, ambiguous_ratio=ambiguous_ratio)
-        report.update(auto)
+
+def _rig_prior(rig_up: Sequence[float] | None, rig_front: Sequence[float] | None
+               ) -> np.ndarray | None:
+    """The rig's up/front frame of the orientation prior (None: no prior)."""
+    if rig_up is None or rig_front is None:
+        return None
+    fr, up = np.asarray(rig_front, np.float64), np.asarray(rig_up, np.float64)
+    if fr.shape != (3,) or up.shape != (3,) or not 30 <= _angle_deg(fr, up) <= 150 \
+            or not (np.any(fr) and np.any(up)):
+        raise InputError(None, "rig_up/rig_front", f"{up.tolist()} and {fr.tolist()} are "
+                         "not two non-zero, roughly perpendicular 3-vectors",
+                         "give the rig's up and front axes, e.g. +y and +z")
+    return _frame(fr, up)
+
+
+def _correspondence_fit(
+    P: np.ndarray, labels: list[str], V: np.ndarray, surf: _Surface,
+    axes_c: tuple[np.ndarray, np.ndarray | None], prior: np.ndarray | None,
+    correspondences: Mapping[str, int], *, face: np.ndarray, trim: float, icp_iter: int,
+    offset: float, prior_max_deg: float,
+) -> tuple[float, np.ndarray, np.ndarray, float, dict[str, Any]]:
+    """Similarity fit from named marker-vertex pairs, refined by ICP keeping them fixed;
+    returns (scale, R, t, cost, report)."""
+    idx = {lab: i for i, lab in enumerate(labels)}
+    unknown = sorted(set(correspondences) - set(idx))
+    if unknown:
+        raise InputError(None, "correspondences", f"unknown markers {unknown}",
+                         f"use labels of the capture: {labels}")
+    vtx = np.array([int(v) for v in correspondences.values()], dtype=np.int64)
+    if (vtx < 0).any() or (vtx >= V.shape[0]).any():
+        raise InputError(None, "correspondences",
+                         f"vertex indices must be in 0..{V.shape[0] - 1}",
+                         "give 0-based vertex indices of the rig")
+    if len(vtx) < 3:
+        raise InputError(None, "correspondences", f"{len(vtx)} correspondences given",
+                         "name at least 3 (e.g. nose tip, chin, both mouth corners)")
+    src = P[[idx[lab] for lab in correspondences]]
+    dst = V[vtx]
+    R, t, s = (a[0] for a in kabsch(src[None], dst, with_scale=True))
+    s, R, t, cost = _icp(P[face], surf, float(s), R, t, n_iter=icp_iter, trim=trim,
+                         anchors=(src, dst), with_scale=True, offset=offset)
+    up_deg, front_deg = _prior_angles(R, axes_c, prior)
+    ok = None if prior is None else _prior_ok(up_deg, front_deg, prior_max_deg)
+    report = dict(method="correspondences", n_correspondences=len(vtx), up_angle_deg=up_deg,
+                  front_angle_deg=front_deg, prior_ok=ok,
+                  warnings=[] if ok in (True, None) else [
+                      "the correspondences give an orientation against the up/front "
+                      "prior: " + _violation(up_deg, front_deg)])
+    return s, R, t, cost, report
+
+
+def _nearest_vertices(
+    P: np.ndarray, labels: list[str], head: np.ndarray, surf: _Surface, s: float,
+    R: np.ndarray, t: np.ndarray, cost: float, report: dict[str, Any], far_mm: float,
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Each aligned marker's nearest candidate vertex (the map rows) and the fit report."""
+    face = ~head
     Q = s * P @ R.T + t
     d, j, signed = surf.match(Q)
     vertex = surf.cand[j]
@@ -610,6 +601,7 @@ def propose_marker_map(
     dup: dict[int, list[str]] = {}
     for lab, v in zip(labels, vertex, strict=True):
         dup.setdefault(int(v), []).append(lab)
+    report = dict(report)
     report.update(
         scale=float(s), rotation=R.tolist(), translation=t.tolist(), cost=float(cost),
         rms_mm=float(np.sqrt(np.mean(df**2))), median_mm=float(np.median(df)),

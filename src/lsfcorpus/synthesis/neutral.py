@@ -31,17 +31,18 @@ Positions must be stabilised (same head-fixed frame in every take: see
 from __future__ import annotations
 
 import re
-import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from lsfcorpus.arrays import nanmedian
 from lsfcorpus.errors import InputError
 
 __all__ = [
     "NeutralReference",
     "NeutralTake",
+    "actor_neutral",
     "is_neutral_take",
     "neutral_reference",
     "quietest_frames",
@@ -107,12 +108,6 @@ def is_neutral_take(name: str, take_type: str) -> bool:
     (True, False)
     """
     return take_type.strip().lower() == "neutral" or bool(_NEUTRAL_NAME.search(name))
-
-
-def _nanmedian(x: np.ndarray, axis: int) -> np.ndarray:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(x, axis=axis)
 
 
 def _speed(pos: np.ndarray) -> np.ndarray:
@@ -182,7 +177,7 @@ def quietest_frames(
     owner = np.concatenate([np.full(int(m.sum()), i) for i, m in enumerate(still)])
     index = np.concatenate([np.nonzero(m)[0] for m in still])
     keep = np.ones(pooled.shape[0], dtype=bool)
-    pose = _nanmedian(pooled, axis=0)
+    pose = nanmedian(pooled, axis=0)
     n_total = sum(pos.shape[0] for pos in positions)
     n_keep = min(pooled.shape[0], max(1, int(np.ceil(quiet_fraction * n_total))))
     for _ in range(max(1, n_iter)):
@@ -190,7 +185,7 @@ def quietest_frames(
         dist = np.where(np.isnan(dist), np.inf, dist)
         keep = np.zeros(pooled.shape[0], dtype=bool)
         keep[np.argsort(dist, kind="stable")[:n_keep]] = True
-        pose = _nanmedian(pooled[keep], axis=0)
+        pose = nanmedian(pooled[keep], axis=0)
     out = [np.zeros(pos.shape[0], dtype=bool) for pos in positions]
     for i in np.unique(owner[keep]):
         out[int(i)][index[keep & (owner == i)]] = True
@@ -280,8 +275,36 @@ def neutral_reference(
                                  "a neutral candidate",
                                  "fill marker gaps first, or lower min_visible")
     frames = np.concatenate([pos[i][mk] for i, mk in masks.items()])
-    pose = _nanmedian(frames, axis=0)
+    pose = nanmedian(frames, axis=0)
     missing = np.nonzero(np.isnan(pose).any(axis=1))[0].astype(np.int64)
     sources = tuple((takes[i].name, int(mk.sum())) for i, mk in masks.items())
     return NeutralReference(pose=pose, method=method, n_frames=int(frames.shape[0]),
                             sources=sources, missing=missing)
+
+
+def actor_neutral(
+    takes: Sequence[NeutralTake],
+    labels: Sequence[str],
+    *,
+    neutral_take: str | None = None,
+    quiet_fraction: float = 0.1,
+    where: str | None = None,
+    fix: str = "check these markers in the captures, or remove them from the marker map",
+) -> NeutralReference:
+    """The neutral stage: :func:`neutral_reference` over an actor's takes, every marker placed.
+
+    A take named ``neutral_take`` counts as the neutral take whatever its type. Raises
+    InputError (file ``where``, with ``fix``) naming the ``labels`` of markers missing in
+    every neutral frame.
+    """
+    takes = [replace(t, take_type="neutral") if neutral_take is not None
+             and t.name == neutral_take else t for t in takes]
+    ref = neutral_reference(takes, neutral_take=neutral_take, quiet_fraction=quiet_fraction)
+    if len(ref.missing):
+        raise InputError(
+            where,
+            "neutral pose",
+            f"markers {[labels[i] for i in ref.missing]} are missing in every neutral frame",
+            fix,
+        )
+    return ref

@@ -79,6 +79,13 @@ stopped when the copies agree and W moves by less than ``admm_tol``. The chain r
 across invalid frames (their data term is empty, they are output as NaN) and is cut at
 runs of invalid frames longer than ``temporal_gap_s``.
 
+Where the code lives: this module holds the parameters, the result, the energies in numpy
+(``bounds_energy``, ``frame_objective``, ``roughness_energy``, ``take_objective``) and the
+driver :func:`solve_frames`; the compiled per-frame kernels are in
+:mod:`lsfcorpus.synthesis.kernels`, the ``temporal`` ADMM in
+:mod:`lsfcorpus.synthesis.temporal`, numba's disk-cache handling in
+:mod:`lsfcorpus.synthesis.jit`.
+
 The strengths ``tikhonov``, ``l1`` and ``temporal_s`` are rig- and capture-dependent: the
 workflow chooses them per actor by leave-markers-out cross-validation
 (:mod:`lsfcorpus.synthesis.strengths`). The ``paper`` mode's defaults (s = 0.05,
@@ -98,18 +105,16 @@ without tuning to it.
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from lsfcorpus.errors import InputError
+from lsfcorpus.synthesis.jit import ensure_disk_cache
+from lsfcorpus.synthesis.kernels import _solve_box, _solve_none, _solve_smooth
+from lsfcorpus.synthesis.temporal import _temporal, temporal_chains
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -124,6 +129,9 @@ __all__ = [
     "roughness_energy",
     "roughness_weight",
     "solve_frames",
+    "solve_metadata",
+    "solve_result_from_table",
+    "solve_table",
     "take_objective",
     "temporal_chains",
 ]
@@ -131,11 +139,6 @@ __all__ = [
 MODES = ("sparse", "temporal", "paper", "bounds", "thinshell", "box", "none")
 #: Modes with hard bounds, an ℓ1 and a Tikhonov term (solved by the active-set kernel).
 SPARSE_MODES = ("sparse", "temporal")
-_ADMM_RELAX = 1.6  # over-relaxation of the temporal ADMM (1.5–1.8 is the usual range)
-
-_FM = {"nsz", "arcp", "contract", "reassoc"}  # fastmath without nnan/ninf: NaN checks stay
-_EXP_CAP = 100.0  # exponent cap in E_bounds: never reached near any optimum (see _energy)
-_CHORD = 0.05  # reuse the Hessian factor after steps below _CHORD * s (E'' changes < ~5 %)
 
 
 @dataclass(frozen=True)
@@ -318,6 +321,36 @@ def solve_table(result: SolveResult, shape_names, time_s: np.ndarray) -> pd.Data
     return pd.DataFrame(cols)
 
 
+def solve_result_from_table(table: pd.DataFrame, shape_names, iterations_mean: float = 0.0
+                            ) -> SolveResult:
+    """A solve table (:func:`solve_table`) back as a SolveResult; the per-frame iterations
+    are the table's recorded mean (rounded) on valid frames, every valid frame converged."""
+    X = table[[f"bs_{n}" for n in shape_names]].to_numpy(dtype=np.float64)
+    valid = table["valid"].to_numpy(bool)
+    iters = np.where(valid, round(float(iterations_mean)), 0).astype(np.int64)
+    return SolveResult(X, table["marker_rmse_mm"].to_numpy(float),
+                       table["n_visible"].to_numpy(np.int64), valid, iters, valid.copy())
+
+
+def solve_metadata(result: SolveResult, params: SolveParams, shape_names, *, rate: float,
+                   source: str | None, n_markers: int, strengths: dict) -> dict:
+    """The metadata of a solve table: stage, rate, source, shapes, the parameters solved
+    with, the strengths record and how well the frames converged."""
+    ok = result.valid.any()
+    return {
+        "stage": "solve",
+        "rate": rate,
+        "source": source,
+        "shapes": list(shape_names),
+        "units": "mm",
+        "params": {k: getattr(params, k) for k in params.__dataclass_fields__},
+        "n_markers": n_markers,
+        "strengths": strengths,
+        "converged_fraction": float(result.converged[result.valid].mean()) if ok else 0.0,
+        "iterations_mean": float(result.iterations[result.valid].mean()) if ok else 0.0,
+    }
+
+
 def bounds_energy(X: np.ndarray, l_inf: float, l_sup: float, s: float) -> np.ndarray:
     """``E_bounds`` of eq. 4, summed over the last axis.
 
@@ -471,584 +504,6 @@ def take_objective(
     return total, grad
 
 
-# --------------------------------------------------------------------------- kernels
-
-
-@nb.njit(cache=True, fastmath=_FM)
-def _chol(H: np.ndarray, n: int) -> bool:  # pragma: no cover - compiled
-    """In-place lower Cholesky of H[:n, :n] (row-major, lower triangle read and written).
-
-    Left-looking; four rows share each pass over row j (register blocking: at b ≈ 50 the
-    loop overheads, not the flops, dominate). False if H is not positive definite.
-    """
-    for j in range(n):
-        rj = H[j]
-        s = rj[j]
-        for k in range(j):
-            s -= rj[k] * rj[k]
-        if not s > 0.0:
-            return False
-        d = np.sqrt(s)
-        rj[j] = d
-        inv = 1.0 / d
-        i = j + 1
-        while i + 4 <= n:
-            r0 = H[i]
-            r1 = H[i + 1]
-            r2 = H[i + 2]
-            r3 = H[i + 3]
-            t0 = r0[j]
-            t1 = r1[j]
-            t2 = r2[j]
-            t3 = r3[j]
-            for k in range(j):
-                v = rj[k]
-                t0 -= r0[k] * v
-                t1 -= r1[k] * v
-                t2 -= r2[k] * v
-                t3 -= r3[k] * v
-            r0[j] = t0 * inv
-            r1[j] = t1 * inv
-            r2[j] = t2 * inv
-            r3[j] = t3 * inv
-            i += 4
-        while i < n:
-            ri = H[i]
-            t = ri[j]
-            for k in range(j):
-                t -= ri[k] * rj[k]
-            ri[j] = t * inv
-            i += 1
-    return True
-
-
-@nb.njit(cache=True, fastmath=_FM)
-def _chol_solve(L: np.ndarray, n: int, r: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
-    """Solve (L Lᵀ) out = r using the factor in L[:n, :n]."""
-    for i in range(n):
-        t = r[i]
-        for k in range(i):
-            t -= L[i, k] * out[k]
-        out[i] = t / L[i, i]
-    for i in range(n - 1, -1, -1):
-        out[i] = out[i] / L[i, i]
-        xi = out[i]
-        for k in range(i):
-            out[k] -= L[i, k] * xi
-
-
-@nb.njit(cache=True, fastmath=_FM)
-def _normal_eq(i, Cm, vis, D, QD, P, kappa, Q, c):  # pragma: no cover
-    """Q = D_visᵀD_vis/(n_c κ) + P and c = D_visᵀ Dm_vis/(n_c κ) for frame i; returns n_c.
-
-    ``Cm[i]`` is ``D_visᵀ Dm_vis`` (computed for all frames at once by BLAS). D_visᵀD_vis
-    is the full-visibility ``QD`` downdated by the missing rows (or built from the
-    visible rows when most are missing); only the lower triangle is computed.
-    """
-    m = vis.shape[1]
-    b = D.shape[1]
-    n_vis = 0
-    for k in range(m):
-        if vis[i, k]:
-            n_vis += 1
-    if 2 * n_vis >= m:  # downdate the full-visibility normal matrix
-        for p in range(b):
-            for q in range(p + 1):
-                Q[p, q] = QD[p, q]
-        for k in range(m):
-            if not vis[i, k]:
-                for r in range(3 * k, 3 * k + 3):
-                    for p in range(b):
-                        drp = D[r, p]
-                        for q in range(p + 1):
-                            Q[p, q] -= drp * D[r, q]
-    else:  # build from the visible rows
-        for p in range(b):
-            for q in range(p + 1):
-                Q[p, q] = 0.0
-        for k in range(m):
-            if vis[i, k]:
-                for r in range(3 * k, 3 * k + 3):
-                    for p in range(b):
-                        drp = D[r, p]
-                        for q in range(p + 1):
-                            Q[p, q] += drp * D[r, q]
-    n_c = 3 * n_vis
-    w = 1.0 / (n_c * kappa)
-    for p in range(b):
-        c[p] = Cm[i, p] * w
-        for q in range(p + 1):
-            v = Q[p, q] * w + P[p, q]
-            Q[p, q] = v
-            Q[q, p] = v
-    return n_c
-
-
-@nb.njit(cache=True, fastmath=_FM)
-def _energy(x, Q, c, Qx, E1, E2, alpha_b, lo, hi, s):  # pragma: no cover
-    """J = xᵀQx − 2cᵀx + α_b Σ (E1 + E2); fills Qx and the exponentials E1, E2 at x.
-
-    The exponents are capped at _EXP_CAP: that only lowers J where it is astronomically
-    larger than at the start of the frame, so no such point is ever accepted.
-    """
-    b = x.shape[0]
-    val = 0.0
-    for p in range(b):
-        t = 0.0
-        for q in range(b):
-            t += Q[p, q] * x[q]
-        Qx[p] = t
-        val += x[p] * (t - 2.0 * c[p])
-    if alpha_b > 0.0:
-        inv_s = 1.0 / s
-        e = 0.0
-        for p in range(b):
-            e1 = np.exp(min((lo - x[p]) * inv_s, _EXP_CAP))
-            e2 = np.exp(min((x[p] - hi) * inv_s, _EXP_CAP))
-            E1[p] = e1
-            E2[p] = e2
-            e += e1 + e2
-        val += alpha_b * e
-    return val
-
-
-@nb.njit(cache=True, fastmath=_FM)
-def _residual(i, Dm, vis, D, x):  # pragma: no cover
-    """RMS over visible markers of the 3-D residual, mm."""
-    m = vis.shape[1]
-    b = D.shape[1]
-    acc = 0.0
-    n = 0
-    for k in range(m):
-        if vis[i, k]:
-            n += 1
-            for r in range(3 * k, 3 * k + 3):
-                t = -Dm[i, r]
-                for p in range(b):
-                    t += D[r, p] * x[p]
-                acc += t * t
-    return np.sqrt(acc / n)
-
-
-@nb.njit(cache=True, fastmath=_FM)
-def _start_ls(Q, c, H, x, b, lo, hi, clip):  # pragma: no cover
-    """x = Q⁻¹c (the unconstrained quadratic minimiser), clipped into [lo, hi] if asked."""
-    for p in range(b):
-        for q in range(p + 1):
-            H[p, q] = Q[p, q]
-    if _chol(H, b):
-        _chol_solve(H, b, c, x)
-    else:
-        for p in range(b):
-            x[p] = 0.5 * (lo + hi)
-    if clip:
-        for p in range(b):
-            x[p] = min(max(x[p], lo), hi)
-
-
-@nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _solve_smooth(Dm, Cm, vis, valid, D, QD, P, kappa, alpha_b, lo, hi, s, max_iter, tol,
-                  n_chunks, warm, X, resid, iters, conv):  # pragma: no cover
-    f = Dm.shape[0]
-    b = D.shape[1]
-    for ch in nb.prange(n_chunks):
-        Q = np.empty((b, b))
-        H = np.empty((b, b))
-        c = np.empty(b)
-        x = np.empty(b)
-        xt = np.empty(b)
-        g = np.empty(b)
-        d = np.empty(b)
-        Qx = np.empty(b)
-        E1 = np.empty(b)
-        E2 = np.empty(b)
-        Qxt = np.empty(b)
-        E1t = np.empty(b)
-        E2t = np.empty(b)
-        prev = np.empty(b)
-        have_prev = False
-        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
-            if not valid[i]:
-                for p in range(b):
-                    X[i, p] = np.nan
-                resid[i] = np.nan
-                iters[i] = 0
-                conv[i] = False
-                continue
-            _normal_eq(i, Cm, vis, D, QD, P, kappa, Q, c)
-            # Start at the previous frame's solution (consecutive frames of a take are
-            # alike, and any frame's solution beats the clipped least-squares guess when
-            # the basis is ill-conditioned), else at the clipped unconstrained minimiser.
-            if warm and have_prev and alpha_b > 0.0:
-                for p in range(b):
-                    x[p] = prev[p]
-            else:
-                _start_ls(Q, c, H, x, b, lo, hi, alpha_b > 0.0)
-            f0 = _energy(x, Q, c, Qx, E1, E2, alpha_b, lo, hi, s)
-            done = False
-            it = 0
-            inv_s = 1.0 / s
-            last = np.inf  # largest coefficient change of the previous step
-            while it < max_iter:
-                it += 1
-                for p in range(b):
-                    g[p] = 2.0 * (Qx[p] - c[p])
-                if alpha_b > 0.0:
-                    for p in range(b):
-                        g[p] += alpha_b * (E2[p] - E1[p]) * inv_s
-                # Near the optimum the Hessian hardly changes (E'' moves by a factor
-                # exp(|Δx|/s)): reuse its factor when the last step was below _CHORD·s.
-                if last > _CHORD * s:
-                    for p in range(b):
-                        for q in range(p + 1):
-                            H[p, q] = 2.0 * Q[p, q]
-                    if alpha_b > 0.0:
-                        for p in range(b):
-                            H[p, p] += alpha_b * (E1[p] + E2[p]) * inv_s * inv_s
-                    if not _chol(H, b):
-                        break
-                _chol_solve(H, b, g, d)
-                step = 0.0
-                dec = 0.0
-                for p in range(b):
-                    d[p] = -d[p]
-                    step = max(step, abs(d[p]))
-                    dec += g[p] * d[p]
-                if step <= tol or alpha_b == 0.0:
-                    # Quadratic regime (or a quadratic objective): take the full step.
-                    for p in range(b):
-                        x[p] += d[p]
-                    done = True
-                    break
-                t = 1.0
-                ft = f0
-                for _ in range(60):
-                    for p in range(b):
-                        xt[p] = x[p] + t * d[p]
-                    ft = _energy(xt, Q, c, Qxt, E1t, E2t, alpha_b, lo, hi, s)
-                    if ft <= f0 + 1e-4 * t * dec:
-                        break
-                    t *= 0.5
-                for p in range(b):
-                    x[p] = xt[p]
-                    Qx[p] = Qxt[p]
-                    E1[p] = E1t[p]
-                    E2[p] = E2t[p]
-                f0 = ft
-                # A damped step means the model is off: refactor next time.
-                last = t * step if t == 1.0 else np.inf
-                if t * step <= tol:
-                    done = t >= 0.25  # not converged if the line search collapsed
-                    break
-            for p in range(b):
-                X[i, p] = x[p]
-                prev[p] = x[p]
-            have_prev = done
-            resid[i] = _residual(i, Dm, vis, D, x)
-            iters[i] = it
-            conv[i] = done
-
-
-@nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, shift, max_iter, n_chunks, warm, X,
-               resid, iters, conv):  # pragma: no cover
-    """Primal active-set method for min xᵀQx − 2(c − shift)ᵀx, lo <= x <= hi (Q positive
-    definite); ``shift = l1 / 2`` carries the ℓ1 term of ``sparse`` (linear under x >= 0)."""
-    f = Dm.shape[0]
-    b = D.shape[1]
-    for ch in nb.prange(n_chunks):
-        Q = np.empty((b, b))
-        H = np.empty((b, b))
-        c = np.empty(b)
-        x = np.empty(b)
-        r = np.empty(b)
-        y = np.empty(b)
-        state = np.empty(b, dtype=np.int8)  # 0 free, -1 at lo, +1 at hi
-        free = np.empty(b, dtype=np.int64)
-        prev = np.empty(b)
-        have_prev = False
-        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
-            if not valid[i]:
-                for p in range(b):
-                    X[i, p] = np.nan
-                resid[i] = np.nan
-                iters[i] = 0
-                conv[i] = False
-                continue
-            _normal_eq(i, Cm, vis, D, QD, P, kappa, Q, c)
-            for p in range(b):
-                c[p] -= shift
-            _start_ls(Q, c, H, x, b, lo, hi, True)
-            if warm and have_prev:
-                # The previous frame's solution, if it is the lower (feasible) start.
-                if _energy(prev, Q, c, y, r, r, 0.0, lo, hi, 1.0) < _energy(
-                        x, Q, c, y, r, r, 0.0, lo, hi, 1.0):
-                    for p in range(b):
-                        x[p] = prev[p]
-            cmax = 0.0
-            for p in range(b):
-                cmax = max(cmax, abs(c[p]))
-                if x[p] <= lo:
-                    x[p] = lo
-                    state[p] = -1
-                elif x[p] >= hi:
-                    x[p] = hi
-                    state[p] = 1
-                else:
-                    state[p] = 0
-            eps = 1e-13 * (1.0 + cmax)
-            done = False
-            it = 0
-            while it < max_iter:
-                it += 1
-                nf = 0
-                for p in range(b):
-                    if state[p] == 0:
-                        free[nf] = p
-                        nf += 1
-                if nf > 0:
-                    for a in range(nf):
-                        pa = free[a]
-                        t = c[pa]
-                        for q in range(b):
-                            if state[q] != 0:
-                                t -= Q[pa, q] * x[q]
-                        r[a] = t
-                        for a2 in range(nf):
-                            H[a, a2] = Q[pa, free[a2]]
-                    if not _chol(H, nf):
-                        break
-                    _chol_solve(H, nf, r, y)
-                    # Step towards the subproblem minimiser, stopping at the first bound.
-                    alpha = 1.0
-                    block = -1
-                    side = 0
-                    for a in range(nf):
-                        pa = free[a]
-                        dx = y[a] - x[pa]
-                        if y[a] < lo and dx < 0.0:
-                            ta = (lo - x[pa]) / dx
-                            if ta < alpha:
-                                alpha, block, side = ta, pa, -1
-                        elif y[a] > hi and dx > 0.0:
-                            ta = (hi - x[pa]) / dx
-                            if ta < alpha:
-                                alpha, block, side = ta, pa, 1
-                    for a in range(nf):
-                        pa = free[a]
-                        x[pa] = x[pa] + alpha * (y[a] - x[pa])
-                    if block >= 0:
-                        x[block] = lo if side < 0 else hi
-                        state[block] = side
-                        continue
-                # Subproblem optimal: check the multipliers of the bound coefficients.
-                worst = -1
-                worst_v = eps
-                for p in range(b):
-                    if state[p] != 0:
-                        gp = 0.0
-                        for q in range(b):
-                            gp += Q[p, q] * x[q]
-                        gp -= c[p]  # half the gradient
-                        v = -gp if state[p] < 0 else gp
-                        if v > worst_v:
-                            worst_v, worst = v, p
-                if worst < 0:
-                    done = True
-                    break
-                state[worst] = 0
-            for p in range(b):
-                X[i, p] = x[p]
-                prev[p] = x[p]
-            have_prev = done
-            resid[i] = _residual(i, Dm, vis, D, x)
-            iters[i] = it
-            conv[i] = done
-
-
-@nb.njit(cache=True)
-def _d2_bands(j, n):  # pragma: no cover
-    """Row j of D2ᵀD2 for a chain of n frames: (A[j, j], A[j, j−1], A[j, j−2]); D2's row k
-    puts (1, −2, 1) at frames k, k+1, k+2 (k = 0 … n−3)."""
-    d0 = 0.0
-    if j <= n - 3:
-        d0 += 1.0
-    if 1 <= j <= n - 2:
-        d0 += 4.0
-    if 2 <= j <= n - 1:
-        d0 += 1.0
-    d1 = 0.0
-    if 1 <= j <= n - 2:
-        d1 -= 2.0  # row k = j − 1: frames j − 1 (1) and j (−2)
-    if 2 <= j <= n - 1:
-        d1 -= 2.0  # row k = j − 2: frames j − 1 (−2) and j (1)
-    d2 = 1.0 if 2 <= j <= n - 1 else 0.0
-    return d0, d1, d2
-
-
-@nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _band_factor(starts, ends, diag, wr, L0, L1, L2):  # pragma: no cover
-    """Banded Cholesky, per chain [start, end) and per column p, of
-    ``diag(diag[:, p]) + 2·wr·D2ᵀD2``: bands L0 (diagonal), L1 (L[i, i−1]), L2 (L[i, i−2])."""
-    b = diag.shape[1]
-    for p in nb.prange(b):
-        for s_ in range(starts.shape[0]):
-            a, e = starts[s_], ends[s_]
-            n = e - a
-            for j in range(n):
-                i = a + j
-                d0, d1, d2 = _d2_bands(j, n)
-                l2 = 2.0 * wr * d2 / L0[i - 2, p] if j >= 2 else 0.0
-                l1 = 0.0
-                if j >= 1:
-                    t = 2.0 * wr * d1
-                    if j >= 2:
-                        t -= l2 * L1[i - 1, p]
-                    l1 = t / L0[i - 1, p]
-                L2[i, p] = l2
-                L1[i, p] = l1
-                L0[i, p] = np.sqrt(diag[i, p] + 2.0 * wr * d0 - l1 * l1 - l2 * l2)
-
-
-@nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _band_solve(starts, ends, L0, L1, L2, n_blocks, R):  # pragma: no cover
-    """Solve the factored banded systems of :func:`_band_factor` in place, R (n, b); the
-    columns in ``n_blocks`` blocks so that each thread reads contiguous rows."""
-    b = R.shape[1]
-    for blk in nb.prange(n_blocks):
-        p0 = blk * b // n_blocks
-        p1 = (blk + 1) * b // n_blocks
-        for s_ in range(starts.shape[0]):
-            a, e = starts[s_], ends[s_]
-            for i in range(a, e):
-                for p in range(p0, p1):
-                    t = R[i, p]
-                    if i - 1 >= a:
-                        t -= L1[i, p] * R[i - 1, p]
-                    if i - 2 >= a:
-                        t -= L2[i, p] * R[i - 2, p]
-                    R[i, p] = t / L0[i, p]
-            for i in range(e - 1, a - 1, -1):
-                for p in range(p0, p1):
-                    t = R[i, p]
-                    if i + 1 < e:
-                        t -= L1[i + 1, p] * R[i + 1, p]
-                    if i + 2 < e:
-                        t -= L2[i + 2, p] * R[i + 2, p]
-                    R[i, p] = t / L0[i, p]
-
-
-@nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _frame_grad(X, QDX, C, vis, has_data, D, w, p_reg, n_chunks, out):  # pragma: no cover
-    """out[i] = 2(Q_i x_i − c_i): ``QDX[i] = DᵀD x_i`` (one BLAS product for all frames)
-    downdated by the frame's missing markers' rows, times ``w[i] = 1/(n_c κ)``, plus the
-    Tikhonov term; 0 for frames without data."""
-    f, b = X.shape
-    m = vis.shape[1]
-    for ch in nb.prange(n_chunks):
-        g = np.empty(b)
-        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
-            if not has_data[i]:
-                for q in range(b):
-                    out[i, q] = 0.0
-                continue
-            for q in range(b):
-                g[q] = QDX[i, q]
-            for k in range(m):
-                if not vis[i, k]:
-                    for r in range(3 * k, 3 * k + 3):
-                        t = 0.0
-                        for q in range(b):
-                            t += D[r, q] * X[i, q]
-                        for q in range(b):
-                            g[q] -= D[r, q] * t
-            for q in range(b):
-                out[i, q] = 2.0 * (g[q] * w[i] + p_reg * X[i, q] - C[i, q])
-
-
-@nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _box_step(X, W, U, lo, hi, relax, n_chunks, prim, dual):  # pragma: no cover
-    """ADMM W- and U-steps (the bounds: a clip), over-relaxed; ``prim[ch]`` and ``dual[ch]``
-    get the chunk's largest |X − W| and |ΔW|."""
-    f, b = X.shape
-    for ch in nb.prange(n_chunks):
-        big = 0.0
-        mv = 0.0
-        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
-            for p in range(b):
-                wo = W[i, p]
-                xh = relax * X[i, p] + (1.0 - relax) * wo
-                wn = min(max(xh + U[i, p], lo), hi)
-                U[i, p] += xh - wn
-                W[i, p] = wn
-                big = max(big, abs(X[i, p] - wn))
-                mv = max(mv, abs(wn - wo))
-        prim[ch] = big
-        dual[ch] = mv
-
-
-@nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _residuals(Dm, vis, valid, D, X, resid):  # pragma: no cover
-    """Marker residual of every valid frame (NaN elsewhere)."""
-    for i in nb.prange(Dm.shape[0]):
-        resid[i] = _residual(i, Dm, vis, D, X[i]) if valid[i] else np.nan
-
-
-# --------------------------------------------------------------------------- driver
-
-
-_CACHE_CHECKED = False
-_WARMING = "LSFCORPUS_NUMBA_WARM_UP"
-
-
-def _index_file(kernel) -> Path:
-    """The index file of ``kernel`` in numba's disk cache (``<module>.<name>-<line>.pyXY.nbi``)."""
-    f = kernel.py_func
-    v = f"py{sys.version_info.major}{sys.version_info.minor}"
-    return Path(kernel.stats.cache_path) / (
-        f"{Path(__file__).stem}.{f.__qualname__}-{f.__code__.co_firstlineno}.{v}.nbi")
-
-
-def _ensure_disk_cache() -> None:
-    """Compile the kernels in a child process when numba's disk cache lacks them.
-
-    Numba optimises code compiled in the running process differently from the same code
-    loaded from its cache (numba issue #10617); with fast-math reassociation the results
-    differ in the last bits (measured on a demo take: residuals by 4e-16, and the corpus
-    version changed). Compiling in a child and then loading from the cache makes every
-    process run the same machine code, so a corpus does not depend on whether the cache
-    existed when a job started. If the cache cannot be written, numba compiles here.
-    """
-    global _CACHE_CHECKED
-    if _CACHE_CHECKED or os.environ.get(_WARMING):
-        return
-    _CACHE_CHECKED = True
-    source = Path(__file__).stat().st_mtime
-    index = [_index_file(k) for k in (_solve_smooth, _solve_box, _band_factor, _band_solve,
-                                      _frame_grad, _box_step, _residuals)]
-    if all(p.is_file() and p.stat().st_mtime >= source for p in index):
-        return
-    code = "from lsfcorpus.synthesis.solve import _warm_up; _warm_up()"
-    subprocess.run([sys.executable, "-c", code], env={**os.environ, _WARMING: "1"},
-                   capture_output=True, check=False)
-    if not all(p.is_file() for p in index):
-        print(f"lsfcorpus: warning: numba could not write its cache in {index[0].parent}; "
-              "the solver is compiled in every process and its results may differ in the "
-              "last bits from a cached run (set NUMBA_CACHE_DIR to a writable folder)",
-              file=sys.stderr)
-
-
-def _warm_up() -> None:
-    """Compile every kernel, with the argument types of real use, on a tiny problem."""
-    rng = np.random.default_rng(0)
-    basis = rng.normal(size=(3, 4, 3))
-    rest = np.zeros((4, 3))
-    X = rng.uniform(size=(8, 3))
-    targets = rest + (X @ basis.reshape(3, 12)).reshape(8, 4, 3)
-    for mode in ("paper", "box", "temporal"):
-        solve_frames(targets, rest, basis, np.eye(3), SolveParams(mode=mode), rate=100.0)
-
-
 def _check_inputs(targets, rest, basis, G):
     T = np.asarray(targets, dtype=np.float64)
     R = np.asarray(rest, dtype=np.float64)
@@ -1069,31 +524,6 @@ def _check_inputs(targets, rest, basis, G):
         if not np.isfinite(G).all():
             raise ValueError("G must be finite")
     return T, R, B, G
-
-
-def _solve_none(Dm, vis, valid, D, X, resid):
-    """Plain least squares, one lstsq per visibility pattern."""
-    rows_vis = np.repeat(vis, 3, axis=1)  # (f, 3m)
-    idx = np.nonzero(valid)[0]
-    if idx.size == 0:
-        return
-    packed = np.packbits(vis[idx], axis=1)
-    _, inv = np.unique(packed, axis=0, return_inverse=True)
-    inv = inv.ravel()
-    order = np.argsort(inv, kind="stable")
-    splits = np.flatnonzero(np.diff(inv[order])) + 1
-    # Many tiny lstsq calls: a multi-threaded BLAS only adds contention (20x slower when
-    # the machine is busy), so run them single-threaded.
-    with threadpool_limits(limits=1, user_api="blas"):
-        for grp in np.split(order, splits):  # one lstsq per visibility pattern
-            frames = idx[grp]
-            rows = rows_vis[frames[0]]
-            cols = np.nonzero(rows)[0]
-            rhs = Dm[np.ix_(frames, cols)]
-            sol, *_ = np.linalg.lstsq(D[rows], rhs.T, rcond=None)
-            X[frames] = sol.T
-            r = (D[rows] @ sol).T - rhs
-            resid[frames] = np.sqrt((r**2).sum(axis=1) / (cols.size // 3))
 
 
 def solve_frames(
@@ -1177,7 +607,7 @@ def solve_frames(
     # only here, where a zero contributes nothing; they never enter the normal matrix.
     Cm = np.where(np.repeat(vis, 3, axis=1), Dm, 0.0) @ D
     n_chunks = int(min(f, 16 * nb.get_num_threads()))
-    _ensure_disk_cache()
+    ensure_disk_cache()
     lo, hi = float(params.l_inf), float(params.l_sup)
     if params.mode in ("box", *SPARSE_MODES):
         # Warm starts do not pay in the active-set kernel (benchmarks/bench_solve.py, ICT:
@@ -1185,8 +615,9 @@ def solve_frames(
         _solve_box(Dm, Cm, vis_c, valid, D, QD, P, kappa, lo, hi, 0.5 * float(l1),
                    int(max(params.max_iter, 4 * b)), n_chunks, False, X, resid, iters, conv)
         if params.mode == "temporal" and valid.sum() >= 3:
-            _temporal(Dm, Cm, vis_c, valid, D, QD, kappa, params.ridge + tik, l1, tau,
-                      float(rate), params, n_chunks, X, resid, iters, conv)
+            _temporal(Dm, Cm, vis_c, valid, D, QD, kappa, params.ridge + tik, l1,
+                      roughness_weight(tau, float(rate)), float(rate), params, n_chunks, X,
+                      resid, iters, conv)
     else:
         _solve_smooth(Dm, Cm, vis_c, valid, D, QD, P, kappa, float(a_b), lo, hi, float(params.s),
                       int(params.max_iter), float(params.tol), n_chunks, params.warm_start, X,
@@ -1194,108 +625,3 @@ def solve_frames(
     return SolveResult(X, resid, n_visible, valid, iters, conv)
 
 
-def temporal_chains(valid: np.ndarray, rate: float, gap_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """(starts, ends) of the chains the roughness couples: runs of frames from a valid frame
-    to a valid frame, cut where more than ``gap_s · rate`` consecutive frames are invalid."""
-    idx = np.flatnonzero(valid)
-    if idx.size == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    cut = np.flatnonzero(np.diff(idx) - 1 > gap_s * rate)
-    starts = np.concatenate([idx[:1], idx[cut + 1]]).astype(np.int64)
-    ends = np.concatenate([idx[cut], idx[-1:]]).astype(np.int64) + 1
-    return starts, ends
-
-
-def _admm_loop(Xs, W, U, QD, V, C, vis_s, has, D, w, p_reg, wr, same, rho, base, chains, bands,
-               n_blocks, nch, params) -> int:
-    """The ADMM iterations of :func:`_temporal` (arrays updated in place); returns the
-    iterations used, ``admm_iter + 1`` if the tolerance was not met."""
-    c0, c1 = chains
-    L0, L1, L2 = bands
-    n = Xs.shape[0]
-    grad = np.empty_like(Xs)
-    prim, dual = np.zeros(nch), np.zeros(nch)
-    lo, hi = float(params.l_inf), float(params.l_sup)
-    for it in range(1, params.admm_iter + 1):
-        _frame_grad(Xs, Xs @ QD, C, vis_s, has, D, w, float(p_reg), nch, grad)
-        if n >= 3:
-            d2 = (Xs[:-2] - 2.0 * Xs[1:-1] + Xs[2:]) * (2.0 * wr * same[:, None])
-            grad[:-2] += d2
-            grad[1:-1] -= 2.0 * d2
-            grad[2:] += d2
-        grad += rho * (Xs - W + U)
-        R = np.ascontiguousarray(grad @ V)
-        _band_solve(c0, c1, L0, L1, L2, n_blocks, R)
-        Xs -= R @ V.T
-        _box_step(Xs, W, U, lo, hi, _ADMM_RELAX, nch, prim, dual)
-        r_p, r_d = prim.max(), dual.max()
-        if max(r_p, r_d) <= params.admm_tol:
-            return it
-        # Residual balancing (Boyd et al. 2011, §3.4.1): refactoring costs O(f·b) here.
-        if it % 5 == 0 and (r_p > 5 * r_d or r_d > 5 * r_p):
-            new = float(np.clip(rho * np.sqrt(r_p / max(r_d, 1e-300)), rho / 10, rho * 10))
-            U *= rho / new
-            rho = new
-            _band_factor(c0, c1, base + rho, wr, L0, L1, L2)
-    return params.admm_iter + 1
-
-
-def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, tau, rate, params, n_chunks, X,
-              resid, iters, conv) -> None:
-    """Refine the per-frame ``sparse`` solution X in place into the ``temporal`` optimum.
-
-    Proximal ADMM with one split, X = W (W carries the bounds): the X-step minimises the
-    data, Tikhonov, ℓ1 and roughness terms exactly for frames that see every marker, by
-    one step with the majoriser ``M = blockdiag(2 a_i S + 2p) + 2wr·D2ᵀD2 + ρ``, S the
-    full-visibility data Hessian and ``a_i = n_full / n_c,i`` (a frame with missing
-    markers has a data Hessian below ``a_i S``). All frames share S's eigenvectors, so in
-    that basis M is one pentadiagonal system per coefficient and chain: an X-step costs
-    three (f, b) × (b, b) products and banded solves. The semi-proximal ADMM converges for
-    any such M ⪰ the Hessian (Fazel, Pong, Sun, Tseng 2013).
-    """
-    b = X.shape[1]
-    m = vis.shape[1]
-    rho = float(params.admm_rho)
-    starts, ends = temporal_chains(valid, rate, params.temporal_gap_s)
-    sel = np.concatenate([np.arange(a, e) for a, e in zip(starts, ends, strict=True)])
-    lens = ends - starts
-    cs = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
-    c0, c1 = cs[:-1].copy(), cs[1:].copy()
-    chain = np.repeat(np.arange(lens.size), lens)
-    has = valid[sel]
-    vis_s = np.ascontiguousarray(vis[sel])
-    n_c = 3 * vis_s.sum(axis=1)
-    w = np.where(has, 1.0 / (np.maximum(n_c, 1) * kappa), 0.0)
-    C = np.where(has[:, None], Cm[sel] * w[:, None] - 0.5 * l1, 0.0)
-    lam, V = np.linalg.eigh(QD / (3 * m * kappa))
-    lam = np.clip(lam, 0.0, None)
-    scale = np.where(has, 3.0 * m / np.maximum(n_c, 1), 0.0)
-    diag = 2.0 * scale[:, None] * lam[None] + 2.0 * p_reg * has[:, None] + rho
-    wr = roughness_weight(tau, rate)
-    L0, L1, L2 = (np.empty_like(diag) for _ in range(3))
-    _band_factor(c0, c1, diag, wr, L0, L1, L2)
-    base = diag - rho
-    # Start: the per-frame solution; invalid frames inside a chain from their neighbours.
-    Xs = X[sel]
-    ok = np.flatnonzero(has)
-    if ok.size < has.size:
-        gaps = np.flatnonzero(~has)
-        for p in range(b):  # columns, not frames
-            Xs[gaps, p] = np.interp(gaps, ok, Xs[ok, p])
-    Xs = np.ascontiguousarray(Xs)
-    W = Xs.copy()
-    U = np.zeros_like(Xs)
-    n = Xs.shape[0]
-    nch = int(min(n, n_chunks))
-    n_blocks = int(min(b, nb.get_num_threads()))
-    same = chain[:-2] == chain[2:] if n >= 3 else np.zeros(0, bool)  # triples inside a chain
-    # (f, b) × (b, b) products are small: a threaded BLAS beside numba's threads only spins
-    # and contends (measured: 23 ms per iteration on 1,000 frames, against 4 ms without).
-    with threadpool_limits(limits=1, user_api="blas"):
-        used = _admm_loop(Xs, W, U, QD, V, C, vis_s, has, D, w, p_reg, wr, same, rho, base,
-                          (c0, c1), (L0, L1, L2), n_blocks, nch, params)
-    keep = np.ones_like(has) if params.bridge_invalid else has
-    X[sel[keep]] = W[keep]
-    _residuals(Dm, vis, valid, D, X, resid)
-    iters[valid] += min(used, params.admm_iter)
-    conv[valid] &= used <= params.admm_iter

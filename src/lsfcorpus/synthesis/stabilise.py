@@ -32,13 +32,19 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lsfcorpus.arrays import column_runs, nanmedian
 from lsfcorpus.errors import InputError
+
+if TYPE_CHECKING:
+    from lsfcorpus.synthesis.headframe import HeadFrame
 
 __all__ = [
     "Stabilised",
+    "StabilisedTake",
     "canonical_frame",
     "choose_rigid_markers",
     "fill_gaps",
@@ -47,6 +53,7 @@ __all__ = [
     "rigid_reference",
     "rigid_transform_columns",
     "stabilise",
+    "stabilise_take",
 ]
 
 #: Columns of the stabilised table holding each frame's rigid transform: the rotation
@@ -61,13 +68,6 @@ def _check_positions(positions: np.ndarray, name: str = "positions") -> np.ndarr
     if pos.ndim != 3 or pos.shape[2] != 3:
         raise ValueError(f"{name} must be (n_frames, n_markers, 3), got {pos.shape}")
     return pos
-
-
-def _nanmedian(x: np.ndarray, axis: int | None = None) -> np.ndarray:
-    """``np.nanmedian`` that returns NaN for all-NaN slices without warning."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(x, axis=axis)
 
 
 def nanpercentiles(x: np.ndarray, q: Sequence[float]) -> np.ndarray:
@@ -99,12 +99,16 @@ def kabsch(
     weights: np.ndarray | None = None,
     *,
     min_points: int = 3,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted least-squares rigid fit of every frame onto a reference, no reflections.
+    with_scale: bool = False,
+) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted least-squares rigid (or similarity) fit of every frame onto a reference.
 
-    For each frame ``i`` finds the rotation ``R_i`` (det +1) and translation ``t_i`` that
-    minimise ``sum_k w_ik ||R_i p_ik + t_i - q_k||^2``, so ``points @ R.transpose(0, 2, 1)
-    + t[:, None]`` is the frame moved onto the reference.
+    For each frame ``i`` finds the rotation ``R_i`` (det +1, no reflections) and
+    translation ``t_i`` that minimise ``sum_k w_ik ||R_i p_ik + t_i - q_k||^2``, so
+    ``points @ R.transpose(0, 2, 1) + t[:, None]`` is the frame moved onto the reference.
+    With ``with_scale`` it is Umeyama's (1991) similarity fit: also a scale ``s_i``, with
+    ``s_i R_i p_ik + t_i`` fitted. The one rigid fit of the synthesis wing (stabilisation
+    and the marker-map alignment).
 
     Parameters
     ----------
@@ -117,12 +121,16 @@ def kabsch(
     min_points : int
         Frames with fewer markers of positive weight (or a degenerate, collinear set) get
         NaN rotation and translation.
+    with_scale : bool
+        Also fit a scale per frame, and return it third.
 
     Returns
     -------
     R : ndarray, shape (n_frames, 3, 3)
     t : ndarray, shape (n_frames, 3)
         mm.
+    scale : ndarray, shape (n_frames,)
+        Only with ``with_scale`` (NaN where the fit failed).
 
     Examples
     --------
@@ -164,11 +172,20 @@ def kabsch(
     D[:, 1, 1] = 1.0
     D[:, 2, 2] = d
     R = V @ D @ U.transpose(0, 2, 1)
-    t = qc - np.einsum("fij,fj->fi", R, pc)
-    scale = np.where(S[:, 0] > 0, S[:, 0], 1.0)
-    bad = (n_used < max(min_points, 3)) | (S[:, 1] <= 1e-10 * scale)
+    if with_scale:  # Umeyama: s = tr(S D) / sum_k w_k |p_k - p_c|^2
+        var = np.einsum("fk,fkc->f", w, pd_**2)
+        s = np.where(var > 0, (S * np.diagonal(D, axis1=1, axis2=2)).sum(axis=1)
+                     / np.where(var > 0, var, 1.0), 1.0)
+        t = qc - s[:, None] * np.einsum("fij,fj->fi", R, pc)
+    else:
+        t = qc - np.einsum("fij,fj->fi", R, pc)
+    top = np.where(S[:, 0] > 0, S[:, 0], 1.0)
+    bad = (n_used < max(min_points, 3)) | (S[:, 1] <= 1e-10 * top)
     R[bad] = np.nan
     t[bad] = np.nan
+    if with_scale:
+        s[bad] = np.nan
+        return R, t, s
     return R, t
 
 
@@ -341,7 +358,7 @@ def rigid_reference(
         R, t = kabsch(pos, ref)
         aligned = _apply(R, t, pos)
         good = ~np.isnan(R[:, 0, 0])
-        new = _nanmedian(aligned[good], axis=0) if good.any() else ref
+        new = nanmedian(aligned[good], axis=0) if good.any() else ref
         new = np.where(np.isnan(new), ref, new)
         # Re-centre on the canonical frame each step so the iteration cannot drift.
         axes, origin, _ = canonical_frame(new)
@@ -451,7 +468,7 @@ def stabilise(
     if robust:
         for _ in range(2):
             res = np.linalg.norm(_apply(R, t, rig) - ref, axis=-1)  # (f, k)
-            med = _nanmedian(res) if np.isfinite(res).any() else 0.0
+            med = nanmedian(res) if np.isfinite(res).any() else 0.0
             c = max(2.5 * 1.4826 * float(med), 0.5)
             w = 1.0 / (1.0 + (np.nan_to_num(res, nan=0.0) / c) ** 2)
             R, t = kabsch(rig, ref, w)
@@ -487,18 +504,6 @@ def rigid_transform_columns(rotation: np.ndarray, translation: np.ndarray
         q[ok] = Rotation.from_matrix(R[ok]).as_quat()
     values = np.hstack([q, t])
     return {c: values[:, j] for j, c in enumerate(TRANSFORM_COLUMNS)}
-
-
-def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Runs of True along axis 0 of a (f, m) mask -> (column, start, stop) arrays."""
-    f, m = mask.shape
-    pad = np.zeros((f + 2, m), dtype=np.int8)
-    pad[1:-1] = mask
-    d = np.diff(pad, axis=0)  # (f + 1, m)
-    s_col, s_row = np.nonzero(d.T == 1)
-    _, e_row = np.nonzero(d.T == -1)
-    # Row-major over the transpose: per column, starts and stops alternate, so they pair up.
-    return s_col, s_row, e_row
 
 
 def fill_gaps(positions: np.ndarray, rate: float, max_gap_s: float) -> np.ndarray:
@@ -537,7 +542,7 @@ def fill_gaps(positions: np.ndarray, rate: float, max_gap_s: float) -> np.ndarra
     if n_max == 0 or not miss.any():
         return pos
     f = pos.shape[0]
-    col, s, e = _runs(miss)
+    col, s, e = column_runs(miss)
     length = e - s
     ok = (s > 0) & (e < f) & (length <= n_max)
     col, s, e, length = col[ok], s[ok], e[ok], length[ok]
@@ -614,7 +619,7 @@ def lowpass(
                                          int((sos[:, 5] == 0).sum())))
     miss = _missing(pos)
     pos[miss] = np.nan
-    col, s, e = _runs(~miss)
+    col, s, e = column_runs(~miss)
     long = (e - s) > padlen
     col, s, e = col[long], s[long], e[long]
     if col.size == 0:
@@ -629,3 +634,90 @@ def lowpass(
         cols = col[grp]
         pos[a:b, cols] = signal.sosfiltfilt(sos, pos[a:b, cols], axis=0)
     return pos
+
+
+@dataclass(frozen=True, eq=False)
+class StabilisedTake:
+    """A take through the stabilise stage (:func:`stabilise_take`).
+
+    Attributes
+    ----------
+    positions : ndarray, shape (n_frames, n_markers, 3)
+        Markers in the head-fixed frame, mm, short gaps filled, low-passed when asked.
+    fit : Stabilised
+        The rigid fit (per-frame residual and transforms).
+    head_frame : HeadFrame
+        The rigid markers and reference shape used (given, or built from this take).
+    missing_fraction_raw, missing_fraction_filled : float
+        Fraction of marker samples missing before and after gap filling.
+    """
+
+    positions: np.ndarray
+    fit: Stabilised
+    head_frame: HeadFrame
+    missing_fraction_raw: float
+    missing_fraction_filled: float
+
+    @property
+    def rigid_residual_mm_median(self) -> float:
+        """Median per-frame rigid residual, mm (NaN when no frame was fitted)."""
+        return nanmedian(self.fit.residual_mm)
+
+
+def stabilise_take(
+    positions: np.ndarray,
+    labels: Sequence[str],
+    roles: Sequence[str],
+    rate: float,
+    *,
+    head_frame: HeadFrame | None = None,
+    max_gap_s: float = 0.1,
+    lowpass_hz: float = 0.0,
+    filter_order: int = 4,
+    n_rigid: int = 6,
+    rigid_spread_mm: float = 2.5,
+) -> StabilisedTake:
+    """The stabilise stage of one take: rigid set, rigid fit, gap filling, low-pass.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (n_frames, n_markers, 3)
+        The mapped markers of the raw take, mm, NaN where occluded.
+    labels, roles : sequence of str
+        The markers' labels and marker-map roles (``head`` markers are the rigid
+        candidates).
+    rate : float
+        Frame rate, Hz.
+    head_frame : HeadFrame, optional
+        The actor's head frame (its rigid labels must be among ``labels``); default: the
+        take is its own head frame
+        (:func:`lsfcorpus.synthesis.headframe.head_frame` over all its frames, with
+        ``n_rigid`` and ``rigid_spread_mm``).
+    max_gap_s : float
+        Longest gap filled (:func:`fill_gaps`).
+    lowpass_hz, filter_order
+        :func:`lowpass` cutoff (0: no filter) and order.
+
+    Returns
+    -------
+    StabilisedTake
+    """
+    pos = _check_positions(positions)
+    labels = list(labels)
+    hf = head_frame
+    if hf is None:
+        # Imported here: headframe builds on this module.
+        from lsfcorpus.synthesis.headframe import head_frame as build_head_frame
+
+        hf = build_head_frame([pos], labels, roles, rigid_spread_mm=rigid_spread_mm,
+                              n_rigid=n_rigid, max_frames=max(pos.shape[0], 1))
+    rigid = np.array([labels.index(lab) for lab in hf.rigid], dtype=np.int64)
+    st = stabilise(pos, rigid, reference=hf.reference_mm)
+    out = fill_gaps(st.positions, rate, max_gap_s)
+    if lowpass_hz > 0:
+        out = lowpass(out, rate, lowpass_hz, order=filter_order)
+    return StabilisedTake(
+        positions=out, fit=st, head_frame=hf,
+        missing_fraction_raw=float(np.isnan(pos[..., 0]).mean()),
+        missing_fraction_filled=float(np.isnan(out[..., 0]).mean()),
+    )
