@@ -397,6 +397,41 @@ def to_neutral(normalised: pd.DataFrame, neutral: str = "neutral") -> dict[str, 
             if lab != neutral}
 
 
+def scored_take(take: str) -> bool:
+    """Whether a take is scored by the evaluation: the SE takes (sentences), not the IE
+    takes the models were trained or calibrated on."""
+    return take.startswith("SE_")
+
+
+def take_records(
+    table: pd.DataFrame, rate: float, *, model_set: str, actor: str, take: str
+) -> list[dict[str, Any]]:
+    """The evaluation records of one annotate table (:func:`evaluate`), one per annotator:
+    the ``pooled`` model set scores the pooled protocol, every other one (``loao-<actor>``)
+    the leave-one-actor-out protocol; the review tier the annotate stage chose rides along
+    when the table has it."""
+    protocol = "pooled" if model_set == "pooled" else "leave_one_actor_out"
+    true = table["label_manual"].to_numpy(object)
+    records = []
+    for annotator, col, ccol in (("hmm", "label_hmm", "confidence_hmm"),
+                                 ("discriminative", "label_disc", "confidence_disc")):
+        rec = {
+            "protocol": protocol,
+            "annotator": annotator,
+            "actor": actor,
+            "take": take,
+            "true": true,
+            "pred": table[col].to_numpy(object),
+            "conf": table[ccol].to_numpy(float),
+            "rate": rate,
+        }
+        flag = col.replace("label_", "review_")
+        if flag in table:  # the review tier the annotate stage chose (boundary-aware)
+            rec["review"] = table[flag].to_numpy(bool)
+        records.append(rec)
+    return records
+
+
 def evaluate(
     records: Iterable[Mapping[str, Any]] | pd.DataFrame,
     *,

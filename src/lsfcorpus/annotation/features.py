@@ -376,6 +376,46 @@ def fit_feature_scaler(
                          range_quantile=float(range_quantile), range_floor=float(range_floor))
 
 
+def fit_model_features(
+    takes: Sequence[tuple[np.ndarray, float, ActorNorm | None]],
+    *,
+    standardise: bool = True,
+    names: Sequence[str] | None = None,
+    smooth_s: float = 0.0,
+    normalise: str = "none",
+    range_quantile: float = 95.0,
+    range_floor: float = 0.05,
+) -> tuple[FeatureScaler, list[np.ndarray]]:
+    """The feature definition of a model set, fitted on its IE takes (the features stage).
+
+    Each take's raw coefficients go through the definition's actor normalisation and
+    smoothing (:meth:`FeatureScaler.prepare`); the selection and standardisation are then
+    fitted on the valid frames of all of them (:func:`fit_feature_scaler`).
+
+    Parameters
+    ----------
+    takes : sequence of (X, rate, actor normalisation or None)
+        Raw coefficients of each IE take, its frame rate and its actor's normalisation.
+
+    Returns
+    -------
+    scaler : FeatureScaler
+    frames : list of (n_valid_i, n_shapes) float
+        The prepared valid frames of each take it was fitted on.
+    """
+    rule = {"smooth_s": smooth_s, "normalise": normalise, "range_quantile": range_quantile,
+            "range_floor": range_floor}
+    frames = []
+    for X, rate, norm in takes:
+        X = np.asarray(X, dtype=float)
+        definition = FeatureScaler(np.zeros(X.shape[1]), np.ones(X.shape[1]),
+                                   np.ones(X.shape[1], bool), standardise=False, **rule)
+        X = definition.prepare(X, rate, norm)
+        frames.append(X[np.isfinite(X).all(1)])
+    scaler = fit_feature_scaler(frames, standardise=standardise, names=names, **rule)
+    return scaler, frames
+
+
 #: Actor normalisations: none; subtract the actor's neutral pose; and divide by its range.
 NORMALISE = ("none", "neutral", "range")
 
@@ -461,3 +501,15 @@ def fit_actor_norm(
     return ActorNorm(offset=offset, scale=scale, normalise=normalise,
                      range_quantile=float(range_quantile), range_floor=float(range_floor),
                      actor=actor, n_neutral=int(neutral.sum()), n_peak=int(peak.sum()))
+
+
+def actor_norm_warning(norm: ActorNorm, has_ie_takes: bool) -> str | None:
+    """Why an actor's normalisation is (partly) the identity, or None when it is complete."""
+    if norm.normalise == "none" or not (norm.n_neutral == 0 or
+                                        (norm.normalise == "range" and norm.n_peak == 0)):
+        return None
+    if not has_ie_takes:
+        return ("no IE take (no segmentation): this actor's coefficients are not normalised "
+                "(offset 0, scale 1)")
+    return (f"{norm.n_neutral} neutral and {norm.n_peak} peak frames in the IE segmentation; "
+            "the missing statistic is left at its identity (offset 0, scale 1)")

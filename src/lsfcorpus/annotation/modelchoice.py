@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from lsfcorpus.annotation.features import runs
 
@@ -392,3 +393,15 @@ def choose_model(
     return ModelChoice(mode="cv", n_states=best["n_states"], n_mix=best["n_mix"],
                        covariance=best["covariance"], criterion=st.criterion, scheme=scheme,
                        n_folds=len(folds), table=table, settings=asdict(st))
+
+
+#: Columns of the model choice's candidate table (CSV).
+TABLE_COLUMNS = ("n_states", "n_mix", "covariance", "accuracy", "loglik_per_frame", "n_scored",
+                 "n_parameters", "chosen", "seconds", "fallbacks", "failed")
+
+
+def choice_table(choice: ModelChoice) -> pd.DataFrame:
+    """The candidates' scores, one row each (the fixed size alone in mode ``fixed``)."""
+    rows = choice.table or [{"n_states": choice.n_states, "n_mix": choice.n_mix,
+                             "covariance": choice.covariance, "chosen": True}]
+    return pd.DataFrame(rows).reindex(columns=list(TABLE_COLUMNS))

@@ -528,6 +528,55 @@ def segment_take(
     )
 
 
+def segment_ie_take(
+    X: np.ndarray,
+    rate: float,
+    manual: np.ndarray,
+    *,
+    emotion: str,
+    shapes: Sequence[str],
+    seed: int,
+    boundary_tolerance_s: float = 0.2,
+    **options: Any,
+) -> tuple[Segmentation, pd.DataFrame, dict[str, Any]]:
+    """The segment stage on one IE take: :func:`segment_take` (``options`` are its keyword
+    options), scored against the manual labels when the take has any
+    (:func:`score_segmentation`).
+
+    Returns
+    -------
+    seg : Segmentation
+    table : DataFrame
+        ``frame, time_s, phase, label_manual`` per frame.
+    meta : dict
+        What the segmentation table records beside it (``score`` None without manual
+        labels).
+    """
+    seg = segment_take(X, seed=seed, rate=rate, **options)
+    score = (score_segmentation(seg.phase, manual, rate, tolerance_s=boundary_tolerance_s)
+             if any(m is not None for m in manual) else None)
+    n = len(X)
+    table = pd.DataFrame({"frame": np.arange(n), "time_s": np.arange(n) / rate,
+                          "phase": seg.phase, "label_manual": manual})
+    meta = {
+        "stage": "segment",
+        "rate": rate,
+        "emotion": emotion,
+        "shapes": shapes,
+        "state_map": {str(k): v for k, v in seg.state_map.items()},
+        "log_likelihood": seg.log_likelihood,
+        "converged": seg.converged,
+        "history": list(seg.history),
+        "score": score,
+        "seed": seed,
+        "settings": seg.settings,
+        "n_state_changes": int(seg.n_state_changes),
+        "transmat": np.asarray(seg.transmat).tolist(),
+        "warnings": list(seg.warnings),
+    }
+    return seg, table, meta
+
+
 def phase_to_binary(phase: np.ndarray) -> np.ndarray:
     """Neutral / expressive labels from phases, splitting each transition run at its middle.
 

@@ -5,17 +5,12 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from lsfcorpus.cli import annotation_warning, naming, progress
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.annotations import manual_labels
-
-if TYPE_CHECKING:
-    from lsfcorpus.annotation.features import FeatureScaler
-    from lsfcorpus.annotation.train import TrainResult
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -309,9 +304,16 @@ def _actor_norms(paths: list[str], n: int, needed: bool):
     return [loaded[p] for p in paths]
 
 
+def _one_per_take(segments: list[str], coefficients: list[str]) -> None:
+    """Check that every coefficient table has its segmentation."""
+    if len(segments) != len(coefficients):
+        raise InputError(None, "--segments", f"{len(segments)} segmentations for "
+                         f"{len(coefficients)} coefficient tables", "give one per take")
+
+
 def _durations(args: argparse.Namespace, segments: list[str], frame_step: int):
     """Label durations learned from IE segmentations, or None for the paper decoding."""
-    from lsfcorpus.annotation.durations import learn_durations, phase_runs_s
+    from lsfcorpus.annotation.trainset import segmentation_durations
     from lsfcorpus.io.tables import read_table
 
     if args.decoding != "duration":
@@ -325,8 +327,7 @@ def _durations(args: argparse.Namespace, segments: list[str], frame_step: int):
         phases.append(seg["phase"].to_numpy(object))
         emotions.append(meta["emotion"])
         rate = rate or float(meta["rate"])
-    runs_s = phase_runs_s(phases, emotions, rate)
-    return learn_durations(runs_s, rate / frame_step, min_fraction=args.min_duration_fraction)
+    return segmentation_durations(phases, emotions, rate, frame_step, args.min_duration_fraction)
 
 
 def _coefficients(path: str) -> tuple[np.ndarray, dict]:
@@ -339,9 +340,7 @@ def _coefficients(path: str) -> tuple[np.ndarray, dict]:
 
 def cmd_segment(args: argparse.Namespace) -> None:
     """Neutral / transition / peak per frame of one IE take, scored against the manual labels."""
-    import pandas as pd
-
-    from lsfcorpus.annotation.segment import score_segmentation, segment_take
+    from lsfcorpus.annotation.segment import segment_ie_take
     from lsfcorpus.io.tables import write_table
 
     t0 = time.perf_counter()
@@ -350,83 +349,44 @@ def cmd_segment(args: argparse.Namespace) -> None:
     manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels,
                            warn=annotation_warning)
     with naming(args.coefficients):
-        seg = segment_take(
-            X,
-            n_states=args.n_states,
-            n_mix=args.n_mix,
-            n_iter=args.n_iter,
-            seed=args.seed,
-            rate=rate,
-            smooth_s=args.smooth_s,
-            min_duration_s=args.min_duration_s,
-            dwell_s=args.dwell_s,
-            dwell_prior_s=args.dwell_prior_s,
-            peaks=args.peaks,
+        seg, df, out_meta = segment_ie_take(
+            X, rate, manual, emotion=args.emotion, shapes=meta["shapes"], seed=args.seed,
+            boundary_tolerance_s=args.boundary_tolerance_s,
+            n_states=args.n_states, n_mix=args.n_mix, n_iter=args.n_iter,
+            smooth_s=args.smooth_s, min_duration_s=args.min_duration_s, dwell_s=args.dwell_s,
+            dwell_prior_s=args.dwell_prior_s, peaks=args.peaks,
             peak_options={"peak_fraction": args.peak_fraction,
                           "min_height": args.peak_min_height,
                           "min_peak_s": args.peak_min_hold_s},
         )
     for w in seg.warnings:
         progress("segment", f"{args.coefficients}: warning: {w}")
-    known = any(m is not None for m in manual)
-    score = (
-        score_segmentation(seg.phase, manual, rate, tolerance_s=args.boundary_tolerance_s)
-        if known
-        else None
-    )
-    n = len(X)
-    df = pd.DataFrame(
-        {
-            "frame": np.arange(n),
-            "time_s": np.arange(n) / rate,
-            "phase": seg.phase,
-            "label_manual": manual,
-        }
-    )
-    out_meta = {
-        "stage": "segment",
-        "rate": rate,
-        "emotion": args.emotion,
-        "shapes": meta["shapes"],
-        "state_map": {str(k): v for k, v in seg.state_map.items()},
-        "log_likelihood": seg.log_likelihood,
-        "converged": seg.converged,
-        "history": list(seg.history),
-        "score": score,
-        "seed": args.seed,
-        "settings": seg.settings,
-        "n_state_changes": int(seg.n_state_changes),
-        "transmat": np.asarray(seg.transmat).tolist(),
-        "warnings": list(seg.warnings),
-        "source": str(args.coefficients),
-    }
+    out_meta["source"] = str(args.coefficients)
     write_table(args.out, df, out_meta)
+    score = out_meta["score"]
     extra = (
         ""
         if score is None
         else ", " + ", ".join(f"{k} {v:.3g}" for k, v in score.items() if isinstance(v, float))
     )
-    progress("segment", f"{args.coefficients}{extra}", n, time.perf_counter() - t0)
+    progress("segment", f"{args.coefficients}{extra}", len(X), time.perf_counter() - t0)
 
 
 def cmd_features(args: argparse.Namespace) -> None:
     """Fit the standardisation shared by every model of a set, on its IE takes' valid frames."""
-    from lsfcorpus.annotation.features import FeatureScaler, fit_feature_scaler
+    from lsfcorpus.annotation.features import fit_model_features
     from lsfcorpus.annotation.persist import save_model
 
-    frames, names = [], None
-    rule = {"smooth_s": args.smooth_s, "normalise": args.normalise,
-            "range_quantile": args.range_quantile, "range_floor": args.range_floor}
     norms = _actor_norms(args.actor_norm, len(args.coefficients), args.normalise != "none")
+    takes, names = [], None
     for path, norm in zip(args.coefficients, norms, strict=True):
         X, meta = _coefficients(path)
         names = names or meta["shapes"]
-        definition = FeatureScaler(np.zeros(X.shape[1]), np.ones(X.shape[1]),
-                                   np.ones(X.shape[1], bool), standardise=False, **rule)
-        X = definition.prepare(X, meta["rate"], norm)
-        frames.append(X[np.isfinite(X).all(1)])
-    scaler = fit_feature_scaler(frames, standardise=not args.no_standardise, names=names,
-                                **rule)
+        takes.append((X, meta["rate"], norm))
+    scaler, frames = fit_model_features(
+        takes, standardise=not args.no_standardise, names=names, smooth_s=args.smooth_s,
+        normalise=args.normalise, range_quantile=args.range_quantile,
+        range_floor=args.range_floor)
     save_model(args.out, scaler)
     progress(
         "features",
@@ -438,81 +398,54 @@ def cmd_features(args: argparse.Namespace) -> None:
 
 def cmd_actor_norm(args: argparse.Namespace) -> None:
     """An actor's neutral pose and expression range from its IE takes and their phases."""
-    from lsfcorpus.annotation.features import fit_actor_norm
+    from lsfcorpus.annotation.features import actor_norm_warning, fit_actor_norm
     from lsfcorpus.annotation.persist import save_model
     from lsfcorpus.io.tables import read_table
 
-    if args.segments and len(args.coefficients) != len(args.segments):
-        raise InputError(None, "--segments", f"{len(args.segments)} segmentations for "
-                         f"{len(args.coefficients)} coefficient tables", "give one per take")
+    if args.segments:
+        _one_per_take(args.segments, args.coefficients)
     Xs, phases = [], []
     for i, coef in enumerate(args.coefficients):
         X, _ = _coefficients(coef)
+        Xs.append(X)
         if not args.segments:  # no IE take: nothing says which frames are neutral or peak
-            Xs.append(X)
             phases.append(np.full(len(X), None, dtype=object))
             continue
-        segp = args.segments[i]
-        seg, _ = read_table(segp)
+        seg, _ = read_table(args.segments[i])
         if len(seg) != len(X):
-            raise InputError(segp, "frames", f"{len(seg)} rows for {len(X)} coefficient "
-                             "frames", "rerun 'segment' on the current coefficients")
-        Xs.append(X)
+            raise InputError(args.segments[i], "frames", f"{len(seg)} rows for {len(X)} "
+                             "coefficient frames", "rerun 'segment' on the current coefficients")
         phases.append(seg["phase"].to_numpy(object))
     norm = fit_actor_norm(Xs, phases, normalise=args.normalise,
                           range_quantile=args.range_quantile, range_floor=args.range_floor,
                           actor=args.actor)
-    if args.normalise != "none" and (norm.n_neutral == 0 or
-                                     (args.normalise == "range" and norm.n_peak == 0)):
-        if not args.segments:
-            progress("actor-norm", f"{args.actor}: warning: no IE take (no segmentation): "
-                     "this actor's coefficients are not normalised (offset 0, scale 1)")
-        else:
-            progress("actor-norm", f"{args.actor}: warning: {norm.n_neutral} neutral and "
-                     f"{norm.n_peak} peak frames in the IE segmentation; the missing "
-                     "statistic is left at its identity (offset 0, scale 1)")
+    note = actor_norm_warning(norm, bool(args.segments))
+    if note:
+        progress("actor-norm", f"{args.actor}: warning: {note}")
     save_model(args.out, norm)
     progress("actor-norm", f"{args.actor}: {norm.n_neutral} neutral, {norm.n_peak} peak "
              f"frames, median range {float(np.median(norm.scale)):.3g}")
 
 
 def _training_data(args: argparse.Namespace):
-    """Per take: prepared coefficients (the scaler's definition before scaling), phases,
-    emotion; plus the model set's feature scaler."""
+    """The model set's IE takes (:class:`~lsfcorpus.annotation.trainset.TrainingTake`, the
+    scaler's definition applied before scaling) and its feature scaler."""
     from lsfcorpus.annotation.persist import load_model
+    from lsfcorpus.annotation.trainset import training_takes
     from lsfcorpus.io.tables import read_table
 
-    if len(args.coefficients) != len(args.segments):
-        raise InputError(
-            None,
-            "--segments",
-            f"{len(args.segments)} segmentations for {len(args.coefficients)} coefficient tables",
-            "give one per take",
-        )
+    _one_per_take(args.segments, args.coefficients)
     scaler = load_model(args.scaler)
     norms = _actor_norms(args.actor_norm, len(args.coefficients), scaler.normalise != "none")
     takes = []
     for coef, segp, norm in zip(args.coefficients, args.segments, norms, strict=True):
         X, meta = _coefficients(coef)
-        X = scaler.prepare(X, meta["rate"], norm)
         seg, smeta = read_table(segp)
-        if len(seg) != len(X):
-            raise InputError(
-                segp,
-                "frames",
-                f"{len(seg)} rows for {len(X)} coefficient frames",
-                "rerun 'segment' on the current coefficients",
-            )
-        takes.append((X, seg["phase"].to_numpy(object), smeta["emotion"], segp))
+        manual = seg["label_manual"].to_numpy(object) if "label_manual" in seg else None
+        takes += training_takes([X], [meta["rate"]], [seg["phase"].to_numpy(object)],
+                                [smeta["emotion"]], scaler, [norm], names=[segp],
+                                manuals=[manual])
     return takes, scaler
-
-
-def _runs(mask: np.ndarray) -> list[slice]:
-    """Contiguous True runs of a boolean mask as slices."""
-    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    return [
-        slice(a, b) for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True)
-    ]
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -522,6 +455,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     file is written, so a failure writes none.
     """
     from lsfcorpus.annotation.persist import save_model
+    from lsfcorpus.annotation.trainset import class_runs, train_class
 
     if len(args.out) != len(args.cls) or len(set(args.cls)) != len(args.cls):
         raise InputError(
@@ -535,77 +469,29 @@ def cmd_train(args: argparse.Namespace) -> None:
     if choice is not None:
         args.n_states, args.n_mix, args.covariance = (choice.n_states, choice.n_mix,
                                                       choice.covariance)
-    results = [_train_class(args, cls, takes, scaler) for cls in args.cls]
+    results = []
+    for cls in args.cls:
+        t0 = time.perf_counter()
+        cr = class_runs(takes, cls, scaler, args.frame_step)
+        for segp in cr.empty:
+            progress("train", f"{cls}: warning: {segp}: {cr.missing} (no valid "
+                     f"'{cr.phase}' frames); this take does not train '{cls}'")
+        with naming(", ".join(cr.used)):
+            res = train_class(cr, cls, n_states=args.n_states, n_mix=args.n_mix,
+                              seed=args.seed, n_seeds=args.n_seeds, n_iter=args.n_iter,
+                              covar_floor=args.covar_floor, covariance=args.covariance)
+        for w in res.warnings:
+            progress("train", f"{cls}: warning: {w}")
+        progress("train", f"{cls}: {len(cr.sequences)} sequences, log-likelihood "
+                 f"{res.log_likelihood:.1f}, converged {res.converged}, seed {res.seed}"
+                 + (f", fallback {res.fallback}" if res.fallback else ""),
+                 sum(len(s) for s in cr.sequences), time.perf_counter() - t0)
+        results.append(res)
     if choice is not None:
         for res in results:
             res.selection = choice.selection()
     for out, res in zip(args.out, results, strict=True):
         save_model(out, res)
-
-
-def _train_class(
-    args: argparse.Namespace, cls: str, takes: list, scaler: FeatureScaler
-) -> TrainResult:
-    """One class model from the runs of its phase in the IE takes of its emotion."""
-    from lsfcorpus.annotation.train import train_class_model
-
-    t0 = time.perf_counter()
-    emotion = cls.removeprefix("neutral_")
-    phase = "neutral" if cls.startswith("neutral_") else "peak"
-    seqs, used, empty = [], [], []
-    for X, ph, take_emotion, segp in takes:
-        if take_emotion != emotion:
-            continue
-        Z = scaler.transform(X)
-        runs = _runs((ph == phase) & np.isfinite(X).all(1))
-        (used if runs else empty).append(segp)
-        for run in runs:
-            seqs.append(Z[run][:: args.frame_step])
-    what = "no expressive peak was found" if phase == "peak" else "no neutral phase was found"
-    if not seqs and not empty:
-        raise InputError(
-            None,
-            "--segments",
-            f"no IE take of '{emotion}' among the training takes, nothing trains '{cls}'",
-            f"record an IE_{emotion} take for at least one actor of this model set",
-        )
-    if not seqs:
-        raise InputError(
-            ", ".join(empty),
-            "phase",
-            f"{what} in any IE take of '{emotion}': no valid '{phase}' frames train '{cls}'",
-            f"check these IE_{emotion} takes (capture, solve, segmentation) or record one "
-            "with clear expressions",
-        )
-    for segp in empty:
-        progress(
-            "train",
-            f"{cls}: warning: {segp}: {what} (no valid '{phase}' frames); this take "
-            f"does not train '{cls}'",
-        )
-    seeds = tuple(range(args.seed, args.seed + args.n_seeds))
-    with naming(", ".join(used)):
-        res = train_class_model(
-            seqs,
-            n_states=args.n_states,
-            n_mix=args.n_mix,
-            seeds=seeds,
-            n_iter=args.n_iter,
-            class_name=cls,
-            covar_floor=args.covar_floor,
-            covariance_type=args.covariance,
-        )
-    for w in res.warnings:
-        progress("train", f"{cls}: warning: {w}")
-    progress(
-        "train",
-        f"{cls}: {len(seqs)} sequences, log-likelihood "
-        f"{res.log_likelihood:.1f}, converged {res.converged}, seed {res.seed}"
-        + (f", fallback {res.fallback}" if res.fallback else ""),
-        sum(len(s) for s in seqs),
-        time.perf_counter() - t0,
-    )
-    return res
 
 
 def _model_choice(path: str | None):
@@ -628,17 +514,14 @@ def cmd_model_choice(args: argparse.Namespace) -> None:
     cross-validation over the model set's IE takes (or record the fixed size)."""
     import json
 
-    import pandas as pd
-
     from lsfcorpus.annotation.modelchoice import (
         CVSettings,
-        CVTake,
         ModelChoice,
         candidate_grid,
-        choose_model,
+        choice_table,
     )
+    from lsfcorpus.annotation.trainset import choose_class_size
     from lsfcorpus.io.atomic import atomic_path, atomic_write_text
-    from lsfcorpus.io.tables import read_table
 
     t0 = time.perf_counter()
     if args.mode == "fixed":
@@ -653,33 +536,18 @@ def cmd_model_choice(args: argparse.Namespace) -> None:
         if args.folds < 2:
             raise InputError(None, "--folds", f"{args.folds} folds", "give at least 2")
         takes, scaler = _training_data(args)
-        cv = []
-        for X, ph, emotion, segp in takes:
-            seg, smeta = read_table(segp)
-            manual = seg["label_manual"].to_numpy(object) if "label_manual" in seg else None
-            cv.append(CVTake(scaler.transform(X), ph, emotion, float(smeta["rate"]), manual,
-                             segp))
         settings = CVSettings(folds=args.folds, frame_step=args.cv_frame_step,
                               n_iter=args.cv_n_iter, seed=args.seed, covar_floor=args.covar_floor,
                               prob_out=args.prob_out, decoding=args.decoding,
                               min_duration_fraction=args.min_duration_fraction,
                               criterion=args.criterion)
-        try:
-            choice = choose_model(cv, grid, settings, threads=args.threads or 1)
-        except ValueError as exc:  # a fold too short for every candidate: the fixed size
-            progress("model-choice", f"warning: {exc}; the fixed size is trained instead "
-                     f"({args.n_states} states x {args.n_mix} components, {args.covariance})")
-            choice = ModelChoice(mode="fixed", n_states=args.n_states, n_mix=args.n_mix,
-                                 covariance=args.covariance, criterion="fixed",
-                                 settings={"cv_failed": str(exc)})
+        choice = choose_class_size(
+            takes, scaler, grid, settings, fixed=(args.n_states, args.n_mix, args.covariance),
+            threads=args.threads or 1, warn=lambda m: progress("model-choice", m))
     atomic_write_text(Path(args.out), json.dumps(choice.to_dict(), indent=1) + "\n")
     if args.table:
-        cols = ["n_states", "n_mix", "covariance", "accuracy", "loglik_per_frame", "n_scored",
-                "n_parameters", "chosen", "seconds", "fallbacks", "failed"]
-        rows = choice.table or [{"n_states": choice.n_states, "n_mix": choice.n_mix,
-                                 "covariance": choice.covariance, "chosen": True}]
         with atomic_path(Path(args.table)) as tmp:
-            pd.DataFrame(rows).reindex(columns=cols).to_csv(tmp, index=False, float_format="%.6g")
+            choice_table(choice).to_csv(tmp, index=False, float_format="%.6g")
     progress("model-choice", f"{choice.mode}: {choice.n_states} states x {choice.n_mix} "
              f"components, {choice.covariance}" + (
                  f" ({choice.criterion} over {choice.n_folds} folds of {choice.scheme}, "
@@ -719,16 +587,11 @@ def cmd_train_discriminative(args: argparse.Namespace) -> None:
     """Train the second annotator on peak (emotion) and neutral frames of IE takes."""
     from lsfcorpus.annotation.discriminative import train_discriminative
     from lsfcorpus.annotation.persist import save_model
+    from lsfcorpus.annotation.trainset import discriminative_labels
 
     t0 = time.perf_counter()
     takes, scaler = _training_data(args)
-    Xs, ys = [], []
-    for X, ph, emotion, _ in takes:
-        Xs.append(X)
-        y = np.full(len(X), None, dtype=object)  # transition and invalid frames train nothing
-        y[ph == "neutral"] = "neutral"
-        y[ph == "peak"] = emotion
-        ys.append(y)
+    Xs, ys = discriminative_labels(takes)
     model = train_discriminative(
         Xs, ys, prob_out=args.prob_out, scaler=scaler, frame_step=args.frame_step,
         decoding=args.decoding, durations=_durations(args, args.segments, args.frame_step),
@@ -741,10 +604,7 @@ def cmd_train_discriminative(args: argparse.Namespace) -> None:
 
 def cmd_annotate(args: argparse.Namespace) -> None:
     """Labels and confidences of both annotators for every frame, beside the manual labels."""
-    import pandas as pd
-
-    from lsfcorpus.annotation.decode import annotate
-    from lsfcorpus.annotation.discriminative import annotate_discriminative
+    from lsfcorpus.annotation.annotators import agreement, annotate_take
     from lsfcorpus.annotation.persist import load_model
     from lsfcorpus.io.tables import write_table
 
@@ -760,31 +620,9 @@ def cmd_annotate(args: argparse.Namespace) -> None:
                          f"coefficients ('{comp.scaler.normalise}') and no --actor-norm was "
                          "given", "pass the actor's normalisation (lsfcorpus actor-norm)")
     temps = _temperatures(args.calibration)
-    hmm = annotate(comp, X, rate=rate, actor=norm, temperature=temps["hmm"])
-    dis = annotate_discriminative(load_model(args.discriminative), X, rate=rate, actor=norm,
-                                  temperature=temps["discriminative"])
-    n = len(X)
-    df = pd.DataFrame(
-        {
-            "frame": np.arange(n),
-            "time_s": np.arange(n) / rate,
-            "label_hmm": hmm.label,
-            "confidence_hmm": hmm.confidence,
-            "label_disc": dis.label,
-            "confidence_disc": dis.confidence,
-            "label_manual": manual,
-        }
-    )
-    review_below, reviews = {}, _review_models(args.calibration)
-    for name, col, ann in (("hmm", "hmm", hmm), ("discriminative", "disc", dis)):
-        model = reviews.get(name)
-        if model is not None:  # confidence that also weighs the distance to a boundary
-            from lsfcorpus.annotation.review import review_confidence, review_flags
-
-            rc = review_confidence(model, ann.confidence, ann.label, rate)
-            df[f"review_confidence_{col}"] = rc
-            df[f"review_{col}"] = review_flags(model, rc)
-            review_below[name] = model.threshold
+    df, review_below = annotate_take(comp, load_model(args.discriminative), X, rate, manual,
+                                     actor=norm, temperatures=temps,
+                                     reviews=_review_models(args.calibration))
     write_table(
         args.out,
         df,
@@ -800,12 +638,12 @@ def cmd_annotate(args: argparse.Namespace) -> None:
             "source": str(args.coefficients),
         },
     )
-    agree = _agreement(hmm.label, manual)
+    agree = agreement(df["label_hmm"].to_numpy(object), manual)
     progress(
         "annotate",
         f"{args.coefficients}"
         + (f", HMM agrees with manual on {agree:.1%}" if agree is not None else ""),
-        n,
+        len(X),
         time.perf_counter() - t0,
     )
 
@@ -840,31 +678,18 @@ def _review_models(path: str | None) -> dict:
                          "re-run 'lsfcorpus calibrate'") from exc
 
 
-def _label_confidence(ann, temperature: float) -> np.ndarray:
-    """Tempered posterior of each frame's label, from an annotation's log posteriors."""
-    from lsfcorpus.annotation.durations import tempered
-
-    lp = ann.log_posterior
-    conf = np.full(len(ann.label), np.nan)
-    ok = np.isfinite(lp).all(axis=1) & (ann.state >= 0)
-    if ok.any():
-        idx = {lab: i for i, lab in enumerate(ann.labels)}
-        col = np.array([idx[lab] for lab in ann.label[ok]])
-        conf[ok] = tempered(lp[ok], temperature)[np.arange(col.size), col]
-    return conf
-
-
 def cmd_calibrate(args: argparse.Namespace) -> None:
     """Fit a confidence temperature per annotator on held-out IE takes (manual labels where
     the take has them, else its segmentation: peak = the emotion, neutral = neutral), or
     average other model sets' temperatures."""
     import json
 
-    from lsfcorpus.annotation.decode import annotate
-    from lsfcorpus.annotation.discriminative import annotate_discriminative
-    from lsfcorpus.annotation.durations import fit_temperature
+    from lsfcorpus.annotation.annotators import (
+        average_calibrations,
+        calibrate_annotators,
+        calibration_reference,
+    )
     from lsfcorpus.annotation.persist import load_model
-    from lsfcorpus.annotation.review import ReviewModel, average_review, fit_review
     from lsfcorpus.io.atomic import atomic_write_text
     from lsfcorpus.io.tables import read_table
 
@@ -878,54 +703,23 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
         disc = load_model(args.discriminative)
         need = comp.scaler is not None and comp.scaler.normalise != "none"
         norms = _actor_norms(args.actor_norm, len(args.coefficients), need)
-        if len(args.segments) != len(args.coefficients):
-            raise InputError(None, "--segments", f"{len(args.segments)} segmentations for "
-                             f"{len(args.coefficients)} coefficient tables", "give one per take")
-        out: dict[str, tuple[list, list]] = {"hmm": ([], []), "discriminative": ([], [])}
-        anns: dict[str, list] = {"hmm": [], "discriminative": []}
-        refs, rates = [], []
+        _one_per_take(args.segments, args.coefficients)
+        held_out = []
         for coef, segp, norm in zip(args.coefficients, args.segments, norms, strict=True):
             X, meta = _coefficients(coef)
             seg, smeta = read_table(segp)
-            ref = seg["label_manual"].to_numpy(object) if "label_manual" in seg else None
-            if ref is None or all(r is None for r in ref):
-                ph = seg["phase"].to_numpy(object)
-                ref = np.where(ph == "peak", smeta["emotion"],
-                               np.where(ph == "neutral", "neutral", None)).astype(object)
-            refs.append(ref)
-            rates.append(float(meta["rate"]))
-            for name, ann in (
-                ("hmm", annotate(comp, X, rate=meta["rate"], actor=norm)),
-                ("discriminative", annotate_discriminative(disc, X, rate=meta["rate"],
-                                                           actor=norm)),
-            ):
-                anns[name].append(ann)
-                idx = {lab: i for i, lab in enumerate(ann.labels)}
-                out[name][0].append(ann.log_posterior)
-                out[name][1].append(np.array([idx.get(r, -1) if r is not None else -1
-                                              for r in ref]))
-        for name, (lps, ys) in out.items():
-            t, nll = fit_temperature(lps, ys)
-            doc["temperature"][name] = t
-            doc["nll"][name] = nll
-            review = fit_review([_label_confidence(a, t) for a in anns[name]],
-                                [a.label for a in anns[name]], refs, rates,
-                                max_fraction=args.review_fraction)
-            doc["review"][name] = review.to_dict()
-        doc["n_frames"] = int(sum((y >= 0).sum() for y in out["hmm"][1]))
+            manual = seg["label_manual"].to_numpy(object) if "label_manual" in seg else None
+            held_out.append((X, meta["rate"], norm, calibration_reference(
+                seg["phase"].to_numpy(object), smeta["emotion"], manual)))
+        doc.update(calibrate_annotators(comp, disc, held_out,
+                                        review_fraction=args.review_fraction))
         doc["fitted_on"] = "held-out IE takes"
     else:
-        temps = [json.loads(Path(p).read_text())["temperature"] for p in args.others]
-        reviews = [json.loads(Path(p).read_text()).get("review") or {} for p in args.others]
-        for name in ("hmm", "discriminative"):
-            vals = [float(t[name]) for t in temps]
-            doc["temperature"][name] = float(np.exp(np.mean(np.log(vals)))) if vals else 1.0
-            avg = average_review([ReviewModel.from_dict(r[name]) for r in reviews if r.get(name)])
-            if avg is not None:
-                doc["review"][name] = avg.to_dict()
-        doc["fitted_on"] = ("geometric mean of " + ", ".join(args.others) if temps
+        others = [json.loads(Path(p).read_text()) for p in args.others]
+        doc.update(average_calibrations(others))
+        doc["fitted_on"] = ("geometric mean of " + ", ".join(args.others) if others
                             else "nothing (no held-out take): uncalibrated")
-        if not temps:
+        if not others:
             progress("calibrate", "warning: no held-out IE take and no other model set: "
                      "confidences are left uncalibrated (temperature 1)")
     atomic_write_text(Path(args.out), json.dumps(doc, indent=1) + "\n")
@@ -957,43 +751,19 @@ def cmd_model_set(args: argparse.Namespace) -> None:
              f"{len(info['actors'])} actors at {rates[0]:g} Hz")
 
 
-def _agreement(pred: np.ndarray, manual: np.ndarray) -> float | None:
-    known = np.array([m is not None for m in manual])
-    if not known.any():
-        return None
-    return float(np.mean(pred[known] == manual[known]))
-
-
 def cmd_evaluate(args: argparse.Namespace) -> None:
     """Score both annotators, pooled and leave-one-actor-out, on SE takes."""
-    from lsfcorpus.annotation.evaluate import evaluate, write_evaluation
+    from lsfcorpus.annotation.evaluate import evaluate, scored_take, take_records, write_evaluation
     from lsfcorpus.io.tables import read_meta, read_table
 
     records = []
     for path in args.annotations:
         p = Path(path)
         model_set, actor, take = p.parts[-3], p.parts[-2], p.stem
-        if not take.startswith("SE_"):
+        if not scored_take(take):
             continue
-        protocol = "pooled" if model_set == "pooled" else "leave_one_actor_out"
         df, meta = read_table(p)
-        true = df["label_manual"].to_numpy(object)
-        for annotator, col, ccol in (("hmm", "label_hmm", "confidence_hmm"),
-                                     ("discriminative", "label_disc", "confidence_disc")):
-            rec = {
-                "protocol": protocol,
-                "annotator": annotator,
-                "actor": actor,
-                "take": take,
-                "true": true,
-                "pred": df[col].to_numpy(object),
-                "conf": df[ccol].to_numpy(float),
-                "rate": meta["rate"],
-            }
-            flag = col.replace("label_", "review_")
-            if flag in df:  # the review tier the annotate stage chose (boundary-aware)
-                rec["review"] = df[flag].to_numpy(bool)
-            records.append(rec)
+        records += take_records(df, meta["rate"], model_set=model_set, actor=actor, take=take)
     if not records:
         raise InputError(
             None,
