@@ -417,6 +417,75 @@ def segment_take(
         A negative time option or a non-positive rate.
     """
     X = np.asarray(X, dtype=float)
+    rate_hz, settings, min_frames, transmat_prior = _segment_settings(
+        rate, n_states=n_states, n_mix=n_mix, covariance_type=covariance_type,
+        standardise=standardise, frame_step=frame_step, smooth_s=smooth_s,
+        min_duration_s=min_duration_s, dwell_s=dwell_s, dwell_prior_s=dwell_prior_s)
+    valid = valid_frames(X)
+    n_frames = X.shape[0]
+    if valid.sum() < max(10, 2 * n_states):
+        raise TrainingError(f"IE take: only {int(valid.sum())} valid frames, too few to segment "
+                            f"into {n_states} states. Fix: check the take's solve (NaN rows) "
+                            "or leave this take out")
+    spans, parts = segmentation_features(X, rate_hz, smooth_s=smooth_s, standardise=standardise,
+                                         min_std=min_std, frame_step=frame_step)
+    Xc = np.concatenate(parts)
+    lengths = np.array([len(p) for p in parts])
+    if tol_per_frame is not None:
+        tol = float(tol_per_frame) * Xc.shape[0]
+    notes: list[str] = []
+    if settings["rate_assumed"] and (smooth_s > 0 or min_duration_s > 0 or dwell_prior_s > 0):
+        notes.append(f"IE segmentation: no frame rate given; {DEFAULT_RATE:g} Hz assumed to "
+                     "convert smooth_s / min_duration_s / dwell_s to frames (pass rate=)")
+    best = _fit_best_seed(Xc, lengths, [seed] if np.isscalar(seed) else list(seed),  # type: ignore[list-item]
+                          notes, n_states=n_states, n_mix=n_mix, n_iter=n_iter, tol=tol,
+                          covariance_type=covariance_type,
+                          covar_floor=default_covar_floor(Xc, rel=covar_floor_rel),
+                          transmat_prior=transmat_prior)
+    model = best["model"]
+    state = np.full(n_frames, -1, dtype=np.int64)
+    n_changes = 0
+    for (a, b), part in zip(spans, parts, strict=True):
+        _, st = min_duration_viterbi(model.startprob_, model.transmat_,
+                                     model._compute_log_likelihood(part), min_frames)
+        n_changes += int(np.count_nonzero(st[1:] != st[:-1]))
+        state[a:b] = undecimate(st, b - a, frame_step)
+    if peaks not in ("states", "repetitions"):
+        raise ValueError(f"peaks must be 'states' or 'repetitions', got {peaks!r}")
+    phase, mapping, mean_act, warn = _phases(X, valid, state, n_states, rate_hz, peaks,
+                                             peak_options, settings)
+    warn = notes + warn
+    if best["status"] == "max_iter":
+        warn.append(f"IE segmentation: {best['message']}")
+    if peaks == "states" and sum(v == "peak" for v in mapping.values()) == 0:
+        warn.append("IE segmentation: the Viterbi path visits a single state; no peak found")
+    warn += [f"IE segmentation: hmmlearn: {m}" for m in best["logs"]]
+    ll_hist = getattr(model, "log_likelihood_history_", None) or best["history"]
+    return Segmentation(
+        phase=phase,
+        state=state,
+        state_map=mapping,
+        activation=mean_act,
+        log_likelihood=float(ll_hist[-1]),
+        converged=check_convergence(best["history"], tol=tol, n_iter=n_iter)[0] == "converged",
+        history=list(best["history"]),
+        status=best["status"],
+        seed=best["seed"],
+        warnings=warn,
+        model=model,
+        settings=settings,
+        n_state_changes=n_changes,
+        transmat=np.asarray(model.transmat_, dtype=float).tolist(),
+    )
+
+
+def _segment_settings(
+    rate: float | None, *, n_states: int, n_mix: int, covariance_type: str, standardise: bool,
+    frame_step: int, smooth_s: float, min_duration_s: float, dwell_s: float,
+    dwell_prior_s: float,
+) -> tuple[float, dict[str, Any], int, np.ndarray | float]:
+    """Checked options of :func:`segment_take` in frames: the rate, the recorded settings,
+    the minimum state run and the transition prior."""
     rate_assumed = rate is None
     rate_hz = DEFAULT_RATE if rate is None else float(rate)
     if not rate_hz > 0:
@@ -442,35 +511,54 @@ def segment_take(
         "n_states": int(n_states), "n_mix": int(n_mix),
         "covariance_type": covariance_type, "standardise": bool(standardise),
     }
-    valid = valid_frames(X)
-    n_frames = X.shape[0]
-    spans = runs(valid)
-    if valid.sum() < max(10, 2 * n_states):
-        raise TrainingError(f"IE take: only {int(valid.sum())} valid frames, too few to segment "
-                            f"into {n_states} states. Fix: check the take's solve (NaN rows) "
-                            "or leave this take out")
+    return rate_hz, settings, min_frames, transmat_prior
+
+
+def segmentation_features(
+    X: np.ndarray, rate: float, *, smooth_s: float = 0.02, standardise: bool = False,
+    min_std: float = 1e-3, frame_step: int = 1,
+) -> tuple[list[tuple[int, int]], list[np.ndarray]]:
+    """The features the segmentation model of one IE take sees, per run of valid frames.
+
+    The take's own selection and optional standardisation (:func:`~lsfcorpus.annotation.
+    features.fit_feature_scaler` on the take), smoothed in time by ``smooth_s``
+    (:func:`smooth_features`), then every ``frame_step``-th frame of each run.
+
+    Returns
+    -------
+    spans : list of (start, stop)
+        The runs of valid frames.
+    parts : list of (n_i, n_features) float
+        Their decimated features.
+
+    Raises
+    ------
+    TrainingError
+        No coefficient moves on the take.
+    """
     try:
         scaler = fit_feature_scaler([X], standardise=standardise, min_std=min_std)
     except ValueError as exc:
         raise TrainingError(f"IE take: {exc}. Fix: check the take's coefficients (a take "
                             "where no shape moves cannot be segmented)") from exc
-    F = smooth_features(scaler.transform(X), rate_hz, smooth_s)
-    parts = [decimate(F[a:b], frame_step) for a, b in spans]
-    Xc = np.concatenate(parts)
-    lengths = np.array([len(p) for p in parts])
-    floor = default_covar_floor(Xc, rel=covar_floor_rel)
-    if tol_per_frame is not None:
-        tol = float(tol_per_frame) * Xc.shape[0]
-    seeds = [seed] if np.isscalar(seed) else list(seed)  # type: ignore[list-item]
+    F = smooth_features(scaler.transform(X), rate, smooth_s)
+    spans = runs(valid_frames(X))
+    return spans, [decimate(F[a:b], frame_step) for a, b in spans]
+
+
+def _fit_best_seed(
+    Xc: np.ndarray, lengths: np.ndarray, seeds: Sequence[int], notes: list[str], *,
+    n_states: int, n_mix: int, n_iter: int, tol: float, covariance_type: str,
+    covar_floor: np.ndarray, transmat_prior: np.ndarray | float,
+) -> dict[str, Any]:
+    """The segmentation model of the seed with the best final objective among the
+    acceptable runs (rejected seeds noted in ``notes``)."""
     best: dict[str, Any] | None = None
-    notes: list[str] = []
-    if rate_assumed and (smooth_s > 0 or min_duration_s > 0 or dwell_prior_s > 0):
-        notes.append(f"IE segmentation: no frame rate given; {DEFAULT_RATE:g} Hz assumed to "
-                     "convert smooth_s / min_duration_s / dwell_s to frames (pass rate=)")
     for sd in seeds:
         model, history, status, message, logs = fit_gmmhmm(
             Xc, lengths, n_states=n_states, n_mix=n_mix, seed=int(sd), n_iter=n_iter, tol=tol,
-            covariance_type=covariance_type, covar_floor=floor, transmat_prior=transmat_prior)
+            covariance_type=covariance_type, covar_floor=covar_floor,
+            transmat_prior=transmat_prior)
         if status not in ("converged", "max_iter"):
             notes.append(f"IE segmentation seed {sd}: {message}; seed rejected")
             continue
@@ -481,51 +569,29 @@ def segment_take(
         raise TrainingError("IE take: the segmentation model failed for every seed ("
                             + "; ".join(notes) + "). Fix: try other seeds, fewer mixture "
                             "components (segment.n_mix) or a larger covariance floor")
-    model = best["model"]
-    state = np.full(n_frames, -1, dtype=np.int64)
-    n_changes = 0
-    for (a, b), part in zip(spans, parts, strict=True):
-        _, st = min_duration_viterbi(model.startprob_, model.transmat_,
-                                     model._compute_log_likelihood(part), min_frames)
-        n_changes += int(np.count_nonzero(st[1:] != st[:-1]))
-        state[a:b] = undecimate(st, b - a, frame_step)
+    return best
+
+
+def _phases(
+    X: np.ndarray, valid: np.ndarray, state: np.ndarray, n_states: int, rate: float,
+    peaks: str, peak_options: dict[str, float] | None, settings: dict[str, Any],
+) -> tuple[np.ndarray, dict[int, str], dict[int, float], list[str]]:
+    """Phases of the decoded states (:func:`map_states`), or of the repetitions
+    (:func:`find_peaks`, recorded in ``settings["peaks"]``), and what to warn about."""
     mapping, mean_act = map_states(state, activation(np.where(valid[:, None], X, 0.0)),
                                    n_states)
-    if peaks not in ("states", "repetitions"):
-        raise ValueError(f"peaks must be 'states' or 'repetitions', got {peaks!r}")
-    phase = np.full(n_frames, None, dtype=object)
+    phase = np.full(X.shape[0], None, dtype=object)
     lut = np.array([mapping[s] for s in range(n_states)], dtype=object)
     phase[valid] = lut[state[valid]]
-    warn = list(notes)
+    warn: list[str] = []
     if peaks == "repetitions":
-        phase, info = find_peaks(X, phase == "neutral", rate_hz, **(peak_options or {}))
+        phase, info = find_peaks(X, phase == "neutral", rate, **(peak_options or {}))
         settings["peaks"] = {"mode": peaks, **info}
         if info["n_repetitions"] == 0:
             warn.append("IE segmentation: no repetition rises above the take's neutral "
                         f"level by {info['threshold'] - info['neutral_level']:.3g}: no peak "
                         "found (every valid frame is neutral)")
-    if best["status"] == "max_iter":
-        warn.append(f"IE segmentation: {best['message']}")
-    if peaks == "states" and sum(v == "peak" for v in mapping.values()) == 0:
-        warn.append("IE segmentation: the Viterbi path visits a single state; no peak found")
-    warn += [f"IE segmentation: hmmlearn: {m}" for m in best["logs"]]
-    ll_hist = getattr(model, "log_likelihood_history_", None) or best["history"]
-    return Segmentation(
-        phase=phase,
-        state=state,
-        state_map=mapping,
-        activation=mean_act,
-        log_likelihood=float(ll_hist[-1]),
-        converged=check_convergence(best["history"], tol=tol, n_iter=n_iter)[0] == "converged",
-        history=list(best["history"]),
-        status=best["status"],
-        seed=best["seed"],
-        warnings=warn,
-        model=model,
-        settings=settings,
-        n_state_changes=n_changes,
-        transmat=np.asarray(model.transmat_, dtype=float).tolist(),
-    )
+    return phase, mapping, mean_act, warn
 
 
 def segment_ie_take(
