@@ -11,7 +11,10 @@ frames the Viterbi path assigns to it, of the mean absolute coefficient
 
 Features: the take's raw coefficients, minus the dimensions that are constant on the take
 (:class:`~lsfcorpus.annotation.features.FeatureScaler` with ``standardise=False`` unless
-asked), smoothed in time (below), with a per-feature variance floor of 1e-3 of the take's
+asked), smoothed in time (below); :func:`segmentation_features` applies that definition with
+:meth:`FeatureScaler.features <lsfcorpus.annotation.features.FeatureScaler.features>`, as
+every class model and annotator applies its own, so a library caller and the workflow get the
+same features. A per-feature variance floor of 1e-3 of the take's
 variance (:func:`~lsfcorpus.annotation.train.default_covar_floor`).
 
 Invalid frames (NaN rows): never labelled. The take is split at runs of invalid frames; the
@@ -520,9 +523,11 @@ def segmentation_features(
 ) -> tuple[list[tuple[int, int]], list[np.ndarray]]:
     """The features the segmentation model of one IE take sees, per run of valid frames.
 
-    The take's own selection and optional standardisation (:func:`~lsfcorpus.annotation.
-    features.fit_feature_scaler` on the take), smoothed in time by ``smooth_s``
-    (:func:`smooth_features`), then every ``frame_step``-th frame of each run.
+    The take's own feature definition (:func:`~lsfcorpus.annotation.features.
+    fit_feature_scaler` on the take, with the smoothing ``smooth_s``) applied by the one
+    function every annotation model applies its own with
+    (:meth:`~lsfcorpus.annotation.features.FeatureScaler.features`: smoothing, then
+    selection and optional standardisation), then every ``frame_step``-th frame of each run.
 
     Returns
     -------
@@ -537,11 +542,12 @@ def segmentation_features(
         No coefficient moves on the take.
     """
     try:
-        scaler = fit_feature_scaler([X], standardise=standardise, min_std=min_std)
+        scaler = fit_feature_scaler([X], standardise=standardise, min_std=min_std,
+                                    smooth_s=smooth_s)
     except ValueError as exc:
         raise TrainingError(f"IE take: {exc}. Fix: check the take's coefficients (a take "
                             "where no shape moves cannot be segmented)") from exc
-    F = smooth_features(scaler.transform(X), rate, smooth_s)
+    F = scaler.features(X, rate)
     spans = runs(valid_frames(X))
     return spans, [decimate(F[a:b], frame_step) for a, b in spans]
 
