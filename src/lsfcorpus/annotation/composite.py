@@ -37,6 +37,23 @@ if TYPE_CHECKING:  # hmmlearn's model classes import scikit-learn: only building
 
 NEUTRAL = "neutral"
 NEUTRAL_PREFIX = "neutral_"
+#: probOut of eq. 8, the default of every function and model that switches class with it: the
+#: probability per frame of leaving a class (the composite's eq. 8, the discriminative
+#: annotator's sticky smoothing, the model choice's held-out composite).
+PROB_OUT = 0.01
+
+
+def check_prob_out(prob_out: float) -> float:
+    """``prob_out`` as a float, checked to be a probability in [0, 1] (the one check of it).
+
+    Both ends give a valid chain (0: a class is never left; 1: a class is left every
+    frame). The config schema is stricter: ``composite.prob_out`` is exclusive (0, 1).
+    """
+    if not 0.0 <= prob_out <= 1.0:
+        raise ValueError(f"prob_out must be in [0, 1], got {prob_out!r}")
+    return float(prob_out)
+
+
 #: Decoding modes of both annotators: the paper's (sticky, per frame) or explicit durations.
 DECODINGS = ("paper", "duration")
 
@@ -98,7 +115,7 @@ class Composite:
     model: FastGMMHMM | MixtureChain
     state_class: np.ndarray
     classes: list[str]
-    prob_out: float = 0.01
+    prob_out: float = PROB_OUT
     scaler: FeatureScaler | None = None
     frame_step: int = 1
     padded: dict[str, int] = field(default_factory=dict)
@@ -256,7 +273,7 @@ def composite_emissions(
 
 def build_composite(
     models: Mapping[str, GMMHMM],
-    prob_out: float = 0.01,
+    prob_out: float = PROB_OUT,
     *,
     scaler: FeatureScaler | None = None,
     frame_step: int = 1,
@@ -289,8 +306,7 @@ def build_composite(
         probabilities do not sum to 1, mismatched features, or composite rows that do not
         sum to 1.
     """
-    if not 0.0 <= prob_out <= 1.0:
-        raise ValueError(f"prob_out must be in [0, 1], got {prob_out!r}")
+    check_prob_out(prob_out)
     names = list(models)
     if len(names) < 2:
         raise ValueError(f"the composite model needs at least 2 classes, got {names}")

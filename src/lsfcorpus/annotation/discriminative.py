@@ -32,9 +32,14 @@ from typing import Any
 import numpy as np
 from hmmlearn import _hmmc
 
-from lsfcorpus.annotation.composite import check_decoding
+from lsfcorpus.annotation.composite import PROB_OUT, check_decoding, check_prob_out
 from lsfcorpus.annotation.decode import Annotation
-from lsfcorpus.annotation.durations import DurationModel, duration_decode, tempered
+from lsfcorpus.annotation.durations import (  # sticky_transmat: re-exported, its old home
+    DurationModel,
+    duration_decode,
+    sticky_transmat,
+    tempered,
+)
 from lsfcorpus.annotation.emissions import logsumexp_axis
 from lsfcorpus.annotation.evaluate import known
 from lsfcorpus.annotation.features import (
@@ -83,7 +88,7 @@ class DiscriminativeModel:
     intercept: np.ndarray
     log_prior: np.ndarray
     scaler: FeatureScaler
-    prob_out: float = 0.01
+    prob_out: float = PROB_OUT
     method: str = "lda"
     frame_step: int = 1
     n_train: dict[str, int] = field(default_factory=dict)
@@ -132,7 +137,7 @@ def train_discriminative(
     y_list: Sequence[Any],
     *,
     method: str = "lda",
-    prob_out: float = 0.01,
+    prob_out: float = PROB_OUT,
     standardise: bool = True,
     scaler: FeatureScaler | None = None,
     shrinkage: str | float | None = "auto",
@@ -179,8 +184,7 @@ def train_discriminative(
     ValueError
         Fewer than 2 classes with training frames, or an unknown method.
     """
-    if not 0.0 <= prob_out <= 1.0:
-        raise ValueError(f"prob_out must be in [0, 1], got {prob_out!r}")
+    check_prob_out(prob_out)
     xs, ys = _collect(X_list, y_list, exclude, frame_step)
     X = np.concatenate(xs) if xs else np.empty((0, 0))
     y = np.concatenate(ys) if ys else np.empty(0, dtype=str)
@@ -226,15 +230,6 @@ def train_discriminative(
         decoding=decoding,
         durations=durations,
     )
-
-
-def sticky_transmat(n_classes: int, prob_out: float) -> np.ndarray:
-    """Stay with ``1 - prob_out``, switch to each other class with ``prob_out/(n-1)``."""
-    if n_classes < 2:
-        return np.ones((1, 1))
-    A = np.full((n_classes, n_classes), prob_out / (n_classes - 1))
-    np.fill_diagonal(A, 1.0 - prob_out)
-    return A
 
 
 def annotate_discriminative(

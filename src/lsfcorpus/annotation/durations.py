@@ -27,6 +27,7 @@ import numpy as np
 from hmmlearn import _hmmc
 
 from lsfcorpus.annotation.emissions import logsumexp_axis
+from lsfcorpus.arrays import label_runs
 
 
 def _expanded_chain(
@@ -168,8 +169,6 @@ def phase_runs_s(
 ) -> dict[str, list[float]]:
     """Lengths (s) of the label runs in IE segmentations: peak runs read as the take's
     emotion, neutral runs as ``neutral``; runs touching a take's edge are left out (cut)."""
-    from lsfcorpus.annotation.evaluate import label_runs
-
     out: dict[str, list[float]] = {}
     for ph, emotion in zip(phases, emotions, strict=True):
         ph = np.asarray(ph, dtype=object)
@@ -214,15 +213,53 @@ def learn_durations(
                          float(frame_rate), mean_s, min_s)
 
 
+def sticky_transmat(
+    n_classes: int, prob_out: float | np.ndarray, *, stay: float | np.ndarray | None = None
+) -> np.ndarray:
+    """The sticky transition matrix over classes: stay with ``1 - prob_out``, switch to each
+    other class with ``prob_out / (n_classes - 1)`` (eq. 8's switching structure).
+
+    The one builder of it: the discriminative annotator's smoothing (one ``prob_out``), the
+    duration chain's label exits (one per label, each row its own) and the segmentation's
+    Dirichlet prior mean (:func:`lsfcorpus.annotation.segment.dwell_prior`).
+
+    Parameters
+    ----------
+    n_classes : int
+    prob_out : float or (n_classes,) float
+        Probability of leaving each class per frame (a row each when an array).
+    stay : float or (n_classes,) float, optional
+        The diagonal, when the caller holds it rather than ``1 - prob_out`` (it is written
+        as given, not recomputed from ``prob_out``).
+
+    Returns
+    -------
+    (n_classes, n_classes) float
+        ``[[1.]]`` for a single class.
+
+    Examples
+    --------
+    >>> sticky_transmat(3, 0.1)
+    array([[0.9 , 0.05, 0.05],
+           [0.05, 0.9 , 0.05],
+           [0.05, 0.05, 0.9 ]])
+    """
+    if n_classes < 2:
+        return np.ones((1, 1))
+    leave = np.asarray(prob_out, dtype=float) / (n_classes - 1)
+    if leave.ndim == 0:
+        A = np.full((n_classes, n_classes), float(leave))
+    else:
+        A = leave[:, None] * np.ones((n_classes, n_classes))
+    np.fill_diagonal(A, 1.0 - np.asarray(prob_out, dtype=float) if stay is None else stay)
+    return A
+
+
 def _label_chain(model: DurationModel, log_prior: np.ndarray | None):
     """Start vector, transition matrix and owner label of the duration chain."""
     k = len(model.labels)
     stay = np.clip(model.stay, 0.0, 1.0 - 1e-9)
-    if k == 1:
-        A = np.ones((1, 1))
-    else:
-        A = ((1.0 - stay) / (k - 1))[:, None] * np.ones((k, k))
-        np.fill_diagonal(A, stay)
+    A = sticky_transmat(k, 1.0 - stay, stay=stay)
     start = np.full(k, 1.0 / k) if log_prior is None else np.exp(log_prior - log_prior.max())
     start = start / start.sum()
     return _expanded_chain(start, A, model.min_frames)

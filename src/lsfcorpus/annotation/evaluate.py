@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from lsfcorpus.arrays import label_runs
 from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 
 NONE_COLUMN = "(none)"
@@ -172,38 +173,6 @@ def confusion(
         norm = counts.to_numpy(dtype=float) / np.where(rows > 0, rows, np.nan)[:, None]
     normalised = pd.DataFrame(norm, index=counts.index, columns=counts.columns)
     return counts, normalised
-
-
-def label_runs(labels: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Runs of identical, non-None labels.
-
-    Parameters
-    ----------
-    labels : (n_frames,) sequence of str or None
-
-    Returns
-    -------
-    starts, stops : (n_runs,) int
-        Half-open frame ranges.
-    values : (n_runs,) object
-        The label of each run.
-
-    Examples
-    --------
-    >>> s, e, v = label_runs(["a", "a", None, "b", "b", "a"])
-    >>> s.tolist(), e.tolist(), v.tolist()
-    ([0, 3, 5], [2, 5, 6], ['a', 'b', 'a'])
-    """
-    a = _as_labels(labels)
-    if a.size == 0:
-        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, object)
-    codes, uniques = pd.factorize(pd.Series(a, dtype=object), use_na_sentinel=True)
-    change = np.flatnonzero(np.diff(codes) != 0) + 1
-    starts = np.concatenate([[0], change])
-    stops = np.concatenate([change, [a.size]])
-    keep = codes[starts] >= 0
-    starts, stops = starts[keep], stops[keep]
-    return starts, stops, np.asarray(uniques, dtype=object)[codes[starts]]
 
 
 def _segment_counts(t: np.ndarray, p: np.ndarray, iou: float) -> dict[str, int]:

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from lsfcorpus.arrays import true_runs
+
 
 def valid_frames(X: np.ndarray) -> np.ndarray:
     """Frames whose every coefficient is finite.
@@ -43,17 +45,9 @@ def valid_frames(X: np.ndarray) -> np.ndarray:
 
 
 def runs(mask: np.ndarray, lengths: Sequence[int] | None = None) -> list[tuple[int, int]]:
-    """Half-open ``(start, stop)`` index ranges of the runs of True in ``mask``.
-
-    Parameters
-    ----------
-    mask : (n_frames,) bool
-    lengths : sequence of int, optional
-        Sequence lengths (as hmmlearn's ``lengths``): runs never cross a sequence boundary.
-
-    Returns
-    -------
-    list of (int, int)
+    """Half-open ``(start, stop)`` ranges of the runs of True in ``mask``, as a list to loop
+    over: :func:`lsfcorpus.arrays.true_runs` (the one home of run lengths; ``lengths``
+    splits runs at hmmlearn's sequence boundaries).
 
     Examples
     --------
@@ -62,20 +56,7 @@ def runs(mask: np.ndarray, lengths: Sequence[int] | None = None) -> list[tuple[i
     >>> runs(np.array([True, True, True, True]), lengths=[3, 1])
     [(0, 3), (3, 4)]
     """
-    mask = np.asarray(mask, dtype=bool)
-    n = mask.size
-    new_seq = np.zeros(n, dtype=bool)  # frame i starts a new sequence
-    if lengths is not None:
-        lengths = np.asarray(lengths, dtype=np.int64)
-        if lengths.sum() != n or (lengths < 0).any():
-            raise ValueError(f"lengths {lengths.tolist()} must be non-negative and sum to "
-                             f"the {n} frames")
-        bounds = np.cumsum(lengths)[:-1]
-        new_seq[bounds[bounds < n]] = True
-    prev = np.concatenate([[False], mask[:-1]]) & ~new_seq
-    nxt = np.concatenate([mask[1:], [False]]) & ~np.concatenate([new_seq[1:], [False]])
-    starts = np.flatnonzero(mask & ~prev)
-    stops = np.flatnonzero(mask & ~nxt) + 1
+    starts, stops = true_runs(mask, lengths)
     return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from lsfcorpus.annotation.composite import PROB_OUT
 from lsfcorpus.annotation.features import runs
 
 #: Covariance types a candidate may use (those of the class models).
@@ -93,7 +94,7 @@ class CVSettings:
     n_iter: int = 10
     seed: int = 2016
     covar_floor: float = 1e-2
-    prob_out: float = 0.01
+    prob_out: float = PROB_OUT
     decoding: str = "duration"
     min_duration_fraction: float = 0.5
     criterion: str = "accuracy"

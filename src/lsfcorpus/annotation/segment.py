@@ -68,8 +68,8 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
-from lsfcorpus.annotation.durations import min_duration_viterbi
-from lsfcorpus.annotation.evaluate import boundary_errors_ms, known, label_runs, segmental_f1
+from lsfcorpus.annotation.durations import min_duration_viterbi, sticky_transmat
+from lsfcorpus.annotation.evaluate import boundary_errors_ms, known, segmental_f1
 from lsfcorpus.annotation.features import (
     decimate,
     fit_feature_scaler,
@@ -85,6 +85,7 @@ from lsfcorpus.annotation.train import (
     default_covar_floor,
     fit_gmmhmm,
 )
+from lsfcorpus.arrays import label_runs
 
 PHASES = ("neutral", "transition", "peak")
 #: Frame rate (Hz) assumed by :func:`segment_take` when it is not given one: the paper's.
@@ -328,8 +329,8 @@ def dwell_prior(n_states: int, dwell_frames: float, weight_frames: float) -> np.
     if weight_frames < 0:
         raise ValueError(f"the prior weight must be >= 0, got {weight_frames!r}")
     stay = 1.0 - 1.0 / float(dwell_frames)
-    leave = (1.0 - stay) / (n_states - 1) if n_states > 1 else 0.0
-    mean = np.where(np.eye(n_states, dtype=bool), stay, leave)
+    mean = (sticky_transmat(n_states, 1.0 - stay, stay=stay) if n_states > 1
+            else np.full((1, 1), stay))
     return 1.0 + float(weight_frames) * mean
 
 
