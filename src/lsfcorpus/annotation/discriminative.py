@@ -41,7 +41,6 @@ from lsfcorpus.annotation.durations import (  # sticky_transmat: re-exported, it
     tempered,
 )
 from lsfcorpus.annotation.emissions import logsumexp_axis
-from lsfcorpus.annotation.evaluate import known
 from lsfcorpus.annotation.features import (
     ActorNorm,
     FeatureScaler,
@@ -51,6 +50,7 @@ from lsfcorpus.annotation.features import (
     undecimate,
     valid_frames,
 )
+from lsfcorpus.annotation.scoring import known
 
 EXCLUDED_LABELS = ("transition",)
 

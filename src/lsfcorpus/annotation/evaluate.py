@@ -1,20 +1,12 @@
-"""Evaluation of frame labels against the manual annotation (issue 4, section 6).
+"""Evaluation of the annotators and of the IE segmentation against the manual annotation
+(issue 4, section 6): numbers and tables, no drawing.
 
-Conventions, the same in every metric:
-
-* frames whose **true** label is None (unannotated) are excluded from scoring; their number
-  is reported;
-* frames whose **predicted** label is None (invalid frames, not labelled) are scored as
-  wrong; their number is reported;
-* labels are compared as strings; neutral classes of the composite model already read
-  ``"neutral"`` (:func:`lsfcorpus.annotation.composite.class_label`).
-
-Metrics: frame accuracy, macro-F1 (mean F1 over the labels that occur in the truth),
-per-class precision / recall / F1 / support, confusion matrices (counts and row-normalised),
-segmental F1 at IoU >= 0.5 (Lea et al. 2017: a predicted segment is a true positive when its
-IoU with a not-yet-matched true segment of the same label reaches the threshold), and the
-median boundary error in ms (for every true boundary, the distance to the nearest predicted
-boundary of the same take).
+The per-frame metrics live in :mod:`lsfcorpus.annotation.scoring` (re-exported here, with
+their conventions); this module scores an IE segmentation (:func:`score_segmentation`), pools
+the annotate tables of a study per protocol and annotator (:func:`evaluate`) and writes the
+evaluation tables and the metrics JSON. The figures of the evaluation are drawn by
+:mod:`lsfcorpus.report.evaluation` from the same result: evaluation returns numbers, the
+report draws them.
 """
 
 from __future__ import annotations
@@ -28,334 +20,188 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from lsfcorpus.annotation.features import runs
+from lsfcorpus.annotation.scoring import (  # noqa: F401  (re-exported: evaluation's metrics)
+    NONE_COLUMN,
+    OTHER_COLUMN,
+    _as_labels,
+    _check_pair,
+    _f1_from_counts,
+    _segment_counts,
+    boundary_errors_ms,
+    calibration,
+    confusion,
+    default_labels,
+    frame_scores,
+    known,
+    label_boundaries,
+    match_boundaries,
+    segmental_f1,
+)
 from lsfcorpus.arrays import label_runs
 from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 
-NONE_COLUMN = "(none)"
-OTHER_COLUMN = "(other)"
 
+def phase_to_binary(phase: np.ndarray) -> np.ndarray:
+    """Neutral / expressive labels from phases, splitting each transition run at its middle.
 
-def _as_labels(a: Any) -> np.ndarray:
-    arr = np.asarray(a, dtype=object)
-    if arr.ndim != 1:
-        raise ValueError(f"labels must be a 1-D sequence per frame, got shape {arr.shape}")
-    return arr
-
-
-def known(labels: Any) -> np.ndarray:
-    """True where a per-frame label is set (not None / NaN), shape (n_frames,)."""
-    return ~pd.isna(pd.Series(_as_labels(labels), dtype=object)).to_numpy()
-
-
-def _codes(a: np.ndarray, labels: Sequence[str]) -> np.ndarray:
-    """Index of each frame's label in ``labels``; -1 for None, -2 for any other value."""
-    index = pd.Index(list(labels), dtype=object)
-    if not index.is_unique:
-        raise ValueError(f"labels must be unique, got {list(labels)}")
-    codes = np.asarray(index.get_indexer(pd.Index(a, dtype=object)), dtype=np.int64)
-    codes[(codes < 0) & known(a)] = -2
-    return codes
-
-
-def default_labels(true: Iterable[Any], neutral: str = "neutral") -> list[str]:
-    """Labels found in ``true``: ``neutral`` first, then the others sorted."""
-    a = _as_labels(list(true) if not isinstance(true, np.ndarray) else true)
-    found = {str(t) for t in pd.unique(a[known(a)])}
-    rest = sorted(t for t in found if t != neutral)
-    return ([neutral] if neutral in found else []) + rest
-
-
-def _check_pair(true: Any, pred: Any) -> tuple[np.ndarray, np.ndarray]:
-    t, p = _as_labels(true), _as_labels(pred)
-    if t.shape != p.shape:
-        raise ValueError(f"true and predicted labels differ in length ({t.size} and {p.size})")
-    return t, p
-
-
-def _check_labels(t_codes: np.ndarray, t: np.ndarray, labels: Sequence[str]) -> None:
-    if (t_codes == -2).any():
-        unknown = sorted({str(x) for x in t[t_codes == -2]})
-        raise ValueError(f"true labels {unknown} are not in labels {list(labels)}; "
-                         "pass every label that occurs in the manual annotation")
-
-
-def frame_scores(true: Any, pred: Any, labels: Sequence[str] | None = None) -> dict[str, Any]:
-    """Frame accuracy, macro-F1 and per-class precision / recall / F1 / support.
+    A transition run between a neutral run and a peak run gives its first half to the
+    preceding side and its second half to the following one; a transition run at the start
+    or end of the take (or next to invalid frames) takes the label of its only neighbour;
+    one between two runs of the same kind takes that kind. None stays None.
 
     Parameters
     ----------
-    true, pred : (n_frames,) sequence of str or None
-    labels : sequence of str, optional
-        Classes to report (default :func:`default_labels` of ``true``). Every true label must
-        be among them.
+    phase : (n_frames,) object
 
     Returns
     -------
-    dict
-        ``accuracy``, ``macro_f1`` (mean over labels with support > 0), ``n_frames``
-        (scored), ``n_unannotated`` (true None, excluded), ``n_pred_none`` (scored as wrong),
-        ``per_class``: ``{label: {precision, recall, f1, support, n_pred}}`` (precision 0
-        when a label is never predicted, recall and F1 NaN when it has no support).
-
-    Examples
-    --------
-    >>> s = frame_scores(["a", "a", "b", None], ["a", "b", "b", "a"])
-    >>> s["accuracy"], s["n_frames"], s["per_class"]["b"]["precision"]
-    (0.6666666666666666, 3, 0.5)
+    (n_frames,) object: ``"neutral"``, ``"expressive"`` or None
     """
-    t, p = _check_pair(true, pred)
-    labels = default_labels(t) if labels is None else list(labels)
-    tc, pc = _codes(t, labels), _codes(p, labels)
-    _check_labels(tc, t, labels)
-    scored = tc >= 0
-    n = int(scored.sum())
-    k = len(labels)
-    ts, ps = tc[scored], pc[scored]
-    correct = ts == ps
-    support = np.bincount(ts, minlength=k).astype(float)
-    n_pred = np.bincount(ps[ps >= 0], minlength=k).astype(float)
-    tp = np.bincount(ts[correct], minlength=k).astype(float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        precision = np.where(n_pred > 0, tp / np.where(n_pred > 0, n_pred, 1), 0.0)
-        recall = np.where(support > 0, tp / np.where(support > 0, support, 1), np.nan)
-        denom = precision + recall
-        f1 = np.where(denom > 0, 2 * precision * recall / np.where(denom > 0, denom, 1), 0.0)
-    f1 = np.where(support > 0, f1, np.nan)
-    present = support > 0
-    return {
-        "accuracy": float(correct.mean()) if n else float("nan"),
-        "macro_f1": float(np.mean(f1[present])) if present.any() else float("nan"),
-        "n_frames": n,
-        "n_unannotated": int((tc == -1).sum()),
-        "n_pred_none": int((ps == -1).sum()),
-        "per_class": {
-            lab: {"precision": float(precision[i]), "recall": float(recall[i]),
-                  "f1": float(f1[i]), "support": int(support[i]), "n_pred": int(n_pred[i])}
-            for i, lab in enumerate(labels)
-        },
-    }
-
-
-def confusion(
-    true: Any, pred: Any, labels: Sequence[str] | None = None
-) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Confusion matrices on the scored frames (true label not None).
-
-    Rows are true labels, columns predicted labels; a ``"(none)"`` column counts frames
-    predicted None and an ``"(other)"`` column frames predicted with a label outside
-    ``labels``, each only when non-zero.
-
-    Parameters
-    ----------
-    true, pred : (n_frames,) sequence of str or None
-    labels : sequence of str, optional
-
-    Returns
-    -------
-    counts : DataFrame of int
-    normalised : DataFrame of float
-        Each row divided by its sum (NaN for a row without frames).
-    """
-    t, p = _check_pair(true, pred)
-    labels = default_labels(t) if labels is None else list(labels)
-    tc, pc = _codes(t, labels), _codes(p, labels)
-    _check_labels(tc, t, labels)
-    scored = tc >= 0
-    k = len(labels)
-    col = np.where(pc[scored] >= 0, pc[scored], np.where(pc[scored] == -1, k, k + 1))
-    mat = np.bincount(tc[scored] * (k + 2) + col, minlength=k * (k + 2)).reshape(k, k + 2)
-    cols = [*labels, NONE_COLUMN, OTHER_COLUMN]
-    keep = list(range(k)) + [j for j in (k, k + 1) if mat[:, j].any()]
-    counts = pd.DataFrame(mat[:, keep], index=pd.Index(labels, name="true"),
-                          columns=pd.Index([cols[j] for j in keep], name="predicted"))
-    rows = counts.sum(axis=1).to_numpy(dtype=float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        norm = counts.to_numpy(dtype=float) / np.where(rows > 0, rows, np.nan)[:, None]
-    normalised = pd.DataFrame(norm, index=counts.index, columns=counts.columns)
-    return counts, normalised
-
-
-def _segment_counts(t: np.ndarray, p: np.ndarray, iou: float) -> dict[str, int]:
-    """TP / FP / FN segment counts of one take (prediction masked where truth is None)."""
-    p = p.copy()
-    p[~known(t)] = None
-    ts, te, tv = label_runs(t)
-    ps, pe, pv = label_runs(p)
-    matched = np.zeros(ts.size, dtype=bool)
-    tp = 0
-    for j in range(ps.size):  # loop over predicted segments, not frames
-        same = np.flatnonzero(tv == pv[j])
-        if same.size == 0:
+    phase = np.asarray(phase, dtype=object)
+    n = phase.size
+    out = np.full(n, None, dtype=object)
+    out[phase == "neutral"] = "neutral"
+    out[phase == "peak"] = "expressive"
+    trans = phase == "transition"
+    for a, b in runs(trans):  # loop over transition runs, not frames
+        before = out[a - 1] if a > 0 else None
+        after = out[b] if b < n and not trans[b] else None
+        if before is None and after is None:
             continue
-        inter = np.maximum(0, np.minimum(te[same], pe[j]) - np.maximum(ts[same], ps[j]))
-        union = (te[same] - ts[same]) + (pe[j] - ps[j]) - inter
-        ious = inter / union
-        best = int(np.argmax(ious))
-        if ious[best] >= iou and not matched[same[best]]:
-            matched[same[best]] = True
-            tp += 1
-    return {"tp": tp, "fp": int(ps.size - tp), "fn": int(ts.size - matched.sum()),
-            "n_true": int(ts.size), "n_pred": int(ps.size)}
+        if before is None or after is None:
+            out[a:b] = before if after is None else after
+            continue
+        mid = a + (b - a + 1) // 2
+        out[a:mid] = before
+        out[mid:b] = after
+    return out
 
 
-def _f1_from_counts(c: Mapping[str, int]) -> dict[str, Any]:
-    tp, fp, fn = c["tp"], c["fp"], c["fn"]
-    precision = tp / (tp + fp) if tp + fp else 0.0
-    recall = tp / (tp + fn) if tp + fn else float("nan")
-    if math.isnan(recall):
-        f1 = float("nan")
-    else:
-        f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
-    return {"f1": f1, "precision": precision, "recall": recall, **dict(c)}
+def manual_to_binary(manual: np.ndarray, neutral: str = "neutral") -> np.ndarray:
+    """Neutral / expressive labels from manual labels (None stays None)."""
+    manual = np.asarray(manual, dtype=object)
+    out = np.full(manual.size, None, dtype=object)
+    k = known(manual)
+    is_neutral = manual == neutral
+    out[k & is_neutral] = "neutral"
+    out[k & ~is_neutral] = "expressive"
+    return out
 
 
-def segmental_f1(true: Any, pred: Any, rate: float, iou: float = 0.5) -> dict[str, Any]:
-    """Segmental F1 at an IoU threshold (one take).
+def score_segmentation(
+    phase: np.ndarray,
+    manual: np.ndarray,
+    rate: float,
+    *,
+    neutral: str = "neutral",
+    tolerance_s: float = 0.2,
+    iou: float = 0.5,
+) -> dict[str, Any]:
+    """Score an IE segmentation against the manual annotation.
 
-    Segments are runs of identical labels; predicted labels on frames whose true label is
-    None are ignored. A predicted segment is a true positive if its best IoU with a true
-    segment of the same label is at least ``iou`` and that true segment is not yet matched
-    (predicted segments taken in time order).
+    Frames: ``accuracy`` is the frame accuracy of neutral versus peak, on the frames whose
+    manual label is known (neutral or the emotion) and whose phase is neutral or peak
+    (transition and invalid frames are left out; their numbers are reported).
 
-    Parameters
-    ----------
-    true, pred : (n_frames,) sequence of str or None
-    rate : float
-        Frame rate in Hz (IoU is rate-free; kept for a uniform signature and checked > 0).
-    iou : float
-        Threshold in (0, 1].
+    Boundaries and segments are compared on neutral / expressive sequences: the manual labels
+    (:func:`manual_to_binary`) and the phases with each transition run split at its middle
+    (:func:`phase_to_binary`); predicted labels where the manual one is unknown are ignored.
+    Frame accuracy and "distance to the nearest predicted boundary" cannot see a flickering
+    path (many predicted boundaries, some always close to each true one), so:
 
-    Returns
-    -------
-    dict with ``f1, precision, recall, tp, fp, fn, n_true, n_pred``
-    """
-    if not rate > 0:
-        raise ValueError(f"rate must be positive, got {rate!r}")
-    if not 0 < iou <= 1:
-        raise ValueError(f"iou must be in (0, 1], got {iou!r}")
-    t, p = _check_pair(true, pred)
-    return _f1_from_counts(_segment_counts(t, p, iou))
-
-
-def _boundaries(a: np.ndarray) -> np.ndarray:
-    """Boundary positions ``i`` (between frames i-1 and i) where two known labels differ."""
-    k = known(a)
-    codes = pd.factorize(pd.Series(a, dtype=object))[0]
-    change = (codes[1:] != codes[:-1]) & k[1:] & k[:-1]
-    return np.flatnonzero(change) + 1
-
-
-def boundary_errors_ms(
-    true: Any, pred: Any, rate: float, *, return_all: bool = False
-) -> float | np.ndarray:
-    """Distance from each true boundary to the nearest predicted boundary, in ms.
-
-    A boundary is a change between two known (not None) labels at consecutive frames.
-    Predicted labels on frames whose true label is None are ignored.
+    * true and predicted boundaries are matched one to one within ``tolerance_s``
+      (:func:`match_boundaries`): ``median_boundary_error_ms`` is the median distance over
+      the matched pairs, ``boundary_precision`` / ``recall`` / ``f1`` count the pairs against
+      the predicted / true boundaries, ``n_unmatched_pred_boundaries`` the spurious ones and
+      ``n_missed_boundaries`` the true ones without a partner;
+    * ``segment_count_ratio`` is predicted over true neutral / expressive segments (1 is
+      right, flicker makes it large), ``segmental_f1`` the segmental F1 at IoU ``iou``
+      (:func:`lsfcorpus.annotation.evaluate.segmental_f1`);
+    * ``nearest_boundary_error_ms`` is the flicker-blind figure of earlier versions (median
+      over true boundaries of the distance to the nearest predicted one), kept for
+      comparison.
 
     Parameters
     ----------
-    true, pred : (n_frames,) sequence of str or None
-        One take.
+    phase : (n_frames,) object
+        From :attr:`Segmentation.phase`.
+    manual : (n_frames,) object
+        Manual label per frame (emotion name, ``neutral`` or None).
     rate : float
         Frame rate in Hz.
-    return_all : bool
-        Return every error (one per true boundary; NaN when the take has no predicted
-        boundary) instead of the median.
+    neutral : str
+        The neutral label.
+    tolerance_s : float
+        Boundary matching tolerance in seconds.
+    iou : float
+        IoU threshold of the segmental F1.
 
     Returns
     -------
-    float
-        Median over true boundaries (NaN without any), or the array of errors.
+    dict with ``accuracy, n_scored, n_transition, n_invalid, n_unannotated,
+    median_boundary_error_ms, n_boundaries, n_pred_boundaries, n_matched_boundaries,
+    n_unmatched_pred_boundaries, n_missed_boundaries, boundary_precision, boundary_recall,
+    boundary_f1, boundary_tolerance_ms, nearest_boundary_error_ms, n_true_segments,
+    n_pred_segments, segment_count_ratio, segmental_f1``
     """
+    phase = np.asarray(phase, dtype=object)
+    manual = np.asarray(manual, dtype=object)
+    if phase.shape != manual.shape:
+        raise ValueError(f"phase and manual labels must have the same length, got "
+                         f"{phase.size} and {manual.size}")
     if not rate > 0:
         raise ValueError(f"rate must be positive, got {rate!r}")
-    t, p = _check_pair(true, pred)
-    p = p.copy()
-    p[~known(t)] = None
-    tb, pb = _boundaries(t), _boundaries(p)
-    if pb.size == 0:
-        errors = np.full(tb.size, np.nan)
-    else:
-        idx = np.searchsorted(pb, tb)
-        left = pb[np.clip(idx - 1, 0, pb.size - 1)]
-        right = pb[np.clip(idx, 0, pb.size - 1)]
-        d = np.minimum(np.abs(tb - left), np.abs(right - tb))
-        errors = d.astype(float) * 1000.0 / float(rate)
-    if return_all:
-        return errors
-    return float(np.nanmedian(errors)) if np.isfinite(errors).any() else float("nan")
+    if not tolerance_s >= 0:
+        raise ValueError(f"tolerance_s must be >= 0, got {tolerance_s!r}")
+    true_bin = manual_to_binary(manual, neutral)
+    k = known(true_bin)
+    p_valid = known(phase)
+    p_trans = phase == "transition"
+    scored = k & p_valid & ~p_trans
+    pred_expr = phase == "peak"
+    true_expr = true_bin == "expressive"
+    n_scored = int(scored.sum())
+    acc = float((pred_expr[scored] == true_expr[scored]).mean()) if n_scored else float("nan")
+    pred_bin = phase_to_binary(phase)
+    pred_bin[~k] = None
+    nearest = boundary_errors_ms(true_bin, pred_bin, rate, return_all=True)
+    tb, pb = label_boundaries(true_bin), label_boundaries(pred_bin)
+    ti, pi = match_boundaries(tb, pb, tolerance_s * rate)
+    err_ms = np.abs(tb[ti] - pb[pi]).astype(float) * 1000.0 / float(rate)
+    n_match = int(ti.size)
+    precision = n_match / pb.size if pb.size else float("nan")
+    recall = n_match / tb.size if tb.size else float("nan")
+    f1 = (2 * precision * recall / (precision + recall) if n_match
+          else (0.0 if tb.size and pb.size else float("nan")))
+    n_true_seg = int(label_runs(true_bin)[0].size)
+    n_pred_seg = int(label_runs(pred_bin)[0].size)
+    return {
+        "accuracy": acc,
+        "n_scored": n_scored,
+        "n_transition": int((k & p_trans).sum()),
+        "n_invalid": int((k & ~p_valid).sum()),
+        "n_unannotated": int((~k).sum()),
+        "median_boundary_error_ms": float(np.median(err_ms)) if n_match else float("nan"),
+        "n_boundaries": int(tb.size),
+        "n_pred_boundaries": int(pb.size),
+        "n_matched_boundaries": n_match,
+        "n_unmatched_pred_boundaries": int(pb.size - n_match),
+        "n_missed_boundaries": int(tb.size - n_match),
+        "boundary_precision": float(precision),
+        "boundary_recall": float(recall),
+        "boundary_f1": float(f1),
+        "boundary_tolerance_ms": float(tolerance_s) * 1000.0,
+        "nearest_boundary_error_ms": (float(np.nanmedian(nearest))
+                                      if np.isfinite(nearest).any() else float("nan")),
+        "n_true_segments": n_true_seg,
+        "n_pred_segments": n_pred_seg,
+        "segment_count_ratio": n_pred_seg / n_true_seg if n_true_seg else float("nan"),
+        "segmental_f1": float(segmental_f1(true_bin, pred_bin, rate, iou=iou)["f1"]),
+    }
 
 
 RECORD_KEYS = ("protocol", "annotator", "actor", "take", "true", "pred", "rate")
-
-
-def calibration(
-    true: Any, pred: Any, conf: Any, *, n_bins: int = 10, review_below: float = 0.6,
-    review: Any = None,
-) -> dict[str, Any]:
-    """Reliability of per-frame confidences, and what the review tier catches.
-
-    On the scored frames (true label set, predicted label set, finite confidence):
-    ``ece`` (expected calibration error: the frame-weighted mean of ``|accuracy - mean
-    confidence|`` over ``n_bins`` equal-width confidence bins), ``bins`` (per bin:
-    ``lo``, ``hi``, ``n``, ``confidence``, ``accuracy``), and the review tier (frames with
-    confidence below ``review_below``, or the frames of ``review`` when given: the annotate
-    stage's boundary-aware tier, :mod:`lsfcorpus.annotation.review`): ``review_fraction``
-    of the frames flagged and ``review_error_share`` of the wrong frames inside it;
-    ``posterior_error_share`` is the share the posterior alone would hold when flagging as
-    many frames (its lowest confidences), ``review_rule`` which rule made the tier.
-
-    Examples
-    --------
-    >>> c = calibration(["a", "a", "b", "b"], ["a", "b", "b", "b"], [0.9, 0.5, 0.9, 0.9])
-    >>> round(c["review_fraction"], 2), c["review_error_share"]
-    (0.25, 1.0)
-    """
-    t, p = _check_pair(true, pred)
-    c = np.asarray(conf, dtype=float)
-    if c.shape != t.shape:
-        raise ValueError(f"{c.size} confidences for {t.size} frames")
-    ok = known(t) & known(p) & np.isfinite(c)
-    right = (t[ok].astype(str) == p[ok].astype(str))
-    c = np.clip(c[ok], 0.0, 1.0)
-    n = int(ok.sum())
-    edges = np.linspace(0.0, 1.0, n_bins + 1)
-    idx = np.clip(np.searchsorted(edges, c, side="right") - 1, 0, n_bins - 1)
-    count = np.bincount(idx, minlength=n_bins).astype(float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean_c = np.bincount(idx, weights=c, minlength=n_bins) / count
-        acc = np.bincount(idx, weights=right.astype(float), minlength=n_bins) / count
-    filled = count > 0
-    ece = float(np.sum(count[filled] * np.abs(acc[filled] - mean_c[filled])) / n) if n else (
-        float("nan"))
-    if review is None:
-        low = c < float(review_below)
-    else:
-        flags = np.asarray(review, dtype=bool)
-        if flags.shape != t.shape:
-            raise ValueError(f"{flags.size} review flags for {t.size} frames")
-        low = flags[ok]
-    wrong = ~right
-    by_post = np.zeros(n, dtype=bool)
-    by_post[np.argsort(c, kind="stable")[: int(low.sum())]] = True
-    return {
-        "ece": ece,
-        "n_frames": n,
-        "mean_confidence": float(c.mean()) if n else float("nan"),
-        "accuracy": float(right.mean()) if n else float("nan"),
-        "bins": [{"lo": float(edges[i]), "hi": float(edges[i + 1]), "n": int(count[i]),
-                  "confidence": float(mean_c[i]), "accuracy": float(acc[i])}
-                 for i in range(n_bins)],
-        "review_below": float(review_below),
-        "review_fraction": float(low.mean()) if n else float("nan"),
-        "review_error_share": float((low & wrong).sum() / wrong.sum()) if wrong.any() else (
-            float("nan")),
-        "review_accuracy": float(right[low].mean()) if low.any() else float("nan"),
-        "review_rule": "confidence" if review is None else "boundary",
-        "posterior_error_share": float((by_post & wrong).sum() / wrong.sum()) if wrong.any()
-        else float("nan"),
-    }
 
 
 def to_neutral(normalised: pd.DataFrame, neutral: str = "neutral") -> dict[str, float]:

@@ -46,10 +46,10 @@ def boundary_distance(labels: Any) -> np.ndarray:
     >>> boundary_distance(["a", "a", "a", "b", "b"]).tolist()
     [2.5, 1.5, 0.5, 0.5, 1.5]
     """
-    from lsfcorpus.annotation.evaluate import _as_labels, _boundaries
+    from lsfcorpus.annotation.scoring import _as_labels, label_boundaries
 
     a = _as_labels(labels)
-    b = _boundaries(a).astype(float)  # boundary i lies between frames i - 1 and i
+    b = label_boundaries(a).astype(float)  # boundary i lies between frames i - 1 and i
     if b.size == 0:
         return np.full(a.size, np.inf)
     centre = np.arange(a.size) + 0.5  # frame i spans [i, i + 1)
@@ -202,7 +202,7 @@ def fit_review(
     -------
     ReviewModel
     """
-    from lsfcorpus.annotation.evaluate import known
+    from lsfcorpus.annotation.scoring import known
 
     if not 0 < max_fraction < 1:
         raise ValueError(f"max_fraction must be in (0, 1), got {max_fraction!r}")

@@ -66,26 +66,35 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import linear_sum_assignment
 
 from lsfcorpus.annotation.durations import min_duration_viterbi, sticky_transmat
-from lsfcorpus.annotation.evaluate import boundary_errors_ms, known, segmental_f1
-from lsfcorpus.annotation.features import (
+from lsfcorpus.annotation.evaluate import (  # noqa: F401  (re-exported: segmentation scores)
+    manual_to_binary,
+    match_boundaries,
+    phase_to_binary,
+    score_segmentation,
+)
+from lsfcorpus.annotation.features import (  # smooth_features: re-exported for its tests
     decimate,
     fit_feature_scaler,
     runs,
-    smooth_features,
+    smooth_features,  # noqa: F401
     undecimate,
     valid_frames,
 )
 from lsfcorpus.annotation.gmmhmm import FastGMMHMM
+from lsfcorpus.annotation.phases import (  # noqa: F401  (re-exported: their old home)
+    activation,
+    find_peaks,
+    half_sample_mode,
+    map_states,
+)
 from lsfcorpus.annotation.train import (
     TrainingError,
     check_convergence,
     default_covar_floor,
     fit_gmmhmm,
 )
-from lsfcorpus.arrays import label_runs
 
 PHASES = ("neutral", "transition", "peak")
 #: Frame rate (Hz) assumed by :func:`segment_take` when it is not given one: the paper's.
@@ -150,151 +159,6 @@ class Segmentation:
     settings: dict[str, Any] = field(default_factory=dict)
     n_state_changes: int = 0
     transmat: list[list[float]] = field(default_factory=list)
-
-
-def activation(X: np.ndarray) -> np.ndarray:
-    """Per-frame activation ``mean_d |x_d|`` of raw coefficients.
-
-    Parameters
-    ----------
-    X : (n_frames, n_shapes) float
-
-    Returns
-    -------
-    (n_frames,) float (NaN where the frame has NaN)
-    """
-    return np.abs(np.asarray(X, dtype=float)).mean(axis=1)
-
-
-def map_states(state: np.ndarray, act: np.ndarray, n_states: int) -> tuple[dict[int, str],
-                                                                             dict[int, float]]:
-    """Map HMM states to phases by mean activation (lowest neutral, highest peak).
-
-    Parameters
-    ----------
-    state : (n_frames,) int
-        State per frame, -1 where invalid.
-    act : (n_frames,) float
-        Activation per frame (:func:`activation`).
-    n_states : int
-
-    Returns
-    -------
-    state_map : dict of int to str
-    mean_activation : dict of int to float
-        NaN for states never visited.
-
-    Examples
-    --------
-    >>> m, _ = map_states(np.array([0, 0, 1, 2, 2]), np.array([.9, .8, .5, .0, .1]), 3)
-    >>> m
-    {0: 'peak', 1: 'transition', 2: 'neutral'}
-    """
-    ok = state >= 0
-    counts = np.bincount(state[ok], minlength=n_states).astype(float)
-    sums = np.bincount(state[ok], weights=act[ok], minlength=n_states)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(counts > 0, sums / np.where(counts > 0, counts, 1.0), np.nan)
-    mapping = {s: "transition" for s in range(n_states)}
-    visited = np.flatnonzero(counts > 0)
-    if visited.size:
-        order = visited[np.argsort(mean[visited], kind="stable")]
-        mapping[int(order[0])] = "neutral"
-        if order.size > 1:
-            mapping[int(order[-1])] = "peak"
-    return mapping, {s: float(mean[s]) for s in range(n_states)}
-
-
-def half_sample_mode(x: np.ndarray) -> float:
-    """Robust mode of a sample (Bickel's half-sample mode): repeatedly keep the densest half.
-
-    Unlike the median it stays at the main cluster when up to half the sample is spread to
-    one side of it.
-
-    Examples
-    --------
-    >>> half_sample_mode(np.array([0.0, 0.01, -0.01, 0.02, 0.5, 0.7, 0.9]))
-    -0.005
-    """
-    x = np.sort(np.asarray(x, dtype=float).ravel())
-    if x.size == 0:
-        return float("nan")
-    while x.size > 3:  # log2(n) halvings
-        h = (x.size + 1) // 2
-        i = int(np.argmin(x[h - 1:] - x[: x.size - h + 1]))
-        x = x[i : i + h]
-    if x.size == 3:  # the closer pair
-        x = x[:2] if x[1] - x[0] < x[2] - x[1] else x[1:] if x[1] - x[0] > x[2] - x[1] else x
-    return float(np.mean(x))
-
-
-def find_peaks(
-    X: np.ndarray,
-    neutral: np.ndarray,
-    rate: float,
-    *,
-    smooth_s: float = 0.05,
-    peak_fraction: float = 0.5,
-    min_height: float = 0.1,
-    noise_k: float = 8.0,
-    min_peak_s: float = 0.4,
-) -> tuple[np.ndarray, dict[str, Any]]:
-    """Neutral / transition / peak from the repetitions of an IE take, each on its own scale.
-
-    The displacement of each frame from the take's neutral pose (median of the ``neutral``
-    frames) along the take's expression axis (the first principal axis of the
-    displacements: other movements, e.g. blinks, project little on it), smoothed over
-    ``smooth_s``, rises once per repetition. A repetition is a run of frames where it
-    exceeds the neutral level (its mode on neutral frames, :func:`half_sample_mode`) by
-    ``max(noise_k * noise, min_height)`` (noise: its scaled median deviation below that
-    level on neutral frames, which expression frames left in the neutral state do not
-    reach) and holds within
-    ``peak_fraction`` of its own height for at least ``min_peak_s`` (a blink does not); those
-    frames are ``"peak"``, its other frames ``"transition"``, every frame outside a repetition
-    ``"neutral"``. A weak repetition is a peak like a strong one; a take without a
-    repetition gets no peak frame.
-
-    Returns
-    -------
-    phase : (n_frames,) object
-        None on invalid frames.
-    info : dict
-        ``n_repetitions``, ``threshold``, ``neutral_level`` and ``noise`` (coefficient
-        units), ``heights`` (one per repetition).
-    """
-    X = np.asarray(X, dtype=float)
-    valid = valid_frames(X)
-    neutral = np.asarray(neutral, dtype=bool) & valid
-    phase = np.full(X.shape[0], None, dtype=object)
-    if not neutral.any():
-        neutral = valid
-    pose = np.median(X[neutral], axis=0)
-    D = X[valid] - pose
-    _, _, vt = np.linalg.svd(D, full_matrices=False)
-    u = vt[0] * (np.sign(vt[0] @ D.mean(axis=0)) or 1.0)
-    d = np.full(X.shape[0], np.nan)
-    d[valid] = D @ u
-    d = smooth_features(d[:, None], rate, smooth_s)[:, 0]
-    # The rest level is the mode of the neutral frames' displacement and the noise its spread
-    # below that mode: expressions only raise d, so frames of an expression that the
-    # segmentation HMM left in its neutral state (short or unconverged takes) move neither.
-    dn = d[neutral]
-    level = half_sample_mode(dn)
-    below = level - dn[dn <= level]
-    noise = 1.4826 * float(np.median(below)) if below.size else 0.0
-    threshold = level + max(noise_k * noise, min_height)
-    phase[valid] = "neutral"
-    heights = []
-    for a, b in runs(valid & (d > threshold)):  # loop over repetitions, not frames
-        h = float(d[a:b].max()) - level
-        top = d[a:b] >= level + peak_fraction * h
-        if top.sum() < min_peak_s * rate:  # a blink, not a held expression
-            continue
-        heights.append(h)
-        phase[a:b] = np.where(top, "peak", "transition")
-    info = {"n_repetitions": len(heights), "threshold": threshold, "neutral_level": level,
-            "noise": noise, "heights": heights}
-    return phase, info
 
 
 def dwell_prior(n_states: int, dwell_frames: float, weight_frames: float) -> np.ndarray:
@@ -648,215 +512,3 @@ def segment_ie_take(
         "warnings": list(seg.warnings),
     }
     return seg, table, meta
-
-
-def phase_to_binary(phase: np.ndarray) -> np.ndarray:
-    """Neutral / expressive labels from phases, splitting each transition run at its middle.
-
-    A transition run between a neutral run and a peak run gives its first half to the
-    preceding side and its second half to the following one; a transition run at the start
-    or end of the take (or next to invalid frames) takes the label of its only neighbour;
-    one between two runs of the same kind takes that kind. None stays None.
-
-    Parameters
-    ----------
-    phase : (n_frames,) object
-
-    Returns
-    -------
-    (n_frames,) object: ``"neutral"``, ``"expressive"`` or None
-    """
-    phase = np.asarray(phase, dtype=object)
-    n = phase.size
-    out = np.full(n, None, dtype=object)
-    out[phase == "neutral"] = "neutral"
-    out[phase == "peak"] = "expressive"
-    trans = phase == "transition"
-    for a, b in runs(trans):  # loop over transition runs, not frames
-        before = out[a - 1] if a > 0 else None
-        after = out[b] if b < n and not trans[b] else None
-        if before is None and after is None:
-            continue
-        if before is None or after is None:
-            out[a:b] = before if after is None else after
-            continue
-        mid = a + (b - a + 1) // 2
-        out[a:mid] = before
-        out[mid:b] = after
-    return out
-
-
-def manual_to_binary(manual: np.ndarray, neutral: str = "neutral") -> np.ndarray:
-    """Neutral / expressive labels from manual labels (None stays None)."""
-    manual = np.asarray(manual, dtype=object)
-    out = np.full(manual.size, None, dtype=object)
-    k = known(manual)
-    is_neutral = manual == neutral
-    out[k & is_neutral] = "neutral"
-    out[k & ~is_neutral] = "expressive"
-    return out
-
-
-def _label_boundaries(a: np.ndarray) -> np.ndarray:
-    """Positions ``i`` (between frames i-1 and i) where two known consecutive labels differ."""
-    k = known(a)
-    codes = pd.factorize(pd.Series(a, dtype=object))[0]
-    return np.flatnonzero((codes[1:] != codes[:-1]) & k[1:] & k[:-1]) + 1
-
-
-def match_boundaries(
-    true_b: np.ndarray, pred_b: np.ndarray, tolerance: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """One-to-one matching of boundary positions within a tolerance.
-
-    Each true boundary is matched to at most one predicted boundary and each predicted
-    boundary to at most one true boundary, only where they are at most ``tolerance`` apart;
-    among such matchings, the one with the most pairs and then the least total distance
-    (an assignment problem, solved exactly).
-
-    Parameters
-    ----------
-    true_b, pred_b : (n_true,), (n_pred,) int or float
-        Boundary positions (frames or seconds, the same unit as ``tolerance``).
-    tolerance : float
-
-    Returns
-    -------
-    true_idx, pred_idx : (n_matched,) int
-        Indices of the matched pairs into ``true_b`` and ``pred_b``.
-
-    Examples
-    --------
-    >>> t, p = match_boundaries(np.array([10, 50]), np.array([9, 11, 12, 90]), 5)
-    >>> t.tolist(), p.tolist()
-    ([0], [0])
-    """
-    true_b = np.asarray(true_b, dtype=float)
-    pred_b = np.asarray(pred_b, dtype=float)
-    empty = np.empty(0, dtype=np.int64)
-    if true_b.size == 0 or pred_b.size == 0:
-        return empty, empty
-    d = np.abs(true_b[:, None] - pred_b[None, :])
-    near = d <= tolerance
-    rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
-    if rows.size == 0:
-        return empty, empty
-    sub = d[np.ix_(rows, cols)]
-    # an out-of-tolerance pair costs more than every in-tolerance pair together, so the
-    # assignment maximises the number of matches first, then minimises their total distance
-    big = (float(tolerance) + 1.0) * (min(sub.shape) + 1)
-    r, c = linear_sum_assignment(np.where(sub <= tolerance, sub, big))
-    keep = sub[r, c] <= tolerance
-    return rows[r[keep]].astype(np.int64), cols[c[keep]].astype(np.int64)
-
-
-def score_segmentation(
-    phase: np.ndarray,
-    manual: np.ndarray,
-    rate: float,
-    *,
-    neutral: str = "neutral",
-    tolerance_s: float = 0.2,
-    iou: float = 0.5,
-) -> dict[str, Any]:
-    """Score an IE segmentation against the manual annotation.
-
-    Frames: ``accuracy`` is the frame accuracy of neutral versus peak, on the frames whose
-    manual label is known (neutral or the emotion) and whose phase is neutral or peak
-    (transition and invalid frames are left out; their numbers are reported).
-
-    Boundaries and segments are compared on neutral / expressive sequences: the manual labels
-    (:func:`manual_to_binary`) and the phases with each transition run split at its middle
-    (:func:`phase_to_binary`); predicted labels where the manual one is unknown are ignored.
-    Frame accuracy and "distance to the nearest predicted boundary" cannot see a flickering
-    path (many predicted boundaries, some always close to each true one), so:
-
-    * true and predicted boundaries are matched one to one within ``tolerance_s``
-      (:func:`match_boundaries`): ``median_boundary_error_ms`` is the median distance over
-      the matched pairs, ``boundary_precision`` / ``recall`` / ``f1`` count the pairs against
-      the predicted / true boundaries, ``n_unmatched_pred_boundaries`` the spurious ones and
-      ``n_missed_boundaries`` the true ones without a partner;
-    * ``segment_count_ratio`` is predicted over true neutral / expressive segments (1 is
-      right, flicker makes it large), ``segmental_f1`` the segmental F1 at IoU ``iou``
-      (:func:`lsfcorpus.annotation.evaluate.segmental_f1`);
-    * ``nearest_boundary_error_ms`` is the flicker-blind figure of earlier versions (median
-      over true boundaries of the distance to the nearest predicted one), kept for
-      comparison.
-
-    Parameters
-    ----------
-    phase : (n_frames,) object
-        From :attr:`Segmentation.phase`.
-    manual : (n_frames,) object
-        Manual label per frame (emotion name, ``neutral`` or None).
-    rate : float
-        Frame rate in Hz.
-    neutral : str
-        The neutral label.
-    tolerance_s : float
-        Boundary matching tolerance in seconds.
-    iou : float
-        IoU threshold of the segmental F1.
-
-    Returns
-    -------
-    dict with ``accuracy, n_scored, n_transition, n_invalid, n_unannotated,
-    median_boundary_error_ms, n_boundaries, n_pred_boundaries, n_matched_boundaries,
-    n_unmatched_pred_boundaries, n_missed_boundaries, boundary_precision, boundary_recall,
-    boundary_f1, boundary_tolerance_ms, nearest_boundary_error_ms, n_true_segments,
-    n_pred_segments, segment_count_ratio, segmental_f1``
-    """
-    phase = np.asarray(phase, dtype=object)
-    manual = np.asarray(manual, dtype=object)
-    if phase.shape != manual.shape:
-        raise ValueError(f"phase and manual labels must have the same length, got "
-                         f"{phase.size} and {manual.size}")
-    if not rate > 0:
-        raise ValueError(f"rate must be positive, got {rate!r}")
-    if not tolerance_s >= 0:
-        raise ValueError(f"tolerance_s must be >= 0, got {tolerance_s!r}")
-    true_bin = manual_to_binary(manual, neutral)
-    k = known(true_bin)
-    p_valid = known(phase)
-    p_trans = phase == "transition"
-    scored = k & p_valid & ~p_trans
-    pred_expr = phase == "peak"
-    true_expr = true_bin == "expressive"
-    n_scored = int(scored.sum())
-    acc = float((pred_expr[scored] == true_expr[scored]).mean()) if n_scored else float("nan")
-    pred_bin = phase_to_binary(phase)
-    pred_bin[~k] = None
-    nearest = boundary_errors_ms(true_bin, pred_bin, rate, return_all=True)
-    tb, pb = _label_boundaries(true_bin), _label_boundaries(pred_bin)
-    ti, pi = match_boundaries(tb, pb, tolerance_s * rate)
-    err_ms = np.abs(tb[ti] - pb[pi]).astype(float) * 1000.0 / float(rate)
-    n_match = int(ti.size)
-    precision = n_match / pb.size if pb.size else float("nan")
-    recall = n_match / tb.size if tb.size else float("nan")
-    f1 = (2 * precision * recall / (precision + recall) if n_match
-          else (0.0 if tb.size and pb.size else float("nan")))
-    n_true_seg = int(label_runs(true_bin)[0].size)
-    n_pred_seg = int(label_runs(pred_bin)[0].size)
-    return {
-        "accuracy": acc,
-        "n_scored": n_scored,
-        "n_transition": int((k & p_trans).sum()),
-        "n_invalid": int((k & ~p_valid).sum()),
-        "n_unannotated": int((~k).sum()),
-        "median_boundary_error_ms": float(np.median(err_ms)) if n_match else float("nan"),
-        "n_boundaries": int(tb.size),
-        "n_pred_boundaries": int(pb.size),
-        "n_matched_boundaries": n_match,
-        "n_unmatched_pred_boundaries": int(pb.size - n_match),
-        "n_missed_boundaries": int(tb.size - n_match),
-        "boundary_precision": float(precision),
-        "boundary_recall": float(recall),
-        "boundary_f1": float(f1),
-        "boundary_tolerance_ms": float(tolerance_s) * 1000.0,
-        "nearest_boundary_error_ms": (float(np.nanmedian(nearest))
-                                      if np.isfinite(nearest).any() else float("nan")),
-        "n_true_segments": n_true_seg,
-        "n_pred_segments": n_pred_seg,
-        "segment_count_ratio": n_pred_seg / n_true_seg if n_true_seg else float("nan"),
-        "segmental_f1": float(segmental_f1(true_bin, pred_bin, rate, iou=iou)["f1"]),
-    }

@@ -15,6 +15,21 @@ from lsfcorpus.io.annotations import manual_labels
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the annotation sub-commands."""
+    _add_segment(sub)
+    _add_actor_norm(sub)
+    _add_features(sub)
+    _add_train(sub)
+    _add_model_choice(sub)
+    _add_composite(sub)
+    _add_train_discriminative(sub)
+    _add_annotate(sub)
+    _add_calibrate(sub)
+    _add_model_set(sub)
+    _add_evaluate(sub)
+
+
+def _add_segment(sub: argparse._SubParsersAction) -> None:
+    """The ``segment`` command."""
     p = sub.add_parser("segment", help="3-state GMM-HMM segmentation of one IE take")
     p.add_argument("coefficients", help="solve table of an IE take")
     p.add_argument("--emotion", required=True,
@@ -65,6 +80,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="segmentation table to write (Parquet: phase and manual label per frame)")
     p.set_defaults(func=cmd_segment)
 
+
+def _add_actor_norm(sub: argparse._SubParsersAction) -> None:
+    """The ``actor-norm`` command."""
     p = sub.add_parser("actor-norm", help="one actor's coefficient normalisation (IE takes)")
     p.add_argument("--coefficients", nargs="+", required=True, help="the actor's IE solve tables")
     p.add_argument("--segments", nargs="*", default=[],
@@ -78,6 +96,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "per shape)")
     p.set_defaults(func=cmd_actor_norm)
 
+
+def _add_features(sub: argparse._SubParsersAction) -> None:
+    """The ``features`` command."""
     p = sub.add_parser("features", help="fit the feature definition (scaler) of a model set")
     p.add_argument("--coefficients", nargs="+", required=True, help="solve tables of IE takes")
     p.add_argument("--actor-norm", nargs="*", default=[],
@@ -90,6 +111,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="feature definition (scaler) to write (.npz)")
     p.set_defaults(func=cmd_features)
 
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    """The ``train`` command."""
     p = sub.add_parser(
         "train", help="train class GMM-HMMs (an emotion and/or neutral_<emotion>)"
     )
@@ -120,6 +144,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", nargs="+", required=True, help="one model file per --class, in order")
     p.set_defaults(func=cmd_train)
 
+
+def _add_model_choice(sub: argparse._SubParsersAction) -> None:
+    """The ``model-choice`` command."""
     p = sub.add_parser("model-choice", help="class model size by cross-validation over IE takes")
     _training_inputs(p)
     p.add_argument("--mode", choices=["cv", "fixed"], default="cv",
@@ -160,6 +187,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--table", default=None, help="the candidates' scores as CSV")
     p.set_defaults(func=cmd_model_choice)
 
+
+def _add_composite(sub: argparse._SubParsersAction) -> None:
+    """The ``composite`` command."""
     p = sub.add_parser("composite", help="assemble the composite HMM of eqs. 7-9")
     p.add_argument("models", nargs="+", help="class model files")
     p.add_argument("--scaler", required=True,
@@ -176,6 +206,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="composite model to write (.npz)")
     p.set_defaults(func=cmd_composite)
 
+
+def _add_train_discriminative(sub: argparse._SubParsersAction) -> None:
+    """The ``train-discriminative`` command."""
     p = sub.add_parser("train-discriminative", help="train the discriminative frame annotator")
     _training_inputs(p)
     p.add_argument("--prob-out", type=float, default=0.01,
@@ -185,6 +218,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="discriminative annotator to write (.npz)")
     p.set_defaults(func=cmd_train_discriminative)
 
+
+def _add_annotate(sub: argparse._SubParsersAction) -> None:
+    """The ``annotate`` command."""
     p = sub.add_parser("annotate", help="label every frame of a take (both annotators)")
     p.add_argument("coefficients", help="solve table of the take")
     p.add_argument("--composite", required=True,
@@ -206,6 +242,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "per frame, beside the manual label)")
     p.set_defaults(func=cmd_annotate)
 
+
+def _add_calibrate(sub: argparse._SubParsersAction) -> None:
+    """The ``calibrate`` command."""
     p = sub.add_parser("calibrate", help="confidence temperatures of a model set's annotators")
     p.add_argument("--composite", required=True,
                    help="composite model of the model set (lsfcorpus composite)")
@@ -225,6 +264,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="calibration JSON to write (a confidence temperature per annotator)")
     p.set_defaults(func=cmd_calibrate)
 
+
+def _add_model_set(sub: argparse._SubParsersAction) -> None:
+    """The ``model-set`` command."""
     p = sub.add_parser("model-set", help="write a model set's provenance (model_set.json)")
     p.add_argument("--name", required=True, help="the model set (pooled, loao-<actor>)")
     p.add_argument("--coefficients", nargs="+", required=True,
@@ -234,6 +276,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="<model set folder>/model_set.json")
     p.set_defaults(func=cmd_model_set)
 
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    """The ``evaluate`` command."""
     p = sub.add_parser("evaluate", help="score both annotators under both protocols")
     p.add_argument("annotations", nargs="+", help="results/annotate/<set>/<actor>/<take>.parquet")
     p.add_argument("--segments", nargs="*", default=[], help="IE segmentation tables")
