@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from lsfcorpus.annotation.evaluate import calibration, evaluate, write_evaluation
+from lsfcorpus.annotation.evaluate import calibration, evaluate
+from lsfcorpus.report.evaluation import write_evaluation
 
 
 def test_ece_of_calibrated_and_overconfident_frames(rng):

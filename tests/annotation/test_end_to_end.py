@@ -15,10 +15,11 @@ from synth_annotation import EMOTIONS, make_corpus
 from lsfcorpus.annotation.composite import build_composite, neutral_class
 from lsfcorpus.annotation.decode import annotate
 from lsfcorpus.annotation.discriminative import annotate_discriminative, train_discriminative
-from lsfcorpus.annotation.evaluate import evaluate, write_evaluation
+from lsfcorpus.annotation.evaluate import evaluate
 from lsfcorpus.annotation.features import fit_feature_scaler, split_runs
 from lsfcorpus.annotation.segment import score_segmentation, segment_take
 from lsfcorpus.annotation.train import train_class_model
+from lsfcorpus.report.evaluation import write_evaluation
 
 
 def train_annotators(ie, segs):

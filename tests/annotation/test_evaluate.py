@@ -15,8 +15,8 @@ from lsfcorpus.annotation.evaluate import (
     frame_scores,
     label_runs,
     segmental_f1,
-    write_evaluation,
 )
+from lsfcorpus.report.evaluation import write_evaluation
 
 TRUE = ["neutral", "neutral", "joy", "joy", "joy", "anger", "anger", None, "neutral"]
 PRED = ["neutral", "joy", "joy", "joy", "anger", "anger", None, "joy", "neutral"]

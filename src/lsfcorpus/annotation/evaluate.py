@@ -405,60 +405,67 @@ def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
-def write_evaluation(
+def cell_dir(out_dir: str | Path, protocol: str, annotator: str) -> Path:
+    """The folder of one protocol x annotator's tables and figures."""
+    return Path(out_dir) / _safe(protocol) / _safe(annotator)
+
+
+def cells(result: Mapping[str, Any]) -> list[tuple[str, str, Mapping[str, Any]]]:
+    """``(protocol, annotator, result)`` of every evaluated protocol x annotator."""
+    return [(protocol, annotator, r) for protocol, by_ann in result["results"].items()
+            for annotator, r in by_ann.items()]
+
+
+def write_summary(result: Mapping[str, Any], out_dir: str | Path) -> Path:
+    """``out_dir/summary.csv``: :func:`summary_table`."""
+    return _write_csv(summary_table(result), Path(out_dir) / "summary.csv", index=False)
+
+
+def write_cell_tables(r: Mapping[str, Any], d: Path) -> list[Path]:
+    """One protocol x annotator's tables in its folder ``d`` (:func:`cell_dir`):
+    ``confusion_counts.csv``, ``confusion_normalised.csv``, ``per_class.csv`` and
+    ``per_actor.csv``."""
+    written = [_write_csv(r["confusion"]["counts"], d / "confusion_counts.csv"),
+               _write_csv(r["confusion"]["normalised"], d / "confusion_normalised.csv"),
+               _write_csv(per_class_table(r), d / "per_class.csv")]
+    pa = pd.DataFrame.from_dict(r["per_actor"], orient="index")
+    pa.index.name = "actor"
+    written.append(_write_csv(pa, d / "per_actor.csv"))
+    return written
+
+
+def write_metrics(result: Mapping[str, Any], metrics_json: str | Path) -> Path:
+    """The metrics JSON: everything in ``result``, NaN written as null."""
+    metrics_json = Path(metrics_json)
+    atomic_write_text(metrics_json, json.dumps(_jsonable(result), indent=2, sort_keys=False)
+                      + "\n")
+    return metrics_json
+
+
+def write_evaluation_tables(
     result: Mapping[str, Any], out_dir: str | Path, metrics_json: str | Path
 ) -> list[Path]:
-    """Write the evaluation: CSV tables, PNG figures and the metrics JSON (all atomic).
+    """Write the evaluation's numbers: the CSV tables and the metrics JSON (all atomic).
 
     Layout::
 
         out_dir/summary.csv
         out_dir/<protocol>/<annotator>/confusion_counts.csv
         out_dir/<protocol>/<annotator>/confusion_normalised.csv
-        out_dir/<protocol>/<annotator>/confusion.png
         out_dir/<protocol>/<annotator>/per_class.csv
-        out_dir/<protocol>/<annotator>/per_class_f1.png
         out_dir/<protocol>/<annotator>/per_actor.csv
-        out_dir/<protocol>/<annotator>/reliability.png   (records with confidences)
         metrics_json   (everything in ``result``; NaN written as null)
 
-    Parameters
-    ----------
-    result : dict
-        From :func:`evaluate`.
-    out_dir : path
-    metrics_json : path
+    The figures beside them are the report's (:func:`lsfcorpus.report.evaluation.
+    write_evaluation` writes both).
 
     Returns
     -------
     list of Path
         Files written.
     """
-    from lsfcorpus.report.confusion import plot_confusion, plot_per_class_f1, plot_reliability
-
-    out_dir = Path(out_dir)
-    written = [_write_csv(summary_table(result), out_dir / "summary.csv", index=False)]
-    for protocol, by_ann in result["results"].items():
-        for annotator, r in by_ann.items():
-            d = out_dir / _safe(protocol) / _safe(annotator)
-            counts = r["confusion"]["counts"]
-            norm = r["confusion"]["normalised"]
-            written.append(_write_csv(counts, d / "confusion_counts.csv"))
-            written.append(_write_csv(norm, d / "confusion_normalised.csv"))
-            table = per_class_table(r)
-            written.append(_write_csv(table, d / "per_class.csv"))
-            pa = pd.DataFrame.from_dict(r["per_actor"], orient="index")
-            pa.index.name = "actor"
-            written.append(_write_csv(pa, d / "per_actor.csv"))
-            title = f"{protocol} / {annotator}"
-            written.append(plot_confusion(counts, norm, d / "confusion.png", title=title))
-            written.append(plot_per_class_f1(table, d / "per_class_f1.png", title=title))
-            cal = r.get("calibration")
-            if cal:
-                written.append(plot_reliability(cal["bins"], d / "reliability.png",
-                                                ece=cal["ece"], title=title))
-    metrics_json = Path(metrics_json)
-    atomic_write_text(metrics_json, json.dumps(_jsonable(result), indent=2, sort_keys=False)
-                      + "\n")
-    written.append(metrics_json)
+    written = [write_summary(result, out_dir)]
+    for protocol, annotator, r in cells(result):
+        written += write_cell_tables(r, cell_dir(out_dir, protocol, annotator))
+    written.append(write_metrics(result, metrics_json))
     return written

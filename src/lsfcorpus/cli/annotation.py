@@ -798,8 +798,9 @@ def cmd_model_set(args: argparse.Namespace) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
     """Score both annotators, pooled and leave-one-actor-out, on SE takes."""
-    from lsfcorpus.annotation.evaluate import evaluate, scored_take, take_records, write_evaluation
+    from lsfcorpus.annotation.evaluate import evaluate, scored_take, take_records
     from lsfcorpus.io.tables import read_meta, read_table
+    from lsfcorpus.report.evaluation import write_evaluation
 
     records = []
     for path in args.annotations:
