@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from hmmlearn import _hmmc
 
+from lsfcorpus.annotation import _hmmlearn
 from lsfcorpus.annotation.composite import PROB_OUT, check_decoding, check_prob_out
 from lsfcorpus.annotation.decode import Annotation
 from lsfcorpus.annotation.durations import (  # sticky_transmat: re-exported, its old home
@@ -298,9 +298,7 @@ def annotate_discriminative(
             total += ll
         elif smooth:
             emis = logp - model.log_prior
-            _, st = _hmmc.viterbi(start, A, emis)
-            ll, fwd = _hmmc.forward_log(start, A, emis)
-            bwd = _hmmc.backward_log(start, A, emis)
+            _, st, ll, fwd, bwd = _hmmlearn.viterbi_forward_backward(start, A, emis)
             lg = fwd + bwd
             log_lp = lg - logsumexp_axis(lg, axis=1)[:, None]
             post = tempered(log_lp, temperature)

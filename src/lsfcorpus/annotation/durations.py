@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from hmmlearn import _hmmc
 
+from lsfcorpus.annotation import _hmmlearn
 from lsfcorpus.annotation.emissions import logsumexp_axis
 from lsfcorpus.arrays import label_runs
 
@@ -84,8 +84,8 @@ def min_duration_viterbi(
 
     Notes
     -----
-    Runs hmmlearn's compiled Viterbi on the expanded chain: time
-    ``O(n_frames * (sum d_k)^2)``, memory ``O(n_frames * sum d_k)``.
+    Runs hmmlearn's compiled Viterbi (:mod:`lsfcorpus.annotation._hmmlearn`) on the expanded
+    chain: time ``O(n_frames * (sum d_k)^2)``, memory ``O(n_frames * sum d_k)``.
 
     Examples
     --------
@@ -106,11 +106,11 @@ def min_duration_viterbi(
     if (d < 1).any():
         raise ValueError(f"min_frames must be >= 1, got {d.tolist()}")
     if (d == 1).all():
-        log_prob, states = _hmmc.viterbi(np.asarray(startprob, float),
-                                         np.asarray(transmat, float), lp)
+        log_prob, states = _hmmlearn.viterbi(np.asarray(startprob, float),
+                                             np.asarray(transmat, float), lp)
         return float(log_prob), np.asarray(states, dtype=np.int64)
     pi, A, owner = _expanded_chain(np.asarray(startprob, float), np.asarray(transmat, float), d)
-    log_prob, path = _hmmc.viterbi(pi, A, np.ascontiguousarray(lp[:, owner]))
+    log_prob, path = _hmmlearn.viterbi(pi, A, np.ascontiguousarray(lp[:, owner]))
     return float(log_prob), owner[np.asarray(path, dtype=np.int64)]
 
 
@@ -291,9 +291,7 @@ def duration_decode(
     lp = np.ascontiguousarray(np.asarray(log_score, dtype=float))
     pi, A, owner = _label_chain(model, log_prior)
     emis = np.ascontiguousarray(lp[:, owner])
-    _, path = _hmmc.viterbi(pi, A, emis)
-    ll, fwd = _hmmc.forward_log(pi, A, emis)
-    bwd = _hmmc.backward_log(pi, A, emis)
+    _, path, ll, fwd, bwd = _hmmlearn.viterbi_forward_backward(pi, A, emis)
     g = fwd + bwd
     g = g - logsumexp_axis(g, axis=1)[:, None]
     starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])

@@ -16,8 +16,9 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
-from hmmlearn import _hmmc  # the compiled forward/backward/Viterbi; imports no scikit-learn
 from threadpoolctl import ThreadpoolController
+
+from lsfcorpus.annotation import _hmmlearn  # hmmlearn's compiled passes; no scikit-learn
 
 __all__ = [
     "MixtureChain",
@@ -351,8 +352,7 @@ def viterbi_with_posteriors(
     model._check()
     X = np.asarray(X, dtype=float)
     logp = model._compute_log_likelihood(X)
-    path_lp, states = _hmmc.viterbi(model.startprob_, model.transmat_, logp)
-    ll, fwd = _hmmc.forward_log(model.startprob_, model.transmat_, logp)
-    bwd = _hmmc.backward_log(model.startprob_, model.transmat_, logp)
+    path_lp, states, ll, fwd, bwd = _hmmlearn.viterbi_forward_backward(
+        model.startprob_, model.transmat_, logp)
     post = model._compute_posteriors_log(fwd, bwd)
     return float(path_lp), np.asarray(states, dtype=np.int64), post, float(ll)

@@ -47,10 +47,10 @@ from collections import Counter
 from typing import Any
 
 import numpy as np
-from hmmlearn import _hmmc
 from hmmlearn.base import BaseHMM
 from hmmlearn.hmm import GMMHMM
 
+from lsfcorpus.annotation import _hmmlearn
 from lsfcorpus.annotation.emissions import (  # noqa: F401  (re-exported: the public home)
     _TINY,
     MixtureChain,
@@ -235,8 +235,8 @@ class FastGMMHMM(MixtureEmissions, GMMHMM):
             total = 0.0
             for a, b in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True):  # sequences
                 lattice = lse[a:b]
-                logprob, fwd = _hmmc.forward_log(self.startprob_, self.transmat_, lattice)
-                bwd = _hmmc.backward_log(self.startprob_, self.transmat_, lattice)
+                logprob, fwd = _hmmlearn.forward_log(self.startprob_, self.transmat_, lattice)
+                bwd = _hmmlearn.backward_log(self.startprob_, self.transmat_, lattice)
                 post[a:b] = self._compute_posteriors_log(fwd, bwd)
                 BaseHMM._accumulate_sufficient_statistics(
                     self, stats, X[a:b], lattice, post[a:b], fwd, bwd)
