@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -63,10 +64,26 @@ def study(tmp_path_factory) -> Path:
     return work
 
 
+@pytest.fixture(scope="session", autouse=True)
+def user_cache(tmp_path_factory) -> Iterator[Path]:
+    """The user cache of parsed rigs and Gram matrices (``$LSFCORPUS_CACHE``) of this test run,
+    shared by its pytest-xdist workers and the workflow builds they start: never the tester's
+    ~/.cache."""
+    base = tmp_path_factory.getbasetemp()
+    path = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "user-cache"
+    old = os.environ.get("LSFCORPUS_CACHE")
+    os.environ["LSFCORPUS_CACHE"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("LSFCORPUS_CACHE", None)
+    else:
+        os.environ["LSFCORPUS_CACHE"] = old
+
+
 @pytest.fixture(autouse=True)
 def _own_working_folder(tmp_path_factory, monkeypatch) -> None:
     """Every test runs in a fresh folder of its own (issue 13 §8): a command's default
-    outputs and caches (``results/cache/rig`` …) never land in the repository, where a
+    outputs never land in the repository, where a
     study may be running beside the tests. Tests name repository files by absolute path."""
     monkeypatch.chdir(tmp_path_factory.mktemp("cwd"))
 

@@ -31,7 +31,7 @@ def make_study(work: Path, config: dict = TINY) -> Path:
     return studykit.make_study(work, config)
 
 
-def test_outputs_follow_the_contract(study):
+def test_outputs_follow_the_contract(study, user_cache):
     frames = pd.read_parquet(study / "results/corpus/frames")
     for col in (
         "actor",
@@ -63,6 +63,9 @@ def test_outputs_follow_the_contract(study):
     html = (study / "reports/evaluation.html").read_text()
     assert "data:image/png;base64," in html
     assert (study / "logs").is_dir() and any((study / "logs").rglob("*.log"))
+    # results/ holds only declared outputs: the parsed rig and G are cached in the user's cache.
+    assert not (study / "results/cache").exists()
+    assert list(user_cache.glob("rig-*.npz")) and list(user_cache.glob("thinshell-*.npz"))
 
 
 def test_nothing_left_to_do(study):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import cache
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -13,8 +14,37 @@ from lsfcorpus.errors import InputError
 
 def schema() -> dict:
     """The config JSON schema (``workflow/schemas/config.schema.yaml`` links to this file)."""
+    return yaml.safe_load(yaml.safe_dump(_schema()))  # a copy: callers may change it
+
+
+@cache
+def _schema() -> dict:
     text = resources.files("lsfcorpus").joinpath("schemas/config.schema.yaml").read_text()
     return yaml.safe_load(text)
+
+
+def key_schema(key: str) -> dict:
+    """The schema of one dotted config key (``"solve.s"``); a KeyError names an unknown key."""
+    node = _schema()
+    for part in key.split("."):
+        props = node.get("properties", {})
+        if part not in props:
+            raise KeyError(f"{key!r} is not a config key (no {part!r} in the schema)")
+        node = props[part]
+    return node
+
+
+def default(key: str) -> Any:
+    """The default of a dotted config key, from the schema: the one place defaults are written.
+
+    The CLI's options, the parameter dataclasses and the workflow all take their defaults from
+    here, so a stage run by hand does what the workflow does with an empty config.
+    """
+    node = key_schema(key)
+    if "default" not in node:
+        raise KeyError(f"config key {key!r} has no default in the schema")
+    value = node["default"]
+    return list(value) if isinstance(value, list) else value
 
 
 def _fill_defaults(node: dict, sch: dict) -> None:

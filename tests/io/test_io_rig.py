@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from lsfcorpus.errors import InputError
-from lsfcorpus.io.rig import Rig, load_rig, read_obj, write_obj
+from lsfcorpus.io.rig import Rig, default_cache_dir, load_rig, read_obj, write_obj
 
 ICT = "data/ict-facekit"
 ICT_NEUTRAL = "generic_neutral_mesh.obj"
@@ -190,6 +190,25 @@ def test_rig_cache_reused_and_invalidated(tmp_path, rng):
     again = load_rig(tmp_path / "rig", cache_dir=cache)
     np.testing.assert_array_equal(again.neutral, fresh.neutral)
     assert len(list(cache.glob("rig-*.npz"))) == 3
+
+
+def test_the_default_cache_is_the_users_never_the_study(tmp_path, monkeypatch):
+    monkeypatch.setenv("LSFCORPUS_CACHE", str(tmp_path / "mine"))
+    assert default_cache_dir() == tmp_path / "mine"
+    monkeypatch.delenv("LSFCORPUS_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert default_cache_dir() == tmp_path / "xdg" / "lsfcorpus"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_cache_dir() == tmp_path / "home" / ".cache" / "lsfcorpus"
+
+
+def test_a_cache_folder_that_cannot_be_written_only_costs_time(tmp_path, rng):
+    _make_rig(tmp_path / "rig", rng)
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")  # mkdir of the cache below it fails (ENOTDIR)
+    rig = load_rig(tmp_path / "rig", cache_dir=blocked / "cache")
+    np.testing.assert_array_equal(rig.neutral, load_rig(tmp_path / "rig").neutral)
 
 
 def test_rig_cache_corrupt_file_is_rebuilt(tmp_path, rng):

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from lsfcorpus.annotation.features import FeatureScaler
+from lsfcorpus.config import default
 
 if TYPE_CHECKING:  # hmmlearn's model classes import scikit-learn: only building needs them
     from hmmlearn.hmm import GMMHMM
@@ -39,18 +40,17 @@ NEUTRAL = "neutral"
 NEUTRAL_PREFIX = "neutral_"
 #: probOut of eq. 8, the default of every function and model that switches class with it: the
 #: probability per frame of leaving a class (the composite's eq. 8, the discriminative
-#: annotator's sticky smoothing, the model choice's held-out composite).
-PROB_OUT = 0.01
+#: annotator's sticky smoothing, the model choice's held-out composite). The schema's
+#: ``composite.prob_out`` is its one written value.
+PROB_OUT = float(default("composite.prob_out"))
 
 
 def check_prob_out(prob_out: float) -> float:
-    """``prob_out`` as a float, checked to be a probability in [0, 1] (the one check of it).
-
-    Both ends give a valid chain (0: a class is never left; 1: a class is left every
-    frame). The config schema is stricter: ``composite.prob_out`` is exclusive (0, 1).
-    """
-    if not 0.0 <= prob_out <= 1.0:
-        raise ValueError(f"prob_out must be in [0, 1], got {prob_out!r}")
+    """``prob_out`` as a float, checked to be a probability in (0, 1), the bounds of the
+    schema's ``composite.prob_out`` (the one check of it): at 0 a class is never left, at 1
+    it is left every frame, neither of which labels a take."""
+    if not 0.0 < prob_out < 1.0:
+        raise ValueError(f"prob_out must be in (0, 1) (composite.prob_out), got {prob_out!r}")
     return float(prob_out)
 
 

@@ -37,6 +37,7 @@ import pandas as pd
 
 from lsfcorpus.annotation.composite import PROB_OUT
 from lsfcorpus.annotation.features import runs
+from lsfcorpus.config import default
 
 #: Covariance types a candidate may use (those of the class models).
 COVARIANCES = ("diag", "full", "spherical")
@@ -89,15 +90,15 @@ class CVSettings:
     ``prob_out`` and ``min_duration_fraction`` as the composite stage.
     """
 
-    folds: int = 2
-    frame_step: int = 8
-    n_iter: int = 10
-    seed: int = 2016
-    covar_floor: float = 1e-2
+    folds: int = default("train.model_choice.folds")
+    frame_step: int = default("train.model_choice.frame_step")
+    n_iter: int = default("train.model_choice.n_iter")
+    seed: int = default("seed")
+    covar_floor: float = default("train.covar_floor")
     prob_out: float = PROB_OUT
-    decoding: str = "duration"
-    min_duration_fraction: float = 0.5
-    criterion: str = "accuracy"
+    decoding: str = default("composite.decoding")
+    min_duration_fraction: float = default("composite.min_duration_fraction")
+    criterion: str = default("train.model_choice.criterion")
 
 
 @dataclass

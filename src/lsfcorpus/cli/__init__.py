@@ -36,6 +36,22 @@ PIPELINE_ORDER = (
 )
 
 
+def add_config_arg(
+    p: argparse.ArgumentParser, flag: str, key: str, **kwargs: object
+) -> argparse.Action:
+    """An option the workflow fills from the config key ``key`` (dotted, e.g. ``solve.k_s``).
+
+    Its default is the schema's (:func:`lsfcorpus.config.default`), so a stage run by hand
+    does what the workflow does with an empty config; the key is kept on the action
+    (``action.config_key``) for ``lsfcorpus <stage> --help`` and tests/test_defaults.py.
+    """
+    from lsfcorpus.config import default
+
+    action = p.add_argument(flag, default=default(key), **kwargs)  # type: ignore[arg-type]
+    action.config_key = key  # type: ignore[attr-defined]
+    return action
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser, with every stage registered by its wing."""
     from lsfcorpus.cli import annotation, corpus, synthesis

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lsfcorpus.cli import annotation_warning, naming, progress
+from lsfcorpus.cli import add_config_arg, annotation_warning, naming, progress
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.annotations import manual_labels
 
@@ -36,44 +36,45 @@ def _add_segment(sub: argparse._SubParsersAction) -> None:
                    help="emotion of the IE take (its stem is IE_<emotion>), recorded with the "
                         "segmentation")
     p.add_argument("--annotation", default=None, help="manual annotation (.eaf or .csv)")
-    p.add_argument("--tier", default="emotion",
+    add_config_arg(p, "--tier", "annotation_tier",
                    help="tier of the manual annotation that holds the emotion labels (default: "
                         "%(default)s)")
     p.add_argument(
         "--labels", nargs="+", default=None, help="allowed manual labels (checked when given)"
     )
-    p.add_argument("--n-states", type=int, default=3,
+    add_config_arg(p, "--n-states", "segment.n_states", type=int,
                    help="hidden states of the take's HMM (default: %(default)s)")
-    p.add_argument("--n-mix", type=int, default=20,
+    add_config_arg(p, "--n-mix", "segment.n_mix", type=int,
                    help="Gaussian mixture components per state (default: %(default)s)")
-    p.add_argument("--n-iter", type=int, default=30, help="EM iterations (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=2016,
+    add_config_arg(p, "--n-iter", "segment.n_iter", type=int,
+                   help="EM iterations (default: %(default)s)")
+    add_config_arg(p, "--seed", "seed", type=int,
                    help="seed of the HMM initialisation (default: %(default)s)")
-    p.add_argument("--smooth-s", type=float, default=0.02,
+    add_config_arg(p, "--smooth-s", "segment.smooth_s", type=float,
                    help="Gaussian smoothing (s.d., s) of the coefficients before fitting and "
                         "decoding; 0 switches it off (default: %(default)s)")
-    p.add_argument("--min-duration-s", type=float, default=0.1,
+    add_config_arg(p, "--min-duration-s", "segment.min_duration_s", type=float,
                    help="shortest state run the Viterbi decoding allows, s; 0: plain Viterbi "
                         "(default: %(default)s)")
-    p.add_argument("--dwell-s", type=float, default=1.0,
+    add_config_arg(p, "--dwell-s", "segment.dwell_s", type=float,
                    help="expected state dwell time of the Dirichlet transition prior, s (default: "
                         "%(default)s)")
-    p.add_argument("--dwell-prior-s", type=float, default=0.0,
+    add_config_arg(p, "--dwell-prior-s", "segment.dwell_prior_s", type=float,
                    help="weight of the Dirichlet transition prior, s of pseudo-data per state; 0: "
                         "off (default: %(default)s)")
-    p.add_argument("--boundary-tolerance-s", type=float, default=0.2,
+    add_config_arg(p, "--boundary-tolerance-s", "segment.boundary_tolerance_s", type=float,
                    help="a predicted boundary matches a manual one when closer than this, s "
                         "(boundary F1; default: %(default)s)")
-    p.add_argument("--peaks", choices=["states", "repetitions"], default="states",
+    add_config_arg(p, "--peaks", "segment.peaks", choices=["states", "repetitions"],
                    help="phases from the HMM states, or from each repetition's own height")
-    p.add_argument("--peak-fraction", type=float, default=0.5,
+    add_config_arg(p, "--peak-fraction", "segment.peak_fraction", type=float,
                    help="with --peaks repetitions: a repetition's frames at least this fraction "
                         "of its height above neutral are peak, its others transition (default: "
                         "%(default)s)")
-    p.add_argument("--peak-min-height", type=float, default=0.1,
+    add_config_arg(p, "--peak-min-height", "segment.peak_min_height", type=float,
                    help="with --peaks repetitions: smallest rise above the take's neutral pose "
                         "that makes a repetition, coefficient units (default: %(default)s)")
-    p.add_argument("--peak-min-hold-s", type=float, default=0.4,
+    add_config_arg(p, "--peak-min-hold-s", "segment.peak_min_hold_s", type=float,
                    help="with --peaks repetitions: shortest hold near a repetition's top, s; "
                         "shorter rises (blinks) are not repetitions (default: %(default)s)")
     p.add_argument("--out", required=True,
@@ -125,18 +126,18 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="classes to train; they share one read of the training data",
     )
     _training_inputs(p)
-    p.add_argument("--n-states", type=int, default=5,
+    add_config_arg(p, "--n-states", "train.n_states", type=int,
                    help="hidden states per class model (default: %(default)s)")
-    p.add_argument("--n-mix", type=int, default=20,
+    add_config_arg(p, "--n-mix", "train.n_mix", type=int,
                    help="Gaussian mixture components per state (default: %(default)s)")
-    p.add_argument("--n-seeds", type=int, default=3,
+    add_config_arg(p, "--n-seeds", "train.n_seeds", type=int,
                    help="random restarts (seeds --seed, --seed + 1, ...); the best likelihood is "
                         "kept (default: %(default)s)")
-    p.add_argument("--n-iter", type=int, default=30,
+    add_config_arg(p, "--n-iter", "train.n_iter", type=int,
                    help="EM iterations per restart (default: %(default)s)")
-    p.add_argument("--covar-floor", type=float, default=1e-2,
+    add_config_arg(p, "--covar-floor", "train.covar_floor", type=float,
                    help="variance floor of the class models, in standardised feature units")
-    p.add_argument("--covariance", choices=["diag", "full", "spherical"], default="diag",
+    add_config_arg(p, "--covariance", "train.covariance", choices=["diag", "full", "spherical"],
                    help="covariance type of the mixture components (default: %(default)s)")
     p.add_argument("--model-choice", default=None,
                    help="model size chosen by 'lsfcorpus model-choice' (overrides --n-states, "
@@ -149,39 +150,39 @@ def _add_model_choice(sub: argparse._SubParsersAction) -> None:
     """The ``model-choice`` command."""
     p = sub.add_parser("model-choice", help="class model size by cross-validation over IE takes")
     _training_inputs(p)
-    p.add_argument("--mode", choices=["cv", "fixed"], default="cv",
+    add_config_arg(p, "--mode", "train.model_choice.mode", choices=["cv", "fixed"],
                    help="cv: cross-validate the grid below; fixed: --n-states x --n-mix "
                         "(default: %(default)s)")
-    p.add_argument("--states", type=int, nargs="+", default=[3, 5],
+    add_config_arg(p, "--states", "train.model_choice.states", type=int, nargs="+",
                    help="candidate hidden states per class model (default: %(default)s)")
-    p.add_argument("--mixtures", type=int, nargs="+", default=[1, 2, 4],
+    add_config_arg(p, "--mixtures", "train.model_choice.mixtures", type=int, nargs="+",
                    help="candidate mixture components per state (default: %(default)s)")
-    p.add_argument("--covariances", nargs="+", choices=["diag", "full", "spherical"],
-                   default=["diag", "full"],
+    add_config_arg(p, "--covariances", "train.model_choice.covariance", nargs="+",
+                   choices=["diag", "full", "spherical"],
                    help="candidate covariance types (default: %(default)s)")
-    p.add_argument("--criterion", choices=["accuracy", "loglik"], default="accuracy",
+    add_config_arg(p, "--criterion", "train.model_choice.criterion", choices=["accuracy", "loglik"],
                    help="what picks the candidate: composite frame accuracy or class-model "
                         "log-likelihood per frame on the held-out IE frames "
                         "(default: %(default)s)")
-    p.add_argument("--folds", type=int, default=2,
+    add_config_arg(p, "--folds", "train.model_choice.folds", type=int,
                    help="cross-validation folds over the IE takes (default: %(default)s)")
-    p.add_argument("--cv-frame-step", type=int, default=8,
+    add_config_arg(p, "--cv-frame-step", "train.model_choice.frame_step", type=int,
                    help="train every n-th frame in the cross-validation (default: %(default)s)")
-    p.add_argument("--cv-n-iter", type=int, default=10,
+    add_config_arg(p, "--cv-n-iter", "train.model_choice.n_iter", type=int,
                    help="EM iterations per candidate in the cross-validation "
                         "(default: %(default)s)")
-    p.add_argument("--covar-floor", type=float, default=1e-2,
+    add_config_arg(p, "--covar-floor", "train.covar_floor", type=float,
                    help="variance floor of the class models, in standardised feature units "
                         "(default: %(default)s)")
-    p.add_argument("--prob-out", type=float, default=0.01,
+    add_config_arg(p, "--prob-out", "composite.prob_out", type=float,
                    help="probability per frame of leaving a class in the held-out composite "
                         "(probOut, eq. 8; default: %(default)s)")
     _decoding(p)
-    p.add_argument("--n-states", type=int, default=5,
+    add_config_arg(p, "--n-states", "train.n_states", type=int,
                    help="hidden states in mode fixed (default: %(default)s)")
-    p.add_argument("--n-mix", type=int, default=20,
+    add_config_arg(p, "--n-mix", "train.n_mix", type=int,
                    help="mixture components in mode fixed (default: %(default)s)")
-    p.add_argument("--covariance", choices=["diag", "full", "spherical"], default="diag",
+    add_config_arg(p, "--covariance", "train.covariance", choices=["diag", "full", "spherical"],
                    help="covariance type in mode fixed (default: %(default)s)")
     p.add_argument("--out", required=True, help="the choice and every candidate's scores (JSON)")
     p.add_argument("--table", default=None, help="the candidates' scores as CSV")
@@ -194,10 +195,10 @@ def _add_composite(sub: argparse._SubParsersAction) -> None:
     p.add_argument("models", nargs="+", help="class model files")
     p.add_argument("--scaler", required=True,
                    help="feature definition of the model set (lsfcorpus features)")
-    p.add_argument("--prob-out", type=float, default=0.01,
+    add_config_arg(p, "--prob-out", "composite.prob_out", type=float,
                    help="probability per frame of leaving a class (probOut, eq. 8; default: "
                         "%(default)s)")
-    p.add_argument("--frame-step", type=int, default=1,
+    add_config_arg(p, "--frame-step", "train.frame_step", type=int,
                    help="decode every n-th frame; labels are held over the skipped ones (default: "
                         "%(default)s)")
     p.add_argument("--segments", nargs="*", default=[],
@@ -211,7 +212,7 @@ def _add_train_discriminative(sub: argparse._SubParsersAction) -> None:
     """The ``train-discriminative`` command."""
     p = sub.add_parser("train-discriminative", help="train the discriminative frame annotator")
     _training_inputs(p)
-    p.add_argument("--prob-out", type=float, default=0.01,
+    add_config_arg(p, "--prob-out", "composite.prob_out", type=float,
                    help="probability per frame of leaving a class in the annotator's sticky "
                         "decoding (default: %(default)s)")
     _decoding(p)
@@ -229,7 +230,7 @@ def _add_annotate(sub: argparse._SubParsersAction) -> None:
                    help="discriminative annotator of the model set (lsfcorpus "
                         "train-discriminative)")
     p.add_argument("--annotation", default=None, help="manual annotation (.eaf or .csv)")
-    p.add_argument("--tier", default="emotion",
+    add_config_arg(p, "--tier", "annotation_tier",
                    help="tier of the manual annotation that holds the emotion labels (default: "
                         "%(default)s)")
     p.add_argument("--labels", nargs="+", required=True, help="allowed manual labels")
@@ -257,7 +258,7 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--actor-norm", nargs="*", default=[], help="their actor normalisations")
     p.add_argument("--from", dest="others", nargs="*", default=[],
                    help="calibrations of other model sets to average (no held-out takes)")
-    p.add_argument("--review-fraction", type=float, default=0.15,
+    add_config_arg(p, "--review-fraction", "annotate.review_fraction", type=float,
                    help="largest fraction of the held-out frames the review tier may flag "
                         "(default: %(default)s)")
     p.add_argument("--out", required=True,
@@ -284,7 +285,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--segments", nargs="*", default=[], help="IE segmentation tables")
     p.add_argument("--emotions", nargs="+", required=True,
                    help="the study's emotions; the labels are these and neutral")
-    p.add_argument("--review-below", type=float, default=0.6,
+    add_config_arg(p, "--review-below", "annotate.review_confidence", type=float,
                    help="confidence below which a frame is in the review tier")
     p.add_argument("--out-dir", required=True,
                    help="folder to write the evaluation tables and figures into (CSV, PNG)")
@@ -302,37 +303,35 @@ def _training_inputs(p: argparse.ArgumentParser) -> None:
                         "(then give any of its solve tables: its features are not normalised)")
     p.add_argument("--actor-norm", nargs="*", default=[],
                    help="each take's actor normalisation, same order (when the scaler uses one)")
-    p.add_argument("--frame-step", type=int, default=1,
+    add_config_arg(p, "--frame-step", "train.frame_step", type=int,
                    help="train on every n-th frame (200 Hz captures are highly redundant; "
                         "default: %(default)s)")
-    p.add_argument("--seed", type=int, default=2016,
+    add_config_arg(p, "--seed", "seed", type=int,
                    help="seed of the model initialisation (default: %(default)s)")
 
 
 def _smoothing(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--smooth-s",
-        type=float,
-        default=0.02,
+    add_config_arg(
+        p, "--smooth-s", "train.smooth_s", type=float,
         help="temporal smoothing (s.d., s) of the coefficients; same for training and annotation",
     )
 
 
 def _normalisation(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--normalise", choices=["none", "neutral", "range"], default="none",
+    add_config_arg(p, "--normalise", "train.normalise", choices=["none", "neutral", "range"],
                    help="per-actor normalisation: none, its neutral pose, and its range")
-    p.add_argument("--range-quantile", type=float, default=95.0,
+    add_config_arg(p, "--range-quantile", "train.range_quantile", type=float,
                    help="percentile of the peak frames' distance to neutral taken as an actor's "
                         "expression range per shape (--normalise range; default: %(default)s)")
-    p.add_argument("--range-floor", type=float, default=0.05,
+    add_config_arg(p, "--range-floor", "train.range_floor", type=float,
                    help="smallest expression range of a shape, coefficient units (--normalise "
                         "range; default: %(default)s)")
 
 
 def _decoding(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--decoding", choices=["paper", "duration"], default="paper",
+    add_config_arg(p, "--decoding", "composite.decoding", choices=["paper", "duration"],
                    help="paper: eqs. 7-9 / sticky; duration: label durations from IE takes")
-    p.add_argument("--min-duration-fraction", type=float, default=0.5,
+    add_config_arg(p, "--min-duration-fraction", "composite.min_duration_fraction", type=float,
                    help="minimum label duration as a fraction of its short IE runs (p10)")
 
 

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lsfcorpus.cli import progress
+from lsfcorpus.cli import add_config_arg, progress
 from lsfcorpus.errors import InputError
 
 if TYPE_CHECKING:
@@ -38,10 +38,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--specs", nargs="+", required=True, help="actor:take:type:emotion, same order")
     p.add_argument("--rig", required=True,
                    help="rig folder the takes were solved with (recorded in the corpus metadata)")
-    p.add_argument("--rig-neutral", default="neutral.obj",
+    add_config_arg(p, "--rig-neutral", "rig_neutral",
                    help="file name of the neutral mesh inside the rig folder (recorded in the "
                         "metadata; default: %(default)s)")
-    p.add_argument("--rig-units", default="cm",
+    add_config_arg(p, "--rig-units", "rig_units",
                    help="length unit of the rig's OBJ files (mm, cm, m; recorded in the metadata; "
                         "default: %(default)s)")
     p.add_argument("--frames", required=True, help="output folder of the frame dataset")
@@ -93,10 +93,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="capture to link: the media, or with --preview a secondary file")
     p.add_argument("--preview", default=None, metavar="MP4",
                    help="the take's preview video (lsfcorpus preview) to link as the media")
-    p.add_argument("--tier", default="emotion", help="manual tier name")
+    add_config_arg(p, "--tier", "annotation_tier", help="manual tier name")
     p.add_argument("--labels", nargs="+", required=True,
                    help="vocabulary of the emotion tiers; other labels are an error")
-    p.add_argument("--review-below", type=float, default=0.6,
+    add_config_arg(p, "--review-below", "annotate.review_confidence", type=float,
                    help="confidence (0-1) under which a labelled frame is marked for review "
                         "(default: %(default)s)")
     p.add_argument("--participant", default=None,
@@ -108,8 +108,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "preview", help="a take's preview video for ELAN: the avatar posed by its coefficients, "
                         "on the .eaf's clock (MP4, H.264)")
     _take_rig_args(p)
-    p.add_argument("--fps", type=float, default=25.0, help="video frames per second")
-    p.add_argument("--size", type=int, default=480, help="video height in pixels (even)")
+    add_config_arg(p, "--fps", "elan.preview.fps", type=float, help="video frames per second")
+    add_config_arg(p, "--size", "elan.preview.size", type=int, help="video height in pixels (even)")
     p.add_argument("--out", required=True, help="output .mp4")
     p.set_defaults(func=cmd_preview)
 
@@ -159,15 +159,15 @@ def _take_rig_args(p: argparse.ArgumentParser) -> None:
     """The take and rig arguments of preview and export: the solve table and its rig."""
     p.add_argument("coefficients", help="solve table of the take")
     p.add_argument("--rig", required=True, help="the rig folder the take was solved with")
-    p.add_argument("--rig-neutral", default="neutral.obj",
+    add_config_arg(p, "--rig-neutral", "rig_neutral",
                    help="file name of the neutral mesh inside the rig folder (default: "
                         "%(default)s)")
-    p.add_argument("--rig-units", default="cm",
+    add_config_arg(p, "--rig-units", "rig_units",
                    help="length unit of the rig's OBJ files (mm, cm, m); the rig is read into mm "
                         "(default: %(default)s)")
-    p.add_argument("--cache-dir", default="results/cache/rig",
+    p.add_argument("--cache-dir", default=None,
                    help="cache folder of the parsed rig, reused while the rig files are unchanged "
-                        "(default: %(default)s)")
+                        "(default: $LSFCORPUS_CACHE, else ~/.cache/lsfcorpus)")
 
 
 def cmd_corpus(args: argparse.Namespace) -> None:
@@ -304,13 +304,12 @@ def cmd_elan(args: argparse.Namespace) -> None:
 def _take_and_rig(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, Rig, np.ndarray]:
     """A take's solve table, its metadata, the rig it was solved with (``--rig``) and the
     coefficients ``(n_frames, n_shapes)`` (float64, a copy)."""
-    from lsfcorpus.io.rig import load_rig
+    from lsfcorpus.io.rig import default_cache_dir, load_rig
     from lsfcorpus.io.tables import read_table
 
     df, meta = read_table(args.coefficients)
-    rig = load_rig(
-        args.rig, neutral=args.rig_neutral, units=args.rig_units, cache_dir=args.cache_dir
-    )
+    rig = load_rig(args.rig, neutral=args.rig_neutral, units=args.rig_units,
+                   cache_dir=args.cache_dir or default_cache_dir())
     if list(rig.shape_names) != meta["shapes"]:
         raise InputError(
             args.coefficients,

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lsfcorpus.cli import naming, progress
+from lsfcorpus.cli import add_config_arg, naming, progress
+from lsfcorpus.config import default, key_schema
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 
@@ -42,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="the actor's head-frame JSON (from 'head-frame'); default: this take's own",
     )
-    p.add_argument("--csv-units", default="mm",
+    add_config_arg(p, "--csv-units", "markers.csv_units",
                    help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
                         "their own; default: %(default)s)")
     p.set_defaults(func=cmd_stabilise)
@@ -53,12 +54,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("captures", nargs="+", help="marker files of every take of one actor")
     p.add_argument("--marker-map", required=True,
                    help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
-    p.add_argument(
-        "--n-rigid", type=int, default=6, help="markers chosen when there are < 3 head markers"
-    )
+    add_config_arg(p, "--n-rigid", "stabilise.n_rigid", type=int,
+                   help="markers chosen when there are < 3 head markers")
     _rigid_spread_arg(p)
-    p.add_argument("--max-frames", type=int, default=2000, help="frames used per take")
-    p.add_argument("--csv-units", default="mm",
+    add_config_arg(p, "--max-frames", "stabilise.head_frame_frames", type=int,
+                   help="frames used per take")
+    add_config_arg(p, "--csv-units", "markers.csv_units",
                    help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
                         "their own; default: %(default)s)")
     p.add_argument("--out", required=True, help="head-frame JSON to write")
@@ -67,13 +68,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("neutral", help="choose an actor's neutral reference pose")
     p.add_argument("takes", nargs="+", help="stabilised take tables of one actor")
     p.add_argument("--specs", nargs="+", required=True, help="take:type:annotation per table")
-    p.add_argument("--neutral-take", default="neutral",
+    add_config_arg(p, "--neutral-take", "neutral.take",
                    help="stem of a take recorded as neutral; used when the actor has it (default: "
                         "%(default)s)")
-    p.add_argument("--quiet-fraction", type=float, default=0.1,
+    add_config_arg(p, "--quiet-fraction", "neutral.quiet_fraction", type=float,
                    help="fraction of the quietest IE frames whose median is the neutral pose when "
                         "there is no neutral take or neutral annotation (default: %(default)s)")
-    p.add_argument("--tier", default="emotion",
+    add_config_arg(p, "--tier", "annotation_tier",
                    help="tier of the manual annotation that holds the emotion labels (default: "
                         "%(default)s)")
     p.add_argument(
@@ -87,9 +88,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     _rig_args(p)
     p.add_argument("--marker-map", required=True,
                    help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
-    p.add_argument("--k-s", type=float, default=1.0,
+    add_config_arg(p, "--k-s", "solve.k_s", type=float,
                    help="stretching stiffness k_s in A = -k_s L + k_b L^2 (default: %(default)s)")
-    p.add_argument("--k-b", type=float, default=1.0,
+    add_config_arg(p, "--k-b", "solve.k_b", type=float,
                    help="bending stiffness k_b in A = -k_s L + k_b L^2 (default: %(default)s)")
     p.add_argument("--out", required=True,
                    help="Gram matrix G to write (.npz, with the marker vertices, shape names, k_s "
@@ -117,8 +118,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--marker-map", required=True,
                    help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
-                   help="solve mode (default: the SolveParams default, 'temporal'); 'both' is "
-                        "the former name of 'paper'")
+                   help=f"solve mode (default: the schema's solve.mode, {_SOLVE_MODE!r}); "
+                        "'both' is the former name of 'paper'")
     _solve_args(p)
     p.add_argument("--strengths", default=None,
                    help="the actor's strengths JSON (lsfcorpus strengths): its tikhonov, l1 "
@@ -138,12 +139,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
                    help="solve mode; temporal_s is cross-validated only for 'temporal'")
     _solve_args(p)
-    p.add_argument("--folds", type=int, default=10, help="marker (and frame) folds")
-    p.add_argument("--frames", type=int, default=600,
+    add_config_arg(p, "--folds", "solve.cv_folds", type=int, help="marker (and frame) folds")
+    add_config_arg(p, "--frames", "solve.cv_frames", type=int,
                    help="frames of the per-frame search (a regular subsample of the takes)")
-    p.add_argument("--temporal-frames", type=int, default=1000,
+    add_config_arg(p, "--temporal-frames", "solve.cv_temporal_frames", type=int,
                    help="consecutive frames of the temporal_s search")
-    p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
+    add_config_arg(p, "--seed", "seed", type=int, help="seed of the marker folds")
     p.add_argument("--out", required=True, help="strengths JSON to write")
     p.set_defaults(func=cmd_strengths)
 
@@ -176,10 +177,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("coefficients", nargs="+", help="solve tables of one actor's takes")
     p.add_argument("--specs", nargs="+", required=True, help="take:type:annotation per table")
     p.add_argument("--actor", default=None, help="actor name (default: the tables' folder)")
-    p.add_argument("--neutral-take", default="neutral",
+    add_config_arg(p, "--neutral-take", "neutral.take",
                    help="stem of the actor's neutral take: all its frames are neutral frames "
                         "(default: %(default)s)")
-    p.add_argument("--tier", default="emotion",
+    add_config_arg(p, "--tier", "annotation_tier",
                    help="tier of the manual annotation that holds the emotion labels (default: "
                         "%(default)s)")
     p.add_argument("--labels", nargs="+", default=None, help="allowed manual labels")
@@ -188,7 +189,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             f"--{name.replace('_', '-')}", type=_limit, default=argparse.SUPPRESS,
             help=f"{what} ('off' disables; default: the GateThresholds value)",
         )
-    p.add_argument("--on-fail", choices=["stop", "flag"], default="stop",
+    add_config_arg(p, "--on-fail", "quality_gates.on_fail", choices=["stop", "flag"],
                    help="stop: exit 2 naming the first failing take; flag: write the gate table "
                         "with the failing takes flagged (default: %(default)s)")
     p.add_argument("--out", required=True, help="gate table (CSV)")
@@ -215,22 +216,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--marker-map", required=True, help="marker map CSV (lsfcorpus map-markers)")
     p.add_argument("--out", required=True, help="folder to write <take>.parquet, .glb, "
                    ".arkit.csv and .contact.png into")
-    p.add_argument("--csv-units", default="mm",
+    add_config_arg(p, "--csv-units", "markers.csv_units",
                    help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
                         "their own; default: %(default)s)")
     _stabilise_args(p)
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
-                   help="solve mode (default: the SolveParams default, 'temporal')")
+                   help=f"solve mode (default: the schema's solve.mode, {_SOLVE_MODE!r})")
     _solve_args(p)
     # A quick look: half the workflow's strengths search (solve.cv_folds 10,
     # cv_temporal_frames 1000); the temporal_s search dominates the run time.
-    p.add_argument("--folds", type=int, default=5, help="marker folds of the strengths search")
-    p.add_argument("--frames", type=int, default=600, help="frames of the per-frame search")
-    p.add_argument("--temporal-frames", type=int, default=500,
-                   help="consecutive frames of the temporal_s search")
-    p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
-    p.add_argument("--k-s", type=float, default=1.0, help="thin-shell stretching (paper modes)")
-    p.add_argument("--k-b", type=float, default=1.0, help="thin-shell bending (paper modes)")
+    # A quick look: half the workflow's strengths search (README, "One take, quickly").
+    p.add_argument("--folds", type=int, default=max(2, default("solve.cv_folds") // 2),
+                   help="marker folds of the strengths search (default: half the schema's "
+                        "solve.cv_folds, %(default)s)")
+    add_config_arg(p, "--frames", "solve.cv_frames", type=int,
+                   help="frames of the per-frame search (default: %(default)s)")
+    p.add_argument("--temporal-frames", type=int, default=default("solve.cv_temporal_frames") // 2,
+                   help="consecutive frames of the temporal_s search (default: half the "
+                        "schema's solve.cv_temporal_frames, %(default)s)")
+    add_config_arg(p, "--seed", "seed", type=int, help="seed of the marker folds")
+    add_config_arg(p, "--k-s", "solve.k_s", type=float, help="thin-shell stretching (paper modes)")
+    add_config_arg(p, "--k-b", "solve.k_b", type=float, help="thin-shell bending (paper modes)")
     for name, what in _GATE_OPTIONS.items():
         p.add_argument(
             f"--{name.replace('_', '-')}", type=_limit, default=argparse.SUPPRESS,
@@ -255,7 +261,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=0.5,
         help="drop marker slots visible in fewer than this fraction of frames",
     )
-    p.add_argument("--n-rigid", type=int, default=6, help="rigid markers when --head is not given")
+    add_config_arg(p, "--n-rigid", "stabilise.n_rigid", type=int,
+                   help="rigid markers when --head is not given")
     _rigid_spread_arg(p)
     p.add_argument(
         "--marker-offset-mm",
@@ -273,7 +280,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="labels of head markers (default: the least-moving markers)",
     )
-    p.add_argument("--csv-units", default="mm",
+    add_config_arg(p, "--csv-units", "markers.csv_units",
                    help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
                         "their own; default: %(default)s)")
     p.add_argument(
@@ -301,14 +308,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _stabilise_args(p: argparse.ArgumentParser) -> None:
     """Gap filling, low-pass and rigid-set options shared by ``stabilise`` and ``synthesise``."""
-    p.add_argument("--max-gap-s", type=float, default=0.1,
+    add_config_arg(p, "--max-gap-s", "stabilise.max_gap_s", type=float,
                    help="longest occlusion gap filled by interpolation, s; longer gaps stay "
                         "missing (default: %(default)s)")
-    p.add_argument("--lowpass-hz", type=float, default=0.0, help="0 switches the filter off")
-    p.add_argument("--filter-order", type=int, default=4,
+    add_config_arg(p, "--lowpass-hz", "stabilise.lowpass_hz", type=float,
+                   help="0 switches the filter off")
+    add_config_arg(p, "--filter-order", "stabilise.filter_order", type=int,
                    help="Butterworth order of the low-pass filter (with --lowpass-hz; default: "
                         "%(default)s)")
-    p.add_argument("--n-rigid", type=int, default=6,
+    add_config_arg(p, "--n-rigid", "stabilise.n_rigid", type=int,
                    help="markers chosen (the least-moving ones) as the rigid set when the marker "
                         "map has fewer than 3 head markers (default: %(default)s)")
     _rigid_spread_arg(p)
@@ -316,10 +324,8 @@ def _stabilise_args(p: argparse.ArgumentParser) -> None:
 
 def _rigid_spread_arg(p: argparse.ArgumentParser) -> None:
     # 2.5 = lsfcorpus.synthesis.headframe.RIGID_SPREAD_MM (not imported at parser build).
-    p.add_argument(
-        "--rigid-spread-mm",
-        type=float,
-        default=2.5,
+    add_config_arg(
+        p, "--rigid-spread-mm", "stabilise.rigid_spread_mm", type=float,
         help="largest spread (p95-p5 of distances to the other head markers, mm) of a rigid "
         "head marker; less rigid ones are left out of stabilisation",
     )
@@ -327,19 +333,22 @@ def _rigid_spread_arg(p: argparse.ArgumentParser) -> None:
 
 def _rig_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", required=True, help="rig folder")
-    p.add_argument("--rig-neutral", default="neutral.obj",
+    add_config_arg(p, "--rig-neutral", "rig_neutral",
                    help="file name of the neutral mesh inside the rig folder (default: "
                         "%(default)s)")
-    p.add_argument("--rig-units", default="cm",
+    add_config_arg(p, "--rig-units", "rig_units",
                    help="length unit of the rig's OBJ files (mm, cm, m); the rig is read into mm "
                         "(default: %(default)s)")
-    p.add_argument("--cache-dir", default="results/cache/rig",
+    p.add_argument("--cache-dir", default=None,
                    help="cache folder of the parsed rig (and of thinshell's Gram matrix), reused "
-                        "while the rig files are unchanged (default: %(default)s)")
+                        "while the rig files are unchanged (default: $LSFCORPUS_CACHE, else "
+                        "~/.cache/lsfcorpus; never inside a study's results/)")
 
 
-#: The solve modes (lsfcorpus.synthesis.solve.MODES, not imported here: it loads numba).
-SOLVE_MODES = ["sparse", "temporal", "paper", "bounds", "thinshell", "box", "none", "both"]
+#: The solve modes, as the schema's ``solve.mode`` lists them (lsfcorpus.synthesis.solve.MODES
+#: and 'both', its former name for 'paper'; not imported here: it loads numba).
+SOLVE_MODES = list(key_schema("solve.mode")["enum"])
+_SOLVE_MODE = key_schema("solve.mode")["default"]
 
 _SOLVE_OPTIONS = {
     "tikhonov": "Tikhonov strength of sparse/temporal, or 'auto' (strengths file / CV)",
@@ -379,11 +388,11 @@ def _limit(text: str) -> float | None:
 def _neutral_args(p: argparse.ArgumentParser) -> None:
     """Where a take's neutral frames come from: its manual annotation or the neutral take."""
     p.add_argument("--annotation", default=None, help="manual annotation of the take")
-    p.add_argument("--tier", default="emotion",
+    add_config_arg(p, "--tier", "annotation_tier",
                    help="tier of the manual annotation that holds the emotion labels (default: "
                         "%(default)s)")
     p.add_argument("--labels", nargs="+", default=None, help="allowed manual labels")
-    p.add_argument("--neutral-take", default="neutral", help="stem of the actor's neutral take")
+    add_config_arg(p, "--neutral-take", "neutral.take", help="stem of the actor's neutral take")
 
 
 def take_spec(spec: str) -> tuple[str, str, str]:
@@ -478,9 +487,15 @@ def _read_strengths(path: str | None) -> dict | None:
 def _load_rig(args: argparse.Namespace):
     from lsfcorpus.io.rig import load_rig
 
-    return load_rig(
-        args.rig, neutral=args.rig_neutral, units=args.rig_units, cache_dir=args.cache_dir
-    )
+    return load_rig(args.rig, neutral=args.rig_neutral, units=args.rig_units,
+                    cache_dir=_cache_dir(args))
+
+
+def _cache_dir(args: argparse.Namespace) -> Path:
+    """``--cache-dir``, else the user's cache (never a study's results/)."""
+    from lsfcorpus.io.rig import default_cache_dir
+
+    return Path(args.cache_dir) if args.cache_dir else default_cache_dir()
 
 
 def _face_map(path: str, rig=None, labels=None):
@@ -732,7 +747,7 @@ def cmd_thinshell(args: argparse.Namespace) -> None:
         mm.vertices,
         args.k_s,
         args.k_b,
-        cache_dir=args.cache_dir,
+        cache_dir=_cache_dir(args),
     )
     with atomic_path(args.out) as tmp:
         np.savez(
@@ -1227,7 +1242,7 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
             n_folds=args.folds, cv_frames=args.frames, cv_temporal_frames=args.temporal_frames,
             seed=args.seed, thresholds=thresholds,
             gram=lambda v: thinshell_gram_cached(rig.neutral, rig.faces, rig.deltas, v,
-                                                 args.k_s, args.k_b, cache_dir=args.cache_dir),
+                                                 args.k_s, args.k_b, cache_dir=_cache_dir(args)),
             progress=lambda line: progress("synthesise", line),
         )
     res, params = syn.result, syn.params

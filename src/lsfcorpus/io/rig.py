@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +19,7 @@ import numpy as np
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 
-__all__ = ["RIG_UNITS", "Rig", "load_rig", "read_obj", "write_obj"]
+__all__ = ["RIG_UNITS", "Rig", "default_cache_dir", "load_rig", "read_obj", "write_obj"]
 
 #: Rig length units and their factor to millimetres.
 RIG_UNITS: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -210,6 +211,20 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None
     atomic_write_text(path, "\n".join(parts) + "\n")
 
 
+def default_cache_dir() -> Path:
+    """The user's cache of parsed rigs and thin-shell Gram matrices: ``$LSFCORPUS_CACHE``,
+    else ``$XDG_CACHE_HOME/lsfcorpus``, else ``~/.cache/lsfcorpus``.
+
+    It lives outside every study's results/ (which holds only the workflow's declared
+    outputs). Entries are keyed by content and written atomically, so studies and jobs
+    running side by side share it safely, and deleting it only costs time.
+    """
+    if os.environ.get("LSFCORPUS_CACHE"):
+        return Path(os.environ["LSFCORPUS_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "lsfcorpus"
+
+
 def _cache_key(files: list[Path], units: str, neutral: str) -> str:
     h = hashlib.sha256()
     h.update(f"{_CACHE_VERSION}|{units}|{neutral}".encode())
@@ -306,8 +321,11 @@ def load_rig(
         np.subtract(v, base, out=deltas[k])
     rig = Rig(base * factor, deltas * factor, names, faces, units, str(folder))
     if cache_file is not None:
-        with atomic_path(cache_file) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, neutral=rig.neutral, deltas=rig.deltas,
-                         shape_names=np.array(names, dtype=str), faces=rig.faces)
+        try:
+            with atomic_path(cache_file) as tmp:
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, neutral=rig.neutral, deltas=rig.deltas,
+                             shape_names=np.array(names, dtype=str), faces=rig.faces)
+        except OSError:
+            pass  # the cache only saves time: a full or read-only cache folder is not an error
     return rig

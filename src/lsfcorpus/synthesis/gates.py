@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from lsfcorpus.config import default
 from lsfcorpus.errors import InputError
 from lsfcorpus.synthesis.metrics import rest_coef_sum
 
@@ -58,16 +59,17 @@ class GateThresholds:
     the actor's other takes (nor ``relative_floor_mm``, below which differences are marker
     noise). ``p95_residual_mm``, ``max_invalid_fraction``: limits on the 95th percentile
     residual and on the fraction of unsolved frames. ``max_neutral_coef_mean``: limit on the
-    mean coefficient per shape over the actor's neutral frames.
+    mean coefficient per shape over the actor's neutral frames. Defaults: the schema's
+    ``quality_gates``.
     """
 
-    median_residual_mm: float | None = 5.0
-    actor_median_factor: float | None = 3.0
-    relative_floor_mm: float = 1.0
-    p95_residual_mm: float | None = 15.0
-    max_invalid_fraction: float | None = 0.5
-    max_neutral_coef_mean: float | None = 0.5
-    on_fail: str = "stop"
+    median_residual_mm: float | None = default("quality_gates.median_residual_mm")
+    actor_median_factor: float | None = default("quality_gates.actor_median_factor")
+    relative_floor_mm: float = default("quality_gates.relative_floor_mm")
+    p95_residual_mm: float | None = default("quality_gates.p95_residual_mm")
+    max_invalid_fraction: float | None = default("quality_gates.max_invalid_fraction")
+    max_neutral_coef_mean: float | None = default("quality_gates.max_neutral_coef_mean")
+    on_fail: str = default("quality_gates.on_fail")
 
     def __post_init__(self) -> None:
         if self.on_fail not in ON_FAIL:

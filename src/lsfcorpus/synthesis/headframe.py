@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lsfcorpus.arrays import nanmedian
+from lsfcorpus.config import default
 from lsfcorpus.errors import InputError
 from lsfcorpus.synthesis.stabilise import choose_rigid_markers, nanpercentiles, rigid_reference
 
@@ -54,7 +55,7 @@ __all__ = [
 #: On Facial-Sing.c3d the four rigid root markers score 1.2–1.8 mm (slow wobble of the
 #: head rig), root-5/6, which follow the mouth, 4.5 and 5.1 mm; the demo's rigid head
 #: markers with 0.5 mm noise score 1.0 mm.
-RIGID_SPREAD_MM = 2.5
+RIGID_SPREAD_MM = float(default("stabilise.rigid_spread_mm"))  # written in the schema
 
 #: How the rigid set was chosen, as recorded in the JSON and the stabilised metadata.
 FROM_HEAD = "head markers"

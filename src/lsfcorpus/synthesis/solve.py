@@ -111,6 +111,7 @@ from typing import TYPE_CHECKING
 import numba as nb
 import numpy as np
 
+from lsfcorpus.config import default
 from lsfcorpus.errors import InputError
 from lsfcorpus.synthesis.jit import ensure_disk_cache
 from lsfcorpus.synthesis.kernels import _solve_box, _solve_none, _solve_smooth
@@ -144,6 +145,10 @@ SPARSE_MODES = ("sparse", "temporal")
 @dataclass(frozen=True)
 class SolveParams:
     """Parameters of the solve (see the module docstring for the scale conventions).
+
+    The fields the config has (``solve.mode``, ``l_inf``, ``l_sup``, ``s``, ``alpha_*``,
+    ``min_visible``) default to the schema's values; ``tikhonov``, ``l1`` and ``temporal_s``
+    are ``auto`` there (cross-validated per actor), and numbers here.
 
     Attributes
     ----------
@@ -195,15 +200,15 @@ class SolveParams:
         active-set kernel (box, sparse) starts cold: there a warm start costs iterations.
     """
 
-    mode: str = "temporal"
-    l_inf: float = 0.0
-    l_sup: float = 1.0
-    s: float = 0.05
-    alpha_bounds: float = 0.01
-    alpha_thinshell: float = 0.1
+    mode: str = default("solve.mode")
+    l_inf: float = default("solve.l_inf")
+    l_sup: float = default("solve.l_sup")
+    s: float = default("solve.s")
+    alpha_bounds: float = default("solve.alpha_bounds")
+    alpha_thinshell: float = default("solve.alpha_thinshell")
     max_iter: int = 100
     tol: float = 1e-6
-    min_visible: float = 0.5
+    min_visible: float = default("solve.min_visible")
     ridge: float = 1e-9
     warm_start: bool = True
     tikhonov: float = 0.03

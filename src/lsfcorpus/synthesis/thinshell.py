@@ -222,7 +222,9 @@ def thinshell_gram_cached(
 
     The key is a content hash of (neutral, faces, deltas, marker vertices, k_s, k_b,
     mass); the file also stores the key and is only used when it matches. Written
-    atomically; an unreadable cache file is rebuilt.
+    atomically (best effort); an unreadable cache file is rebuilt. The workflow's thinshell
+    rule writes G as its output too: the cache is what lets actors, studies and the
+    one-take ``synthesise`` command that share a rig and a marker map compute it once.
     """
     key = gram_cache_key(neutral, faces, deltas, marker_vertices, k_s, k_b, mass)
     path = Path(cache_dir) / f"thinshell-{key[:32]}.npz"
@@ -234,7 +236,10 @@ def thinshell_gram_cached(
         except (OSError, ValueError, KeyError):
             pass
     G = thinshell_gram(neutral, faces, deltas, marker_vertices, k_s, k_b, mass=mass)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, G=G, key=np.array(key))
+    try:
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, G=G, key=np.array(key))
+    except OSError:
+        pass  # the cache only saves time: a full or read-only cache folder is not an error
     return G
