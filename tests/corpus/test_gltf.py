@@ -170,7 +170,8 @@ def test_tiny_mesh_values_round_trip(tmp_path):
 
 
 def test_morph_targets_carry_normal_deltas_and_a_material(tmp_path):
-    from lsfcorpus.corpus.gltf import SKIN_RGBA, vertex_normals
+    from lsfcorpus.corpus.gltf import SKIN_RGBA
+    from lsfcorpus.io.mesh import vertex_normals
 
     v, f, d, names, w = _tiny()
     write_glb(tmp_path / "n.glb", v, f, d, names, w, 50.0)
@@ -180,7 +181,7 @@ def test_morph_targets_carry_normal_deltas_and_a_material(tmp_path):
     for j, tgt in enumerate(prim["targets"]):
         dn = _accessor(js, blob, tgt["NORMAL"])
         # the deformed shape's normals (neutral + delta) minus the neutral's, as glTF adds them
-        np.testing.assert_allclose(base + dn, vertex_normals(v + d[j], f), atol=1e-6)
+        np.testing.assert_allclose(base + dn, vertex_normals(v + d[j], f, isolated="+z"), atol=1e-6)
         np.testing.assert_allclose(np.linalg.norm(base + dn, axis=1), 1.0, atol=1e-6)
     apex = _accessor(js, blob, prim["targets"][0]["NORMAL"])
     assert np.abs(apex[[0, 1, 2, 3, 4]]).max() > 0.01  # raising the apex tilts the sides

@@ -12,6 +12,7 @@ MODULES = [
     "lsfcorpus.io.markertake",
     "lsfcorpus.io.c3dfallback",
     "lsfcorpus.io.rig",
+    "lsfcorpus.io.mesh",
     "lsfcorpus.io.markermap",
     "lsfcorpus.io.annotations",
     "lsfcorpus.io.atomic",

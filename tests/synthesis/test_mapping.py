@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from lsfcorpus.errors import InputError
+from lsfcorpus.io.mesh import vertex_normals
 from lsfcorpus.synthesis.mapping import (
     capture_axes,
     largest_component,
     propose_marker_map,
-    vertex_normals,
 )
 from lsfcorpus.synthesis.stabilise import kabsch
 
@@ -28,7 +28,7 @@ def _markers_on_mesh(rng, rotations, mesh, n=20):
     v, f = mesh(60, 80)
     front = np.nonzero((v[:, 2] > 40) & (np.abs(v[:, 1]) < 80))[0]
     idx = np.sort(rng.choice(front, n, replace=False))
-    normals = vertex_normals(v, f)
+    normals = vertex_normals(v, f, outward=True)
     R = rotations(rng)
     # Markers 3 mm off the skin (marker radius), the capture in its own frame.
     pts = (v[idx] + 3.0 * normals[idx]) @ R.T + rng.uniform(-500, 500, 3)
@@ -90,7 +90,7 @@ def test_capture_axes_are_read_off_the_markers(rng, rotations, mesh):
     v, f = mesh(60, 80)  # front +z, up +y
     front_v = np.nonzero((v[:, 2] > 40) & (np.abs(v[:, 1]) < 80))[0]
     idx = rng.choice(front_v, 20, replace=False)
-    face0 = v[idx] + 3.0 * vertex_normals(v, f)[idx]
+    face0 = v[idx] + 3.0 * vertex_normals(v, f, outward=True)[idx]
     head0 = face0.mean(axis=0) + np.array([[-40.0, 110, -30], [40, 110, -30], [0, 130, -60]])
     for _ in range(3):
         R, t = rotations(rng), rng.uniform(-500, 500, 3)

@@ -7,8 +7,9 @@
   indices;
 - the ``b`` blendshapes as morph targets, named by ``mesh.extras.targetNames`` (the
   convention Blender's importer and three.js read): ``POSITION`` deltas (metres) and
-  ``NORMAL`` deltas (the :func:`vertex_normals` of neutral + delta minus the neutral's, so
-  an engine shades the deformed face with its own normals). A delta that changes few
+  ``NORMAL`` deltas (the :func:`~lsfcorpus.io.mesh.vertex_normals` of neutral + delta minus
+  the neutral's, so an engine shades the deformed face with its own normals; ``(0, 0, 1)``
+  for a vertex no triangle uses, as glTF requires unit normals). A delta that changes few
   vertices is stored as a *sparse* accessor (indices of the changed vertices plus their
   deltas) whenever that is smaller than the dense array;
 - one plain PBR material (``skin``: base colour :data:`SKIN_RGBA`, metallic 0,
@@ -45,6 +46,7 @@ import pandas as pd
 
 from lsfcorpus import __version__
 from lsfcorpus.io.atomic import atomic_write_bytes, atomic_write_text
+from lsfcorpus.io.mesh import vertex_normals
 
 __all__ = [
     "ARKIT_SHAPES",
@@ -59,7 +61,6 @@ __all__ = [
     "live_link_name",
     "missing_arkit",
     "unmapped_shapes",
-    "vertex_normals",
     "write_arkit_csv",
     "write_glb",
 ]
@@ -142,35 +143,6 @@ def _check_weights(weights: np.ndarray, n_shapes: int, rate: float) -> np.ndarra
 # --------------------------------------------------------------------------------------
 # glTF
 # --------------------------------------------------------------------------------------
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals.
-
-    Parameters
-    ----------
-    vertices : (n, 3) float
-    faces : (k, 3) int
-        Triangles, counter-clockwise seen from outside.
-
-    Returns
-    -------
-    (n, 3) float64
-        Unit normals; ``(0, 0, 1)`` for a vertex no triangle uses (glTF requires unit
-        normals).
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # 2 * area * normal
-    n = v.shape[0]
-    idx = f.ravel()
-    rep = np.repeat(fn, 3, axis=0)
-    vn = np.column_stack([np.bincount(idx, weights=rep[:, c], minlength=n) for c in range(3)])
-    length = np.linalg.norm(vn, axis=1)
-    ok = length > 0
-    vn[ok] /= length[ok, None]
-    vn[~ok] = (0.0, 0.0, 1.0)
-    return vn
-
 
 class _Blob:
     """The binary chunk under construction: 4-byte aligned buffer views, and the accessors."""
@@ -305,7 +277,7 @@ def _mesh_accessors(blob: _Blob, v: np.ndarray, f: np.ndarray) -> tuple[int, int
     lo, hi = _minmax(pos)
     a_pos = blob.accessor(bufferView=blob.add(pos, _ARRAY_BUFFER), componentType=_FLOAT,
                           count=n, type="VEC3", min=lo, max=hi)
-    nrm = vertex_normals(v, f).astype(np.float32)
+    nrm = vertex_normals(v, f, outward=False, isolated="+z").astype(np.float32)
     a_nrm = blob.accessor(bufferView=blob.add(nrm, _ARRAY_BUFFER), componentType=_FLOAT,
                           count=n, type="VEC3")
     idx_dtype, idx_type = (np.uint16, _USHORT) if n <= 65535 else (np.uint32, _UINT)
@@ -346,10 +318,11 @@ def _morph_targets(blob: _Blob, v: np.ndarray, f: np.ndarray, d: np.ndarray) -> 
 
     targets = []
     n_sparse = 0
+    base = vertex_normals(v, f, outward=False, isolated="+z")
     for j in range(d.shape[0]):
         a_dp, sparse = target_accessor(d32[j], bounds=True)
         n_sparse += sparse
-        dn = (vertex_normals(v + d[j], f) - vertex_normals(v, f)).astype(np.float32)
+        dn = (vertex_normals(v + d[j], f, outward=False, isolated="+z") - base).astype(np.float32)
         a_dn, _ = target_accessor(dn, bounds=False)
         targets.append(pygltflib.Attributes(POSITION=a_dp, NORMAL=a_dn))
     return targets, n_sparse

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lsfcorpus.io.mesh import vertex_normals
 from lsfcorpus.io.rig import write_obj
 
 __all__ = [
@@ -182,16 +183,6 @@ def _grid_angles() -> tuple[np.ndarray, np.ndarray, int]:
     return lon, lat, k
 
 
-def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals ``(n, 3)`` of a triangle mesh."""
-    tri = verts[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    return vn / np.linalg.norm(vn, axis=1, keepdims=True)
-
-
 @lru_cache(maxsize=1)
 def _build() -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Neutral vertices (cm), faces, row index of every vertex and the lip row index."""
@@ -203,7 +194,7 @@ def _build() -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     base[np.abs(base[:, 0]) < 1e-9, 0] = 0.0  # the midline columns (sin(±π) is not 0 in floats)
     rows = np.concatenate([np.repeat(np.arange(_N_ROWS), _N_COLS), [-1, _N_ROWS]])
     faces = _grid_faces(lip_row, base)
-    normal = _vertex_normals(base, faces)
+    normal = vertex_normals(base, faces, outward=False, isolated="zero")
     front = _smoothstep(base[:, 2], 0.5, 4.5)
     h = _face_features(base[:, 0], base[:, 1], front)
     verts = base + h[:, None] * normal

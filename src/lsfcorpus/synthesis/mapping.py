@@ -51,6 +51,7 @@ from scipy.spatial import cKDTree
 
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.markers import Markers
+from lsfcorpus.io.mesh import vertex_normals
 from lsfcorpus.synthesis.headframe import RIGID_SPREAD_MM, rigidity_check
 from lsfcorpus.synthesis.neutral import NeutralTake, neutral_reference
 from lsfcorpus.synthesis.stabilise import choose_rigid_markers, fill_gaps, kabsch, stabilise
@@ -65,39 +66,10 @@ __all__ = [
     "largest_component",
     "map_take",
     "propose_marker_map",
-    "vertex_normals",
 ]
 
 #: Labels matching this are head (rigid) markers unless ``head_labels`` is given.
 HEAD_PATTERN = re.compile(r"root|(?<!fore)head", re.IGNORECASE)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals, oriented outwards (away from the centroid).
-
-    Parameters
-    ----------
-    vertices : ndarray, shape (n, 3)
-    faces : ndarray of int, shape (k, 3)
-
-    Returns
-    -------
-    ndarray, shape (n, 3)
-        Zero rows for vertices in no face. If the faces are wound inwards overall (the
-        mean of ``(v − centroid)·n`` is negative) all normals are flipped.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # 2 × area × normal
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    norm = np.linalg.norm(n, axis=1)
-    n = np.where(norm[:, None] > 0, n / np.where(norm > 0, norm, 1.0)[:, None], 0.0)
-    used = norm > 0
-    if used.any() and np.mean(np.sum((v[used] - v[used].mean(axis=0)) * n[used], axis=1)) < 0:
-        n = -n
-    return n
 
 
 def largest_component(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -492,7 +464,7 @@ def propose_marker_map(
         raise InputError(None, "candidate_vertices",
                          f"need >= 3 vertex indices in 0..{V.shape[0] - 1}",
                          "give vertices of the rig's skin")
-    surf = _Surface(V, vertex_normals(V, F), cand)
+    surf = _Surface(V, vertex_normals(V, F, outward=True, isolated="zero"), cand)
     Pf = P[face]
     prior = _rig_prior(rig_up, rig_front)
     axes_c = capture_axes(Pf, P[head] if head.any() else None)
@@ -729,7 +701,8 @@ def map_take(
     aligned = report["scale"] * np.asarray(pose, dtype=np.float64) @ R.T + t
     V = np.asarray(rig_neutral, dtype=np.float64)
     vtx = rows["vertex"].to_numpy(np.int64)
-    height = np.sum((aligned - V[vtx]) * vertex_normals(V, np.asarray(rig_faces))[vtx], axis=1)
+    normals = vertex_normals(V, rig_faces, outward=True, isolated="zero")
+    height = np.sum((aligned - V[vtx]) * normals[vtx], axis=1)
     table = _check_table(rows, height, seen_of, rigid_of, dropped, report, limit, far_mm,
                          marker_offset_mm, min_seen)
     return TakeMap(rows=rows, table=table, report=report, aligned_mm=aligned, head=head_names,
