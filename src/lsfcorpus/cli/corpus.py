@@ -345,7 +345,8 @@ def cmd_preview(args: argparse.Namespace) -> None:
 
 def cmd_export(args: argparse.Namespace) -> None:
     """glTF 2.0 binary with morph targets and a weights animation, and a Live Link Face CSV."""
-    from lsfcorpus.corpus.gltf import write_arkit_csv, write_glb
+    from lsfcorpus.corpus.gltf import write_glb
+    from lsfcorpus.corpus.livelink import write_arkit_csv
 
     t0 = time.perf_counter()
     df, meta, rig, weights = _take_and_rig(args)
@@ -374,7 +375,7 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 def _export_head(args: argparse.Namespace, n_frames: int, rig_neutral: np.ndarray) -> np.ndarray:
     """HeadYaw/Pitch/Roll per frame from the stabilise table and the marker map."""
-    from lsfcorpus.corpus.gltf import stabilised_head_angles
+    from lsfcorpus.corpus.livelink import stabilised_head_angles
     from lsfcorpus.io.markermap import read_marker_map
     from lsfcorpus.io.tables import read_table
 

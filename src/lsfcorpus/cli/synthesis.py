@@ -1164,12 +1164,8 @@ def _animation_files(args: argparse.Namespace, syn, rig, mm, time_s, name: str, 
     """``synthesise``'s .glb, ARKit CSV (with the head angles) and contact sheet; returns
     write_glb's info and the files written (the solve table first)."""
     from lsfcorpus.arrays import nanmedian
-    from lsfcorpus.corpus.gltf import (
-        head_angles,
-        head_to_rig_rotation,
-        write_arkit_csv,
-        write_glb,
-    )
+    from lsfcorpus.corpus.gltf import write_glb
+    from lsfcorpus.corpus.livelink import head_angles, head_to_rig_rotation, write_arkit_csv
     from lsfcorpus.report.meshrender import render_contact_sheet
     from lsfcorpus.synthesis.stabilise import TRANSFORM_COLUMNS, rigid_transform_columns
 
