@@ -230,11 +230,31 @@ def read_c3d_parameters(buf: bytes, path: str | Path | None = None) -> C3DParame
     listed in ``skipped``); the walk stops at a zero "next" offset, at the end
     of the parameter section, or at a link that points backwards.
 
+    The steps: find the parameter section (:func:`_parameter_section`), read the
+    header in the processor's number format, walk the group and parameter records
+    (:func:`_walk_records`), then name the groups and judge the file ``clean``
+    (:func:`_collect`).
+
     Raises
     ------
     InputError
         If the file is too short or is not a C3D file (no 0x50 key).
     """
+    pstart, pend, processor = _parameter_section(buf, path)
+    known = processor in (INTEL, DEC, MIPS)
+    if not known:
+        processor = INTEL  # unknown: assume the most common layout
+    out = C3DParameters(processor=processor, header=_read_header(buf, processor))
+    walk = _Walk(tail=pend)
+    if not known:
+        walk.irregular.append(f"unknown processor type {buf[pstart + 3]}")
+    _walk_records(buf, pstart + 4, pend, processor, walk)
+    return _collect(out, walk, buf, pend)
+
+
+def _parameter_section(buf: bytes, path: str | Path | None) -> tuple[int, int, int]:
+    """``(start, end, processor byte)`` of the parameter section, from the header's pointer
+    and the section's own block count (at least one block, at most the file)."""
     if len(buf) < 2 * _BLOCK:
         raise InputError(path, "header", f"{len(buf)} bytes: too short for a C3D file",
                          "re-export the C3D (it may be truncated)")
@@ -246,97 +266,154 @@ def read_c3d_parameters(buf: bytes, path: str | Path | None = None) -> C3DParame
     if pstart + 4 > len(buf):
         raise InputError(path, "header", "parameter section lies past the end of the file",
                          "re-export the C3D (it is truncated or corrupt)")
-    processor = buf[pstart + 3]
-    known = processor in (INTEL, DEC, MIPS)
-    if not known:
-        processor = INTEL  # unknown: assume the most common layout
     n_blocks = buf[pstart + 2]
     pend = min(len(buf), pstart + max(int(n_blocks), 1) * _BLOCK)
-    out = C3DParameters(processor=processor, header=_read_header(buf, processor))
-    e = _endian(processor)
+    return pstart, pend, buf[pstart + 3]
 
-    names: dict[int, str] = {}
-    params: dict[int, dict] = {}
-    where: dict[tuple[int, str], tuple] = {}
-    pos = pstart + 4
+
+@dataclass
+class _Walk:
+    """What the walk over the parameter records has found so far.
+
+    ``names`` maps group ids to group names, ``params`` group ids to their decoded
+    parameters, ``where`` ``(group id, name)`` to ``(data offset, type, dims)``;
+    ``ended`` is True when the walk stopped on a terminating record, ``tail`` is then
+    where the records end (bytes after it must be zero).
+    """
+
+    tail: int
+    names: dict[int, str] = field(default_factory=dict)
+    params: dict[int, dict] = field(default_factory=dict)
+    where: dict[tuple[int, str], tuple] = field(default_factory=dict)
+    irregular: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    ended: bool = False
+
+
+def _walk_records(buf: bytes, pos: int, pend: int, processor: int, walk: _Walk) -> None:
+    """Follow the records' "next" links from ``pos`` to the end of the section.
+
+    A record is a signed name length (0 ends the section), a signed group id (< 0 a
+    group, > 0 a parameter of that group), the name, a 16-bit link to the next record
+    (0: this is the last) and a body. A body that cannot be decoded is skipped; the walk
+    stops at the last record, a link pointing backwards or out of the section, or after
+    100,000 records.
+    """
+    e = _endian(processor)
     guard = 0
-    ended = False
-    tail = pend
-    irregular: list[str] = [] if known else [f"unknown processor type {buf[pstart + 3]}"]
     while pos + 4 <= pend and guard < 100_000:
         guard += 1
-        nchar = struct.unpack_from("b", buf, pos)[0]
-        gid = struct.unpack_from("b", buf, pos + 1)[0]
+        nchar, gid = struct.unpack_from("bb", buf, pos)
         if nchar == 0:
-            ended = True
-            tail = pos
-            break
-        n = abs(nchar)
-        raw_name = buf[pos + 2:pos + 2 + n].decode("latin-1")
-        name = raw_name.strip().upper()
-        if not _NAME.match(raw_name):
-            irregular.append(f"name {raw_name!r} is not upper-case A-Z, 0-9, _")
-        off_pos = pos + 2 + n
+            walk.ended, walk.tail = True, pos
+            return
+        name, off_pos = _record_name(buf, pos, nchar, walk.irregular)
         if off_pos + 2 > pend:
-            break
+            return
         offset = struct.unpack_from(e + "H", buf, off_pos)[0]
         nxt = off_pos + offset if offset else pend
         used = None
         try:
             body = buf[off_pos + 2:min(nxt, pend) if offset else pend]
-            if gid < 0:
-                if -gid in names:
-                    irregular.append(f"group id {-gid} defined twice")
-                names[-gid] = name
-                used = 1 + body[0] if body else 0
-                if body and body[0] > 127:
-                    irregular.append(f"{name}: description length {body[0]} > 127")
-            elif gid > 0:
-                ptype = struct.unpack_from("b", body, 0)[0]
-                ndims = body[1]
-                if ptype not in (-1, 1, 2, 4):
-                    raise ValueError(f"type {ptype}")
-                dims = tuple(body[2:2 + ndims])
-                if len(dims) != ndims:
-                    raise ValueError("dimensions past the record")
-                size = abs(ptype) * (int(np.prod(dims)) if ndims else 1)
-                raw = body[2 + ndims:2 + ndims + size]
-                if len(raw) != size:
-                    raise ValueError("data past the record")
-                group = params.setdefault(gid, {})
-                if name in group:
-                    irregular.append(f"parameter {name} defined twice")
-                group[name] = _decode_value(ptype, dims, raw, processor)
-                where[(gid, name)] = (off_pos + 4 + ndims, ptype, dims)
-                used = 2 + ndims + size
-                if used < len(body):
-                    if body[used] > 127:
-                        irregular.append(f"{name}: description length {body[used]} > 127")
-                    used += 1 + body[used]  # description length byte and description
-                else:
-                    irregular.append(f"{name}: no description length byte")
-            else:
-                raise ValueError("group id 0")
+            used = _record_body(body, gid, name, off_pos + 2, processor, walk)
             if offset and offset != 2 + used:
-                irregular.append(f"{name}: record length {2 + used} but link {offset}")
+                walk.irregular.append(f"{name}: record length {2 + used} but link {offset}")
         except (ValueError, IndexError, struct.error, UnicodeDecodeError) as exc:
-            out.skipped.append(f"{name} ({exc})")
+            walk.skipped.append(f"{name} ({exc})")
         if not offset:
-            ended = True
-            tail = off_pos + 2 + used if used is not None else pend
-            break
+            walk.ended = True
+            walk.tail = off_pos + 2 + used if used is not None else pend
+            return
         if nxt <= pos or nxt > pend:
-            break
+            return
         pos = nxt
-    if ended and any(buf[tail:pend]):
-        irregular.append("non-zero bytes after the last parameter")
-    orphans = [g for g in params if g not in names]
-    out.clean = ended and not out.skipped and not irregular and not orphans
-    out.irregular = irregular
-    for gid, plist in params.items():
-        gname = names.get(gid, f"GROUP{gid}")
+
+
+def _record_name(buf: bytes, pos: int, nchar: int, irregular: list[str]) -> tuple[str, int]:
+    """The record's name (upper-case, stripped) and the offset of its link just after it."""
+    n = abs(nchar)
+    raw_name = buf[pos + 2:pos + 2 + n].decode("latin-1")
+    if not _NAME.match(raw_name):
+        irregular.append(f"name {raw_name!r} is not upper-case A-Z, 0-9, _")
+    return raw_name.strip().upper(), pos + 2 + n
+
+
+def _record_body(body: bytes, gid: int, name: str, body_at: int, processor: int,
+                 walk: _Walk) -> int:
+    """Decode a group (``gid`` < 0) or parameter (``gid`` > 0) record's body into ``walk``;
+    the bytes it uses. ValueError, IndexError or struct.error when it cannot be decoded."""
+    if gid < 0:
+        return _group_record(body, -gid, name, walk)
+    if gid > 0:
+        return _parameter_record(body, gid, name, body_at, processor, walk)
+    raise ValueError("group id 0")
+
+
+def _group_record(body: bytes, gid: int, name: str, walk: _Walk) -> int:
+    """A group: its name under ``gid``; the body is its description (length byte first)."""
+    if gid in walk.names:
+        walk.irregular.append(f"group id {gid} defined twice")
+    walk.names[gid] = name
+    if body and body[0] > 127:
+        walk.irregular.append(f"{name}: description length {body[0]} > 127")
+    return 1 + body[0] if body else 0
+
+
+def _parameter_record(body: bytes, gid: int, name: str, body_at: int, processor: int,
+                      walk: _Walk) -> int:
+    """A parameter of group ``gid``: its typed value and where its data lies, then its
+    description."""
+    ptype, dims, raw = _typed_data(body)
+    group = walk.params.setdefault(gid, {})
+    if name in group:
+        walk.irregular.append(f"parameter {name} defined twice")
+    group[name] = _decode_value(ptype, dims, raw, processor)
+    walk.where[(gid, name)] = (body_at + 2 + len(dims), ptype, dims)
+    return _description_end(body, 2 + len(dims) + len(raw), name, walk.irregular)
+
+
+def _typed_data(body: bytes) -> tuple[int, tuple[int, ...], bytes]:
+    """``(type, dims, data bytes)`` of a parameter body: type -1 (char), 1 (byte), 2 (int16)
+    or 4 (float), the dimension count and dimensions, then the data they size."""
+    ptype = struct.unpack_from("b", body, 0)[0]
+    ndims = body[1]
+    if ptype not in (-1, 1, 2, 4):
+        raise ValueError(f"type {ptype}")
+    dims = tuple(body[2:2 + ndims])
+    if len(dims) != ndims:
+        raise ValueError("dimensions past the record")
+    size = abs(ptype) * (int(np.prod(dims)) if ndims else 1)
+    raw = body[2 + ndims:2 + ndims + size]
+    if len(raw) != size:
+        raise ValueError("data past the record")
+    return ptype, dims, raw
+
+
+def _description_end(body: bytes, used: int, name: str, irregular: list[str]) -> int:
+    """The bytes used once the description (a length byte, then the text) after ``used``
+    is counted; a missing length byte is irregular."""
+    if used < len(body):
+        if body[used] > 127:
+            irregular.append(f"{name}: description length {body[used]} > 127")
+        return used + 1 + body[used]
+    irregular.append(f"{name}: no description length byte")
+    return used
+
+
+def _collect(out: C3DParameters, walk: _Walk, buf: bytes, pend: int) -> C3DParameters:
+    """``out`` with the walk's parameters under their group names (``GROUP<id>`` for a
+    group never defined), where they lie, what was skipped and whether the file is
+    ``clean``."""
+    if walk.ended and any(buf[walk.tail:pend]):
+        walk.irregular.append("non-zero bytes after the last parameter")
+    orphans = [g for g in walk.params if g not in walk.names]
+    out.skipped = walk.skipped
+    out.clean = walk.ended and not walk.skipped and not walk.irregular and not orphans
+    out.irregular = walk.irregular
+    for gid, plist in walk.params.items():
+        gname = walk.names.get(gid, f"GROUP{gid}")
         out.groups.setdefault(gname, {}).update(plist)
-    out.locations = {(names.get(g, f"GROUP{g}"), n): loc for (g, n), loc in where.items()}
+    out.locations = {(walk.names.get(g, f"GROUP{g}"), n): loc for (g, n), loc in walk.where.items()}
     return out
 
 
