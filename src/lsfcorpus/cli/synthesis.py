@@ -1178,9 +1178,8 @@ def _animation_files(args: argparse.Namespace, syn, rig, mm, time_s, name: str, 
                      ) -> tuple[dict, list[str]]:
     """``synthesise``'s .glb, ARKit CSV (with the head angles) and contact sheet; returns
     write_glb's info and the files written (the solve table first)."""
-    from lsfcorpus.arrays import nanmedian
     from lsfcorpus.corpus.gltf import write_glb
-    from lsfcorpus.corpus.livelink import head_angles, head_to_rig_rotation, write_arkit_csv
+    from lsfcorpus.corpus.livelink import marker_head_angles, write_arkit_csv
     from lsfcorpus.report.meshrender import render_contact_sheet
     from lsfcorpus.synthesis.stabilise import TRANSFORM_COLUMNS, rigid_transform_columns
 
@@ -1189,9 +1188,9 @@ def _animation_files(args: argparse.Namespace, syn, rig, mm, time_s, name: str, 
     info = write_glb(paths[".glb"], rig.neutral, rig.faces, rig.deltas, rig.shape_names,
                      weights, syn.rate, name=name)
     quat = rigid_transform_columns(syn.rotation, np.zeros((len(syn.rotation), 3)))
-    median = nanmedian(syn.stabilised, axis=0)  # a marker never seen: weight 0 in the fit
-    rig_axes = head_to_rig_rotation(median, rig.neutral[mm.vertices])
-    head = head_angles(np.column_stack([quat[c] for c in TRANSFORM_COLUMNS[:4]]), rig_axes)
+    head = marker_head_angles(syn.stabilised, np.column_stack([quat[c] for c in
+                                                               TRANSFORM_COLUMNS[:4]]),
+                              mm.vertices, rig.neutral)
     write_arkit_csv(paths[".arkit.csv"], time_s, weights, rig.shape_names, syn.rate,
                     head=head)
     written = [str(paths[k]) for k in (".parquet", ".glb", ".arkit.csv")]

@@ -45,6 +45,7 @@ __all__ = [
     "head_to_rig_rotation",
     "live_link_frames",
     "live_link_name",
+    "marker_head_angles",
     "missing_arkit",
     "shape_values",
     "stabilised_head_angles",
@@ -323,9 +324,21 @@ def stabilised_head_angles(
     if not set(quat) <= set(stabilised.columns):
         raise ValueError("the stabilised table has no rigid transform columns (head_qx ...)")
     pos = frame_to_markers(stabilised, list(labels))
-    median = nanmedian(pos, axis=0)  # a marker never seen: NaN, weight 0 in the fit
+    return marker_head_angles(pos, stabilised[quat].to_numpy(np.float64), vertices,
+                              rig_neutral_mm)
+
+
+def marker_head_angles(
+    stabilised_mm: np.ndarray, quaternions: np.ndarray, vertices: Sequence[int],
+    rig_neutral_mm: np.ndarray,
+) -> np.ndarray:
+    """``HeadYaw, HeadPitch, HeadRoll`` per frame from arrays: the stabilised markers
+    ``(n_frames, n_markers, 3)`` (mm, head frame), the head rotation per frame as quaternions
+    ``(n_frames, 4)`` (x, y, z, w) and the markers' rig vertices; the head frame is turned into
+    the rig's axes by :func:`head_to_rig_rotation` of the markers' median positions."""
+    median = nanmedian(stabilised_mm, axis=0)  # a marker never seen: NaN, weight 0 in the fit
     C = head_to_rig_rotation(median, np.asarray(rig_neutral_mm, float)[np.asarray(vertices)])
-    return head_angles(stabilised[quat].to_numpy(np.float64), C)
+    return head_angles(np.asarray(quaternions, np.float64), C)
 
 
 # --------------------------------------------------------------------------------------
