@@ -240,6 +240,13 @@ def test_prefilled_then_corrected_loop(tmp_path):
                     dtype=object)
     assert frames.tolist() == want.tolist()
     assert manual_tier_status(back) == "manual"
+    # The neutral frames: none from the uncorrected file, the corrected file's first 50.
+    from lsfcorpus.io.annotations import manual_neutral_frames
+
+    assert manual_neutral_frames(str(path), "emotion", N, RATE, warn=said.append) is None
+    assert manual_neutral_frames(None, "emotion", N, RATE) is None
+    neutral = manual_neutral_frames(str(back), "emotion", N, RATE)
+    assert neutral.dtype == bool and neutral.tolist() == [True] * 50 + [False] * 150
     # the automatic tier is untouched by the correction
     assert read_annotations(back, tier="auto_emotion")["label"].tolist() == ["neutral", "joy",
                                                                              "joy"]

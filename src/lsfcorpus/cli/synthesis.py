@@ -416,17 +416,12 @@ def _neutral_mask(
     """The actor's neutral frames in a take, as ``cmd_neutral`` finds them: every frame of
     the neutral take, else the frames manually labelled ``neutral``; None when unknown."""
     from lsfcorpus.cli import annotation_warning
-    from lsfcorpus.io.annotations import manual_labels
+    from lsfcorpus.io.annotations import manual_neutral_frames
 
     if take == neutral_take:
         return np.ones(n_frames, dtype=bool)
-    if not annotation:
-        return None
-    frames = manual_labels(annotation, tier, n_frames, rate, labels=labels,
-                           warn=annotation_warning)
-    if all(lab is None for lab in frames):
-        return None  # a pre-filled, uncorrected ELAN file: no manual labels
-    return np.array([lab == "neutral" for lab in frames], dtype=bool)
+    return manual_neutral_frames(annotation or None, tier, n_frames, rate, labels=labels,
+                                 warn=annotation_warning)
 
 
 def _solve_args(p: argparse.ArgumentParser) -> None:
@@ -687,7 +682,7 @@ def cmd_head_frame(args: argparse.Namespace) -> None:
 def cmd_neutral(args: argparse.Namespace) -> None:
     """Pick the actor's neutral pose from a neutral take, neutral annotations or quiet frames."""
     from lsfcorpus.cli import annotation_warning
-    from lsfcorpus.io.annotations import manual_annotation, manual_labels
+    from lsfcorpus.io.annotations import manual_neutral_frames
     from lsfcorpus.io.tables import frame_to_markers, read_table
     from lsfcorpus.synthesis.neutral import NeutralTake, actor_neutral
 
@@ -712,11 +707,8 @@ def cmd_neutral(args: argparse.Namespace) -> None:
             )
         pos = frame_to_markers(df, labels)
         sources.append(str(meta.get("source") or path))
-        mask = None
-        if manual_annotation(ann or None, args.tier, annotation_warning):
-            frames = manual_labels(ann, args.tier, len(df), meta["rate"], labels=args.labels,
-                                   warn=annotation_warning)
-            mask = np.array([lab == "neutral" for lab in frames])
+        mask = manual_neutral_frames(ann or None, args.tier, len(df), meta["rate"],
+                                     labels=args.labels, warn=annotation_warning)
         takes.append(NeutralTake(name=name, take_type=take_type, positions=pos, neutral_mask=mask))
     actor_folder = str(Path(sources[0]).parent) if sources else None
     with naming(actor_folder):

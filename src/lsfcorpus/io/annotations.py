@@ -37,6 +37,7 @@ __all__ = [
     "frames_to_segments",
     "manual_annotation",
     "manual_labels",
+    "manual_neutral_frames",
     "manual_tier_status",
     "read_annotations",
     "segments_to_frames",
@@ -581,3 +582,21 @@ def manual_labels(
     seg = read_annotations(path, tier=tier, labels=labels)
     seg = check_annotations(seg, n_frames / rate, path, rate=rate)
     return segments_to_frames(seg, n_frames, rate)
+
+
+def manual_neutral_frames(
+    path: str | None,
+    tier: str,
+    n_frames: int,
+    rate: float,
+    labels: Sequence[str] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> np.ndarray | None:
+    """The frames of a take manually labelled ``neutral`` (bool, shape (n_frames,)), or None
+    when it has no manual label (no file, an empty tier, or a pre-filled, uncorrected
+    lsfcorpus ELAN file): the one reading of neutral frames, for the neutral pose and for
+    the quality gates' rest-pose numbers."""
+    frames = manual_labels(path, tier, n_frames, rate, labels=labels, warn=warn)
+    if all(lab is None for lab in frames):
+        return None
+    return np.array([lab == "neutral" for lab in frames], dtype=bool)
