@@ -52,6 +52,29 @@ def add_config_arg(
     return action
 
 
+def rig_args(p: argparse.ArgumentParser, rig_help: str = "rig folder") -> None:
+    """The rig options of every stage that reads the rig: its folder, neutral mesh, units and
+    the cache of the parsed rig (:func:`cache_dir`)."""
+    p.add_argument("--rig", required=True, help=rig_help)
+    add_config_arg(p, "--rig-neutral", "rig_neutral",
+                   help="file name of the neutral mesh inside the rig folder (default: "
+                        "%(default)s)")
+    add_config_arg(p, "--rig-units", "rig_units",
+                   help="length unit of the rig's OBJ files (mm, cm, m); the rig is read into mm "
+                        "(default: %(default)s)")
+    p.add_argument("--cache-dir", default=None,
+                   help="cache folder of the parsed rig (and of thinshell's Gram matrix), reused "
+                        "while the rig files are unchanged (default: $LSFCORPUS_CACHE, else "
+                        "~/.cache/lsfcorpus; never inside a study's results/)")
+
+
+def cache_dir(args: argparse.Namespace) -> Path:
+    """``--cache-dir``, else the user's cache (:func:`lsfcorpus.io.rig.default_cache_dir`)."""
+    from lsfcorpus.io.rig import default_cache_dir
+
+    return Path(args.cache_dir) if args.cache_dir else default_cache_dir()
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser, with every stage registered by its wing."""
     from lsfcorpus.cli import annotation, corpus, synthesis

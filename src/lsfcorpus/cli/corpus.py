@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lsfcorpus.cli import add_config_arg, progress
+from lsfcorpus.cli import add_config_arg, cache_dir, progress, rig_args
 from lsfcorpus.errors import InputError
 
 if TYPE_CHECKING:
@@ -158,16 +158,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _take_rig_args(p: argparse.ArgumentParser) -> None:
     """The take and rig arguments of preview and export: the solve table and its rig."""
     p.add_argument("coefficients", help="solve table of the take")
-    p.add_argument("--rig", required=True, help="the rig folder the take was solved with")
-    add_config_arg(p, "--rig-neutral", "rig_neutral",
-                   help="file name of the neutral mesh inside the rig folder (default: "
-                        "%(default)s)")
-    add_config_arg(p, "--rig-units", "rig_units",
-                   help="length unit of the rig's OBJ files (mm, cm, m); the rig is read into mm "
-                        "(default: %(default)s)")
-    p.add_argument("--cache-dir", default=None,
-                   help="cache folder of the parsed rig, reused while the rig files are unchanged "
-                        "(default: $LSFCORPUS_CACHE, else ~/.cache/lsfcorpus)")
+    rig_args(p, rig_help="the rig folder the take was solved with")
 
 
 def cmd_corpus(args: argparse.Namespace) -> None:
@@ -304,12 +295,12 @@ def cmd_elan(args: argparse.Namespace) -> None:
 def _take_and_rig(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, Rig, np.ndarray]:
     """A take's solve table, its metadata, the rig it was solved with (``--rig``) and the
     coefficients ``(n_frames, n_shapes)`` (float64, a copy)."""
-    from lsfcorpus.io.rig import default_cache_dir, load_rig
+    from lsfcorpus.io.rig import load_rig
     from lsfcorpus.io.tables import read_table
 
     df, meta = read_table(args.coefficients)
     rig = load_rig(args.rig, neutral=args.rig_neutral, units=args.rig_units,
-                   cache_dir=args.cache_dir or default_cache_dir())
+                   cache_dir=cache_dir(args))
     if list(rig.shape_names) != meta["shapes"]:
         raise InputError(
             args.coefficients,

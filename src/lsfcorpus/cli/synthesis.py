@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lsfcorpus.cli import add_config_arg, naming, progress
+from lsfcorpus.cli import add_config_arg, cache_dir, naming, progress, rig_args
 from lsfcorpus.config import default, key_schema
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.atomic import atomic_path, atomic_write_text
@@ -85,7 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_neutral)
 
     p = sub.add_parser("thinshell", help="precompute the thin-shell Gram matrix G (eq. 5)")
-    _rig_args(p)
+    rig_args(p)
     p.add_argument("--marker-map", required=True,
                    help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     add_config_arg(p, "--k-s", "solve.k_s", type=float,
@@ -101,7 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("stabilised", help="stabilised take table (lsfcorpus stabilise)")
     p.add_argument("--neutral", required=True,
                    help="the actor's neutral pose JSON (lsfcorpus neutral)")
-    _rig_args(p)
+    rig_args(p)
     p.add_argument("--marker-map", required=True,
                    help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     p.add_argument("--out", required=True,
@@ -114,7 +114,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gram", required=True,
                    help="thin-shell Gram matrix .npz of this rig and marker map (lsfcorpus "
                         "thinshell)")
-    _rig_args(p)
+    rig_args(p)
     p.add_argument("--marker-map", required=True,
                    help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
@@ -133,7 +133,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="choose the solve strengths of one actor by leave-markers-out "
                             "cross-validation")
     p.add_argument("retargeted", nargs="+", help="the actor's retargeted take tables")
-    _rig_args(p)
+    rig_args(p)
     p.add_argument("--marker-map", required=True,
                    help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
@@ -153,7 +153,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gram", required=True,
                    help="thin-shell Gram matrix .npz of this rig and marker map (lsfcorpus "
                         "thinshell)")
-    _rig_args(p)
+    rig_args(p)
     p.add_argument("--marker-map", required=True,
                    help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
     p.add_argument("--truth", default=None, help="ground-truth table (demo takes)")
@@ -199,7 +199,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("tables", nargs="+", help="per-take quality tables (lsfcorpus quality --out)")
     p.add_argument("--peaks", nargs="+", required=True,
                    help="their peak-frame JSON files (lsfcorpus quality --peak-out)")
-    _rig_args(p)
+    rig_args(p)
     p.add_argument("--out", required=True, help="table of every take's quality to write (CSV)")
     p.add_argument("--figure", required=True,
                    help="solve-mode figure to write (PNG): the most expressive IE peak frame in "
@@ -212,7 +212,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ".glb, ARKit CSV and a contact sheet",
     )
     p.add_argument("capture", help="marker file of the take (.c3d, .trc or .csv)")
-    _rig_args(p)
+    rig_args(p)
     p.add_argument("--marker-map", required=True, help="marker map CSV (lsfcorpus map-markers)")
     p.add_argument("--out", required=True, help="folder to write <take>.parquet, .glb, "
                    ".arkit.csv and .contact.png into")
@@ -248,7 +248,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("map-markers", help="propose a marker map for a capture and a rig")
     p.add_argument("capture", help="marker file of one take of the actor (.c3d, .trc or .csv)")
-    _rig_args(p)
+    rig_args(p)
     p.add_argument(
         "--frame",
         type=int,
@@ -329,20 +329,6 @@ def _rigid_spread_arg(p: argparse.ArgumentParser) -> None:
         help="largest spread (p95-p5 of distances to the other head markers, mm) of a rigid "
         "head marker; less rigid ones are left out of stabilisation",
     )
-
-
-def _rig_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rig", required=True, help="rig folder")
-    add_config_arg(p, "--rig-neutral", "rig_neutral",
-                   help="file name of the neutral mesh inside the rig folder (default: "
-                        "%(default)s)")
-    add_config_arg(p, "--rig-units", "rig_units",
-                   help="length unit of the rig's OBJ files (mm, cm, m); the rig is read into mm "
-                        "(default: %(default)s)")
-    p.add_argument("--cache-dir", default=None,
-                   help="cache folder of the parsed rig (and of thinshell's Gram matrix), reused "
-                        "while the rig files are unchanged (default: $LSFCORPUS_CACHE, else "
-                        "~/.cache/lsfcorpus; never inside a study's results/)")
 
 
 #: The solve modes, as the schema's ``solve.mode`` lists them (lsfcorpus.synthesis.solve.MODES
@@ -483,14 +469,8 @@ def _load_rig(args: argparse.Namespace):
     from lsfcorpus.io.rig import load_rig
 
     return load_rig(args.rig, neutral=args.rig_neutral, units=args.rig_units,
-                    cache_dir=_cache_dir(args))
+                    cache_dir=cache_dir(args))
 
-
-def _cache_dir(args: argparse.Namespace) -> Path:
-    """``--cache-dir``, else the user's cache (never a study's results/)."""
-    from lsfcorpus.io.rig import default_cache_dir
-
-    return Path(args.cache_dir) if args.cache_dir else default_cache_dir()
 
 
 def _face_map(path: str, rig=None, labels=None):
@@ -739,7 +719,7 @@ def cmd_thinshell(args: argparse.Namespace) -> None:
         mm.vertices,
         args.k_s,
         args.k_b,
-        cache_dir=_cache_dir(args),
+        cache_dir=cache_dir(args),
     )
     with atomic_path(args.out) as tmp:
         np.savez(
@@ -1229,7 +1209,7 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
             n_folds=args.folds, cv_frames=args.frames, cv_temporal_frames=args.temporal_frames,
             seed=args.seed, thresholds=thresholds,
             gram=lambda v: thinshell_gram_cached(rig.neutral, rig.faces, rig.deltas, v,
-                                                 args.k_s, args.k_b, cache_dir=_cache_dir(args)),
+                                                 args.k_s, args.k_b, cache_dir=cache_dir(args)),
             progress=lambda line: progress("synthesise", line),
         )
     res, params = syn.result, syn.params
