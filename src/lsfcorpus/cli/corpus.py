@@ -22,6 +22,21 @@ if TYPE_CHECKING:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the corpus sub-commands."""
+    _add_corpus(sub)
+    _add_manifest(sub)
+    _add_verify(sub)
+    _add_diff(sub)
+    _add_report(sub)
+    _add_elan(sub)
+    _add_preview(sub)
+    _add_export(sub)
+    _add_check_config(sub)
+    _add_check_study(sub)
+    _add_models_from(sub)
+
+
+def _add_corpus(sub: argparse._SubParsersAction) -> None:
+    """The ``corpus`` command."""
     p = sub.add_parser("corpus", help="write the frame and segment corpora (Parquet)")
     p.add_argument("--coefficients", nargs="+", required=True, help="solve tables, one per take")
     p.add_argument(
@@ -48,6 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--segments", required=True, help="output segments Parquet file")
     p.set_defaults(func=cmd_corpus)
 
+
+def _add_manifest(sub: argparse._SubParsersAction) -> None:
+    """The ``manifest`` command."""
     p = sub.add_parser("manifest", help="hash every input and output into MANIFEST.json")
     p.add_argument("--corpus", required=True, help="the corpus folder (results/corpus)")
     p.add_argument("--inputs", nargs="*", default=[], help="the study's inputs to list")
@@ -60,6 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="CORPUS/MANIFEST.json")
     p.set_defaults(func=cmd_manifest)
 
+
+def _add_verify(sub: argparse._SubParsersAction) -> None:
+    """The ``verify`` command."""
     p = sub.add_parser("verify", help="recompute a corpus' hashes and report any drift")
     p.add_argument("corpus", help="the corpus folder (with its MANIFEST.json)")
     p.add_argument("--root", default=None, metavar="STUDY",
@@ -70,6 +91,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "and other outputs")
     p.set_defaults(func=cmd_verify)
 
+
+def _add_diff(sub: argparse._SubParsersAction) -> None:
+    """The ``diff`` command."""
     p = sub.add_parser(
         "diff", help="what changed between two corpus versions (exit 1 when they differ)")
     p.add_argument("a", help="the first corpus folder")
@@ -77,6 +101,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the differences as JSON")
     p.set_defaults(func=cmd_diff)
 
+
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    """The ``report`` command."""
     p = sub.add_parser("report", help="write the self-contained HTML evaluation report")
     p.add_argument("--results", default="results",
                    help="results folder the report is built from (default: %(default)s)")
@@ -86,6 +113,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="HTML report to write (self-contained)")
     p.set_defaults(func=cmd_report)
 
+
+def _add_elan(sub: argparse._SubParsersAction) -> None:
+    """The ``elan`` command."""
     p = sub.add_parser("elan", help="write a take's ELAN file for review and correction")
     p.add_argument("annotations", help="annotate table (pooled models) of the take")
     p.add_argument("--segments", default=None, help="IE segmentation table, if any")
@@ -104,6 +134,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="ELAN file to write (.eaf)")
     p.set_defaults(func=cmd_elan)
 
+
+def _add_preview(sub: argparse._SubParsersAction) -> None:
+    """The ``preview`` command."""
     p = sub.add_parser(
         "preview", help="a take's preview video for ELAN: the avatar posed by its coefficients, "
                         "on the .eaf's clock (MP4, H.264)")
@@ -113,6 +146,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output .mp4")
     p.set_defaults(func=cmd_preview)
 
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    """The ``export`` command."""
     p = sub.add_parser("export", help="a take's animation as glTF (.glb) and ARKit-style CSV")
     _take_rig_args(p)
     p.add_argument("--glb", required=True,
@@ -128,6 +164,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="marker map of the take: turns the head frame into the rig's axes")
     p.set_defaults(func=cmd_export)
 
+
+def _add_check_config(sub: argparse._SubParsersAction) -> None:
+    """The ``check-config`` command."""
     p = sub.add_parser(
         "check-config", help="validate a config file against the schema; check its paths exist")
     p.add_argument("config", help="config file to check (YAML)")
@@ -136,6 +175,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "snakemake --directory (default: the current folder)")
     p.set_defaults(func=cmd_check_config)
 
+
+def _add_check_study(sub: argparse._SubParsersAction) -> None:
+    """The ``check-study`` command."""
     p = sub.add_parser(
         "check-study",
         help="list a study's actors, takes, annotations, frame rates and mapped markers, and "
@@ -146,6 +188,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "snakemake --directory (default: the current folder)")
     p.set_defaults(func=cmd_check_study)
 
+
+def _add_models_from(sub: argparse._SubParsersAction) -> None:
+    """The ``models-from`` command."""
     p = sub.add_parser(
         "models-from",
         help="record where the models labelling this study came from (config models_from)")

@@ -17,11 +17,25 @@ from lsfcorpus.io.atomic import atomic_path, atomic_write_text
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add the synthesis sub-commands.
+    """Add the synthesis sub-commands, one small function each (options that the workflow fills
+    from the config take their defaults from the schema: :func:`lsfcorpus.cli.add_config_arg`)."""
+    _add_demo(sub)
+    _add_stabilise(sub)
+    _add_head_frame(sub)
+    _add_neutral(sub)
+    _add_thinshell(sub)
+    _add_retarget(sub)
+    _add_solve(sub)
+    _add_strengths(sub)
+    _add_quality(sub)
+    _add_gate(sub)
+    _add_quality_table(sub)
+    _add_synthesise(sub)
+    _add_map_markers(sub)
 
-    Long but flat: one block of argparse declarations per sub-command, kept as they are
-    until the defaults move to one place (issue 15 §2).
-    """
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    """The ``demo`` command."""
     p = sub.add_parser("demo", help="write the built-in demo rig, captures and marker map")
     p.add_argument(
         "--config", default=None, help="config whose seed, emotions and demo block to use"
@@ -30,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="rewrite even when the folder exists")
     p.set_defaults(func=cmd_demo)
 
+
+def _add_stabilise(sub: argparse._SubParsersAction) -> None:
+    """The ``stabilise`` command."""
     p = sub.add_parser("stabilise", help="read a take, remove rigid head motion, fill short gaps")
     p.add_argument("capture", help="marker file (.c3d, .trc or .csv)")
     p.add_argument("--marker-map", required=True,
@@ -48,6 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "their own; default: %(default)s)")
     p.set_defaults(func=cmd_stabilise)
 
+
+def _add_head_frame(sub: argparse._SubParsersAction) -> None:
+    """The ``head-frame`` command."""
     p = sub.add_parser(
         "head-frame", help="one rigid marker set and reference shape for all takes of an actor"
     )
@@ -65,6 +85,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="head-frame JSON to write")
     p.set_defaults(func=cmd_head_frame)
 
+
+def _add_neutral(sub: argparse._SubParsersAction) -> None:
+    """The ``neutral`` command."""
     p = sub.add_parser("neutral", help="choose an actor's neutral reference pose")
     p.add_argument("takes", nargs="+", help="stabilised take tables of one actor")
     p.add_argument("--specs", nargs="+", required=True, help="take:type:annotation per table")
@@ -84,6 +107,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="neutral pose JSON to write (pose_mm per marker, and how it was chosen)")
     p.set_defaults(func=cmd_neutral)
 
+
+def _add_thinshell(sub: argparse._SubParsersAction) -> None:
+    """The ``thinshell`` command."""
     p = sub.add_parser("thinshell", help="precompute the thin-shell Gram matrix G (eq. 5)")
     rig_args(p)
     p.add_argument("--marker-map", required=True,
@@ -97,6 +123,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "and k_b)")
     p.set_defaults(func=cmd_thinshell)
 
+
+def _add_retarget(sub: argparse._SubParsersAction) -> None:
+    """The ``retarget`` command."""
     p = sub.add_parser("retarget", help="map stabilised markers onto the avatar (eq. 1)")
     p.add_argument("stabilised", help="stabilised take table (lsfcorpus stabilise)")
     p.add_argument("--neutral", required=True,
@@ -109,6 +138,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "mm)")
     p.set_defaults(func=cmd_retarget)
 
+
+def _add_solve(sub: argparse._SubParsersAction) -> None:
+    """The ``solve`` command."""
     p = sub.add_parser("solve", help="solve per-frame blendshape coefficients (eqs. 2-6)")
     p.add_argument("retargeted", help="retargeted take table (lsfcorpus retarget)")
     p.add_argument("--gram", required=True,
@@ -129,6 +161,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "blendshape, residual and validity per frame)")
     p.set_defaults(func=cmd_solve)
 
+
+def _add_strengths(sub: argparse._SubParsersAction) -> None:
+    """The ``strengths`` command."""
     p = sub.add_parser("strengths",
                        help="choose the solve strengths of one actor by leave-markers-out "
                             "cross-validation")
@@ -148,6 +183,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="strengths JSON to write")
     p.set_defaults(func=cmd_strengths)
 
+
+def _add_quality(sub: argparse._SubParsersAction) -> None:
+    """The ``quality`` command."""
     p = sub.add_parser("quality", help="solve one take in every mode and measure each")
     p.add_argument("retargeted", help="retargeted take table (lsfcorpus retarget)")
     p.add_argument("--gram", required=True,
@@ -173,6 +211,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(the figure of quality-table)")
     p.set_defaults(func=cmd_quality)
 
+
+def _add_gate(sub: argparse._SubParsersAction) -> None:
+    """The ``gate`` command."""
     p = sub.add_parser("gate", help="quality gates of an actor's solved takes (stop or flag)")
     p.add_argument("coefficients", nargs="+", help="solve tables of one actor's takes")
     p.add_argument("--specs", nargs="+", required=True, help="take:type:annotation per table")
@@ -195,6 +236,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="gate table (CSV)")
     p.set_defaults(func=cmd_gate)
 
+
+def _add_quality_table(sub: argparse._SubParsersAction) -> None:
+    """The ``quality-table`` command."""
     p = sub.add_parser("quality-table", help="gather per-take quality and render the mode figure")
     p.add_argument("tables", nargs="+", help="per-take quality tables (lsfcorpus quality --out)")
     p.add_argument("--peaks", nargs="+", required=True,
@@ -206,6 +250,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "every mode")
     p.set_defaults(func=cmd_quality_table)
 
+
+def _add_synthesise(sub: argparse._SubParsersAction) -> None:
+    """The ``synthesise`` command."""
     p = sub.add_parser(
         "synthesise",
         help="one take through the whole synthesis chain, for a quick look: coefficients, "
@@ -246,6 +293,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="frames on the contact sheet (0: no sheet)")
     p.set_defaults(func=cmd_synthesise)
 
+
+def _add_map_markers(sub: argparse._SubParsersAction) -> None:
+    """The ``map-markers`` command."""
     p = sub.add_parser("map-markers", help="propose a marker map for a capture and a rig")
     p.add_argument("capture", help="marker file of one take of the actor (.c3d, .trc or .csv)")
     rig_args(p)
