@@ -71,11 +71,13 @@ pattern). ``box`` and ``sparse`` use a primal active-set method in the same kern
 term only shifts the linear term); ``none``
 groups frames by visibility pattern and calls ``numpy.linalg.lstsq`` once per pattern.
 
-``temporal``: ADMM over the take with three copies of X, one carrying the data, ℓ1 and
-Tikhonov terms (per frame: a fixed Cholesky factor of ``2Q_i + ρI``), one the roughness
-(a pentadiagonal system per take, the same for every coefficient, factored once), one
-the bounds (a clip); over-relaxed (1.6), started from the per-frame ``sparse`` solution,
-stopped when the copies agree and W moves by less than ``admm_tol``. The chain runs
+``temporal``: proximal ADMM over the take with two copies of X, one carrying the data,
+ℓ1, Tikhonov and roughness terms (solved in the eigenbasis of the full-visibility data
+Hessian, where the majorised X-step is one pentadiagonal system per coefficient and
+chain), one the bounds (a clip); over-relaxed (1.6), ρ balanced, started from the
+per-frame ``sparse`` solution, float32 until near ``admm_tol`` and float64 to it, stopped
+when the copies agree and W moves by less than ``admm_tol``
+(:mod:`lsfcorpus.synthesis.temporal`). The chain runs
 across invalid frames (their data term is empty, they are output as NaN) and is cut at
 runs of invalid frames longer than ``temporal_gap_s``.
 

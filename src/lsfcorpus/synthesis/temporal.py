@@ -22,6 +22,9 @@ if TYPE_CHECKING:
 __all__ = ["temporal_chains"]
 
 _ADMM_RELAX = 1.6  # over-relaxation of the temporal ADMM (1.5–1.8 is the usual range)
+_BALANCE = (5, 5.0)  # residual balancing: every 5 iterations, when the residuals differ > 5×
+_F32_TOL = 2.0  # the ADMM runs in float32 until its residuals are within 2 × admm_tol,
+_F32_FLOOR = 1e-5  # but not below 1e-5 (float32 rounding of the iterates is ~1e-7)
 
 
 @nb.njit(cache=True)
@@ -47,7 +50,12 @@ def _d2_bands(j, n):  # pragma: no cover
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
 def _band_factor(starts, ends, diag, wr, L0, L1, L2):  # pragma: no cover
     """Banded Cholesky, per chain [start, end) and per column p, of
-    ``diag(diag[:, p]) + 2·wr·D2ᵀD2``: bands L0 (diagonal), L1 (L[i, i−1]), L2 (L[i, i−2])."""
+    ``diag(diag[:, p]) + 2·wr·D2ᵀD2``: bands 1/L0 (the reciprocal diagonal), L1 (L[i, i−1]),
+    L2 (L[i, i−2]), stored in float32 (half the memory traffic of a solve).
+
+    The recurrence reads back the stored (rounded) entries, so the solves apply exactly
+    ``(L̃L̃ᵀ)⁻¹`` of the stored factor L̃: a majoriser within ~1e-7 of the exact one, far
+    inside its margin ρ over the Hessian, so the ADMM and its optimum are unchanged."""
     b = diag.shape[1]
     for p in nb.prange(b):
         for s_ in range(starts.shape[0]):
@@ -56,22 +64,29 @@ def _band_factor(starts, ends, diag, wr, L0, L1, L2):  # pragma: no cover
             for j in range(n):
                 i = a + j
                 d0, d1, d2 = _d2_bands(j, n)
-                l2 = 2.0 * wr * d2 / L0[i - 2, p] if j >= 2 else 0.0
+                l2 = 0.0
+                if j >= 2:
+                    L2[i, p] = 2.0 * wr * d2 * L0[i - 2, p]
+                    l2 = float(L2[i, p])
+                else:
+                    L2[i, p] = 0.0
                 l1 = 0.0
                 if j >= 1:
                     t = 2.0 * wr * d1
                     if j >= 2:
                         t -= l2 * L1[i - 1, p]
-                    l1 = t / L0[i - 1, p]
-                L2[i, p] = l2
-                L1[i, p] = l1
-                L0[i, p] = np.sqrt(diag[i, p] + 2.0 * wr * d0 - l1 * l1 - l2 * l2)
+                    L1[i, p] = t * L0[i - 1, p]
+                    l1 = float(L1[i, p])
+                else:
+                    L1[i, p] = 0.0
+                L0[i, p] = 1.0 / np.sqrt(diag[i, p] + 2.0 * wr * d0 - l1 * l1 - l2 * l2)
 
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _band_solve(starts, ends, L0, L1, L2, n_blocks, R):  # pragma: no cover
-    """Solve the factored banded systems of :func:`_band_factor` in place, R (n, b); the
-    columns in ``n_blocks`` blocks so that each thread reads contiguous rows."""
+def _band_solve(starts, ends, L0, L1, L2, n_blocks, R, Y):  # pragma: no cover
+    """The X-step in the eigenbasis: solve the factored banded systems of
+    :func:`_band_factor` for R (n, b) in place and take the step, ``Y −= R``; the columns
+    in ``n_blocks`` blocks so that each thread reads contiguous rows."""
     b = R.shape[1]
     for blk in nb.prange(n_blocks):
         p0 = blk * b // n_blocks
@@ -85,7 +100,7 @@ def _band_solve(starts, ends, L0, L1, L2, n_blocks, R):  # pragma: no cover
                         t -= L1[i, p] * R[i - 1, p]
                     if i - 2 >= a:
                         t -= L2[i, p] * R[i - 2, p]
-                    R[i, p] = t / L0[i, p]
+                    R[i, p] = t * L0[i, p]
             for i in range(e - 1, a - 1, -1):
                 for p in range(p0, p1):
                     t = R[i, p]
@@ -93,54 +108,92 @@ def _band_solve(starts, ends, L0, L1, L2, n_blocks, R):  # pragma: no cover
                         t -= L1[i + 1, p] * R[i + 1, p]
                     if i + 2 < e:
                         t -= L2[i + 2, p] * R[i + 2, p]
-                    R[i, p] = t / L0[i, p]
+                    t = t * L0[i, p]
+                    R[i, p] = t
+                    Y[i, p] -= t
 
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _frame_grad(X, QDX, C, vis, has_data, D, w, p_reg, n_chunks, out):  # pragma: no cover
-    """out[i] = 2(Q_i x_i − c_i): ``QDX[i] = DᵀD x_i`` (one BLAS product for all frames)
-    downdated by the frame's missing markers' rows, times ``w[i] = 1/(n_c κ)``, plus the
-    Tikhonov term; 0 for frames without data."""
-    f, b = X.shape
+def _frame_grad(Y, Zh, Ch, lam_q, vis, has_data, DV, w, p_reg, wr, rho, same, n_chunks,
+                out):  # pragma: no cover
+    """The gradient of the X-step's objective in the eigenbasis (``Y = X V``, ``Zh = (W −
+    U) V``, ``Ch = C V``): per frame ``2(w_i Λ y_i − c_i) + 2p y_i`` downdated by the
+    frame's missing markers' rows of ``DV = D V`` (none for frames without data), plus
+    the roughness ``2wr (D2ᵀD2 Y)_i`` over the triples inside a chain (``same``) and
+    ``ρ (y_i − ẑ_i)``."""
+    f, b = Y.shape
     m = vis.shape[1]
+    n3 = f - 2
+    c2 = 2.0 * wr
     for ch in nb.prange(n_chunks):
-        g = np.empty(b)
         for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
-            if not has_data[i]:
-                for q in range(b):
-                    out[i, q] = 0.0
-                continue
+            # Branch-free rows (so the loop over q vectorises): the triples (i, i+1, i+2),
+            # (i−1, i, i+1), (i−2, i−1, i) inside a chain weigh 1, the others 0 (their
+            # rows clamped into the array).
+            a0 = c2 if i <= n3 - 1 and same[i] else 0.0
+            a1 = -2.0 * c2 if 1 <= i <= n3 and same[i - 1] else 0.0
+            a2 = c2 if 2 <= i and i - 2 < n3 and same[i - 2] else 0.0
+            ym2, ym1 = Y[max(i - 2, 0)], Y[max(i - 1, 0)]
+            y0, yp1, yp2 = Y[i], Y[min(i + 1, f - 1)], Y[min(i + 2, f - 1)]
+            hd = 1.0 if has_data[i] else 0.0
+            wi = 2.0 * w[i]
+            pr = 2.0 * p_reg * hd
+            zr, cr, o = Zh[i], Ch[i], out[i]
             for q in range(b):
-                g[q] = QDX[i, q]
+                y = y0[q]
+                r = (a0 * (y - 2.0 * yp1[q] + yp2[q]) + a1 * (ym1[q] - 2.0 * y + yp1[q])
+                     + a2 * (ym2[q] - 2.0 * ym1[q] + y))
+                o[q] = rho * (y - zr[q]) + (wi * lam_q[q] + pr) * y - 2.0 * hd * cr[q] + r
+            if not has_data[i]:
+                continue
             for k in range(m):
                 if not vis[i, k]:
-                    for r in range(3 * k, 3 * k + 3):
+                    for r_ in range(3 * k, 3 * k + 3):
+                        dv = DV[r_]
                         t = 0.0
                         for q in range(b):
-                            t += D[r, q] * X[i, q]
+                            t += dv[q] * y0[q]
+                        t *= wi
                         for q in range(b):
-                            g[q] -= D[r, q] * t
-            for q in range(b):
-                out[i, q] = 2.0 * (g[q] * w[i] + p_reg * X[i, q] - C[i, q])
+                            o[q] -= dv[q] * t
 
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _box_step(X, W, U, lo, hi, relax, n_chunks, prim, dual):  # pragma: no cover
-    """ADMM W- and U-steps (the bounds: a clip), over-relaxed; ``prim[ch]`` and ``dual[ch]``
-    get the chunk's largest |X − W| and |ΔW|."""
-    f, b = X.shape
+def _box_step(Y, V, VT, T, Zh, lo, hi, relax, n_chunks, prim, dual):  # pragma: no cover
+    """ADMM W- and U-steps (the bounds: a clip), over-relaxed, from the X-step's ``Y = X V``.
+
+    The state is ``T = W + U`` (``W = Π(T)``, ``U = T − Π(T)``): ``T ← relax·X + T −
+    relax·Π(T)``; writes ``Zh = (W − U) V`` for the next X-step. Rows go in blocks of 64
+    through X = Y Vᵀ and back, so each array is read or written once. ``prim[ch]`` and
+    ``dual[ch]`` get the chunk's largest |X − W| and |ΔW|."""
+    f, b = Y.shape
+    blk = 64
     for ch in nb.prange(n_chunks):
         big = 0.0
         mv = 0.0
-        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
-            for p in range(b):
-                wo = W[i, p]
-                xh = relax * X[i, p] + (1.0 - relax) * wo
-                wn = min(max(xh + U[i, p], lo), hi)
-                U[i, p] += xh - wn
-                W[i, p] = wn
-                big = max(big, abs(X[i, p] - wn))
-                mv = max(mv, abs(wn - wo))
+        i0 = ch * f // n_chunks
+        i1 = (ch + 1) * f // n_chunks
+        X = np.empty((blk, b), dtype=Y.dtype)
+        Z = np.empty((blk, b), dtype=Y.dtype)
+        for r0 in range(i0, i1, blk):
+            r1 = min(r0 + blk, i1)
+            k = r1 - r0
+            Xb = X[:k]
+            Zb = Z[:k]
+            np.dot(Y[r0:r1], VT, Xb)
+            for j in range(k):
+                i = r0 + j
+                for p in range(b):
+                    t = T[i, p]
+                    wo = min(max(t, lo), hi)
+                    x = Xb[j, p]
+                    t = relax * x + t - relax * wo
+                    wn = min(max(t, lo), hi)
+                    T[i, p] = t
+                    Zb[j, p] = 2.0 * wn - t
+                    big = max(big, abs(x - wn))
+                    mv = max(mv, abs(wn - wo))
+            np.dot(Zb, V, Zh[r0:r1])
         prim[ch] = big
         dual[ch] = mv
 
@@ -157,38 +210,68 @@ def temporal_chains(valid: np.ndarray, rate: float, gap_s: float) -> tuple[np.nd
     return starts, ends
 
 
-def _admm_loop(Xs, W, U, QD, V, C, vis_s, has, D, w, p_reg, wr, same, rho, base, chains, bands,
-               n_blocks, nch, params) -> int:
-    """The ADMM iterations of :func:`_temporal` (arrays updated in place); returns the
-    iterations used, ``admm_iter + 1`` if the tolerance was not met."""
+def _admm_phase(state, V, eig, C, data, w, p_reg, wr, same, base, chains, bands, n_blocks,
+                nch, tol, its, lo, hi):
+    """ADMM iterations ``its = (first, last)`` in the dtype of ``state = (Y, T, Zh, rho)``
+    (updated in place) until the residuals are within ``tol``; returns the last iteration
+    done and whether ``tol`` was met."""
+    Y, T, Zh, rho = state
     c0, c1 = chains
     L0, L1, L2 = bands
-    n = Xs.shape[0]
-    grad = np.empty_like(Xs)
+    lam_q, DV = eig
+    vis_s, has = data
+    dt = Y.dtype
+    V = V.astype(dt)
+    VT = np.ascontiguousarray(V.T)
+    lam_q, DV, C = lam_q.astype(dt), DV.astype(dt), C.astype(dt)
+    G = np.empty_like(Y)
     prim, dual = np.zeros(nch), np.zeros(nch)
-    lo, hi = float(params.l_inf), float(params.l_sup)
-    for it in range(1, params.admm_iter + 1):
-        _frame_grad(Xs, Xs @ QD, C, vis_s, has, D, w, float(p_reg), nch, grad)
-        if n >= 3:
-            d2 = (Xs[:-2] - 2.0 * Xs[1:-1] + Xs[2:]) * (2.0 * wr * same[:, None])
-            grad[:-2] += d2
-            grad[1:-1] -= 2.0 * d2
-            grad[2:] += d2
-        grad += rho * (Xs - W + U)
-        R = np.ascontiguousarray(grad @ V)
-        _band_solve(c0, c1, L0, L1, L2, n_blocks, R)
-        Xs -= R @ V.T
-        _box_step(Xs, W, U, lo, hi, _ADMM_RELAX, nch, prim, dual)
+    for it in range(its[0], its[1] + 1):
+        _frame_grad(Y, Zh, C, lam_q, vis_s, has, DV, w, float(p_reg), float(wr), float(rho),
+                    same, nch, G)
+        _band_solve(c0, c1, L0, L1, L2, n_blocks, G, Y)
+        _box_step(Y, V, VT, T, Zh, lo, hi, _ADMM_RELAX, nch, prim, dual)
         r_p, r_d = prim.max(), dual.max()
-        if max(r_p, r_d) <= params.admm_tol:
-            return it
+        if max(r_p, r_d) <= tol:
+            state[3] = rho
+            return it, True
         # Residual balancing (Boyd et al. 2011, §3.4.1): refactoring costs O(f·b) here.
-        if it % 5 == 0 and (r_p > 5 * r_d or r_d > 5 * r_p):
+        if it % _BALANCE[0] == 0 and (r_p > _BALANCE[1] * r_d or r_d > _BALANCE[1] * r_p):
             new = float(np.clip(rho * np.sqrt(r_p / max(r_d, 1e-300)), rho / 10, rho * 10))
-            U *= rho / new
+            W = np.clip(T, lo, hi)
+            T[:] = W + (T - W) * (rho / new)
+            Zh[:] = (2 * W - T) @ V
             rho = new
             _band_factor(c0, c1, base + rho, wr, L0, L1, L2)
-    return params.admm_iter + 1
+    state[3] = rho
+    return its[1], False
+
+
+def _admm_loop(Xs, V, eig, C, data, w, p_reg, wr, same, rho, base, chains, bands, n_blocks,
+               nch, params) -> tuple[np.ndarray, int]:
+    """The ADMM iterations of :func:`_temporal` from the start ``Xs``; returns W and the
+    iterations used, ``admm_iter + 1`` if the tolerance was not met.
+
+    The X-step runs in the eigenbasis (``Y = X V``), where the full-visibility data term is
+    diagonal; the clip needs X, so each iteration goes to X and back once, inside
+    :func:`_box_step`: three passes over the (f, b) arrays an iteration. The iterations
+    run in float32 (half the memory traffic; rounding ~1e-7) until the residuals are
+    within ``_F32_TOL × admm_tol`` (at most half the iterations), then in float64 to
+    ``admm_tol``: the same iteration, ρ schedule and stopping test, so the same optimum."""
+    lo, hi = float(params.l_inf), float(params.l_sup)
+    args = (V, eig, C, data, w, p_reg, wr, same, base, chains, bands, n_blocks, nch)
+    f32 = [np.ascontiguousarray(Xs @ V, np.float32), Xs.astype(np.float32), None, rho]
+    f32[2] = f32[0].copy()  # W = Xs, U = 0: Zh = (W − U) V = Y
+    n_it = params.admm_iter
+    tol32 = max(_F32_TOL * params.admm_tol, _F32_FLOOR)
+    used, _ = _admm_phase(f32, *args, tol32, (1, max(1, n_it // 2)), lo, hi)
+    Y, T, _, rho = f32
+    T = T.astype(np.float64)
+    W = np.clip(T, lo, hi)
+    f64 = [Y.astype(np.float64), T, (2 * W - T) @ V, rho]
+    # The float64 phase goes on with the same iteration count (the ρ-balancing schedule).
+    used, ok = _admm_phase(f64, *args, params.admm_tol, (used + 1, max(used + 1, n_it)), lo, hi)
+    return np.clip(f64[1], lo, hi), used if ok and used <= n_it else n_it + 1
 
 
 def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, wr, rate, params: SolveParams,
@@ -202,9 +285,11 @@ def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, wr, rate, params: Sol
     one step with the majoriser ``M = blockdiag(2 a_i S + 2p) + 2wr·D2ᵀD2 + ρ``, S the
     full-visibility data Hessian and ``a_i = n_full / n_c,i`` (a frame with missing
     markers has a data Hessian below ``a_i S``). All frames share S's eigenvectors, so in
-    that basis M is one pentadiagonal system per coefficient and chain: an X-step costs
-    three (f, b) × (b, b) products and banded solves. The semi-proximal ADMM converges for
-    any such M ⪰ the Hessian (Fazel, Pong, Sun, Tseng 2013).
+    that basis M is one pentadiagonal system per coefficient and chain; the X-step runs in
+    that basis (the missing markers' rows downdated there), and an iteration costs two
+    (f, b) × (b, b) products, done in row blocks inside the clip (:func:`_box_step`). The
+    semi-proximal ADMM converges for any such M ⪰ the Hessian (Fazel, Pong, Sun, Tseng
+    2013); the float32 band factor is such an M (:func:`_band_factor`).
     """
     b = X.shape[1]
     m = vis.shape[1]
@@ -222,9 +307,10 @@ def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, wr, rate, params: Sol
     C = np.where(has[:, None], Cm[sel] * w[:, None] - 0.5 * l1, 0.0)
     lam, V = np.linalg.eigh(QD / (3 * m * kappa))
     lam = np.clip(lam, 0.0, None)
+    eig = (lam * (3 * m * kappa), np.ascontiguousarray(D @ V))
     scale = np.where(has, 3.0 * m / np.maximum(n_c, 1), 0.0)
     diag = 2.0 * scale[:, None] * lam[None] + 2.0 * p_reg * has[:, None] + rho
-    L0, L1, L2 = (np.empty_like(diag) for _ in range(3))
+    L0, L1, L2 = (np.empty(diag.shape, np.float32) for _ in range(3))
     _band_factor(c0, c1, diag, wr, L0, L1, L2)
     base = diag - rho
     # Start: the per-frame solution; invalid frames inside a chain from their neighbours.
@@ -235,8 +321,6 @@ def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, wr, rate, params: Sol
         for p in range(b):  # columns, not frames
             Xs[gaps, p] = np.interp(gaps, ok, Xs[ok, p])
     Xs = np.ascontiguousarray(Xs)
-    W = Xs.copy()
-    U = np.zeros_like(Xs)
     n = Xs.shape[0]
     nch = int(min(n, n_chunks))
     n_blocks = int(min(b, nb.get_num_threads()))
@@ -244,8 +328,8 @@ def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, wr, rate, params: Sol
     # (f, b) × (b, b) products are small: a threaded BLAS beside numba's threads only spins
     # and contends (measured: 23 ms per iteration on 1,000 frames, against 4 ms without).
     with threadpool_limits(limits=1, user_api="blas"):
-        used = _admm_loop(Xs, W, U, QD, V, C, vis_s, has, D, w, p_reg, wr, same, rho, base,
-                          (c0, c1), (L0, L1, L2), n_blocks, nch, params)
+        W, used = _admm_loop(Xs, V, eig, np.ascontiguousarray(C @ V), (vis_s, has), w, p_reg,
+                             wr, same, rho, base, (c0, c1), (L0, L1, L2), n_blocks, nch, params)
     keep = np.ones_like(has) if params.bridge_invalid else has
     X[sel[keep]] = W[keep]
     _residuals(Dm, vis, valid, D, X, resid)
