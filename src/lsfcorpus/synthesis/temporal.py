@@ -23,7 +23,7 @@ __all__ = ["temporal_chains"]
 
 _ADMM_RELAX = 1.6  # over-relaxation of the temporal ADMM (1.5–1.8 is the usual range)
 _BALANCE = (5, 5.0)  # residual balancing: every 5 iterations, when the residuals differ > 5×
-_F32_TOL = 2.0  # the ADMM runs in float32 until its residuals are within 2 × admm_tol,
+_F32_TOL = 10.0  # the ADMM runs in float32 until its residuals are within 10 × admm_tol,
 _F32_FLOOR = 1e-5  # but not below 1e-5 (float32 rounding of the iterates is ~1e-7)
 
 
