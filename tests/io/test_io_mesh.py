@@ -98,3 +98,5 @@ def test_checks_say_what_they_got():
         vertex_normals(np.zeros((3, 2)), [[0, 1, 2]])
     with pytest.raises(ValueError, match=r"faces must be \(k, 3\) triangles, got \(1, 4\)"):
         vertex_normals(v, [[0, 1, 2, 0]])
+    with pytest.raises(ValueError, match=r"face indices must be in 0\.\.2"):
+        vertex_normals(v, [[0, 1, 3]])

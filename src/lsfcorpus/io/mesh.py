@@ -14,7 +14,7 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["vertex_normals"]
+__all__ = ["check_mesh", "vertex_normals"]
 
 #: What a vertex without a normal (in no triangle, or only in zero-area ones) gets.
 Isolated = Literal["zero", "+z"]
@@ -62,12 +62,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, outward: bool = F
     """
     if isolated not in ("zero", "+z"):
         raise ValueError(f"isolated must be 'zero' or '+z', got {isolated!r}")
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must be (n, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"faces must be (k, 3) triangles, got {f.shape}")
+    v, f = check_mesh(vertices, faces)
     n = v.shape[0]
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # 2 * area * unit normal
     # Triangle by triangle (f.ravel()): the summation order is part of the result's last
@@ -85,3 +80,17 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, outward: bool = F
             vn = -vn
     vn[~ok] = (0.0, 0.0, 1.0) if isolated == "+z" else 0.0
     return vn
+
+
+def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``vertices`` as (n, 3) float64 and ``faces`` as (k, 3) int64 triangles indexing them;
+    a ValueError names what is wrong (the one check of a triangle mesh)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must be (n, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must be (k, 3) triangles, got {f.shape}")
+    if f.size and (f.min() < 0 or f.max() >= v.shape[0]):
+        raise ValueError(f"face indices must be in 0..{v.shape[0] - 1}")
+    return v, f

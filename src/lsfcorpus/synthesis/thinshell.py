@@ -29,6 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from lsfcorpus.io.atomic import atomic_path
+from lsfcorpus.io.mesh import check_mesh
 
 __all__ = [
     "cotangent_laplacian",
@@ -39,18 +40,6 @@ __all__ = [
 ]
 
 _CACHE_VERSION = "thinshell-gram-1"
-
-
-def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must be (n, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"faces must be (k, 3) triangles, got {f.shape}")
-    if f.size and (f.min() < 0 or f.max() >= v.shape[0]):
-        raise ValueError(f"face indices must be in 0..{v.shape[0] - 1}")
-    return v, f
 
 
 def cotangent_laplacian(
@@ -84,7 +73,7 @@ def cotangent_laplacian(
     >>> np.round(L.toarray(), 3).tolist()[0]
     [-1.0, 0.5, 0.5]
     """
-    v, f = _check_mesh(vertices, faces)
+    v, f = check_mesh(vertices, faces)
     n = v.shape[0]
     i, j, k = f[:, 0], f[:, 1], f[:, 2]
     rows, cols, vals = [], [], []
@@ -158,7 +147,7 @@ def thinshell_gram(
         deformation ``Σ_j X_j B_j`` at the vertices without markers (mm² with
         ``mass=False``).
     """
-    v, f = _check_mesh(neutral, faces)
+    v, f = check_mesh(neutral, faces)
     d = np.asarray(deltas, dtype=np.float64)
     if d.ndim != 3 or d.shape[1:] != v.shape:
         raise ValueError(f"deltas must be (b, {v.shape[0]}, 3), got {d.shape}")
