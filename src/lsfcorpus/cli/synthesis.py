@@ -142,13 +142,7 @@ def _add_retarget(sub: argparse._SubParsersAction) -> None:
 def _add_solve(sub: argparse._SubParsersAction) -> None:
     """The ``solve`` command."""
     p = sub.add_parser("solve", help="solve per-frame blendshape coefficients (eqs. 2-6)")
-    p.add_argument("retargeted", help="retargeted take table (lsfcorpus retarget)")
-    p.add_argument("--gram", required=True,
-                   help="thin-shell Gram matrix .npz of this rig and marker map (lsfcorpus "
-                        "thinshell)")
-    rig_args(p)
-    p.add_argument("--marker-map", required=True,
-                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
+    _solve_input_args(p)
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
                    help=f"solve mode (default: the schema's solve.mode, {_SOLVE_MODE!r}); "
                         "'both' is the former name of 'paper'")
@@ -187,13 +181,7 @@ def _add_strengths(sub: argparse._SubParsersAction) -> None:
 def _add_quality(sub: argparse._SubParsersAction) -> None:
     """The ``quality`` command."""
     p = sub.add_parser("quality", help="solve one take in every mode and measure each")
-    p.add_argument("retargeted", help="retargeted take table (lsfcorpus retarget)")
-    p.add_argument("--gram", required=True,
-                   help="thin-shell Gram matrix .npz of this rig and marker map (lsfcorpus "
-                        "thinshell)")
-    rig_args(p)
-    p.add_argument("--marker-map", required=True,
-                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
+    _solve_input_args(p)
     p.add_argument("--truth", default=None, help="ground-truth table (demo takes)")
     p.add_argument(
         "--solve",
@@ -458,6 +446,18 @@ def _neutral_mask(
         return np.ones(n_frames, dtype=bool)
     return manual_neutral_frames(annotation or None, tier, n_frames, rate, labels=labels,
                                  warn=annotation_warning)
+
+
+def _solve_input_args(p: argparse.ArgumentParser) -> None:
+    """The inputs of solve and quality (read by :func:`_solve_inputs`): a retargeted take, G,
+    the rig and the marker map."""
+    p.add_argument("retargeted", help="retargeted take table (lsfcorpus retarget)")
+    p.add_argument("--gram", required=True,
+                   help="thin-shell Gram matrix .npz of this rig and marker map (lsfcorpus "
+                        "thinshell)")
+    rig_args(p)
+    p.add_argument("--marker-map", required=True,
+                   help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
 
 
 def _solve_args(p: argparse.ArgumentParser) -> None:
