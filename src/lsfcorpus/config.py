@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from functools import cache
 from importlib import resources
 from pathlib import Path
@@ -14,13 +15,18 @@ from lsfcorpus.errors import InputError
 
 def schema() -> dict:
     """The config JSON schema (``workflow/schemas/config.schema.yaml`` links to this file)."""
-    return yaml.safe_load(yaml.safe_dump(_schema()))  # a copy: callers may change it
+    return copy.deepcopy(_schema())  # a copy: callers may change it
+
+
+#: libyaml's parser where PyYAML was built with it: the schema is read at the start of every
+#: ``lsfcorpus`` job, and the pure-Python parser took 0.17 s of its ~0.9 s start-up.
+_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 @cache
 def _schema() -> dict:
     text = resources.files("lsfcorpus").joinpath("schemas/config.schema.yaml").read_text()
-    return yaml.safe_load(text)
+    return yaml.load(text, Loader=_LOADER)  # a safe loader (C or Python)
 
 
 def key_schema(key: str) -> dict:
@@ -50,7 +56,7 @@ def default(key: str) -> Any:
 def _fill_defaults(node: dict, sch: dict) -> None:
     for key, sub in sch.get("properties", {}).items():
         if key not in node and "default" in sub:
-            node[key] = yaml.safe_load(yaml.safe_dump(sub["default"]))  # deep copy
+            node[key] = copy.deepcopy(sub["default"])
         if isinstance(node.get(key), dict) and sub.get("type") == "object":
             _fill_defaults(node[key], sub)
 
