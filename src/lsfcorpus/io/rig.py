@@ -204,11 +204,13 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None
         raise ValueError(f"faces must be (k, 3), got {f.shape}")
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ValueError(f"faces index vertices outside 0..{len(v) - 1}")
-    parts = ["# written by lsfcorpus"]
-    parts += ["v " + " ".join(row) for row in np.char.mod("%.9g", v).tolist()]
+    # One %-format over a repeated row template: the same text as formatting each number,
+    # ~20x faster than np.char.mod (the demo writes 46 OBJ files per generation).
+    text = "# written by lsfcorpus\n" + ("v %.9g %.9g %.9g\n" * len(v)) % tuple(v.ravel().tolist())
     if f.size:
-        parts += ["f " + " ".join(row) for row in np.char.mod("%d", f + 1).tolist()]
-    atomic_write_text(path, "\n".join(parts) + "\n")
+        row = "f" + " %d" * f.shape[1] + "\n"
+        text += (row * len(f)) % tuple((f + 1).ravel().tolist())
+    atomic_write_text(path, text)
 
 
 def default_cache_dir() -> Path:
