@@ -84,8 +84,11 @@ def _plant(work: Path) -> dict[str, dict]:
         (caps / actor).mkdir()
         shutil.copy2(good, caps / actor / "SE_joy.c3d")
         field, text = write_bad_eaf(kind, good_eaf, caps / actor / "SE_joy.eaf")
+        # The quality stage is the first to read a take's annotation (its neutral frames);
+        # a target past it (annotate) would also train one leave-one-actor-out model set per
+        # new actor (ten sets for this batch, 2/3 of its jobs) that never read the bad file.
         cases[f"eaf-{kind}"] = {
-            "actor": actor, "target": f"results/annotate/pooled/{actor}/SE_joy.parquet",
+            "actor": actor, "target": f"results/quality/{actor}/SE_joy.csv",
             "path": f"{CAPTURES}/{actor}/SE_joy.eaf", "field": field, "text": text,
         }
     return cases
