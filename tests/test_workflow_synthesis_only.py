@@ -44,8 +44,10 @@ def _copy(demo: Path, to: Path, **config) -> Path:
 
 @pytest.fixture(scope="module")
 def built(demo, tmp_path_factory):
-    """No annotations, and an 'any other take': built by the plain command."""
+    """No annotations, and an 'any other take': built by the plain command. One actor (the
+    synthesis-only path has nothing per pair of actors; a second one doubled the build)."""
     work = _copy(demo, tmp_path_factory.mktemp("synth") / "study")
+    shutil.rmtree(work / CAPTURES / "actor02")
     for eaf in (work / CAPTURES).glob("*/*.eaf"):
         eaf.unlink()
     shutil.copy(work / CAPTURES / "actor01/IE_joy.c3d", work / CAPTURES / "actor01/singing_01.c3d")
@@ -69,7 +71,8 @@ def test_synthesis_only_study_builds_the_corpus_without_labels(built):
     quality = pd.read_csv(work / "results/quality/synthesis_quality.csv")
     assert "singing_01" in set(quality["take"])
     gates = pd.concat(pd.read_csv(p) for p in (work / "results/gates").glob("*.csv"))
-    assert gates["passed"].all() and len(gates) == 9
+    assert gates["passed"].all() and len(gates) == 5
+    assert set(gates["actor"]) == {"actor01"}
     assert (gates["n_neutral_frames"] == 0).all()  # no neutral labels: that gate has no frames
     for stage in ("segment", "models", "annotate", "evaluation", "elan"):
         assert not (work / "results" / stage).exists(), stage
