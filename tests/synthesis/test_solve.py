@@ -252,6 +252,25 @@ def test_results_do_not_depend_on_whether_numbas_cache_existed(tmp_path):
     assert first == second
 
 
+def test_numba_cache_entry_is_stale_only_against_its_own_module(tmp_path):
+    """A kernel's cache entry is rewritten only when its own module changes: an edit of another
+    kernel module must not make it stale (it did, and every solve job then started a warm-up
+    child), while a missing entry or an edit of its own module must."""
+    import os
+
+    from lsfcorpus.synthesis.jit import stale_entries
+
+    a_src, b_src, a_idx, b_idx = (tmp_path / n for n in ("a.py", "b.py", "a.nbi", "b.nbi"))
+    for path, t in ((a_src, 100), (a_idx, 200), (b_src, 300), (b_idx, 400)):
+        path.write_text("")
+        os.utime(path, (t, t))
+    assert stale_entries([(a_src, a_idx), (b_src, b_idx)]) == []  # b.py newer than a.nbi: fine
+    os.utime(a_src, (250, 250))
+    assert stale_entries([(a_src, a_idx), (b_src, b_idx)]) == [a_idx]
+    b_idx.unlink()
+    assert stale_entries([(a_src, a_idx), (b_src, b_idx)]) == [a_idx, b_idx]
+
+
 def _projected_gradient(x, g, lo, hi, eps=1e-10):
     """The KKT residual of min J under lo <= x <= hi: the gradient with the components that
     push against an active bound removed."""

@@ -17,7 +17,7 @@ import numpy as np
 
 from lsfcorpus.synthesis import kernels, temporal
 
-__all__ = ["WARMING", "ensure_disk_cache", "index_file", "warm_up"]
+__all__ = ["WARMING", "ensure_disk_cache", "index_file", "stale_entries", "warm_up"]
 
 _CACHE_CHECKED = False
 #: Set in the child that fills the cache (it must not start another child).
@@ -37,6 +37,16 @@ def index_file(kernel) -> Path:
         f"{Path(code.co_filename).stem}.{f.__qualname__}-{code.co_firstlineno}.{v}.nbi")
 
 
+def stale_entries(entries: list[tuple[Path, Path]]) -> list[Path]:
+    """The index files of ``(source file, index file)`` pairs that are missing or older than
+    their own source: numba rewrites a kernel's entry only when the kernel's own module
+    changed, so comparing with the newest of all the modules (as this once did) called a
+    valid cache stale after any edit of another module, and every solve job then paid a
+    warm-up child (1.7 s) forever."""
+    return [index for source, index in entries
+            if not (index.is_file() and index.stat().st_mtime >= source.stat().st_mtime)]
+
+
 def ensure_disk_cache() -> None:
     """Compile the kernels in a child process when numba's disk cache lacks them.
 
@@ -51,9 +61,9 @@ def ensure_disk_cache() -> None:
     if _CACHE_CHECKED or os.environ.get(WARMING):
         return
     _CACHE_CHECKED = True
-    source = max(Path(k.py_func.__code__.co_filename).stat().st_mtime for k in KERNELS)
     index = [index_file(k) for k in KERNELS]
-    if all(p.is_file() and p.stat().st_mtime >= source for p in index):
+    if not stale_entries([(Path(k.py_func.__code__.co_filename), p)
+                          for k, p in zip(KERNELS, index, strict=True)]):
         return
     code = "from lsfcorpus.synthesis.jit import warm_up; warm_up()"
     subprocess.run([sys.executable, "-c", code], env={**os.environ, WARMING: "1"},
