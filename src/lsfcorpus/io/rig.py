@@ -205,7 +205,7 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ValueError(f"faces index vertices outside 0..{len(v) - 1}")
     # One %-format over a repeated row template: the same text as formatting each number,
-    # ~20x faster than np.char.mod (the demo writes 46 OBJ files per generation).
+    # 5x faster than np.char.mod (measured; the demo writes 46 OBJ files per generation).
     text = "# written by lsfcorpus\n" + ("v %.9g %.9g %.9g\n" * len(v)) % tuple(v.ravel().tolist())
     if f.size:
         row = "f" + " %d" * f.shape[1] + "\n"
