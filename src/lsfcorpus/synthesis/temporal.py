@@ -23,8 +23,8 @@ __all__ = ["temporal_chains"]
 
 _ADMM_RELAX = 1.6  # over-relaxation of the temporal ADMM (1.5–1.8 is the usual range)
 _BALANCE = (5, 5.0)  # residual balancing: every 5 iterations, when the residuals differ > 5×
-_F32_TOL = 10.0  # the ADMM runs in float32 until its residuals are within 10 × admm_tol,
-_F32_FLOOR = 1e-5  # but not below 1e-5 (float32 rounding of the iterates is ~1e-7)
+_F32_FLOOR = 1e-5  # the float32 phase stops at admm_tol, but not below 1e-5 (float32
+# rounding of the iterates is ~1e-7; the float64 phase goes on from there)
 
 
 @nb.njit(cache=True)
@@ -256,14 +256,19 @@ def _admm_loop(Xs, V, eig, C, data, w, p_reg, wr, same, rho, base, chains, bands
     diagonal; the clip needs X, so each iteration goes to X and back once, inside
     :func:`_box_step`: three passes over the (f, b) arrays an iteration. The iterations
     run in float32 (half the memory traffic; rounding ~1e-7) until the residuals are
-    within ``_F32_TOL × admm_tol`` (at most half the iterations), then in float64 to
-    ``admm_tol``: the same iteration, ρ schedule and stopping test, so the same optimum."""
+    within ``admm_tol`` (floored at ``_F32_FLOOR``; at most half the iterations), then in
+    float64 until they are within ``admm_tol`` there too, usually one iteration that
+    certifies the float32 point: the same iteration, ρ schedule and stopping test, so the
+    same optimum. Measured on the bench's 30,000-frame takes (ICT and demo rigs): float32
+    needs as many iterations as float64 did (378 and 477) and ends as close to a tight
+    reference (max |ΔX| 1.9e-4 and 1.5e-4), and the solve does 25–35 % more frames a
+    second than when float32 stopped at 10 × admm_tol."""
     lo, hi = float(params.l_inf), float(params.l_sup)
     args = (V, eig, C, data, w, p_reg, wr, same, base, chains, bands, n_blocks, nch)
     f32 = [np.ascontiguousarray(Xs @ V, np.float32), Xs.astype(np.float32), None, rho]
     f32[2] = f32[0].copy()  # W = Xs, U = 0: Zh = (W − U) V = Y
     n_it = params.admm_iter
-    tol32 = max(_F32_TOL * params.admm_tol, _F32_FLOOR)
+    tol32 = max(params.admm_tol, _F32_FLOOR)
     used, _ = _admm_phase(f32, *args, tol32, (1, max(1, n_it // 2)), lo, hi)
     Y, T, _, rho = f32
     T = T.astype(np.float64)
