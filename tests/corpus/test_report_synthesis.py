@@ -35,7 +35,8 @@ def _results(tmp_path, flags):
         for mode, rest in (("sparse", 0.2), ("paper", 8.8)):
             rows.append({"actor": "alice", "take": take, "mode": mode, "n_frames": 10,
                          "n_valid": 10, "coef_rmse": 0.1, "marker_residual_mm": 1.0,
-                         "rest_coef_sum": rest, "cardinality": 3.0, "roughness": 0.01,
+                         "rest_coef_sum": rest, "rest_coef_sum_true": 0.95,
+                         "cardinality": 3.0, "roughness": 0.01,
                          "default": mode == "sparse",
                          "cv_error_mm": 0.78 if mode == "sparse" else np.nan})
     pd.DataFrame(rows).to_csv(q / "synthesis_quality.csv", index=False)
@@ -47,11 +48,13 @@ def test_flagged_take_is_red_and_metrics_are_per_mode(tmp_path):
     red = re.findall(r'<tr class="fail">(.*?)</tr>', html)
     assert len(red) == 1 and "<td>T1</td>" in red[0] and "median_residual_mm" in red[0]
     assert '<p class="fail">1 of 3 takes failed the quality gates' in html
-    for col in ("rest_coef_sum", "cardinality", "roughness", "cv_error_mm", "coef_rmse"):
+    for col in ("rest_coef_sum", "rest_coef_sum_true", "cardinality", "roughness",
+                "cv_error_mm", "coef_rmse"):
         assert f"<th>{col}</th>" in html, col
     mean = html[html.index("<td>sparse (default)</td>"):]
     row = mean[: mean.index("</tr>")]
     assert "<td>0.2</td>" in row and "<td>0.78</td>" in row  # rest sum, cv error of the default
+    assert "<td>0.95</td>" in row  # the truth's rest sum beside the solve's
     assert "<td>8.8</td>" in html  # the paper mode's rest sum beside it
 
 

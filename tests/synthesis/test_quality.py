@@ -82,6 +82,16 @@ def test_trust_metrics_on_a_step_with_known_answers(take):
     neutral = np.arange(30) < 5
     q = solve_quality(X, X, targets, rest, basis, None, SolveParams(), neutral=neutral)
     assert q["rest_coef_sum"] == 0.0
+    # The truth's own rest sum, on the same frames: 0 here; a face off rest by 0.1 in one
+    # shape on the neutral frames reads 0.1 against the solve's 0.
+    assert q["rest_coef_sum_true"] == 0.0
+    off = X.copy()
+    off[:5, 0] = 0.1
+    q_off = solve_quality(X, off, targets, rest, basis, None, SolveParams(), neutral=neutral)
+    assert q_off["rest_coef_sum_true"] == pytest.approx(0.1)
+    assert q_off["rest_coef_sum"] == 0.0
+    assert np.isnan(solve_quality(X, None, targets, rest, basis, None, SolveParams(),
+                                  neutral=neutral)["rest_coef_sum_true"])
     assert q["cardinality"] == pytest.approx(25 * b / 30)
     assert q["roughness"] == pytest.approx(1 / 28)
     assert np.isnan(solve_quality(X, X, targets, rest, basis, None, SolveParams())[

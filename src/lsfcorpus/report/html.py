@@ -316,6 +316,7 @@ MODE_METRICS = (
     "marker_residual_p95_mm",
     "cv_error_mm",
     "rest_coef_sum",
+    "rest_coef_sum_true",
     "cardinality",
     "roughness",
     "fraction_outside",
@@ -349,7 +350,9 @@ def _synthesis(results: Path) -> str:
         "(demo takes); marker residual in mm in avatar space (mean and 95th percentile of "
         "the per-frame RMS); cross-validated held-out-marker error of the strengths chosen "
         "for the default mode (– when they were fixed in the config); <b>rest sum</b>: "
-        "coefficient sum on neutral frames (0 for a face at rest); <b>cardinality</b>: shapes "
+        "coefficient sum on neutral frames (0 for a face at rest), and beside it the same sum of "
+        "the ground truth where it is known (a captured neutral face is rarely exactly at rest: "
+        "the demo's has idle motion and blinks); <b>cardinality</b>: shapes "
         "above 0.05 per frame; <b>roughness</b>: mean |second difference| of the coefficients "
         "over consecutive frames; fraction of coefficients outside [l_inf, l_sup]; "
         "thin-shell energy XᵀGX.</p>",

@@ -103,6 +103,7 @@ def solve_quality(
         coefficients, outside ``[l_inf, l_sup]`` by more than 1e-9), ``thinshell_energy``
         (mean over valid frames of ``Xᵀ G X``, mm² for the default Laplacian; NaN without
         G), ``rest_coef_sum`` (mean ``Σ|x|`` over valid neutral frames; NaN without them),
+        ``rest_coef_sum_true`` (the same for the truth on the same frames; NaN without truth),
         ``cardinality`` (mean number of shapes with ``|x| > 0.05`` per valid frame) and
         ``roughness`` (mean ``|second difference|`` over consecutive valid frames).
     """
@@ -134,6 +135,12 @@ def solve_quality(
     else:
         out["thinshell_energy"] = float("nan")
     out["rest_coef_sum"] = rest_coef_sum(X, neutral)
+    # The truth's own sum on the same frames: a captured "neutral" face is rarely exactly at
+    # rest (the demo's idle motion and blinks), and rest_coef_sum is read against it.
+    out["rest_coef_sum_true"] = (
+        rest_coef_sum(np.asarray(X_true, dtype=np.float64), None if neutral is None
+                      else np.asarray(neutral, dtype=bool) & valid)
+        if X_true is not None else float("nan"))
     out["cardinality"] = cardinality(X)
     out["roughness"] = roughness(X)
     return out
