@@ -86,43 +86,58 @@ def _band_factor(starts, ends, diag, wr, L0, L1, L2):  # pragma: no cover
 def _band_solve(starts, ends, L0, L1, L2, n_blocks, R, Y):  # pragma: no cover
     """The X-step in the eigenbasis: solve the factored banded systems of
     :func:`_band_factor` for R (n, b) in place and take the step, ``Y −= R``; the columns
-    in ``n_blocks`` blocks so that each thread reads contiguous rows."""
+    in ``n_blocks`` blocks so that each thread reads contiguous rows.
+
+    The two previous rows of the substitution are carried in small buffers of their own,
+    not read back from R: the compiler cannot tell that a write to row i leaves row i − 1
+    alone, and would not vectorise the loop over columns (measured: 1.5–2× slower)."""
     b = R.shape[1]
     for blk in nb.prange(n_blocks):
         p0 = blk * b // n_blocks
         p1 = (blk + 1) * b // n_blocks
+        nw = p1 - p0
+        m1 = np.empty(nw, R.dtype)  # the solution at rows i − 1 and i − 2 (i + 1, i + 2)
+        m2 = np.empty(nw, R.dtype)
+        cur = np.empty(nw, R.dtype)
         for s_ in range(starts.shape[0]):
             a, e = starts[s_], ends[s_]
+            m1[:] = 0.0
+            m2[:] = 0.0
             for i in range(a, e):
-                for p in range(p0, p1):
-                    t = R[i, p]
-                    if i - 1 >= a:
-                        t -= L1[i, p] * R[i - 1, p]
-                    if i - 2 >= a:
-                        t -= L2[i, p] * R[i - 2, p]
-                    R[i, p] = t * L0[i, p]
+                r, l0, l1, l2 = R[i, p0:p1], L0[i, p0:p1], L1[i, p0:p1], L2[i, p0:p1]
+                for q in range(nw):  # L1, L2 at a chain's first rows are 0 (_band_factor)
+                    cur[q] = (r[q] - l1[q] * m1[q] - l2[q] * m2[q]) * l0[q]
+                for q in range(nw):
+                    m2[q] = m1[q]
+                    m1[q] = cur[q]
+                    r[q] = cur[q]
+            m1[:] = 0.0
+            m2[:] = 0.0
             for i in range(e - 1, a - 1, -1):
-                for p in range(p0, p1):
-                    t = R[i, p]
-                    if i + 1 < e:
-                        t -= L1[i + 1, p] * R[i + 1, p]
-                    if i + 2 < e:
-                        t -= L2[i + 2, p] * R[i + 2, p]
-                    t = t * L0[i, p]
-                    R[i, p] = t
-                    Y[i, p] -= t
+                r, y, l0 = R[i, p0:p1], Y[i, p0:p1], L0[i, p0:p1]
+                # L[i+1, i] and L[i+2, i] (any row of the chain where they do not exist:
+                # m1, m2 are 0 there)
+                l1 = L1[min(i + 1, e - 1), p0:p1]
+                l2 = L2[min(i + 2, e - 1), p0:p1]
+                for q in range(nw):
+                    cur[q] = (r[q] - l1[q] * m1[q] - l2[q] * m2[q]) * l0[q]
+                for q in range(nw):
+                    m2[q] = m1[q]
+                    m1[q] = cur[q]
+                    r[q] = cur[q]
+                    y[q] -= cur[q]
 
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _frame_grad(Y, Zh, Ch, lam_q, vis, has_data, DV, w, p_reg, wr, rho, same, n_chunks,
-                out):  # pragma: no cover
+def _frame_grad(Y, Zh, Ch, lam_q, miss_ptr, miss_rows, has_data, DV, w, p_reg, wr, rho, same,
+                n_chunks, out):  # pragma: no cover
     """The gradient of the X-step's objective in the eigenbasis (``Y = X V``, ``Zh = (W −
     U) V``, ``Ch = C V``): per frame ``2(w_i Λ y_i − c_i) + 2p y_i`` downdated by the
-    frame's missing markers' rows of ``DV = D V`` (none for frames without data), plus
+    frame's missing markers' rows of ``DV = D V`` (rows ``miss_rows[miss_ptr[i]:miss_ptr[i +
+    1]]``, none for frames without data; :func:`_missing_rows`), plus
     the roughness ``2wr (D2ᵀD2 Y)_i`` over the triples inside a chain (``same``) and
     ``ρ (y_i − ẑ_i)``."""
     f, b = Y.shape
-    m = vis.shape[1]
     n3 = f - 2
     c2 = 2.0 * wr
     for ch in nb.prange(n_chunks):
@@ -144,18 +159,14 @@ def _frame_grad(Y, Zh, Ch, lam_q, vis, has_data, DV, w, p_reg, wr, rho, same, n_
                 r = (a0 * (y - 2.0 * yp1[q] + yp2[q]) + a1 * (ym1[q] - 2.0 * y + yp1[q])
                      + a2 * (ym2[q] - 2.0 * ym1[q] + y))
                 o[q] = rho * (y - zr[q]) + (wi * lam_q[q] + pr) * y - 2.0 * hd * cr[q] + r
-            if not has_data[i]:
-                continue
-            for k in range(m):
-                if not vis[i, k]:
-                    for r_ in range(3 * k, 3 * k + 3):
-                        dv = DV[r_]
-                        t = 0.0
-                        for q in range(b):
-                            t += dv[q] * y0[q]
-                        t *= wi
-                        for q in range(b):
-                            o[q] -= dv[q] * t
+            for j in range(miss_ptr[i], miss_ptr[i + 1]):
+                dv = DV[miss_rows[j]]
+                t = 0.0
+                for q in range(b):
+                    t += dv[q] * y0[q]
+                t *= wi
+                for q in range(b):
+                    o[q] -= dv[q] * t
 
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
@@ -210,6 +221,16 @@ def temporal_chains(valid: np.ndarray, rate: float, gap_s: float) -> tuple[np.nd
     return starts, ends
 
 
+def _missing_rows(vis: np.ndarray, has: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ptr, rows): the rows of D (3 per marker) of each frame's missing markers, frame i's
+    in ``rows[ptr[i]:ptr[i + 1]]``; none for frames without data. A list, not a scan of
+    every marker of every frame in each ADMM iteration."""
+    miss = ~vis & has[:, None]
+    ptr = np.concatenate([[0], np.cumsum(3 * miss.sum(axis=1))]).astype(np.int64)
+    k = np.nonzero(miss)[1]
+    return ptr, (3 * k[:, None] + np.arange(3)).ravel().astype(np.int64)
+
+
 def _admm_phase(state, V, eig, C, data, w, p_reg, wr, same, base, chains, bands, n_blocks,
                 nch, tol, its, lo, hi):
     """ADMM iterations ``its = (first, last)`` in the dtype of ``state = (Y, T, Zh, rho)``
@@ -219,7 +240,7 @@ def _admm_phase(state, V, eig, C, data, w, p_reg, wr, same, base, chains, bands,
     c0, c1 = chains
     L0, L1, L2 = bands
     lam_q, DV = eig
-    vis_s, has = data
+    miss_ptr, miss_rows, has = data
     dt = Y.dtype
     V = V.astype(dt)
     VT = np.ascontiguousarray(V.T)
@@ -227,8 +248,8 @@ def _admm_phase(state, V, eig, C, data, w, p_reg, wr, same, base, chains, bands,
     G = np.empty_like(Y)
     prim, dual = np.zeros(nch), np.zeros(nch)
     for it in range(its[0], its[1] + 1):
-        _frame_grad(Y, Zh, C, lam_q, vis_s, has, DV, w, float(p_reg), float(wr), float(rho),
-                    same, nch, G)
+        _frame_grad(Y, Zh, C, lam_q, miss_ptr, miss_rows, has, DV, w, float(p_reg), float(wr),
+                    float(rho), same, nch, G)
         _band_solve(c0, c1, L0, L1, L2, n_blocks, G, Y)
         _box_step(Y, V, VT, T, Zh, lo, hi, _ADMM_RELAX, nch, prim, dual)
         r_p, r_d = prim.max(), dual.max()
@@ -332,8 +353,9 @@ def _temporal(Dm, Cm, vis, valid, D, QD, kappa, p_reg, l1, wr, rate, params: Sol
     same = chain[:-2] == chain[2:] if n >= 3 else np.zeros(0, bool)  # triples inside a chain
     # (f, b) × (b, b) products are small: a threaded BLAS beside numba's threads only spins
     # and contends (measured: 23 ms per iteration on 1,000 frames, against 4 ms without).
+    data = (*_missing_rows(vis_s, has), has)
     with threadpool_limits(limits=1, user_api="blas"):
-        W, used = _admm_loop(Xs, V, eig, np.ascontiguousarray(C @ V), (vis_s, has), w, p_reg,
+        W, used = _admm_loop(Xs, V, eig, np.ascontiguousarray(C @ V), data, w, p_reg,
                              wr, same, rho, base, (c0, c1), (L0, L1, L2), n_blocks, nch, params)
     keep = np.ones_like(has) if params.bridge_invalid else has
     X[sel[keep]] = W[keep]
