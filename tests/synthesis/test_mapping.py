@@ -8,6 +8,9 @@ import pytest
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.mesh import vertex_normals
 from lsfcorpus.synthesis.mapping import (
+    _axis_angle,
+    _icp_rigid,
+    _Surface,
     capture_axes,
     largest_component,
     propose_marker_map,
@@ -56,6 +59,28 @@ def test_automatic_alignment_recovers_the_vertices(rng, rotations, mesh):
     assert rep["median_mm"] < 4.0  # markers sit 3 mm off the skin
     assert rep["inside_mm"] < 0.5
     assert rep["runner_up_cost"] is None or rep["runner_up_cost"] > rep["cost"]
+
+
+def test_rigid_icp_of_many_starts_fits_each_as_if_alone(rng, rotations, mesh):
+    """The coarse search runs its ~1,500 starts as one batch: each start converges (or not)
+    as it would alone, and a start near the true pose lands on it (3 mm off the skin)."""
+    v, f, idx, _ = _markers_on_mesh(rng, rotations, mesh)
+    normals = vertex_normals(v, f, outward=True)
+    surf = _Surface(v, normals, np.arange(len(v)))
+    p = v[idx] + 3.0 * normals[idx]  # the true pose is the identity
+    starts = [(_axis_angle(rng.normal(size=3), a), rng.normal(scale=s, size=3))
+              for a, s in ((0.05, 2.0), (0.1, 4.0), (2.5, 30.0), (0.0, 0.0), (1.0, 10.0))]
+    R0, t0 = np.array([r for r, _ in starts]), np.array([t for _, t in starts])
+    R, t, cost = _icp_rigid(p, surf, 1.0, R0, t0, n_iter=40, trim=0.9, offset=3.0)
+    for k in range(len(starts)):
+        Rk, tk, ck = _icp_rigid(p, surf, 1.0, R0[k:k + 1], t0[k:k + 1], n_iter=40, trim=0.9,
+                                offset=3.0)
+        assert np.allclose(Rk[0], R[k], atol=1e-9) and np.allclose(tk[0], t[k], atol=1e-7)
+        assert ck[0] == pytest.approx(cost[k], abs=1e-9)
+    for k in (0, 1, 3):  # near the truth: back on it
+        assert np.abs(R[k] - np.eye(3)).max() < 1e-3 and np.abs(t[k]).max() < 0.1, k
+        assert cost[k] < 0.05
+    assert cost[2] > 1.0  # turned by 143°: a wrong local fit, and it costs more
 
 
 def test_roles_and_errors(rng, rotations, mesh):

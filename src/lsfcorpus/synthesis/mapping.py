@@ -187,52 +187,93 @@ class _Surface:
         return d, j, signed
 
 
-def _cost(d: np.ndarray, signed: np.ndarray, trim: float, offset: float) -> float:
-    """Trimmed RMS of |distance − offset| plus the RMS depth of markers inside the skin."""
+def _cost(d: np.ndarray, signed: np.ndarray, trim: float, offset: float) -> np.ndarray:
+    """Trimmed RMS of |distance − offset| plus the RMS depth of markers inside the skin, per
+    row of (candidates, markers) distances."""
     e = np.abs(d - offset)
-    keep = np.sort(e)[: max(3, int(np.ceil(trim * e.size)))]
+    keep = np.sort(e, axis=-1)[..., : max(3, int(np.ceil(trim * e.shape[-1])))]
     inside = np.minimum(signed, 0.0)
-    return float(np.sqrt(np.mean(keep**2)) + np.sqrt(np.mean(inside**2)))
+    return np.sqrt(np.mean(keep**2, axis=-1)) + np.sqrt(np.mean(inside**2, axis=-1))
 
 
-def _icp(
+def _axis_angles(w: np.ndarray) -> np.ndarray:
+    """Rotations (n, 3, 3) by the rotation vectors ``w`` (n, 3) (Rodrigues; 0 gives I)."""
+    angle = np.linalg.norm(w, axis=1)
+    k = w / np.where(angle > 1e-12, angle, 1.0)[:, None]
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K -= K.transpose(0, 2, 1)
+    sin = np.where(angle > 1e-12, np.sin(angle), 0.0)[:, None, None]
+    cos = np.where(angle > 1e-12, 1 - np.cos(angle), 0.0)[:, None, None]
+    return np.eye(3) + sin * K + cos * (K @ K)
+
+
+def _icp_rigid(
+    p: np.ndarray, surf: _Surface, scale: float, R: np.ndarray, t: np.ndarray, *,
+    n_iter: int, trim: float, offset: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rigid trimmed point-to-plane ICP of markers ``p`` (m, 3) from many starts at once
+    (rotations R (n, 3, 3), translations t (n, 3)); returns the fitted (R, t, cost).
+
+    Each step linearises the rotation and solves, per start, the least squares of the
+    markers' distances (``offset`` mm outside the vertex normals' planes) over the kept
+    (closest ``trim``) markers; a start stops once no marker moves by 1e-4 mm.
+    """
+    R, t = np.array(R, dtype=float), np.array(t, dtype=float)
+    sp_ = scale * p
+    active = np.arange(len(R))
+    for _ in range(n_iter):
+        if not active.size:
+            break
+        q = np.einsum("mj,nij->nmi", sp_, R[active]) + t[active, None]
+        d, j = surf.tree.query(q.reshape(-1, 3))
+        d, j = d.reshape(q.shape[:2]), j.reshape(q.shape[:2])
+        w = d <= np.quantile(d, trim, axis=1, keepdims=True)
+        nk = surf.normals[j]
+        r = np.sum((q - surf.points[j]) * nk, axis=2) - offset
+        A = np.concatenate([np.cross(q, nk), nk], axis=2) * w[..., None]  # d r / d (ω, τ)
+        # Least squares per start over its kept markers (normal equations; min-norm when
+        # a direction is unobserved).
+        sol = np.einsum("nij,nj->ni", np.linalg.pinv(np.einsum("nmi,nmj->nij", A, A),
+                                                     rcond=1e-13, hermitian=True),
+                        -np.einsum("nmi,nm->ni", A, r))
+        Rw = _axis_angles(sol[:, :3])
+        R_new = Rw @ R[active]
+        t_new = np.einsum("nij,nj->ni", Rw, t[active]) + sol[:, 3:]
+        moved = np.abs(np.einsum("mj,nij->nmi", sp_, R_new) + t_new[:, None] - q)
+        R[active], t[active] = R_new, t_new
+        active = active[moved.max(axis=(1, 2)) >= 1e-4]
+    q = np.einsum("mj,nij->nmi", sp_, R) + t[:, None]
+    d, j = surf.tree.query(q.reshape(-1, 3))
+    d, j = d.reshape(q.shape[:2]), j.reshape(q.shape[:2])
+    signed = np.sum((q - surf.points[j]) * surf.normals[j], axis=2)
+    return R, t, _cost(d, signed, trim, offset)
+
+
+def _icp_scaled(
     p: np.ndarray, surf: _Surface, scale: float, R: np.ndarray, t: np.ndarray, *,
     n_iter: int, trim: float, anchors: tuple[np.ndarray, np.ndarray] | None = None,
-    with_scale: bool = False, offset: float = 0.0,
+    offset: float = 0.0,
 ) -> tuple[float, np.ndarray, np.ndarray, float]:
-    """Trimmed ICP of markers p onto the surface; returns (scale, R, t, cost).
-
-    Rigid (``with_scale=False``): point-to-plane steps (linearised rotation, the vertex
-    normals as planes, markers ``offset`` mm outside them), which slide along smooth skin
-    where point-to-point ICP stalls.
-    With scale: point-to-point Umeyama steps, optionally with fixed anchor pairs.
-    """
+    """Trimmed point-to-point ICP with scale (Umeyama steps), optionally with fixed anchor
+    pairs; returns (scale, R, t, cost)."""
     for _ in range(n_iter):
         q = scale * p @ R.T + t
         d, j, _ = surf.match(q)
         keep = d <= np.quantile(d, trim)
-        if with_scale:
-            src, dst = p[keep], surf.points[j[keep]]
-            if anchors is not None:
-                src = np.vstack([src, anchors[0]])
-                dst = np.vstack([dst, anchors[1]])
-            R_new, t_new, s_new = (a[0] for a in kabsch(src[None], dst, with_scale=True))
-            s_new = float(s_new)
-        else:
-            qk, nk = q[keep], surf.normals[j[keep]]
-            r = np.sum((qk - surf.points[j[keep]]) * nk, axis=1) - offset
-            A = np.hstack([np.cross(qk, nk), nk])  # d r / d (omega, tau)
-            sol, *_ = np.linalg.lstsq(A, -r, rcond=None)
-            angle = float(np.linalg.norm(sol[:3]))
-            Rw = _axis_angle(sol[:3], angle) if angle > 1e-12 else np.eye(3)
-            s_new, R_new, t_new = scale, Rw @ R, Rw @ t + sol[3:]
+        src, dst = p[keep], surf.points[j[keep]]
+        if anchors is not None:
+            src = np.vstack([src, anchors[0]])
+            dst = np.vstack([dst, anchors[1]])
+        R_new, t_new, s_new = (a[0] for a in kabsch(src[None], dst, with_scale=True))
+        s_new = float(s_new)
         moved = np.max(np.abs((s_new * p @ R_new.T + t_new) - q))
         scale, R, t = s_new, R_new, t_new
         if moved < 1e-4:
             break
     q = scale * p @ R.T + t
     d, _, signed = surf.match(q)
-    return scale, R, t, _cost(d, signed, trim, offset)
+    return scale, R, t, float(_cost(d, signed, trim, offset))
 
 
 def _prior_angles(R: np.ndarray, axes_c: tuple[np.ndarray, np.ndarray | None],
@@ -274,19 +315,20 @@ def _automatic_fit(
     cp, ap = _principal_axes(Pf)
     seeds = _farthest(surf.points, n_seeds)
 
+    def fits(starts: list[tuple[np.ndarray, np.ndarray]], n_iter: int) -> list[tuple]:
+        """(cost, scale, R, t) of the rigid ICP from every start, cheapest first."""
+        if not starts:
+            return []
+        R, t, cost = _icp_rigid(Pf, surf, scale, np.array([s[0] for s in starts]),
+                                np.array([s[1] for s in starts]), n_iter=n_iter, trim=trim,
+                                offset=offset)
+        return [(float(cost[i]), scale, R[i], t[i]) for i in np.argsort(cost, kind="stable")]
+
     def coarse_fits(starts: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple]:
-        out = [(c[3], *c[:3]) for c in (
-            _icp(Pf, surf, scale, R0, t0, n_iter=8, trim=trim, offset=offset)
-            for R0, t0 in starts)]
-        return sorted(out, key=lambda c: c[0])
+        return fits(starts, 8)
 
     def refine(cands: list[tuple]) -> list[tuple]:
-        out = []
-        for _, s0, R0, t0 in cands:
-            s, R, t, cost = _icp(Pf, surf, s0, R0, t0, n_iter=icp_iter, trim=trim,
-                                 offset=offset)
-            out.append((cost, s, R, t))
-        return sorted(out, key=lambda c: c[0])
+        return fits([(c[2], c[3]) for c in cands], icp_iter)
 
     # The marker patch's normal is its least-spread principal axis. Candidates: at seed
     # points spread over the surface (farthest-point sampling), that normal turned onto
@@ -347,8 +389,8 @@ def _automatic_fit(
     runner = next((c for c in pool if c is not chosen and c[0] >= cost
                    and not _same_pose(c, chosen)), None)
     if estimate_scale:
-        s, R, t, cost = _icp(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
-                             with_scale=True, offset=offset)
+        s, R, t, cost = _icp_scaled(Pf, surf, s, R, t, n_iter=icp_iter, trim=trim,
+                                    offset=offset)
     up_deg, front_deg = _prior_angles(R, axes_c, prior)
     if runner is not None and runner[0] <= ambiguous_ratio * cost:
         warnings.append(
@@ -542,8 +584,8 @@ def _correspondence_fit(
     src = P[[idx[lab] for lab in correspondences]]
     dst = V[vtx]
     R, t, s = (a[0] for a in kabsch(src[None], dst, with_scale=True))
-    s, R, t, cost = _icp(P[face], surf, float(s), R, t, n_iter=icp_iter, trim=trim,
-                         anchors=(src, dst), with_scale=True, offset=offset)
+    s, R, t, cost = _icp_scaled(P[face], surf, float(s), R, t, n_iter=icp_iter, trim=trim,
+                                anchors=(src, dst), offset=offset)
     up_deg, front_deg = _prior_angles(R, axes_c, prior)
     ok = None if prior is None else _prior_ok(up_deg, front_deg, prior_max_deg)
     report = dict(method="correspondences", n_correspondences=len(vtx), up_angle_deg=up_deg,
