@@ -143,3 +143,30 @@ def test_errors_and_atomicity(tmp_path):
         save_model(tmp_path / "bad.npz", object())
     assert not (tmp_path / "bad.npz").exists()
     assert not list(tmp_path.glob(".*part*"))
+
+
+def test_features_and_actor_norm_save_without_scikit_learn(tmp_path):
+    """The features and actor-norm jobs fit arrays and save them: saving must not import
+    hmmlearn's model classes and scikit-learn (a second of start-up per job, measured)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from lsfcorpus.annotation.features import fit_actor_norm, fit_model_features\n"
+        "from lsfcorpus.annotation.persist import load_model, save_model\n"
+        "rng = np.random.default_rng(0)\n"
+        "X = rng.uniform(0, 1, size=(200, 4))\n"
+        "phase = np.array(['neutral'] * 100 + ['peak'] * 100, dtype=object)\n"
+        "norm = fit_actor_norm([X], [phase], actor='a1')\n"
+        f"save_model({str(tmp_path / 'norm.npz')!r}, norm)\n"
+        "scaler, _ = fit_model_features([(X, 100.0, norm)], normalise='range')\n"
+        f"save_model({str(tmp_path / 'scaler.npz')!r}, scaler)\n"
+        f"back = load_model({str(tmp_path / 'scaler.npz')!r})\n"
+        "assert np.array_equal(back.transform(X), scaler.transform(X))\n"
+        "print(sorted(m for m in ('sklearn', 'hmmlearn.hmm', 'hmmlearn.base') "
+        "if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"

@@ -140,23 +140,9 @@ def _durations_from(meta: dict[str, Any]) -> Any:
 
 
 def _encode(obj: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    from hmmlearn.hmm import GMMHMM
-
-    from lsfcorpus.annotation.train import TrainResult
-
     arrays: dict[str, np.ndarray] = {}
-    if isinstance(obj, TrainResult):
-        meta: dict[str, Any] = {
-            "kind": "train_result",
-            "model": _model_to("model/", obj.model, arrays),
-            "log_likelihood": obj.log_likelihood, "converged": bool(obj.converged),
-            "history": list(obj.history), "seed": int(obj.seed), "warnings": list(obj.warnings),
-            "fallback": obj.fallback, "status": obj.status, "class_name": obj.class_name,
-            "n_frames": int(obj.n_frames), "n_states": int(obj.n_states),
-            "n_mix": int(obj.n_mix), "repairs": dict(obj.repairs),
-            "attempts": list(obj.attempts), "selection": obj.selection, "bic": obj.bic,
-        }
-    elif isinstance(obj, Composite):
+    meta: dict[str, Any]
+    if isinstance(obj, Composite):
         meta = {
             "kind": "composite",
             "model": _model_to("model/", obj.model, arrays),
@@ -182,11 +168,31 @@ def _encode(obj: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         arrays["scale"] = obj.scale
         meta = {"kind": "actor_norm", **obj.rule, "actor": obj.actor,
                 "n_neutral": int(obj.n_neutral), "n_peak": int(obj.n_peak)}
-    elif isinstance(obj, GMMHMM):
-        meta = {"kind": "gmmhmm", "model": _model_to("model/", obj, arrays)}
     else:
-        raise TypeError(f"cannot save a {type(obj).__name__}; supported: TrainResult, "
-                        "Composite, FeatureScaler, DiscriminativeModel, ActorNorm, GMMHMM")
+        # Only training objects need hmmlearn's model classes and scikit-learn (about a
+        # second of start-up): the features and actor-norm jobs save without them.
+        from hmmlearn.hmm import GMMHMM
+
+        from lsfcorpus.annotation.train import TrainResult
+
+        if isinstance(obj, TrainResult):
+            meta = {
+                "kind": "train_result",
+                "model": _model_to("model/", obj.model, arrays),
+                "log_likelihood": obj.log_likelihood, "converged": bool(obj.converged),
+                "history": list(obj.history), "seed": int(obj.seed),
+                "warnings": list(obj.warnings), "fallback": obj.fallback,
+                "status": obj.status, "class_name": obj.class_name,
+                "n_frames": int(obj.n_frames), "n_states": int(obj.n_states),
+                "n_mix": int(obj.n_mix), "repairs": dict(obj.repairs),
+                "attempts": list(obj.attempts), "selection": obj.selection, "bic": obj.bic,
+            }
+        elif isinstance(obj, GMMHMM):
+            meta = {"kind": "gmmhmm", "model": _model_to("model/", obj, arrays)}
+        else:
+            raise TypeError(f"cannot save a {type(obj).__name__}; supported: TrainResult, "
+                            "Composite, FeatureScaler, DiscriminativeModel, ActorNorm, "
+                            "GMMHMM")
     meta.update(format=FORMAT, format_version=FORMAT_VERSION,
                 lsfcorpus_version=lsfcorpus.__version__, hmmlearn_version=hmmlearn.__version__,
                 numpy_version=np.__version__)
