@@ -1,8 +1,10 @@
 """The Snakemake workflow end to end on the tiny demo, run with --directory elsewhere.
 
 The session's study (tests/conftest.py, built by the README's command) is shared by the
-checks: the output contract, a dry run that finds nothing to do, a second clean build giving
-the same corpus version, and a new actor that rebuilds only what depends on it.
+checks: the output contract, a dry run that finds nothing to do, and a new actor that rebuilds
+only what depends on it. A second clean build giving the same corpus byte for byte is in
+tests/faults/test_run_lock.py, where it is also the run that a second run beside it must not
+disturb.
 """
 
 from __future__ import annotations
@@ -71,17 +73,6 @@ def test_outputs_follow_the_contract(study, user_cache):
 def test_nothing_left_to_do(study):
     proc = snakemake(study, "-n")
     assert "Nothing to be done" in proc.stdout + proc.stderr
-
-
-def test_second_clean_build_has_the_same_version(study, tmp_path):
-    other = tmp_path / "again"
-    shutil.copytree(study / "demo", other / "demo")
-    shutil.copy(study / "my.yaml", other / "my.yaml")
-    snakemake(other)
-    a = json.loads((study / "results/corpus/MANIFEST.json").read_text())
-    b = json.loads((other / "results/corpus/MANIFEST.json").read_text())
-    assert a["corpus_version"] == b["corpus_version"]
-    assert [e["sha256"] for e in a["outputs"]] == [e["sha256"] for e in b["outputs"]]
 
 
 def test_new_actor_rebuilds_only_what_depends_on_it(study, tmp_path):

@@ -7,6 +7,7 @@ import errno
 import fcntl
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -14,8 +15,8 @@ import sys
 import time
 
 import pytest
-from faultkit import copy_study, kill_group, snakemake, start_snakemake, wait_for
-from test_kill import CORPUS_AND_AFTER, _remove, _running
+from faultkit import kill_group, snakemake, start_snakemake, wait_for
+from test_kill import _running
 
 from lsfcorpus.errors import InputError
 from lsfcorpus.io import runlock
@@ -95,19 +96,23 @@ def test_without_flock_a_dead_holder_is_stale_and_a_live_one_refuses(tmp_path, m
 
 
 @pytest.mark.slow
-def test_second_workflow_run_stops_at_once_and_the_first_completes(study, corpus_version,
-                                                                   tmp_path):
-    work = copy_study(study, tmp_path / "study")
-    # The SE takes' solves and what follows them (quality, gates, annotate, ELAN, export,
-    # evaluate, corpus, report: 32 jobs, no training). The first run holds the lock from the
-    # moment it reads the Snakefile, so the second stops before it builds its job graph: it
-    # never sees the first run's half-written, write-protected outputs (which once made it
-    # stop with Snakemake's ProtectedOutputException instead of this message).
-    _remove(work, [f"results/solve/{a}/{t}.parquet" for a in ("actor01", "actor02")
-                   for t in ("SE_anger", "SE_joy")] + CORPUS_AND_AFTER)
+def test_a_clean_build_gives_the_same_corpus_and_a_second_run_beside_it_stops_at_once(
+        study, tmp_path):
+    """Two checks share one clean build of the study's inputs (a build is the largest cost of
+    a test run): the same inputs and config give the same corpus, every output byte for
+    byte; and a second run on the same folder, started while the first solves, stops at
+    once naming the first, which completes undisturbed (issue 13 §7). The first run holds
+    the lock from the moment it reads the Snakefile, so the second stops before it builds
+    its job graph: it never sees the first run's half-written, write-protected outputs
+    (which once made it stop with Snakemake's ProtectedOutputException instead)."""
+    work = tmp_path / "again"
+    shutil.copytree(study / "demo", work / "demo")
+    shutil.copy(study / "my.yaml", work / "my.yaml")
     first = start_snakemake(work)
     try:
-        assert wait_for(lambda: _running(first, "solve"), timeout=120, interval=0.01), (
+        # A hang guard only: the first solve starts after the head frames, stabilisation,
+        # retargeting and strengths (~20 s on a quiet machine, 5-10x that on a busy one).
+        assert wait_for(lambda: _running(first, "solve"), timeout=900, interval=0.01), (
             (work / "run.log").read_text()[-3000:])
         t0 = time.monotonic()
         second = snakemake(work)
@@ -124,8 +129,9 @@ def test_second_workflow_run_stops_at_once_and_the_first_completes(study, corpus
         if first.poll() is None:
             kill_group(first)
     print(f"second run refused after {took:.1f} s")
-    # The first run was not disturbed: the corpus of an uninterrupted build, nothing hidden.
-    man = json.loads((work / "results/corpus/MANIFEST.json").read_text())
-    assert man["corpus_version"] == corpus_version
+    a = json.loads((study / "results/corpus/MANIFEST.json").read_text())
+    b = json.loads((work / "results/corpus/MANIFEST.json").read_text())
+    assert a["corpus_version"] == b["corpus_version"]
+    assert [e["sha256"] for e in a["outputs"]] == [e["sha256"] for e in b["outputs"]]
     assert not list((work / "results").rglob(".*.part-*"))
     assert run_lock_holder(work) is None  # released by onsuccess
