@@ -74,10 +74,10 @@ groups frames by visibility pattern and calls ``numpy.linalg.lstsq`` once per pa
 ``temporal``: proximal ADMM over the take with two copies of X, one carrying the data,
 ℓ1, Tikhonov and roughness terms (solved in the eigenbasis of the full-visibility data
 Hessian, where the majorised X-step is one pentadiagonal system per coefficient and
-chain), one the bounds (a clip); over-relaxed (1.6), ρ balanced, started from the
-per-frame ``sparse`` solution, float32 to ``admm_tol`` and float64 to confirm it, stopped
-when the copies agree and W moves by less than ``admm_tol``
-(:mod:`lsfcorpus.synthesis.temporal`). The chain runs
+chain), one the bounds (a clip); over-relaxed (1.6), ρ balanced, accelerated (momentum
+with adaptive restart), started from the per-frame ``sparse`` solution, float32 to
+``admm_tol`` and float64 to confirm it, stopped when the copies agree and W moves by less
+than ``admm_tol`` (:mod:`lsfcorpus.synthesis.temporal`). The chain runs
 across invalid frames (their data term is empty, they are output as NaN) and is cut at
 runs of invalid frames longer than ``temporal_gap_s``.
 

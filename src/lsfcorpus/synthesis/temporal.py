@@ -23,6 +23,7 @@ __all__ = ["temporal_chains"]
 
 _ADMM_RELAX = 1.6  # over-relaxation of the temporal ADMM (1.5–1.8 is the usual range)
 _BALANCE = (5, 5.0)  # residual balancing: every 5 iterations, when the residuals differ > 5×
+_RESTART = 0.999  # the momentum restarts when the combined residual falls by less than 0.1 %
 _F32_FLOOR = 1e-5  # the float32 phase stops at admm_tol, but not below 1e-5 (float32
 # rounding of the iterates is ~1e-7; the float64 phase goes on from there)
 
@@ -170,18 +171,23 @@ def _frame_grad(Y, Zh, Ch, lam_q, miss_ptr, miss_rows, has_data, DV, w, p_reg, w
 
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
-def _box_step(Y, V, VT, T, Zh, lo, hi, relax, n_chunks, prim, dual):  # pragma: no cover
-    """ADMM W- and U-steps (the bounds: a clip), over-relaxed, from the X-step's ``Y = X V``.
+def _box_step(Y, V, VT, T, S, Zh, lo, hi, relax, beta, n_chunks, prim, dual,
+              sq):  # pragma: no cover
+    """ADMM W- and U-steps (the bounds: a clip), over-relaxed and extrapolated, from the
+    X-step's ``Y = X V``.
 
-    The state is ``T = W + U`` (``W = Π(T)``, ``U = T − Π(T)``): ``T ← relax·X + T −
-    relax·Π(T)``; writes ``Zh = (W − U) V`` for the next X-step. Rows go in blocks of 64
-    through X = Y Vᵀ and back, so each array is read or written once. ``prim[ch]`` and
-    ``dual[ch]`` get the chunk's largest |X − W| and |ΔW|."""
+    The state is ``T = W + U`` (``W = Π(T)``, ``U = T − Π(T)``): ``S ← relax·X + T −
+    relax·Π(T)`` is the new state, and the next iteration starts from ``T ← S + β(S −
+    S_old)`` (momentum; β = 0 is plain ADMM); writes ``Zh = (W − U) V`` of that start. Rows
+    go in blocks of 64 through X = Y Vᵀ and back, so each array is read or written once.
+    ``prim[ch]``, ``dual[ch]`` get the chunk's largest |X − W| and |ΔW|, ``sq[ch]`` the sum
+    of their squares."""
     f, b = Y.shape
     blk = 64
     for ch in nb.prange(n_chunks):
         big = 0.0
         mv = 0.0
+        s2 = 0.0
         i0 = ch * f // n_chunks
         i1 = (ch + 1) * f // n_chunks
         X = np.empty((blk, b), dtype=Y.dtype)
@@ -198,15 +204,19 @@ def _box_step(Y, V, VT, T, Zh, lo, hi, relax, n_chunks, prim, dual):  # pragma: 
                     t = T[i, p]
                     wo = min(max(t, lo), hi)
                     x = Xb[j, p]
-                    t = relax * x + t - relax * wo
-                    wn = min(max(t, lo), hi)
-                    T[i, p] = t
-                    Zb[j, p] = 2.0 * wn - t
+                    tn = relax * x + t - relax * wo
+                    wn = min(max(tn, lo), hi)
+                    th = tn + beta * (tn - S[i, p])
+                    S[i, p] = tn
+                    T[i, p] = th
+                    Zb[j, p] = 2.0 * min(max(th, lo), hi) - th
                     big = max(big, abs(x - wn))
                     mv = max(mv, abs(wn - wo))
+                    s2 += (x - wn) ** 2 + (wn - wo) ** 2
             np.dot(Zb, V, Zh[r0:r1])
         prim[ch] = big
         dual[ch] = mv
+        sq[ch] = s2
 
 
 def temporal_chains(valid: np.ndarray, rate: float, gap_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -235,7 +245,15 @@ def _admm_phase(state, V, eig, C, data, w, p_reg, wr, same, base, chains, bands,
                 nch, tol, its, lo, hi):
     """ADMM iterations ``its = (first, last)`` in the dtype of ``state = (Y, T, Zh, rho)``
     (updated in place) until the residuals are within ``tol``; returns the last iteration
-    done and whether ``tol`` was met."""
+    done and whether ``tol`` was met.
+
+    Each iteration's start is extrapolated along the last step (Nesterov momentum with
+    adaptive restart, Goldstein, O'Donoghue, Setzer, Baraniuk 2014, "Fast alternating
+    direction optimization methods"): the momentum is dropped, and the iteration restarts
+    from the plain ADMM point, whenever the combined residual (Σ |X − W|² + |ΔW|²) fails to
+    fall, and whenever ρ changes. Measured on bench_solve's 30,000-frame takes: 25 % fewer
+    iterations on ICT (413 → 309) and 22 % on the demo rig (502 → 392), each ending as close
+    to or closer to a tight reference (max |ΔX| 4.5e-4 → 2.4e-4 and 1.5e-4 → 1.5e-4)."""
     Y, T, Zh, rho = state
     c0, c1 = chains
     L0, L1, L2 = bands
@@ -246,24 +264,42 @@ def _admm_phase(state, V, eig, C, data, w, p_reg, wr, same, base, chains, bands,
     VT = np.ascontiguousarray(V.T)
     lam_q, DV, C = lam_q.astype(dt), DV.astype(dt), C.astype(dt)
     G = np.empty_like(Y)
-    prim, dual = np.zeros(nch), np.zeros(nch)
+    S = T.copy()  # the plain (not extrapolated) ADMM state
+    prim, dual, sq = np.zeros(nch), np.zeros(nch), np.zeros(nch)
+    alpha, beta, last = 1.0, 0.0, np.inf
+
+    def restart() -> None:
+        T[:] = S
+        Zh[:] = (2 * np.clip(T, lo, hi) - T) @ V
+
     for it in range(its[0], its[1] + 1):
         _frame_grad(Y, Zh, C, lam_q, miss_ptr, miss_rows, has, DV, w, float(p_reg), float(wr),
                     float(rho), same, nch, G)
         _band_solve(c0, c1, L0, L1, L2, n_blocks, G, Y)
-        _box_step(Y, V, VT, T, Zh, lo, hi, _ADMM_RELAX, nch, prim, dual)
+        _box_step(Y, V, VT, T, S, Zh, lo, hi, _ADMM_RELAX, beta, nch, prim, dual, sq)
         r_p, r_d = prim.max(), dual.max()
         if max(r_p, r_d) <= tol:
+            T[:] = S
             state[3] = rho
             return it, True
+        combined = float(sq.sum())
+        if combined > _RESTART * last:
+            alpha, beta = 1.0, 0.0
+            restart()
+        else:
+            a_new = (1.0 + np.sqrt(1.0 + 4.0 * alpha * alpha)) / 2.0
+            alpha, beta = a_new, (alpha - 1.0) / a_new
+        last = combined
         # Residual balancing (Boyd et al. 2011, §3.4.1): refactoring costs O(f·b) here.
         if it % _BALANCE[0] == 0 and (r_p > _BALANCE[1] * r_d or r_d > _BALANCE[1] * r_p):
             new = float(np.clip(rho * np.sqrt(r_p / max(r_d, 1e-300)), rho / 10, rho * 10))
-            W = np.clip(T, lo, hi)
-            T[:] = W + (T - W) * (rho / new)
-            Zh[:] = (2 * W - T) @ V
+            W = np.clip(S, lo, hi)
+            S[:] = W + (S - W) * (rho / new)
+            restart()
             rho = new
+            alpha, beta, last = 1.0, 0.0, np.inf
             _band_factor(c0, c1, base + rho, wr, L0, L1, L2)
+    T[:] = S
     state[3] = rho
     return its[1], False
 
