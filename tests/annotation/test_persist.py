@@ -68,12 +68,21 @@ def test_composite_round_trip_decodes_the_same(rng, tmp_path):
     np.testing.assert_array_equal(c.confidence, a.confidence)
 
 
-def test_annotating_imports_neither_scikit_learn_nor_hmmlearn_models(rng, tmp_path):
-    """The annotate stage runs once per take and model set: loading a composite and a
-    discriminative model and labelling a take must not pay for scikit-learn's import."""
+def _heavy_imports_after(code: str, heavy: tuple[str, ...]) -> list[str]:
+    """The modules of ``heavy`` that a fresh Python process has imported after ``code``."""
+    import ast
     import subprocess
     import sys
 
+    probe = f"\nimport sys\nprint(sorted(m for m in {heavy!r} if m in sys.modules))\n"
+    out = subprocess.run([sys.executable, "-c", code + probe], capture_output=True, text=True,
+                         check=True).stdout
+    return ast.literal_eval(out.strip())
+
+
+def test_annotating_imports_neither_scikit_learn_nor_hmmlearn_models(rng, tmp_path):
+    """The annotate stage runs once per take and model set: loading a composite and a
+    discriminative model and labelling a take must not pay for scikit-learn's import."""
     models = {"joy": trained(rng, 0.0).model, "neutral_joy": trained(rng, 3.0).model}
     save_model(tmp_path / "c.npz", build_composite(models, scaler=fit_feature_scaler(
         [rng.normal(size=(50, 3))])))
@@ -90,12 +99,9 @@ def test_annotating_imports_neither_scikit_learn_nor_hmmlearn_models(rng, tmp_pa
         f"a = annotate(load_model({str(tmp_path / 'c.npz')!r}, inference=True), X)\n"
         f"b = annotate_discriminative(load_model({str(tmp_path / 'd.npz')!r}), X)\n"
         "assert len(a.label) == len(b.label) == 80\n"
-        "print(sorted(m for m in ('sklearn', 'hmmlearn.hmm', 'hmmlearn.base', "
-        "'scipy.ndimage', 'numba') if m in sys.modules))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout
-    assert out.strip() == "[]"
+    assert _heavy_imports_after(code, ("sklearn", "hmmlearn.hmm", "hmmlearn.base",
+                                       "scipy.ndimage", "numba")) == []
 
 
 def test_scaler_and_discriminative_round_trip(rng, tmp_path):
@@ -148,9 +154,6 @@ def test_errors_and_atomicity(tmp_path):
 def test_features_and_actor_norm_save_without_scikit_learn(tmp_path):
     """The features and actor-norm jobs fit arrays and save them: saving must not import
     hmmlearn's model classes and scikit-learn (a second of start-up per job, measured)."""
-    import subprocess
-    import sys
-
     code = (
         "import sys, numpy as np\n"
         "from lsfcorpus.annotation.features import fit_actor_norm, fit_model_features\n"
@@ -164,9 +167,5 @@ def test_features_and_actor_norm_save_without_scikit_learn(tmp_path):
         f"save_model({str(tmp_path / 'scaler.npz')!r}, scaler)\n"
         f"back = load_model({str(tmp_path / 'scaler.npz')!r})\n"
         "assert np.array_equal(back.transform(X), scaler.transform(X))\n"
-        "print(sorted(m for m in ('sklearn', 'hmmlearn.hmm', 'hmmlearn.base') "
-        "if m in sys.modules))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout
-    assert out.strip() == "[]"
+    assert _heavy_imports_after(code, ("sklearn", "hmmlearn.hmm", "hmmlearn.base")) == []
