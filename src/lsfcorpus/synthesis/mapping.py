@@ -111,9 +111,7 @@ def _farthest(points: np.ndarray, k: int) -> np.ndarray:
 
 def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
     """Rotation by ``angle`` (rad) about the unit ``axis`` (Rodrigues)."""
-    k = axis / np.linalg.norm(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+    return _axis_angles((np.asarray(axis, float) / np.linalg.norm(axis) * angle)[None])[0]
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -215,9 +213,10 @@ def _icp_rigid(
     """Rigid trimmed point-to-plane ICP of markers ``p`` (m, 3) from many starts at once
     (rotations R (n, 3, 3), translations t (n, 3)); returns the fitted (R, t, cost).
 
-    Each step linearises the rotation and solves, per start, the least squares of the
-    markers' distances (``offset`` mm outside the vertex normals' planes) over the kept
-    (closest ``trim``) markers; a start stops once no marker moves by 1e-4 mm.
+    Point-to-plane steps (linearised rotation, the vertex normals as planes, markers
+    ``offset`` mm outside them), which slide along smooth skin where point-to-point ICP
+    stalls: per start, the least squares over its kept (closest ``trim``) markers; a start
+    stops once no marker moves by 1e-4 mm.
     """
     R, t = np.array(R, dtype=float), np.array(t, dtype=float)
     sp_ = scale * p
