@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -13,6 +15,7 @@ from corpus_helpers import SHAPES, make_take
 from lsfcorpus.cli import main
 from lsfcorpus.corpus.dataset import corpus_metadata, write_corpus
 from lsfcorpus.corpus.manifest import build_manifest, diff, verify, write_manifest
+from lsfcorpus.corpus.numerics import numeric_platform
 
 
 def _corpus(root, takes):
@@ -205,14 +208,23 @@ def test_diff_exit_codes_like_diff(tmp_path):
     frames = b / "frames" / "x.parquet"
     df = pd.read_parquet(frames)
     df.loc[:4, "bs_jawOpen"] += 0.25
+    df.loc[7, "bs_jawOpen"] -= 3e-4  # as a rebuild on another CPU kind would move it
     df.to_parquet(frames)
     r = _lsf("diff", a, b, cwd=tmp_path)
     assert r.returncode == 1, r.stderr
     assert "~ file frames/x.parquet" in r.stdout
-    assert "~ take x/IE_joy: 5 frames changed coefficients" in r.stdout
+    assert "~ take x/IE_joy: 6 frames changed coefficients (max |change| 0.25)" in r.stdout
+    assert "coefficients 6; largest coefficient change 0.25" in r.stdout
     r = _lsf("diff", a, b, "--json", cwd=tmp_path)
-    assert r.returncode == 1 and json.loads(r.stdout)["files_changed"] == [
-        "frames/x.parquet"]
+    out = json.loads(r.stdout)
+    assert r.returncode == 1 and out["files_changed"] == ["frames/x.parquet"]
+    assert abs(out["coefficients_max_change"] - 0.25) < 1e-12
+    df = pd.read_parquet(frames)
+    df.loc[:4, "bs_jawOpen"] -= 0.25
+    df.to_parquet(frames)
+    r = _lsf("diff", a, b, "--json", cwd=tmp_path)
+    assert abs(json.loads(r.stdout)["coefficients_max_change_per_take"]["x/IE_joy"]
+               - 3e-4) < 1e-6  # float32 columns
 
 
 def test_diff_and_verify_on_a_wrong_folder_say_one_line(tmp_path):
@@ -225,3 +237,25 @@ def test_diff_and_verify_on_a_wrong_folder_say_one_line(tmp_path):
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(f"lsfcorpus {args[0]}: error: "), lines
         assert "Fix: " in lines[0]
+
+
+def test_the_manifest_records_the_numeric_platform_of_the_machine(tmp_path):
+    """Rounding depends on the CPU kind (SIMD width, numba's target): the manifest says which
+    one built the corpus, as the running libraries see it. Here numba is told to compile for
+    another CPU, as on an older machine, and the record follows."""
+    probe = ("import json; from lsfcorpus.corpus.numerics import numeric_platform; "
+             "print(json.dumps(numeric_platform()))")
+    env = {**os.environ, "NUMBA_CPU_NAME": "haswell"}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True,
+                         text=True, check=True).stdout
+    plat = json.loads(out)
+    assert plat["numba_cpu"] == "haswell"
+    here = numeric_platform()
+    assert plat["machine"] == here["machine"] == platform.machine()
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    assert here["numpy_simd"] in [t for t in __cpu_dispatch__ if __cpu_features__[t]] + [
+        "baseline"]
+    assert "openblas" in here["blas"].lower() or here["blas"] == "unknown"
+    man = _corpus(tmp_path / "corpus", [make_take("x", "IE_joy")])
+    assert man["platform"] == here

@@ -4,6 +4,7 @@ solve-mode numbers, and one colour per label across figures."""
 
 from __future__ import annotations
 
+import html
 import json
 import re
 from pathlib import Path
@@ -60,8 +61,12 @@ def test_provenance_fields(study, built):
     assert _field(page, "numpy") == numpy.__version__
     assert _field(page, "pyarrow") == pyarrow.__version__
     assert re.fullmatch(r"3\.\d+\.\d+", _field(page, "Python"))
-    for lib in ("scipy", "hmmlearn", "pandas", "snakemake"):
+    for lib in ("scipy", "numba", "hmmlearn", "scikit-learn", "pandas", "snakemake"):
         assert re.match(r"\d", _field(page, lib)), lib
+    # The machine whose rounding the numbers carry, from the manifest.
+    plat = _field(page, "numeric platform")
+    assert plat == html.escape(report_html._platform_line(man["platform"]))
+    assert f"numba_cpu {man['platform']['numba_cpu']};" in html.unescape(plat)
     # The config with the schema's defaults filled, folded away.
     prov = provenance(study / "results")
     default = schema()["properties"]["annotate"]["properties"]["review_confidence"]["default"]
@@ -94,6 +99,7 @@ def test_provenance_never_fails(tmp_path, monkeypatch):
     prov = provenance(tmp_path)
     assert prov["corpus_version"] == prov["git_commit"] == "unknown"
     assert prov["lsfcorpus_version"] == __version__ and prov["config"] == {}
+    assert prov["platform"] == "unknown"
     (tmp_path / "corpus").mkdir()
     (tmp_path / "corpus/MANIFEST.json").write_text("{not json")
     assert provenance(tmp_path)["corpus_version"] == "unknown"

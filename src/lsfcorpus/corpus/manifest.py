@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from lsfcorpus import __version__
+from lsfcorpus.corpus.numerics import numeric_platform
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.atomic import atomic_write_text
 
@@ -123,6 +124,7 @@ def build_manifest(
     quality: dict | None = None,
 ) -> dict:
     """A corpus folder's manifest: inputs, outputs, resolved config, package version, commit,
+    the corpus job's numeric platform (:func:`lsfcorpus.corpus.numerics.numeric_platform`),
     and the quality gates' verdict per take (``quality``, from :func:`quality_summary`).
 
     ``root`` is the study folder: inputs and other outputs are recorded relative to it, and
@@ -137,6 +139,7 @@ def build_manifest(
         .as_posix(),
         "lsfcorpus_version": __version__,
         "git_commit": git_commit(),
+        "platform": numeric_platform(),
         "config": config,
         "inputs": ins,
         "outputs": outputs,
@@ -330,9 +333,12 @@ def _read_frames(corpus: Path) -> pd.DataFrame:
 
 def diff(a: str | Path, b: str | Path) -> dict[str, Any]:
     """What changed from corpus ``a`` to ``b``: versions, content files, takes added or
-    removed, frames whose labels or coefficients changed; ``equal`` when the content is the
-    same (files that differ only in their provenance keys are listed in ``provenance_only``)."""
+    removed, frames whose labels or coefficients changed and the largest coefficient change
+    (overall and per take: ~1e-4 between builds on two CPU kinds, README "Reproducibility");
+    ``equal`` when the content is the same (files that differ only in their provenance keys
+    are listed in ``provenance_only``)."""
     import numpy as np
+    import pandas as pd
 
     a, b = corpus_folder(a), corpus_folder(b)
     ca, cb = _content(a), _content(b)
@@ -351,6 +357,17 @@ def diff(a: str | Path, b: str | Path) -> dict[str, Any]:
             mask |= ~((x == y) | (x.isna() & y.isna())).to_numpy(bool)
         per_take = both[mask].groupby(["actor", "take"]).size()
         changed[name] = {f"{k[0]}/{k[1]}": int(v) for k, v in per_take.items()}
+    # How far the coefficients moved (a rebuild on another CPU kind: ~1e-4, the solver's
+    # tolerance; a change of method: tenths), per take; a value against NaN is not a size.
+    if coefs and len(both):
+        delta = np.abs(both[[f"{c}_a" for c in coefs]].to_numpy(float)
+                       - both[[f"{c}_b" for c in coefs]].to_numpy(float))
+        size = pd.Series(np.nanmax(np.where(np.isnan(delta), -np.inf, delta), axis=1),
+                         index=both.index)
+        top = size.groupby([both["actor"], both["take"]]).max()
+        coef_max = {f"{k[0]}/{k[1]}": float(v) for k, v in top.items() if v > 0}
+    else:
+        coef_max = {}
     differ = sorted(k for k in ca.keys() & cb.keys() if ca[k] != cb[k])
     # two builds of the same content from different commits differ in their provenance keys
     # (git commit) only: such files are not changes
@@ -377,6 +394,8 @@ def diff(a: str | Path, b: str | Path) -> dict[str, Any]:
         "frames_compared": len(both),
         "frames_changed": {k: int(sum(v.values())) for k, v in changed.items()},
         "frames_changed_per_take": changed,
+        "coefficients_max_change": max(coef_max.values(), default=0.0),
+        "coefficients_max_change_per_take": coef_max,
     }
 
 
@@ -419,10 +438,14 @@ def format_diff(d: dict[str, Any]) -> str:
     lines += [f"  - take {t}" for t in d["takes_removed"]]
     for col, per_take in d["frames_changed_per_take"].items():
         for take, n in per_take.items():
-            lines.append(f"  ~ take {take}: {n} frames changed {col}")
+            size = d.get("coefficients_max_change_per_take", {}).get(take)
+            by = f" (max |change| {size:.2g})" if col == "coefficients" and size else ""
+            lines.append(f"  ~ take {take}: {n} frames changed {col}{by}")
+    top = d.get("coefficients_max_change", 0.0)
     lines.append(
         f"{d['frames_compared']:,} frames compared; changed: "
         + ", ".join(f"{k} {v:,}" for k, v in d["frames_changed"].items())
+        + (f"; largest coefficient change {top:.2g}" if top else "")
     )
     return "\n".join(lines)
 

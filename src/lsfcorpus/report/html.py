@@ -106,7 +106,8 @@ def _table(
 
 
 #: Libraries whose versions the provenance block records (distribution names).
-LIBRARIES = ("numpy", "scipy", "hmmlearn", "pandas", "pyarrow", "snakemake")
+LIBRARIES = ("numpy", "scipy", "numba", "hmmlearn", "scikit-learn", "pandas", "pyarrow",
+             "snakemake")
 
 
 def _build_time() -> str:
@@ -137,7 +138,8 @@ def _seeds(node: Any, prefix: str = "") -> dict[str, Any]:
 def provenance(results: Path) -> dict[str, Any]:
     """What a citation of the corpus needs: its version, the lsfcorpus version and git commit
     that built it (``unknown`` outside git), the config with the schema's defaults filled,
-    its seeds, the report's build time, Python and the key libraries' versions. Never fails:
+    its seeds, the report's build time, Python, the numeric platform of the corpus job
+    (from the manifest) and the key libraries' versions. Never fails:
     a missing piece reads ``unknown``."""
     import copy
     import platform
@@ -170,10 +172,19 @@ def provenance(results: Path) -> dict[str, Any]:
         "git_commit": str(man.get("git_commit") or git_commit() or "unknown"),
         "built": _build_time(),
         "python": platform.python_version(),
+        "platform": _platform_line(man.get("platform")),
         "libraries": libraries,
         "seeds": _seeds(config),
         "config": config,
     }
+
+
+def _platform_line(plat: Any) -> str:
+    """The manifest's numeric platform in one line (``unknown`` for a manifest without one)."""
+    if not isinstance(plat, dict):
+        return "unknown"
+    keys = ("machine", "cpu", "numpy_simd", "numba_cpu", "blas")
+    return "; ".join(f"{k} {plat.get(k, 'unknown')}" for k in keys)
 
 
 def _provenance(prov: dict[str, Any]) -> str:
@@ -187,6 +198,7 @@ def _provenance(prov: dict[str, Any]) -> str:
         ("seeds", ", ".join(f"{k} = {v}" for k, v in prov["seeds"].items()) or "unknown"),
         ("report built (UTC)", prov["built"]),
         ("Python", prov["python"]),
+        ("numeric platform", prov["platform"]),
         *((name, v) for name, v in prov["libraries"].items()),
     ]
     items = "".join(f'<dt>{html.escape(k)}</dt><dd data-field="{html.escape(k)}">'
@@ -196,7 +208,10 @@ def _provenance(prov: dict[str, Any]) -> str:
     return (
         "<p>To cite this corpus, give its version; to rebuild it, the source at the commit and "
         "the config below (every key, the schema's defaults filled in). The report's build "
-        "time is not part of the corpus version (the version hashes the corpus files only).</p>"
+        "time is not part of the corpus version (the version hashes the corpus files only). "
+        "A rebuild gives the same version on the same kind of machine (the numeric platform "
+        "below); another CPU kind rounds differently, and its version differs: "
+        "<code>lsfcorpus diff</code> says by how much.</p>"
         f'<dl class="prov">{items}</dl>'
         "<details><summary>Config (defaults filled)</summary>"
         f'<pre class="config">{html.escape(config)}</pre></details>'
