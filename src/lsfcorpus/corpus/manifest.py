@@ -362,8 +362,7 @@ def diff(a: str | Path, b: str | Path) -> dict[str, Any]:
     if coefs and len(both):
         delta = np.abs(both[[f"{c}_a" for c in coefs]].to_numpy(float)
                        - both[[f"{c}_b" for c in coefs]].to_numpy(float))
-        size = pd.Series(np.nanmax(np.where(np.isnan(delta), -np.inf, delta), axis=1),
-                         index=both.index)
+        size = pd.Series(np.where(np.isnan(delta), 0.0, delta).max(axis=1), index=both.index)
         top = size.groupby([both["actor"], both["take"]]).max()
         coef_max = {f"{k[0]}/{k[1]}": float(v) for k, v in top.items() if v > 0}
     else:

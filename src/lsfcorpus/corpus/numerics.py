@@ -33,10 +33,10 @@ def numeric_platform() -> dict[str, str]:
     except ImportError:
         pass
     try:
+        import llvmlite.binding as llvm
         import numba
 
-        out["numba_cpu"] = numba.config.CPU_NAME or __import__(
-            "llvmlite.binding", fromlist=["get_host_cpu_name"]).get_host_cpu_name()
+        out["numba_cpu"] = numba.config.CPU_NAME or llvm.get_host_cpu_name()
     except ImportError:
         pass
     try:
