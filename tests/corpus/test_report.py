@@ -202,3 +202,9 @@ def test_solve_metrics_of_every_mode_are_shown(study, built):
     modes = pd.read_csv(study / "results/quality/synthesis_quality.csv")["mode"].unique()
     for mode in modes:
         assert re.search(rf"<tr><td>{mode}( \(default\))?</td>", section), mode
+    # Each actor's strengths, as its strengths file says, with the rule that chose them.
+    for f in sorted((study / "results/strengths").glob("*.json")):
+        doc = json.loads(f.read_text())
+        assert doc["rule"] == "min" and doc["cv_error_min_mm"] == doc["cv_error_mm"]
+        assert re.search(rf"<tr><td>{f.stem}</td><td>{doc['mode']}</td><td>{doc['tikhonov']:.4g}"
+                         rf"</td><td>{doc['l1']:.4g}</td>", section), f.stem

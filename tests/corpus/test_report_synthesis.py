@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 
 import numpy as np
@@ -61,3 +62,20 @@ def test_flagged_take_is_red_and_metrics_are_per_mode(tmp_path):
 def test_all_pass(tmp_path):
     html = _synthesis(_results(tmp_path, ["", ""]))
     assert 'class="fail"' not in html and "All 2 takes pass the quality gates." in html
+
+
+def test_strengths_of_each_actor_are_shown(tmp_path):
+    results = _results(tmp_path, [""])
+    (results / "strengths").mkdir()
+    for actor, l1 in (("alice", 0.03), ("bob", 0.001)):
+        (results / "strengths" / f"{actor}.json").write_text(json.dumps({
+            "mode": "temporal", "tikhonov": 0.01, "l1": l1, "temporal_s": 0.02,
+            "chosen_by": "cv", "rule": "one_se", "cv_error_mm": 1.4522, "cv_error_min_mm": 1.4349,
+            "cv_error_temporal_mm": float("nan"), "n_folds": 10, "n_frames": 594,
+            "candidates": [{"tikhonov": 0.01}]}))
+    html = _synthesis(results).replace("<wbr>", "")
+    rows = re.findall(r"<tr><td>(alice|bob)</td><td>temporal</td>(.*?)</tr>", html)
+    assert [a for a, _ in rows] == ["alice", "bob"]
+    cells = re.findall(r"<td>(.*?)</td>", rows[0][1])
+    assert cells == ["0.01", "0.03", "0.02", "cv", "one_se", "1.452", "1.435", "–", "10", "594"]
+    assert "<th>cv_error_min_mm</th>" in html and "one standard error" in html

@@ -3,6 +3,7 @@ gives what the per-stage commands give, plus the .glb, the ARKit CSV and a conta
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -82,6 +83,20 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
     assert ref_meta["params"] == meta["params"]
     # The chain is those stages: the same coefficients.
     assert np.allclose(ref[names].to_numpy(float), X, atol=1e-5)
+
+    # The strengths stage under the one-standard-error rule: recorded in its file and in the
+    # solve table that reads it; sparser than (or as sparse as) the lowest-error choice.
+    sj = tmp_path / "strengths.json"
+    assert main(["strengths", str(rt), *rig, *mmap, "--mode", "sparse", "--cv-rule", "one_se",
+                 "--folds", "3", "--frames", "120", "--out", str(sj)]) == 0
+    doc = json.loads(sj.read_text())
+    assert doc["rule"] == "one_se" and doc["cv_error_min_mm"] <= doc["cv_error_mm"]
+    assert doc["l1"] >= meta["strengths"]["l1"] and meta["strengths"]["rule"] == "min"
+    sparse = tmp_path / "sparse.parquet"
+    assert main(["solve", str(rt), "--gram", str(gram), *rig, *mmap, "--mode", "sparse",
+                 "--strengths", str(sj), "--out", str(sparse)]) == 0
+    s_meta = read_table(sparse)[1]
+    assert s_meta["strengths"]["rule"] == "one_se" and s_meta["params"]["l1"] == doc["l1"]
 
     import pygltflib
 

@@ -1,17 +1,23 @@
-"""The strengths search solves its folds in one call: the same errors as one solve per fold."""
+"""The strengths search: its folds solved in one call give the same errors as one solve per
+fold, and its rules (lowest error, one standard error) pick what they say."""
 
 from __future__ import annotations
 
 from dataclasses import replace
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from lsfcorpus.synthesis.solve import SolveParams, solve_frames, temporal_chains
 from lsfcorpus.synthesis.strengths import (
+    CV_RULES,
     _gap_frames,
+    _pick,
     _stacked,
+    choose_strengths,
     held_out_error_mm,
+    held_out_fold_sums,
     held_out_frames_error_mm,
     marker_folds,
 )
@@ -91,3 +97,77 @@ def test_stacked_blocks_are_cut_into_one_chain_each(take):
     for (a, e), r in zip(zip(starts, ends, strict=True), rows, strict=True):
         assert r.start <= a < e <= r.stop
     assert _gap_frames(replace(p, mode="sparse"), 200.0) == 0
+
+
+def test_fold_sums_are_the_pooled_error_split_by_fold(take):
+    rest, basis, T = take
+    folds = marker_folds(basis.shape[1], 4, seed=3)
+    p = SolveParams(mode="sparse", tikhonov=0.01, l1=0.001)
+    sq, n = held_out_fold_sums(T, rest, basis, p, folds)
+    assert sq.shape == n.shape == (4,) and (n > 0).all()
+    err, total = held_out_error_mm(T, rest, basis, p, folds)
+    assert total == n.sum() and err == pytest.approx(np.sqrt(sq.sum() / n.sum()), rel=1e-12)
+    # Each fold alone gives its own share.
+    for k, fold in enumerate(folds):
+        e1, n1 = held_out_error_mm(T, rest, basis, p, [fold])
+        assert n1 == n[k] and e1 == pytest.approx(np.sqrt(sq[k] / n[k]), rel=1e-10)
+
+
+def _candidates(errors: dict[tuple[float, float], list[float]]):
+    table = pd.DataFrame([{"tikhonov": t, "l1": l1, "cv_error_mm": float(np.mean(e))}
+                          for (t, l1), e in errors.items()])
+    return table, np.array(list(errors.values()), dtype=float)
+
+
+def test_one_se_takes_the_sparsest_candidate_the_folds_cannot_tell_from_the_best():
+    base = np.array([1.0, 1.4, 0.8, 1.2, 1.1])
+    table, fold_err = _candidates({
+        (0.01, 0.0): list(base),                                       # the lowest
+        (0.01, 0.01): list(base + np.array([0.01, -0.008, 0.012, -0.004, 0.0])),  # within
+        (0.03, 0.01): list(base + 0.004 + np.array([0.01, -0.01, 0.01, -0.01, 0.0])),
+        (0.01, 0.1): list(base + 0.05 + np.array([0.001, -0.001, 0.0, 0.001, -0.001])),
+    })
+    at, out = _pick(table, fold_err, "min")
+    assert at == 0 and out.loc[0, "cv_excess_mm"] == 0.0 and out.loc[0, "cv_se_mm"] == 0.0
+    at, out = _pick(table, fold_err, "one_se")
+    # l1 0.1 is 0.05 mm worse on every fold: out. Of the two l1 0.01 candidates, both within
+    # one SE, the larger tikhonov.
+    assert (out.loc[at, "tikhonov"], out.loc[at, "l1"]) == (0.03, 0.01)
+    assert out.loc[3, "cv_excess_mm"] == pytest.approx(0.05)
+    assert out.loc[3, "cv_excess_mm"] > out.loc[3, "cv_se_mm"]
+    assert out.loc[2, "cv_excess_mm"] <= out.loc[2, "cv_se_mm"]
+
+
+def test_one_se_ignores_a_fold_without_samples_and_a_candidate_without_error():
+    table, fold_err = _candidates({(0.01, 0.0): [1.0, 1.2, 0.9], (0.01, 0.01): [1.0, 1.2, 0.9],
+                                   (0.01, 0.1): [np.nan, np.nan, np.nan]})
+    table.loc[2, "cv_error_mm"] = np.nan
+    fold_err[1, 1] = np.nan
+    at, out = _pick(table, fold_err, "one_se")
+    assert at == 1 and np.isnan(out.loc[2, "cv_excess_mm"])
+
+
+def test_choose_strengths_records_its_rule_and_the_lowest_error(take):
+    rest, basis, T = take
+    kw = dict(n_folds=4, max_frames=120, seed=1)
+    lo = choose_strengths([T], [100.0], rest, basis, SolveParams(mode="sparse"), rule="min", **kw)
+    se = choose_strengths([T], [100.0], rest, basis, SolveParams(mode="sparse"), rule="one_se",
+                          **kw)
+    assert (lo.rule, se.rule) == ("min", "one_se")
+    assert choose_strengths([T], [100.0], rest, basis, SolveParams(mode="sparse"),
+                            **kw).rule == "min"  # the default
+    assert lo.cv_error_mm == lo.cv_error_min_mm == se.cv_error_min_mm <= se.cv_error_mm
+    assert se.l1 >= lo.l1
+    row = se.table[(se.table["tikhonov"] == se.tikhonov) & (se.table["l1"] == se.l1)].iloc[0]
+    assert row["cv_excess_mm"] <= row["cv_se_mm"]
+    assert se.to_dict()["rule"] == "one_se" and "cv_se_mm" in se.to_dict()["candidates"][0]
+    with pytest.raises(ValueError, match="unknown strengths rule"):
+        choose_strengths([T], [100.0], rest, basis, SolveParams(mode="sparse"), rule="lowest",
+                         **kw)
+
+
+def test_the_rules_are_the_schemas():
+    from lsfcorpus.config import key_schema
+
+    assert tuple(key_schema("solve.cv_rule")["enum"]) == CV_RULES
+    assert key_schema("solve.cv_rule")["default"] == CV_RULES[0]

@@ -177,6 +177,7 @@ rule report:
         quality="results/quality/synthesis_quality.csv",
         modes="results/quality/modes.png",
         gates=[f"results/gates/{a}.csv" for a in ACTORS],
+        strengths=[f"results/strengths/{a}.json" for a in ACTORS],
         manifest="results/corpus/MANIFEST.json",
     output:
         report("reports/evaluation.html", caption="../report/evaluation.rst", category="Report"),

@@ -169,6 +169,7 @@ rule strengths:
         mode=config["solve"]["mode"],
         args=SOLVE_ARGS,
         folds=config["solve"]["cv_folds"],
+        rule=config["solve"]["cv_rule"],
         frames=config["solve"]["cv_frames"],
         tframes=config["solve"]["cv_temporal_frames"],
         seed=config["seed"],
@@ -183,7 +184,7 @@ rule strengths:
     shell:
         "{LSF} --threads {threads} strengths {input.takes} --rig {params.rig} --rig-neutral {params.neutral}"
         " --rig-units {params.units} --marker-map {input.marker_map} --mode {params.mode}"
-        " {params.args} --folds {params.folds} --frames {params.frames}"
+        " {params.args} --folds {params.folds} --cv-rule {params.rule} --frames {params.frames}"
         " --temporal-frames {params.tframes} --seed {params.seed} --out {output} 2> {log}"
 
 

@@ -169,6 +169,7 @@ def _add_strengths(sub: argparse._SubParsersAction) -> None:
                    help="solve mode; temporal_s is cross-validated only for 'temporal'")
     _solve_args(p)
     add_config_arg(p, "--folds", "solve.cv_folds", type=int, help="marker (and frame) folds")
+    _cv_rule_arg(p)
     add_config_arg(p, "--frames", "solve.cv_frames", type=int,
                    help="frames of the per-frame search (a regular subsample of the takes)")
     add_config_arg(p, "--temporal-frames", "solve.cv_temporal_frames", type=int,
@@ -176,6 +177,15 @@ def _add_strengths(sub: argparse._SubParsersAction) -> None:
     add_config_arg(p, "--seed", "seed", type=int, help="seed of the marker folds")
     p.add_argument("--out", required=True, help="strengths JSON to write")
     p.set_defaults(func=cmd_strengths)
+
+
+def _cv_rule_arg(p: argparse.ArgumentParser) -> None:
+    # The schema's enum (equal to strengths.CV_RULES, tests/test_defaults.py): no numerical
+    # import while the parser is built.
+    add_config_arg(p, "--cv-rule", "solve.cv_rule", choices=key_schema("solve.cv_rule")["enum"],
+                   help="how the strengths search picks tikhonov and l1: one_se, the sparsest "
+                        "within one standard error of the lowest held-out error; min, the "
+                        "lowest (default: %(default)s)")
 
 
 def _add_quality(sub: argparse._SubParsersAction) -> None:
@@ -258,12 +268,12 @@ def _add_synthesise(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
                    help=f"solve mode (default: the schema's solve.mode, {_SOLVE_MODE!r})")
     _solve_args(p)
-    # A quick look: half the workflow's strengths search (solve.cv_folds 10,
-    # cv_temporal_frames 1000); the temporal_s search dominates the run time.
-    # A quick look: half the workflow's strengths search (README, "One take, quickly").
+    # A quick look: half the workflow's strengths search (README, "One take, quickly");
+    # the temporal_s search dominates the run time.
     p.add_argument("--folds", type=int, default=max(2, default("solve.cv_folds") // 2),
                    help="marker folds of the strengths search (default: half the schema's "
                         "solve.cv_folds, %(default)s)")
+    _cv_rule_arg(p)
     add_config_arg(p, "--frames", "solve.cv_frames", type=int,
                    help="frames of the per-frame search (default: %(default)s)")
     p.add_argument("--temporal-frames", type=int, default=default("solve.cv_temporal_frames") // 2,
@@ -901,7 +911,8 @@ def _strengths_record(params, strengths: dict | None, args: argparse.Namespace) 
     src = strengths or {}
     rec["chosen_by"] = "command line" if any(getattr(args, k) is not None for k in _STRENGTHS) \
         else src.get("chosen_by", "defaults")
-    for k in ("cv_error_mm", "cv_error_temporal_mm", "n_folds", "n_frames"):
+    for k in ("cv_error_mm", "cv_error_temporal_mm", "cv_error_min_mm", "rule", "n_folds",
+              "n_frames"):
         rec[k] = src.get(k, float("nan") if k.startswith("cv") else None)
     if args.strengths:
         rec["file"] = str(args.strengths)
@@ -928,7 +939,7 @@ def cmd_strengths(args: argparse.Namespace) -> None:
             choice = choose_strengths(
                 takes, rates, rest, basis, params, tikhonov=args.tikhonov, l1=args.l1,
                 temporal_s=args.temporal_s, n_folds=args.folds, max_frames=args.frames,
-                temporal_frames=args.temporal_frames, seed=args.seed,
+                temporal_frames=args.temporal_frames, seed=args.seed, rule=args.cv_rule,
                 progress=lambda line: progress("strengths", line))
         except ValueError as exc:
             raise InputError(None, "face markers", str(exc),
@@ -1257,7 +1268,7 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
             rigid_spread_mm=args.rigid_spread_mm, params=_solve_params(args, args.mode),
             tikhonov=args.tikhonov, l1=args.l1, temporal_s=args.temporal_s,
             n_folds=args.folds, cv_frames=args.frames, cv_temporal_frames=args.temporal_frames,
-            seed=args.seed, thresholds=thresholds,
+            seed=args.seed, cv_rule=args.cv_rule, thresholds=thresholds,
             gram=lambda v: thinshell_gram_cached(rig.neutral, rig.faces, rig.deltas, v,
                                                  args.k_s, args.k_b, cache_dir=cache_dir(args)),
             progress=lambda line: progress("synthesise", line),

@@ -372,6 +372,7 @@ def _synthesis(results: Path) -> str:
         "over consecutive frames; fraction of coefficients outside [l_inf, l_sup]; "
         "thin-shell energy XᵀGX.</p>",
         _table(mean),
+        _strengths(results),
     ]
     fig = results / "quality" / "modes.png"
     if fig.is_file():
@@ -385,6 +386,33 @@ def _synthesis(results: Path) -> str:
     out.append("<details><summary>Per take</summary>"
                + _split_table(df, ["actor", "take", "mode"]) + "</details>")
     return "\n".join(out)
+
+
+#: Columns of the strengths table (results/strengths/<actor>.json), in order.
+STRENGTH_FIELDS = ("mode", "tikhonov", "l1", "temporal_s", "chosen_by", "rule", "cv_error_mm",
+                   "cv_error_min_mm", "cv_error_temporal_mm", "n_folds", "n_frames")
+
+
+def _strengths(results: Path) -> str:
+    """Each actor's solve strengths and their cross-validated errors."""
+    files = sorted(p for p in (results / "strengths").glob("*.json") if not p.name.startswith("."))
+    if not files:
+        return ""
+    rows = []
+    for f in files:
+        doc = json.loads(f.read_text())
+        rows.append({"actor": f.stem, **{k: doc.get(k) for k in STRENGTH_FIELDS}})
+    df = pd.DataFrame(rows).astype({k: float for k in ("tikhonov", "l1", "temporal_s",
+                                                        "cv_error_mm", "cv_error_min_mm",
+                                                        "cv_error_temporal_mm")})
+    return (
+        "<p>Solve strengths per actor, chosen from the markers alone "
+        "(results/strengths/): leave-markers-out cross-validation of tikhonov and l1 and "
+        "held-out-frame cross-validation of temporal_s (s). <b>one_se</b>: the sparsest "
+        "candidate whose held-out marker error (cv_error_mm) is within one standard error, "
+        "paired over the marker folds, of the lowest (cv_error_min_mm); <b>min</b>: the lowest."
+        "</p>" + _table(df, floatfmt="{:.4g}")
+    )
 
 
 def _gates(results: Path) -> str:

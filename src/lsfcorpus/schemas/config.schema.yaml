@@ -106,6 +106,7 @@ properties:
         default: auto
         description: "Roughness time constant tau of the temporal mode, s (penalty (tau*rate)^4 on second differences: a cut-off near 1/(2 pi tau) Hz). auto: chosen per actor by held-out-frame cross-validation."
       cv_folds: {type: integer, minimum: 2, default: 10, description: "Marker (and frame) folds of the strengths cross-validation (10: close to leaving one marker out; 5 biases the choice toward stronger priors, measured on Facial-Sing: median residual 1.72 mm against 1.57 mm)."}
+      cv_rule: {type: string, enum: [min, one_se], default: min, description: "How the strengths cross-validation picks tikhonov and l1 among its candidates. min: the lowest held-out marker error; one_se: the sparsest (largest l1, then largest tikhonov) whose error is within one standard error, paired over the marker folds, of the lowest. Measured on the demo (one_se against min): rest-frame coefficient sum 0.72 against 1.17 (truth 0.95), shapes > 0.05 per frame 9.0 against 12.2, coefficient RMSE 0.0589 against 0.0569. temporal_s is always the lowest held-out frame error."}
       cv_frames: {type: integer, minimum: 50, default: 600, description: "Frames of the per-frame strengths search: a regular subsample of the actor's takes."}
       cv_temporal_frames: {type: integer, minimum: 50, default: 1000, description: "Consecutive frames (of the actor's longest take) of the temporal_s search."}
       l_inf: {type: number, default: 0.0, description: Lower coefficient bound of eq. 4.}

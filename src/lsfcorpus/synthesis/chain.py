@@ -109,6 +109,8 @@ class TakeSynthesis:
             chosen_by=c.chosen_by if c else "defaults",
             cv_error_mm=c.cv_error_mm if c else float("nan"),
             cv_error_temporal_mm=c.cv_error_temporal_mm if c else float("nan"),
+            cv_error_min_mm=c.cv_error_min_mm if c else float("nan"),
+            rule=c.rule if c else None,
             n_folds=c.n_folds if c else None,
             n_frames=c.n_frames if c else None,
         )
@@ -134,6 +136,7 @@ def synthesise_take(
     cv_frames: int = 600,
     cv_temporal_frames: int = 1000,
     seed: int = 0,
+    cv_rule: str = "min",
     gram: Callable[[np.ndarray], np.ndarray] | None = None,
     thresholds: GateThresholds | None = None,
     progress: Callable[[str], None] | None = None,
@@ -157,7 +160,7 @@ def synthesise_take(
         Solve mode and parameters (default ``SolveParams()``: the default mode).
     tikhonov, l1, temporal_s : float, optional
         Fixed strengths; None: cross-validated on the take (``sparse``/``temporal`` modes).
-    n_folds, cv_frames, cv_temporal_frames, seed
+    n_folds, cv_frames, cv_temporal_frames, seed, cv_rule
         The cross-validation (:func:`lsfcorpus.synthesis.strengths.choose_strengths`).
     gram : callable, optional
         ``gram(marker_vertices) -> G`` (b, b), the thin-shell matrix; called only by modes
@@ -216,7 +219,7 @@ def synthesise_take(
             choice = choose_strengths(
                 [targets], [take.rate], rest, basis, params, tikhonov=tikhonov, l1=l1,
                 temporal_s=temporal_s, n_folds=n_folds, max_frames=cv_frames,
-                temporal_frames=cv_temporal_frames, seed=seed,
+                temporal_frames=cv_temporal_frames, seed=seed, rule=cv_rule,
                 progress=lambda line: say(f"strengths: {line}"))
         except ValueError as exc:
             raise InputError(None, "face markers", str(exc),

@@ -6,10 +6,19 @@ strengths, ``tikhonov``, ``l1`` and ``temporal_s``, whose best values depend on 
 measured, the best Tikhonov strength on the ICT rig is about 10× smaller than on the demo
 rig. No fixed default carries across rigs, and real captures have no ground truth. So,
 per actor: hold out a fold of the face markers, solve with the others, and measure how far
-the solved face is from the held-out markers; the strengths with the lowest held-out error
-over all folds are chosen. Frames are a regular subsample of the actor's takes (the
-per-frame strengths), or one contiguous stretch (the roughness time constant, which
-couples frames).
+the solved face is from the held-out markers. Frames are a regular subsample of the actor's
+takes (the per-frame strengths), or one contiguous stretch (the roughness time constant,
+which couples frames).
+
+Which candidate is chosen (``rule``): ``min`` (the default) takes the lowest held-out
+error; ``one_se`` takes the sparsest candidate (largest ``l1``, then largest ``tikhonov``)
+whose held-out error exceeds the lowest by at most one standard error of the paired
+per-fold differences: the one-standard-error rule of Hastie, Tibshirani and Friedman (*The
+Elements of Statistical Learning*, §7.10), with the error of the *difference*, since every
+candidate is scored on the same folds. The held-out error is flat near its minimum (on the
+demo, actor01: 1.4912 mm at ``l1`` 0.001, 1.4965 mm at 0.01), so ``one_se`` buys sparsity
+the markers cannot see; measured against the demo's ground truth it costs a little
+accuracy (the README, "The solve: modes and strengths"), hence not the default.
 """
 
 from __future__ import annotations
@@ -23,19 +32,23 @@ import pandas as pd
 from lsfcorpus.synthesis.solve import SolveParams, solve_frames
 
 __all__ = [
+    "CV_RULES",
     "L1_GRID",
     "TEMPORAL_GRID",
     "TIKHONOV_GRID",
     "StrengthChoice",
     "choose_strengths",
     "held_out_error_mm",
+    "held_out_fold_sums",
     "held_out_frames_error_mm",
     "marker_folds",
 ]
 
 #: Candidate strengths (units of the data term, :mod:`lsfcorpus.synthesis.solve`).
 TIKHONOV_GRID = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0)
-L1_GRID = (0.0, 1e-4, 1e-3, 1e-2)
+L1_GRID = (0.0, 1e-4, 1e-3, 1e-2, 3e-2, 0.1)
+#: How the per-frame strengths are picked from the candidates' held-out errors (module doc).
+CV_RULES = ("min", "one_se")
 #: Candidate roughness time constants τ (s) of the ``temporal`` mode.
 TEMPORAL_GRID = (0.005, 0.01, 0.02, 0.04, 0.08)
 
@@ -51,12 +64,17 @@ class StrengthChoice:
     cv_error_mm : float
         Held-out marker error (RMS over held-out samples, mm) at the chosen per-frame
         strengths; ``cv_error_temporal_mm``: held-out *frame* error at the chosen τ (NaN
-        when not measured).
+        when not measured); ``cv_error_min_mm``: the lowest per-frame error of all
+        candidates (equal to ``cv_error_mm`` under the ``min`` rule).
     chosen_by : str
         ``cv`` (cross-validated), ``config`` (fixed by the user; the error is still
         measured) or ``cv+config`` (some of each).
+    rule : str
+        How the per-frame candidate was picked (:data:`CV_RULES`).
     table : DataFrame
-        Every candidate tried: ``stage, tikhonov, l1, temporal_s, cv_error_mm, n_frames``.
+        Every candidate tried: ``stage, tikhonov, l1, temporal_s, cv_error_mm, n_samples``
+        and, per-frame rows, ``cv_excess_mm`` and ``cv_se_mm`` (mean and standard error of
+        the per-fold differences to the lowest-error candidate).
     """
 
     tikhonov: float
@@ -68,6 +86,8 @@ class StrengthChoice:
     n_folds: int
     n_frames: int
     table: pd.DataFrame = field(repr=False, compare=False)
+    rule: str = "min"
+    cv_error_min_mm: float = float("nan")
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the table as a list of rows)."""
@@ -78,6 +98,8 @@ class StrengthChoice:
             "cv_error_mm": self.cv_error_mm,
             "cv_error_temporal_mm": self.cv_error_temporal_mm,
             "chosen_by": self.chosen_by,
+            "rule": self.rule,
+            "cv_error_min_mm": self.cv_error_min_mm,
             "n_folds": self.n_folds,
             "n_frames": self.n_frames,
             "candidates": self.table.to_dict(orient="records"),
@@ -116,20 +138,20 @@ def _gap_frames(params: SolveParams, rate: float | None) -> int:
     return int(np.ceil(params.temporal_gap_s * rate)) + 2
 
 
-def held_out_error_mm(
+def held_out_fold_sums(
     targets: np.ndarray,
     rest: np.ndarray,
     basis: np.ndarray,
     params: SolveParams,
     folds: Sequence[np.ndarray],
     rate: float | None = None,
-) -> tuple[float, int]:
-    """RMS distance (mm) between held-out markers and the face solved without them.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per fold: the sum of squared distances (mm²) between its held-out markers and the
+    face solved without them, and the number of held-out samples.
 
     Each fold's markers are set missing, the take is solved, and the solved face
     ``rest + X·basis`` is compared with the held-out markers at the frames the solve
-    kept valid. Returns (error, number of held-out samples). The folds are solved in one
-    call (:func:`_stacked`).
+    kept valid. The folds are solved in one call (:func:`_stacked`).
     """
     T = np.asarray(targets, dtype=np.float64)
     b, m, _ = basis.shape
@@ -141,17 +163,31 @@ def held_out_error_mm(
         masked.append(blk)
     stack, rows = _stacked(masked, _gap_frames(params, rate))
     res = solve_frames(stack, rest, basis, None, params, rate=rate)
-    sq, n = 0.0, 0
-    for fold, r in zip(folds, rows, strict=True):
+    sq, n = np.zeros(len(folds)), np.zeros(len(folds), dtype=np.int64)
+    for k, (fold, r) in enumerate(zip(folds, rows, strict=True)):
         ok = res.valid[r]
         if not ok.any():
             continue
         pred = rest[None] + (res.X[r][ok] @ flat).reshape(-1, m, 3)
         d2 = np.sum((T[ok][:, fold] - pred[:, fold]) ** 2, axis=-1)
         seen = np.isfinite(d2)
-        sq += float(d2[seen].sum())
-        n += int(seen.sum())
-    return (float(np.sqrt(sq / n)) if n else float("nan")), n
+        sq[k], n[k] = float(d2[seen].sum()), int(seen.sum())
+    return sq, n
+
+
+def held_out_error_mm(
+    targets: np.ndarray,
+    rest: np.ndarray,
+    basis: np.ndarray,
+    params: SolveParams,
+    folds: Sequence[np.ndarray],
+    rate: float | None = None,
+) -> tuple[float, int]:
+    """RMS distance (mm) between held-out markers and the face solved without them, over
+    all folds (:func:`held_out_fold_sums`), and the number of held-out samples."""
+    sq, n = held_out_fold_sums(targets, rest, basis, params, folds, rate)
+    total = int(n.sum())
+    return (float(np.sqrt(sq.sum() / total)) if total else float("nan")), total
 
 
 def held_out_frames_error_mm(
@@ -207,6 +243,61 @@ def _stretch(takes: Sequence[np.ndarray], n_frames: int) -> tuple[int, np.ndarra
     return k, t[a : a + n_frames]
 
 
+def _pick(table: pd.DataFrame, fold_err: np.ndarray, rule: str) -> tuple[int, pd.DataFrame]:
+    """(row of the chosen candidate, the table with ``cv_excess_mm`` and ``cv_se_mm``).
+
+    ``fold_err`` is (candidates, folds) of per-fold RMS errors, NaN where a fold had no
+    held-out sample. ``min``: the lowest pooled error. ``one_se``: among the candidates whose
+    mean per-fold excess over the lowest is at most its standard error, the largest ``l1``,
+    then the largest ``tikhonov`` (module doc)."""
+    err = table["cv_error_mm"].to_numpy(float)
+    best = int(np.nanargmin(err))
+    d = fold_err - fold_err[best]
+    excess, se = np.full(len(err), np.nan), np.full(len(err), np.nan)
+    for i, row in enumerate(d):  # a few dozen candidates
+        row = row[np.isfinite(row)]
+        if row.size:
+            excess[i] = row.mean()
+            se[i] = row.std(ddof=1) / np.sqrt(row.size) if row.size > 1 else 0.0
+    out = table.assign(cv_excess_mm=excess, cv_se_mm=se)
+    if rule == "min":
+        return best, out
+    ok = np.isfinite(err) & (excess <= se + 1e-12)
+    ok[best] = True
+    cand = np.flatnonzero(ok)
+    order = np.lexsort((table["tikhonov"].to_numpy(float)[cand], table["l1"].to_numpy(float)[cand]))
+    return int(cand[order[-1]]), out
+
+
+def _per_frame_search(
+    frames: np.ndarray,
+    rest: np.ndarray,
+    basis: np.ndarray,
+    base: SolveParams,
+    folds: Sequence[np.ndarray],
+    grid_t: Sequence[float],
+    grid_l: Sequence[float],
+) -> tuple[pd.DataFrame, np.ndarray]:
+    """Every (tikhonov, l1) candidate's held-out marker error: the table (pooled RMS) and
+    the per-fold RMS errors (candidates, folds), NaN for a fold without samples."""
+    rows, fold_err = [], []
+    for t in grid_t:
+        for lam in grid_l:
+            sq, n = held_out_fold_sums(frames, rest, basis, replace(base, tikhonov=t, l1=lam),
+                                       folds)
+            total = int(n.sum())
+            with np.errstate(invalid="ignore", divide="ignore"):
+                fold_err.append(np.where(n > 0, np.sqrt(sq / np.maximum(n, 1)), np.nan))
+            rows.append({"stage": "per-frame", "tikhonov": t, "l1": lam, "temporal_s": 0.0,
+                         "cv_error_mm": float(np.sqrt(sq.sum() / total)) if total
+                         else float("nan"), "n_samples": total})
+    table = pd.DataFrame(rows)
+    if not np.isfinite(table["cv_error_mm"]).any():
+        raise ValueError("no frame stays solvable with a fold of markers held out "
+                         "(too few face markers visible)")
+    return table, np.array(fold_err)
+
+
 def choose_strengths(
     takes: Sequence[np.ndarray],
     rates: Sequence[float],
@@ -221,6 +312,7 @@ def choose_strengths(
     max_frames: int = 600,
     temporal_frames: int = 1000,
     seed: int = 0,
+    rule: str = "min",
     progress=None,
 ) -> StrengthChoice:
     """Choose ``tikhonov``, ``l1`` (and ``temporal_s`` for the ``temporal`` mode) for one
@@ -241,34 +333,33 @@ def choose_strengths(
         Fixed values (from the config); None means "choose".
     n_folds, max_frames, temporal_frames, seed : int
         Marker folds, frames of the per-frame search, frames of the τ search, fold seed.
+    rule : str
+        How the per-frame candidate is picked (:data:`CV_RULES`, module doc); τ is always
+        the one with the lowest held-out frame error.
     progress : callable, optional
         Called with one line per stage of the search.
     """
     if not takes:
         raise ValueError("no takes to cross-validate on")
+    if rule not in CV_RULES:
+        raise ValueError(f"unknown strengths rule {rule!r}; one of {', '.join(CV_RULES)}")
     m = basis.shape[1]
     folds = marker_folds(m, min(n_folds, m), seed)
     frames = _subsample(takes, max_frames)
-    rows = []
-    base = replace(params, mode="sparse")
     grid_t = TIKHONOV_GRID if tikhonov is None else (float(tikhonov),)
     grid_l = L1_GRID if l1 is None else (float(l1),)
-    for t in grid_t:
-        for lam in grid_l:
-            err, n = held_out_error_mm(frames, rest, basis, replace(base, tikhonov=t, l1=lam),
-                                       folds)
-            rows.append({"stage": "per-frame", "tikhonov": t, "l1": lam, "temporal_s": 0.0,
-                         "cv_error_mm": err, "n_samples": n})
-    table = pd.DataFrame(rows)
-    finite = table[np.isfinite(table["cv_error_mm"])]
-    if finite.empty:
-        raise ValueError("no frame stays solvable with a fold of markers held out "
-                         "(too few face markers visible)")
-    best = finite.loc[finite["cv_error_mm"].idxmin()]
-    t_best, l_best, e_best = float(best["tikhonov"]), float(best["l1"]), float(best["cv_error_mm"])
+    table, fold_err = _per_frame_search(frames, rest, basis, replace(params, mode="sparse"),
+                                        folds, grid_t, grid_l)
+    at, table = _pick(table, fold_err, rule)
+    e_min = float(table["cv_error_mm"].min())
+    t_best, l_best = float(table.at[at, "tikhonov"]), float(table.at[at, "l1"])
+    e_best = float(table.at[at, "cv_error_mm"])
     if progress:
-        progress(f"tikhonov {t_best:g}, l1 {l_best:g}: held-out marker error {e_best:.3f} mm "
-                 f"({len(rows)} candidates, {n_folds} marker folds, {len(frames)} frames)")
+        how = "" if rule == "min" else (
+            f"; the sparsest within one standard error of the lowest, {e_min:.3f} mm")
+        progress(f"tikhonov {t_best:g}, l1 {l_best:g}: held-out marker error {e_best:.3f} mm"
+                 f"{how} ({len(table)} candidates, {n_folds} marker folds, {len(frames)} "
+                 "frames)")
     tau, e_tau = 0.0, float("nan")
     if params.mode == "temporal":
         # Whole frames held out and predicted by the chain from their neighbours: the
@@ -298,5 +389,6 @@ def choose_strengths(
     return StrengthChoice(
         tikhonov=t_best, l1=l_best, temporal_s=tau if params.mode == "temporal" else 0.0,
         cv_error_mm=e_best, cv_error_temporal_mm=e_tau, chosen_by=chosen_by,
-        n_folds=len(folds), n_frames=len(frames), table=table,
+        n_folds=len(folds), n_frames=len(frames), table=table, rule=rule,
+        cv_error_min_mm=e_min,
     )
