@@ -183,9 +183,9 @@ def _cv_rule_arg(p: argparse.ArgumentParser) -> None:
     # The schema's enum (equal to strengths.CV_RULES, tests/test_defaults.py): no numerical
     # import while the parser is built.
     add_config_arg(p, "--cv-rule", "solve.cv_rule", choices=key_schema("solve.cv_rule")["enum"],
-                   help="how the strengths search picks tikhonov and l1: one_se, the sparsest "
-                        "within one standard error of the lowest held-out error; min, the "
-                        "lowest (default: %(default)s)")
+                   help="how the strengths search picks tikhonov and l1: min, the lowest "
+                        "held-out error; one_se, the sparsest within one standard error of it "
+                        "(default: %(default)s)")
 
 
 def _add_quality(sub: argparse._SubParsersAction) -> None:
