@@ -78,4 +78,18 @@ def test_strengths_of_each_actor_are_shown(tmp_path):
     assert [a for a, _ in rows] == ["alice", "bob"]
     cells = re.findall(r"<td>(.*?)</td>", rows[0][1])
     assert cells == ["0.01", "0.03", "0.02", "cv", "one_se", "1.452", "1.435", "–", "10", "594"]
-    assert "<th>cv_error_min_mm</th>" in html and "one standard error" in html
+    assert "<th>cv_error_min_mm</th>" in html and "the standard error of its per-fold" in html
+
+
+def test_strengths_from_an_older_version_and_without_a_quality_table(tmp_path):
+    results = tmp_path / "results"
+    (results / "strengths").mkdir(parents=True)
+    # Written before the rule and the lowest error were recorded: chosen by the lowest.
+    (results / "strengths" / "alice.json").write_text(json.dumps({
+        "mode": "sparse", "tikhonov": 0.03, "l1": 0.0, "temporal_s": 0.0, "chosen_by": "cv",
+        "cv_error_mm": 1.5, "n_folds": 10, "n_frames": 600}))
+    html = _synthesis(results).replace("<wbr>", "")
+    assert "No synthesis quality table." in html
+    row = re.search(r"<tr><td>alice</td>(.*?)</tr>", html).group(1)
+    assert re.findall(r"<td>(.*?)</td>", row) == [
+        "sparse", "0.03", "0", "0", "cv", "min", "1.5", "–", "–", "10", "600"]

@@ -113,9 +113,12 @@ def test_fold_sums_are_the_pooled_error_split_by_fold(take):
         assert n1 == n[k] and e1 == pytest.approx(np.sqrt(sq[k] / n[k]), rel=1e-10)
 
 
-def _candidates(errors: dict[tuple[float, float], list[float]]):
+def _candidates(errors: dict[tuple[float, float], list[float]], pooled=None):
+    """(table, per-fold errors); the pooled error is the folds' mean unless given."""
     table = pd.DataFrame([{"tikhonov": t, "l1": l1, "cv_error_mm": float(np.mean(e))}
                           for (t, l1), e in errors.items()])
+    if pooled is not None:
+        table["cv_error_mm"] = pooled
     return table, np.array(list(errors.values()), dtype=float)
 
 
@@ -126,16 +129,31 @@ def test_one_se_takes_the_sparsest_candidate_the_folds_cannot_tell_from_the_best
         (0.01, 0.01): list(base + np.array([0.01, -0.008, 0.012, -0.004, 0.0])),  # within
         (0.03, 0.01): list(base + 0.004 + np.array([0.01, -0.01, 0.01, -0.01, 0.0])),
         (0.01, 0.1): list(base + 0.05 + np.array([0.001, -0.001, 0.0, 0.001, -0.001])),
+        (0.1, 0.0): list(base + np.array([0.001, -0.001, 0.0, 0.001, -0.001])),  # within
     })
     at, out = _pick(table, fold_err, "min")
     assert at == 0 and out.loc[0, "cv_excess_mm"] == 0.0 and out.loc[0, "cv_se_mm"] == 0.0
     at, out = _pick(table, fold_err, "one_se")
-    # l1 0.1 is 0.05 mm worse on every fold: out. Of the two l1 0.01 candidates, both within
-    # one SE, the larger tikhonov.
+    # l1 0.1 is 0.05 mm worse on every fold: out. Within one SE: l1 0 at tikhonov 0.1 and
+    # l1 0.01 at tikhonov 0.01 and 0.03; l1 first (sparsest), then the larger tikhonov.
     assert (out.loc[at, "tikhonov"], out.loc[at, "l1"]) == (0.03, 0.01)
     assert out.loc[3, "cv_excess_mm"] == pytest.approx(0.05)
     assert out.loc[3, "cv_excess_mm"] > out.loc[3, "cv_se_mm"]
     assert out.loc[2, "cv_excess_mm"] <= out.loc[2, "cv_se_mm"]
+    assert out.loc[4, "cv_excess_mm"] <= out.loc[4, "cv_se_mm"]
+
+
+def test_one_se_compares_the_pooled_excess_not_the_folds_mean():
+    base = np.array([1.0, 1.4, 0.8, 1.2, 1.1])
+    errors = {(0.01, 0.0): list(base),
+              (0.01, 0.01): list(base + 0.004 + np.array([0.01, -0.01, 0.01, -0.01, 0.0]))}
+    # The folds' mean excess (0.004) is within the SE (0.0045); a pooled excess of 0.006
+    # (the pooled RMS weighs the folds by their samples) is not.
+    table, fold_err = _candidates(errors, pooled=[1.1, 1.106])
+    at, out = _pick(table, fold_err, "one_se")
+    assert at == 0 and out.loc[1, "cv_excess_mm"] == pytest.approx(0.006)
+    table, fold_err = _candidates(errors, pooled=[1.1, 1.104])
+    assert _pick(table, fold_err, "one_se")[0] == 1
 
 
 def test_one_se_ignores_a_fold_without_samples_and_a_candidate_without_error():
@@ -144,7 +162,7 @@ def test_one_se_ignores_a_fold_without_samples_and_a_candidate_without_error():
     table.loc[2, "cv_error_mm"] = np.nan
     fold_err[1, 1] = np.nan
     at, out = _pick(table, fold_err, "one_se")
-    assert at == 1 and np.isnan(out.loc[2, "cv_excess_mm"])
+    assert at == 1 and np.isnan(out.loc[2, "cv_excess_mm"]) and out.loc[1, "cv_se_mm"] == 0.0
 
 
 def test_choose_strengths_records_its_rule_and_the_lowest_error(take):

@@ -344,7 +344,7 @@ def _synthesis(results: Path) -> str:
     q = results / "quality" / "synthesis_quality.csv"
     out = [_gates(results)]
     if not q.is_file():
-        return "\n".join([*out, "<p>No synthesis quality table.</p>"])
+        return "\n".join([*out, "<p>No synthesis quality table.</p>", _strengths(results)])
     df = pd.read_csv(q)
     metrics = [c for c in MODE_METRICS if c in df.columns]
     mean = df.groupby("mode", sort=False)[metrics].mean().reset_index()
@@ -401,17 +401,20 @@ def _strengths(results: Path) -> str:
     rows = []
     for f in files:
         doc = json.loads(f.read_text())
-        rows.append({"actor": f.stem, **{k: doc.get(k) for k in STRENGTH_FIELDS}})
+        # Files written before the rule was named were chosen by the lowest error.
+        rows.append({"actor": f.stem, **{k: doc.get(k) for k in STRENGTH_FIELDS},
+                     "rule": doc.get("rule", "min")})
     df = pd.DataFrame(rows).astype({k: float for k in ("tikhonov", "l1", "temporal_s",
                                                         "cv_error_mm", "cv_error_min_mm",
                                                         "cv_error_temporal_mm")})
     return (
         "<p>Solve strengths per actor, chosen from the markers alone "
         "(results/strengths/): leave-markers-out cross-validation of tikhonov and l1 and "
-        "held-out-frame cross-validation of temporal_s (s). <b>one_se</b>: the sparsest "
-        "candidate whose held-out marker error (cv_error_mm) is within one standard error, "
-        "paired over the marker folds, of the lowest (cv_error_min_mm); <b>min</b>: the lowest."
-        "</p>" + _table(df, floatfmt="{:.4g}")
+        "held-out-frame cross-validation of temporal_s (s). <b>min</b>: the lowest held-out "
+        "marker error; <b>one_se</b>: the sparsest candidate whose held-out marker error "
+        "(cv_error_mm) exceeds the lowest (cv_error_min_mm) by at most the standard error of "
+        "its per-fold differences to it (each candidate's excess and standard error: "
+        "candidates in the file).</p>" + _table(df, floatfmt="{:.4g}")
     )
 
 

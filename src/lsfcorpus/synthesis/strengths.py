@@ -12,13 +12,14 @@ which couples frames).
 
 Which candidate is chosen (``rule``): ``min`` (the default) takes the lowest held-out
 error; ``one_se`` takes the sparsest candidate (largest ``l1``, then largest ``tikhonov``)
-whose held-out error exceeds the lowest by at most one standard error of the paired
-per-fold differences: the one-standard-error rule of Hastie, Tibshirani and Friedman (*The
-Elements of Statistical Learning*, §7.10), with the error of the *difference*, since every
-candidate is scored on the same folds. The held-out error is flat near its minimum (on the
-demo, actor01: 1.4912 mm at ``l1`` 0.001, 1.4965 mm at 0.01), so ``one_se`` buys sparsity
-the markers cannot see; measured against the demo's ground truth it costs a little
-accuracy (the README, "The solve: modes and strengths"), hence not the default.
+whose pooled held-out error exceeds the lowest by at most one standard error of its paired
+per-fold differences to the lowest-error candidate: the one-standard-error rule of Hastie,
+Tibshirani and Friedman (*The Elements of Statistical Learning*, §7.10), with the error of
+the *difference*, since every candidate is scored on the same folds. The held-out error is
+flat near its minimum (on the demo, actor01: 1.4912 mm at ``l1`` 0.001, 1.4965 mm at
+0.01), so ``one_se`` buys sparsity the markers cannot see; measured against the demo's
+ground truth it costs a little accuracy (the README, "The solve: modes and strengths"),
+hence not the default.
 """
 
 from __future__ import annotations
@@ -70,11 +71,12 @@ class StrengthChoice:
         ``cv`` (cross-validated), ``config`` (fixed by the user; the error is still
         measured) or ``cv+config`` (some of each).
     rule : str
-        How the per-frame candidate was picked (:data:`CV_RULES`).
+        How the per-frame candidate was picked (:data:`CV_RULES`); moot when ``chosen_by``
+        is ``config`` (one candidate).
     table : DataFrame
         Every candidate tried: ``stage, tikhonov, l1, temporal_s, cv_error_mm, n_samples``
-        and, per-frame rows, ``cv_excess_mm`` and ``cv_se_mm`` (mean and standard error of
-        the per-fold differences to the lowest-error candidate).
+        and, per-frame rows, ``cv_excess_mm`` (its error minus the lowest) and ``cv_se_mm``
+        (the standard error of its per-fold differences to the lowest-error candidate).
     """
 
     tikhonov: float
@@ -247,22 +249,24 @@ def _pick(table: pd.DataFrame, fold_err: np.ndarray, rule: str) -> tuple[int, pd
     """(row of the chosen candidate, the table with ``cv_excess_mm`` and ``cv_se_mm``).
 
     ``fold_err`` is (candidates, folds) of per-fold RMS errors, NaN where a fold had no
-    held-out sample. ``min``: the lowest pooled error. ``one_se``: among the candidates whose
-    mean per-fold excess over the lowest is at most its standard error, the largest ``l1``,
-    then the largest ``tikhonov`` (module doc)."""
+    held-out sample. ``cv_excess_mm`` is a candidate's pooled error minus the lowest;
+    ``cv_se_mm`` the standard error of its per-fold differences to the lowest-error
+    candidate (paired: the same folds). ``min``: the lowest pooled error. ``one_se``: among
+    the candidates with ``cv_excess_mm <= cv_se_mm``, the largest ``l1``, then the largest
+    ``tikhonov`` (module doc)."""
     err = table["cv_error_mm"].to_numpy(float)
     best = int(np.nanargmin(err))
     d = fold_err - fold_err[best]
-    excess, se = np.full(len(err), np.nan), np.full(len(err), np.nan)
+    se = np.full(len(err), np.nan)
     for i, row in enumerate(d):  # a few dozen candidates
         row = row[np.isfinite(row)]
         if row.size:
-            excess[i] = row.mean()
             se[i] = row.std(ddof=1) / np.sqrt(row.size) if row.size > 1 else 0.0
+    excess = err - err[best]
     out = table.assign(cv_excess_mm=excess, cv_se_mm=se)
     if rule == "min":
         return best, out
-    ok = np.isfinite(err) & (excess <= se + 1e-12)
+    ok = np.isfinite(excess) & (excess <= se + 1e-12)
     ok[best] = True
     cand = np.flatnonzero(ok)
     order = np.lexsort((table["tikhonov"].to_numpy(float)[cand], table["l1"].to_numpy(float)[cand]))
