@@ -199,7 +199,12 @@ def test_solve_metrics_of_every_mode_are_shown(study, built):
     for col in ("rest_coef_sum", "cardinality", "roughness", "cv_error_mm",
                 "marker_residual_mm", "coef_rmse"):
         assert f"<th>{col}</th>" in section, col
-    modes = pd.read_csv(study / "results/quality/synthesis_quality.csv")["mode"].unique()
+    quality = pd.read_csv(study / "results/quality/synthesis_quality.csv")
+    modes = quality["mode"].unique()
+    # The default mode on the other kernel's retarget (eq. 1's cubic), measured on every take.
+    variant = quality[quality["mode"] == "temporal, cubic retarget"]
+    assert len(variant) == (quality["mode"] == "temporal").sum() > 0
+    assert np.isfinite(variant["marker_residual_mm"]).all()
     for mode in modes:
         assert re.search(rf"<tr><td>{mode}( \(default\))?</td>", section), mode
     # Each actor's strengths, as its strengths file says, with the rule that chose them.

@@ -83,6 +83,15 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
     assert ref_meta["params"] == meta["params"]
     # The chain is those stages: the same coefficients.
     assert np.allclose(ref[names].to_numpy(float), X, atol=1e-5)
+    assert read_table(rt)[1]["kernel"] == "thin_plate_spline"  # the default, recorded
+    cubic = tmp_path / "rt_cubic.parquet"
+    assert main(["retarget", str(st), "--neutral", str(neu), *rig, *mmap, "--kernel", "cubic",
+                 "--out", str(cubic)]) == 0
+    c_df, c_meta = read_table(cubic)
+    assert c_meta["kernel"] == "cubic"
+    moved = np.abs(c_df.drop(columns=["frame", "time_s"]).to_numpy()
+                   - read_table(rt)[0].drop(columns=["frame", "time_s"]).to_numpy())
+    assert 1e-3 < np.nanmax(moved) < 2.0  # the same markers, carried over a little differently
 
     # The strengths stage under the one-standard-error rule: recorded in its file and in the
     # solve table that reads it; sparser than (or as sparse as) the lowest-error choice.

@@ -114,3 +114,25 @@ def test_compare_modes_measures_rest_and_marks_the_default(take):
     assert marked["default"].tolist() == [True, False]
     assert marked["cv_error_mm"].iloc[0] == 0.78 and np.isnan(marked["cv_error_mm"].iloc[1])
     assert mark_default(df, "box")["cv_error_mm"].isna().all()  # strengths fixed in config
+
+
+def test_a_retarget_variant_is_one_more_row_measured_on_its_own_targets(take, rng):
+    from lsfcorpus.synthesis.quality import take_quality
+
+    rest, basis, X, targets = take
+    p = SolveParams(mode="sparse", tikhonov=0.01, l1=0.0)
+    shifted = targets + 0.3 * rng.normal(size=targets.shape)
+    q = take_quality("alice", "T0", targets, rest, basis, None, p, "sparse", X_true=X,
+                     variant=("cubic retarget", shifted))
+    t = q.table.set_index("mode")
+    assert "sparse, cubic retarget" in t.index and "sparse, cubic retarget" not in q.results
+    assert not t.loc["sparse, cubic retarget", "default"] and t.loc["sparse", "default"]
+    # Noisier targets: a larger residual and error than the exact ones (residual ~0 there).
+    assert t.loc["sparse, cubic retarget", "marker_residual_mm"] > 0.1 > t.loc[
+        "sparse", "marker_residual_mm"]
+    assert t.loc["sparse, cubic retarget", "coef_rmse"] > t.loc["sparse", "coef_rmse"]
+    # The same targets give the default row's numbers.
+    same = take_quality("alice", "T0", targets, rest, basis, None, p, "sparse", X_true=X,
+                        variant=("cubic retarget", targets)).table.set_index("mode")
+    for col in ("marker_residual_mm", "coef_rmse", "cardinality"):
+        assert same.loc["sparse, cubic retarget", col] == pytest.approx(same.loc["sparse", col])

@@ -7,13 +7,14 @@ import pytest
 from sklearn.kernel_ridge import KernelRidge
 
 from lsfcorpus.errors import InputError
-from lsfcorpus.synthesis.retarget import fit_retarget, retarget
+from lsfcorpus.synthesis.retarget import KERNELS, fit_retarget, retarget
 
 
-def test_neutral_markers_land_exactly_on_their_vertices(rng):
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_neutral_markers_land_exactly_on_their_vertices(rng, kernel):
     src = rng.normal(size=(40, 3)) * 50
     tgt = src * 0.9 + rng.normal(size=(40, 3)) * 5 + [0, 100, 0]
-    f = fit_retarget(src, tgt)
+    f = fit_retarget(src, tgt, kernel=kernel)
     np.testing.assert_allclose(f(src), tgt, atol=1e-8)
     frames = np.stack([src, src + 1.0, src])
     frames[1, 3] = np.nan
@@ -24,14 +25,36 @@ def test_neutral_markers_land_exactly_on_their_vertices(rng):
     np.testing.assert_allclose(retarget(frames[2], src, tgt), tgt, atol=1e-8)
 
 
-def test_affine_maps_are_reproduced_everywhere(rng):
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_affine_maps_are_reproduced_everywhere(rng, kernel):
     """The linear polynomial term makes the interpolant exact on affine maps."""
     A = np.eye(3) * 1.3 + rng.normal(size=(3, 3)) * 0.1
     b = np.array([10.0, -5.0, 3.0])
     src = rng.normal(size=(30, 3)) * 40
-    f = fit_retarget(src, src @ A.T + b)
+    f = fit_retarget(src, src @ A.T + b, kernel=kernel)
     x = rng.normal(size=(7, 11, 3)) * 60
     np.testing.assert_allclose(f(x), x @ A.T + b, atol=1e-6)
+
+
+@pytest.mark.parametrize(("kernel", "phi"), [
+    ("cubic", lambda r: r**3),  # eq. 1 as written
+    ("thin_plate_spline", lambda r: np.where(r > 0, r**2 * np.log(np.maximum(r, 1e-300)), 0.0)),
+])
+def test_each_kernel_is_its_rbf_system_solved_by_hand(rng, kernel, phi):
+    """f(x) = Σ w_k φ(|x − c_k|) + a·x + d, with [Φ P; Pᵀ 0][w; a, d] = [t; 0]."""
+    src = rng.normal(size=(20, 3)) * 30
+    tgt = src + np.sin(src / 10) * 4
+    dist = np.linalg.norm(src[:, None] - src[None], axis=2)
+    P = np.hstack([np.ones((20, 1)), src])
+    K = np.block([[phi(dist), P], [P.T, np.zeros((4, 4))]])
+    coef = np.linalg.solve(K, np.vstack([tgt, np.zeros((4, 3))]))
+    x = rng.normal(size=(30, 3)) * 35
+    d = np.linalg.norm(x[:, None] - src[None], axis=2)
+    by_hand = phi(d) @ coef[:20] + np.hstack([np.ones((30, 1)), x]) @ coef[20:]
+    np.testing.assert_allclose(fit_retarget(src, tgt, kernel=kernel)(x), by_hand, atol=1e-6)
+    # The two kernels agree at the neutral markers and differ away from them.
+    other = next(k for k in KERNELS if k != kernel)
+    assert np.abs(fit_retarget(src, tgt, kernel=other)(x) - by_hand).max() > 0.01
 
 
 def test_gaussian_variant_matches_kernel_ridge_in_the_interpolation_limit(rng):

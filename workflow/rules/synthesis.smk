@@ -128,6 +128,7 @@ rule retarget:
         rig=config["rig"],
         neutral=config["rig_neutral"],
         units=config["rig_units"],
+        kernel=config["retarget"]["kernel"],
     log:
         "logs/retarget/{actor}/{take}.log",
     benchmark:
@@ -140,7 +141,7 @@ rule retarget:
     shell:
         "{LSF} --threads {threads} retarget {input.stabilised} --neutral {input.neutral} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
-        " --marker-map {input.marker_map} --out {output} 2> {log}"
+        " --marker-map {input.marker_map} --kernel {params.kernel} --out {output} 2> {log}"
 
 
 SOLVE_ARGS = (
@@ -222,6 +223,8 @@ rule solve:
 rule quality:
     input:
         retargeted="results/retarget/{actor}/{take}.parquet",
+        stabilised="results/stabilise/{actor}/{take}.parquet",
+        neutral_pose="results/neutral/{actor}.json",
         solve="results/solve/{actor}/{take}.parquet",
         gram="results/rig/{actor}/thinshell.npz",
         truth=truth_path,
@@ -241,6 +244,7 @@ rule quality:
         neutral_take=config["neutral"]["take"],
         tier=config["annotation_tier"],
         labels=" ".join(EMOTIONS + ["neutral"]),
+        kernel=config["retarget"]["kernel"],
     log:
         "logs/quality/{actor}/{take}.log",
     benchmark:
@@ -255,6 +259,8 @@ rule quality:
         " --rig-neutral {params.neutral} --rig-units {params.units} --marker-map {input.marker_map}"
         " {params.truth} --solve {input.solve} {params.annotation} --tier {params.tier}"
         " --labels {params.labels} --neutral-take {params.neutral_take}"
+        " --stabilised {input.stabilised} --neutral-pose {input.neutral_pose}"
+        " --kernel {params.kernel}"
         " {params.args} --out {output.table} --peak-out {output.peak} 2> {log}"
 
 

@@ -133,10 +133,18 @@ def _add_retarget(sub: argparse._SubParsersAction) -> None:
     rig_args(p)
     p.add_argument("--marker-map", required=True,
                    help="marker map CSV (marker,vertex,role; lsfcorpus map-markers)")
+    _kernel_arg(p)
     p.add_argument("--out", required=True,
                    help="retargeted take table to write (Parquet: face markers in avatar space, "
                         "mm)")
     p.set_defaults(func=cmd_retarget)
+
+
+def _kernel_arg(p: argparse.ArgumentParser) -> None:
+    add_config_arg(p, "--kernel", "retarget.kernel",
+                   choices=key_schema("retarget.kernel")["enum"],
+                   help="RBF kernel of the retarget: thin_plate_spline (r^2 log r) or cubic "
+                        "(r^3, eq. 1 as written) (default: %(default)s)")
 
 
 def _add_solve(sub: argparse._SubParsersAction) -> None:
@@ -200,6 +208,12 @@ def _add_quality(sub: argparse._SubParsersAction) -> None:
         "(strengths included) are shared by every mode, its cross-validated error is reported",
     )
     p.add_argument("--mode", default=None, help="default mode when --solve is not given")
+    p.add_argument("--stabilised", default=None,
+                   help="the take's stabilised table and (--neutral-pose) its actor's neutral "
+                        "pose: with both, the take is also retargeted with the kernel that "
+                        "--kernel does not name and solved in the default mode (one more row)")
+    p.add_argument("--neutral-pose", default=None, help="the actor's neutral pose JSON")
+    _kernel_arg(p)
     _neutral_args(p)
     _solve_args(p)
     p.add_argument("--out", required=True,
@@ -265,6 +279,7 @@ def _add_synthesise(sub: argparse._SubParsersAction) -> None:
                    help="length unit of plain CSV marker files (mm, cm, m; C3D and TRC carry "
                         "their own; default: %(default)s)")
     _stabilise_args(p)
+    _kernel_arg(p)
     p.add_argument("--mode", default=None, choices=SOLVE_MODES,
                    help=f"solve mode (default: the schema's solve.mode, {_SOLVE_MODE!r})")
     _solve_args(p)
@@ -809,21 +824,11 @@ def cmd_retarget(args: argparse.Namespace) -> None:
     rig = _load_rig(args)
     mm = _face_map(args.marker_map, rig=rig, labels=meta["labels"]).face()
     face_labels = list(mm.markers)
-    idx = [neutral["labels"].index(lab) for lab in face_labels]
-    source = np.asarray(neutral["pose_mm"], dtype=float)[idx]
-    bad = [lab for lab, row in zip(face_labels, source, strict=True) if not np.isfinite(row).all()]
-    if bad:
-        raise InputError(
-            args.neutral,
-            "pose_mm",
-            f"no neutral position for markers {bad}",
-            "these markers are missing in every neutral frame; drop them from the "
-            "marker map or record a neutral take",
-        )
+    source = _neutral_source(neutral, face_labels, args.neutral)
     target = rig.neutral[mm.vertices]
     check_scale(source, target, args.rig_units, args.rig, meta.get("source") or args.stabilised)
     with naming(args.neutral):
-        rbf = fit_retarget(source, target)
+        rbf = fit_retarget(source, target, kernel=args.kernel)
     pos = frame_to_markers(df, face_labels)
     out = rbf(pos)
     table = markers_to_frame(out, face_labels, meta["rate"])
@@ -834,9 +839,51 @@ def cmd_retarget(args: argparse.Namespace) -> None:
         "space": "avatar",
         "roles": ["face"] * len(face_labels),
         "neutral": neutral["method"],
+        "kernel": args.kernel,
     }
     write_table(args.out, table, meta)
     progress("retarget", str(args.stabilised), len(df), time.perf_counter() - t0)
+
+
+def _neutral_source(neutral: dict, face_labels: list[str], path: str) -> np.ndarray:
+    """The face markers' neutral positions (m, 3) from a neutral pose JSON (``path``)."""
+    missing = [lab for lab in face_labels if lab not in neutral["labels"]]
+    if missing:
+        raise InputError(path, "labels", f"no neutral pose for markers {missing}",
+                         "rebuild the actor's neutral pose with this marker map")
+    idx = [neutral["labels"].index(lab) for lab in face_labels]
+    source = np.asarray(neutral["pose_mm"], dtype=float)[idx]
+    bad = [lab for lab, row in zip(face_labels, source, strict=True) if not np.isfinite(row).all()]
+    if bad:
+        raise InputError(
+            path,
+            "pose_mm",
+            f"no neutral position for markers {bad}",
+            "these markers are missing in every neutral frame; drop them from the "
+            "marker map or record a neutral take",
+        )
+    return source
+
+
+def _kernel_variant(args: argparse.Namespace, mm, rest: np.ndarray, n_frames: int):
+    """(label, targets) of the take retargeted with the other kernel (``quality``), or
+    None without ``--stabilised`` and ``--neutral-pose``."""
+    from lsfcorpus.io.tables import frame_to_markers, read_table
+    from lsfcorpus.synthesis.retarget import KERNELS, fit_retarget
+
+    if not (args.stabilised and args.neutral_pose):
+        return None
+    other = next(k for k in KERNELS if k != args.kernel)
+    df, _ = read_table(args.stabilised)
+    if len(df) != n_frames:
+        raise InputError(args.stabilised, None, f"{len(df)} frames, the retargeted take "
+                         f"{n_frames}", "give the stabilised table of the same take")
+    labels = list(mm.markers)
+    source = _neutral_source(json.loads(Path(args.neutral_pose).read_text()), labels,
+                             args.neutral_pose)
+    with naming(args.neutral_pose):
+        rbf = fit_retarget(source, rest, kernel=other)
+    return f"{other} retarget", rbf(frame_to_markers(df, labels))
 
 
 def _rig_basis(rig, mm) -> tuple[np.ndarray, np.ndarray]:
@@ -959,7 +1006,7 @@ def cmd_quality(args: argparse.Namespace) -> None:
     from lsfcorpus.synthesis.quality import production_mode, take_quality
 
     t0 = time.perf_counter()
-    df, meta, rig, _mm, G, targets, rest, basis = _solve_inputs(args)
+    df, meta, rig, mm, G, targets, rest, basis = _solve_inputs(args)
     truth = None
     if args.truth:
         tdf, _ = read_table(args.truth)
@@ -978,7 +1025,7 @@ def cmd_quality(args: argparse.Namespace) -> None:
     q = take_quality(
         actor, take, targets, rest, basis, G, base, default_mode, X_true=truth,
         neutral=neutral, rate=meta["rate"], solved=_solved_table(args.solve, rig, solve_meta),
-        strengths=solve_meta.get("strengths"),
+        strengths=solve_meta.get("strengths"), variant=_kernel_variant(args, mm, rest, len(df)),
     )
     with atomic_path(args.out) as tmp:
         q.table.to_csv(tmp, index=False, float_format="%.6g")
@@ -1265,7 +1312,8 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
         syn = synthesise_take(
             take, mm, rig, name=name, max_gap_s=args.max_gap_s, lowpass_hz=args.lowpass_hz,
             filter_order=args.filter_order, n_rigid=args.n_rigid,
-            rigid_spread_mm=args.rigid_spread_mm, params=_solve_params(args, args.mode),
+            rigid_spread_mm=args.rigid_spread_mm, kernel=args.kernel,
+            params=_solve_params(args, args.mode),
             tikhonov=args.tikhonov, l1=args.l1, temporal_s=args.temporal_s,
             n_folds=args.folds, cv_frames=args.frames, cv_temporal_frames=args.temporal_frames,
             seed=args.seed, cv_rule=args.cv_rule, thresholds=thresholds,

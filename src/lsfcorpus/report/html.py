@@ -361,16 +361,19 @@ def _synthesis(results: Path) -> str:
         "corpus' solve"
         + (f" (the corpus is solved in <b>{html.escape(default)}</b>, marked default)"
            if default else "")
-        + ". Means over takes: coefficient RMSE against the ground truth where it is known "
-        "(demo takes); marker residual in mm in avatar space (mean and 95th percentile of "
-        "the per-frame RMS); cross-validated held-out-marker error of the strengths chosen "
-        "for the default mode (– when they were fixed in the config); <b>rest sum</b>: "
-        "coefficient sum on neutral frames (0 for a face at rest), and beside it the same sum of "
-        "the ground truth where it is known (a captured neutral face is rarely exactly at rest: "
-        "the demo's has idle motion and blinks); <b>cardinality</b>: shapes "
-        "above 0.05 per frame; <b>roughness</b>: mean |second difference| of the coefficients "
-        "over consecutive frames; fraction of coefficients outside [l_inf, l_sup]; "
-        "thin-shell energy XᵀGX.</p>",
+        + "; the row named '&lt;mode&gt;, &lt;kernel&gt; retarget' is the default mode on the "
+        "take retargeted with the other RBF kernel (cubic: eq. 1 as the paper writes it; "
+        "thin_plate_spline: the schema's default), with the same strengths, measured against "
+        "its own targets. Means over takes: coefficient RMSE against the ground truth where "
+        "it is known (demo takes); marker residual in mm in avatar space (mean and 95th "
+        "percentile of the per-frame RMS); cross-validated held-out-marker error of the "
+        "strengths chosen for the default mode (– when they were fixed in the config); "
+        "<b>rest sum</b>: coefficient sum on neutral frames (0 for a face at rest), and "
+        "beside it the same sum of the ground truth where it is known (a captured neutral "
+        "face is rarely exactly at rest: the demo's has idle motion and blinks); "
+        "<b>cardinality</b>: shapes above 0.05 per frame; <b>roughness</b>: mean |second "
+        "difference| of the coefficients over consecutive frames; fraction of coefficients "
+        "outside [l_inf, l_sup]; thin-shell energy XᵀGX.</p>",
         _table(mean),
         _strengths(results),
     ]

@@ -34,7 +34,7 @@ from lsfcorpus.synthesis.neutral import (
     actor_neutral,
     quietest_frames,
 )
-from lsfcorpus.synthesis.retarget import check_scale, fit_retarget
+from lsfcorpus.synthesis.retarget import KERNELS, check_scale, fit_retarget
 from lsfcorpus.synthesis.solve import SPARSE_MODES, SolveParams, SolveResult, solve_frames
 from lsfcorpus.synthesis.stabilise import stabilise_take
 from lsfcorpus.synthesis.strengths import StrengthChoice, choose_strengths
@@ -128,6 +128,7 @@ def synthesise_take(
     filter_order: int = 4,
     n_rigid: int = 6,
     rigid_spread_mm: float = RIGID_SPREAD_MM,
+    kernel: str = KERNELS[0],
     params: SolveParams | None = None,
     tikhonov: float | None = None,
     l1: float | None = None,
@@ -156,6 +157,8 @@ def synthesise_take(
         Take name (default: the capture's file stem).
     max_gap_s, lowpass_hz, filter_order, n_rigid, rigid_spread_mm
         As for ``lsfcorpus stabilise`` (``lowpass_hz`` 0: no filter).
+    kernel : str
+        The retarget's RBF kernel (:data:`lsfcorpus.synthesis.retarget.KERNELS`).
     params : SolveParams, optional
         Solve mode and parameters (default ``SolveParams()``: the default mode).
     tikhonov, l1, temporal_s : float, optional
@@ -210,7 +213,7 @@ def synthesise_take(
     source = ref.pose[idx]
     rest, basis = rig.neutral[face.vertices], rig.deltas[:, face.vertices, :]
     check_scale(source, rest, rig.units, rig.path, str(take.path or name))
-    targets = fit_retarget(source, rest)(pos[:, idx])
+    targets = fit_retarget(source, rest, kernel=kernel)(pos[:, idx])
     say(f"retarget: {len(idx)} face markers onto {rig.neutral.shape[0]:,} vertices")
 
     choice = None

@@ -312,19 +312,28 @@ def take_quality(
     rate: float | None = None,
     solved: Mapping[str, SolveResult] | None = None,
     strengths: Mapping | None = None,
+    variant: tuple[str, np.ndarray] | None = None,
 ) -> TakeQuality:
     """The quality stage: one take solved in every mode, measured, and its peak frame.
 
     ``params`` is shared by every mode (:func:`production_mode`); ``default_mode`` is the
     production mode, marked in the table and the reference of the peak frame when there
     is no ground truth; ``strengths`` is the production solve's strengths record (its
-    cross-validated error goes to the default row). Other arguments as for
+    cross-validated error goes to the default row). ``variant`` is (label, targets): the
+    take retargeted another way (the other RBF kernel), solved in the default mode with
+    the same parameters and measured against its own targets, one more row whose mode is
+    ``"<default mode>, <label>"`` (not in the peak figure). Other arguments as for
     :func:`compare_modes`.
     """
     table, results = compare_modes(
         take, targets, rest, basis, G, params, X_true=X_true, return_results=True,
         neutral=neutral, rate=rate, solved=solved,
     )
+    if variant is not None:
+        extra = compare_modes(take, variant[1], rest, basis, G, params, X_true=X_true,
+                              modes=[default_mode], neutral=neutral, rate=rate)
+        extra["mode"] = f"{default_mode}, {variant[0]}"
+        table = pd.concat([table, extra], ignore_index=True)
     table = mark_default(table, default_mode, strengths)
     table.insert(0, "actor", actor)
     seconds = dict(zip(table["mode"], table.pop("solve_s"), strict=True))

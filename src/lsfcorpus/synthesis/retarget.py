@@ -4,6 +4,13 @@ Read as the usual expression-cloning fit (method notes §Synthesis 1): the inter
 centres are the actor's **neutral** marker positions and it is fitted so that every
 neutral marker lands exactly on its avatar vertex ``B0[V]``; it is then applied to every
 marker of every frame. Both sides must already be in millimetres.
+
+The kernel (:data:`KERNELS`): eq. 1's cubic ``r³``, or the thin-plate spline ``r² log r``
+(the default), both with a linear polynomial. They agree at the neutral markers and differ
+in how a marker's motion away from them is carried over. Measured side by side (README,
+"The retarget kernel"), the thin-plate spline gives the lower held-out marker error and
+residual on Facial-Sing.c3d (3.114 against 3.215 mm, 1.550 against 1.567 mm) and a
+slightly lower coefficient error on the demo (0.0513 against 0.0515 on actor01).
 """
 
 from __future__ import annotations
@@ -16,7 +23,10 @@ from scipy.interpolate import RBFInterpolator
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.rig import RIG_UNITS
 
-__all__ = ["Retargeter", "check_scale", "fit_retarget", "retarget"]
+__all__ = ["KERNELS", "Retargeter", "check_scale", "fit_retarget", "retarget"]
+
+#: The retarget kernels of the config (``retarget.kernel``), the default first.
+KERNELS = ("thin_plate_spline", "cubic")
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,16 +75,18 @@ def fit_retarget(
     source: np.ndarray,
     target: np.ndarray,
     *,
-    kernel: str = "cubic",
+    kernel: str = KERNELS[0],
     degree: int = 1,
     epsilon: float | None = None,
     smoothing: float = 0.0,
 ) -> Retargeter:
-    """Fit the eq. 1 interpolant: cubic RBF φ(r) = r³ plus a linear polynomial.
+    """Fit the eq. 1 interpolant: an RBF plus a linear polynomial.
 
     ``f(x) = Σ_k w_k φ(||x − c_k||) + a·x + d`` with centres ``c_k`` the actor's neutral
     markers, solved so that ``f(c_k) = target_k`` exactly (``smoothing=0``). This is
-    ``scipy.interpolate.RBFInterpolator(kernel="cubic", degree=1)``.
+    ``scipy.interpolate.RBFInterpolator(kernel=kernel, degree=1)``; ``kernel="cubic"``
+    (φ(r) = r³) is eq. 1 as written, the default thin-plate spline (φ(r) = r² log r)
+    measured better (module doc).
 
     Parameters
     ----------
@@ -83,8 +95,8 @@ def fit_retarget(
     target : ndarray, shape (m, 3)
         Avatar vertex positions ``B0[V]`` of the same markers, mm.
     kernel, degree, epsilon, smoothing
-        Passed to ``RBFInterpolator``; the defaults are eq. 1. Other values exist for
-        reference checks (e.g. a Gaussian kernel with ``degree=-1``).
+        Passed to ``RBFInterpolator``; :data:`KERNELS` are the config's choices. Other
+        values exist for reference checks (e.g. a Gaussian kernel with ``degree=-1``).
 
     Returns
     -------
