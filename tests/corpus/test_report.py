@@ -205,6 +205,9 @@ def test_solve_metrics_of_every_mode_are_shown(study, built):
     variant = quality[quality["mode"] == "temporal, cubic retarget"]
     assert len(variant) == (quality["mode"] == "temporal").sum() > 0
     assert np.isfinite(variant["marker_residual_mm"]).all()
+    main = quality[quality["mode"] == "temporal"]
+    assert not np.allclose(variant["marker_residual_mm"].to_numpy(),
+                           main["marker_residual_mm"].to_numpy(), rtol=1e-4)
     for mode in modes:
         assert re.search(rf"<tr><td>{mode}( \(default\))?</td>", section), mode
     # Each actor's strengths, as its strengths file says, with the rule that chose them.

@@ -59,6 +59,18 @@ def test_flagged_take_is_red_and_metrics_are_per_mode(tmp_path):
     assert "<td>8.8</td>" in html  # the paper mode's rest sum beside it
 
 
+def test_the_kernel_row_is_explained_only_when_there_is_one(tmp_path):
+    results = _results(tmp_path, [""])
+    html = _synthesis(results)
+    assert "retarget' is the default mode" not in html
+    q = results / "quality" / "synthesis_quality.csv"
+    df = pd.read_csv(q)
+    extra = df[df["mode"] == "sparse"].assign(mode="sparse, cubic retarget", default=False)
+    pd.concat([df, extra]).to_csv(q, index=False)
+    html = _synthesis(results)
+    assert "retarget' is the default mode" in html and "<td>sparse, cubic retarget</td>" in html
+
+
 def test_all_pass(tmp_path):
     html = _synthesis(_results(tmp_path, ["", ""]))
     assert 'class="fail"' not in html and "All 2 takes pass the quality gates." in html

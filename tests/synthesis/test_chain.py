@@ -92,6 +92,29 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
     moved = np.abs(c_df.drop(columns=["frame", "time_s"]).to_numpy()
                    - read_table(rt)[0].drop(columns=["frame", "time_s"]).to_numpy())
     assert 1e-3 < np.nanmax(moved) < 2.0  # the same markers, carried over a little differently
+    # quality retargets the take with the other kernel than its table's: run on each kernel's
+    # table, each one's extra row is the other's default row.
+    truth_path = demo / "captures" / "actor01" / "SE_joy.truth.parquet"
+    rows = {}
+    for kernel, table in (("thin_plate_spline", rt), ("cubic", cubic)):
+        qcsv = tmp_path / f"q_{kernel}.csv"
+        assert main(["quality", str(table), "--gram", str(gram), *rig, *mmap, "--mode", "sparse",
+                     "--tikhonov", "0.01", "--l1", "0.001", "--truth", str(truth_path),
+                     "--stabilised", str(st), "--neutral-pose", str(neu), "--out", str(qcsv),
+                     "--peak-out", str(tmp_path / f"q_{kernel}.json")]) == 0
+        rows[kernel] = pd.read_csv(qcsv).set_index("mode")
+    cols = ["marker_residual_mm", "coef_rmse", "cardinality"]
+    tps, cub = rows["thin_plate_spline"], rows["cubic"]
+    np.testing.assert_allclose(tps.loc["sparse, cubic retarget", cols].to_numpy(float),
+                               cub.loc["sparse", cols].to_numpy(float), rtol=1e-5)
+    np.testing.assert_allclose(cub.loc["sparse, thin_plate_spline retarget", cols].to_numpy(float),
+                               tps.loc["sparse", cols].to_numpy(float), rtol=1e-5)
+    assert not np.allclose(tps.loc["sparse", cols].to_numpy(float),
+                           cub.loc["sparse", cols].to_numpy(float), rtol=1e-5)
+    # Half of the pair is an error that names the fix.
+    assert main(["quality", str(rt), "--gram", str(gram), *rig, *mmap, "--mode", "sparse",
+                 "--stabilised", str(st), "--out", str(tmp_path / "x.csv"),
+                 "--peak-out", str(tmp_path / "x.json")]) == 2
 
     # The strengths stage under the one-standard-error rule: recorded in its file and in the
     # solve table that reads it; sparser than (or as sparse as) the lowest-error choice.

@@ -74,3 +74,10 @@ def test_bad_neutral_markers_raise():
         fit_retarget(np.where(np.arange(5)[:, None] == 2, np.nan, src), src)
     with pytest.raises(InputError, match="share a position"):
         fit_retarget(np.vstack([src, src[:1]]), np.vstack([src, src[:1]]))
+
+
+def test_the_kernels_are_the_schemas():
+    from lsfcorpus.config import key_schema
+
+    assert tuple(key_schema("retarget.kernel")["enum"]) == KERNELS
+    assert key_schema("retarget.kernel")["default"] == KERNELS[0] == "thin_plate_spline"

@@ -244,7 +244,6 @@ rule quality:
         neutral_take=config["neutral"]["take"],
         tier=config["annotation_tier"],
         labels=" ".join(EMOTIONS + ["neutral"]),
-        kernel=config["retarget"]["kernel"],
     log:
         "logs/quality/{actor}/{take}.log",
     benchmark:
@@ -260,7 +259,6 @@ rule quality:
         " {params.truth} --solve {input.solve} {params.annotation} --tier {params.tier}"
         " --labels {params.labels} --neutral-take {params.neutral_take}"
         " --stabilised {input.stabilised} --neutral-pose {input.neutral_pose}"
-        " --kernel {params.kernel}"
         " {params.args} --out {output.table} --peak-out {output.peak} 2> {log}"
 
 

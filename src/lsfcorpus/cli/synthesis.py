@@ -210,10 +210,10 @@ def _add_quality(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default=None, help="default mode when --solve is not given")
     p.add_argument("--stabilised", default=None,
                    help="the take's stabilised table and (--neutral-pose) its actor's neutral "
-                        "pose: with both, the take is also retargeted with the kernel that "
-                        "--kernel does not name and solved in the default mode (one more row)")
+                        "pose: with both, the take is also retargeted with the other kernel "
+                        "than the retargeted table's and solved in the default mode (one more "
+                        "row)")
     p.add_argument("--neutral-pose", default=None, help="the actor's neutral pose JSON")
-    _kernel_arg(p)
     _neutral_args(p)
     _solve_args(p)
     p.add_argument("--out", required=True,
@@ -865,19 +865,25 @@ def _neutral_source(neutral: dict, face_labels: list[str], path: str) -> np.ndar
     return source
 
 
-def _kernel_variant(args: argparse.Namespace, mm, rest: np.ndarray, n_frames: int):
-    """(label, targets) of the take retargeted with the other kernel (``quality``), or
-    None without ``--stabilised`` and ``--neutral-pose``."""
+def _kernel_variant(args: argparse.Namespace, meta: dict, mm, rest: np.ndarray,
+                    time_s: np.ndarray):
+    """(label, targets) of the take retargeted with the other kernel than the retargeted
+    table's (``quality``; a table without a recorded kernel is from before the choice, eq.
+    1's cubic), or None without ``--stabilised`` and ``--neutral-pose``."""
     from lsfcorpus.io.tables import frame_to_markers, read_table
     from lsfcorpus.synthesis.retarget import KERNELS, fit_retarget
 
-    if not (args.stabilised and args.neutral_pose):
+    if bool(args.stabilised) != bool(args.neutral_pose):
+        raise InputError(None, "--stabilised/--neutral-pose", "only one of the two given",
+                         "give both (the kernel comparison row) or neither")
+    if not args.stabilised:
         return None
-    other = next(k for k in KERNELS if k != args.kernel)
+    other = next(k for k in KERNELS if k != meta.get("kernel", "cubic"))
     df, _ = read_table(args.stabilised)
-    if len(df) != n_frames:
-        raise InputError(args.stabilised, None, f"{len(df)} frames, the retargeted take "
-                         f"{n_frames}", "give the stabilised table of the same take")
+    if len(df) != len(time_s) or not np.allclose(df["time_s"].to_numpy(float), time_s):
+        raise InputError(args.stabilised, "time_s", f"{len(df)} frames not at the retargeted "
+                         f"take's {len(time_s)} times", "give the stabilised table of the same "
+                         "take")
     labels = list(mm.markers)
     source = _neutral_source(json.loads(Path(args.neutral_pose).read_text()), labels,
                              args.neutral_pose)
@@ -1025,7 +1031,8 @@ def cmd_quality(args: argparse.Namespace) -> None:
     q = take_quality(
         actor, take, targets, rest, basis, G, base, default_mode, X_true=truth,
         neutral=neutral, rate=meta["rate"], solved=_solved_table(args.solve, rig, solve_meta),
-        strengths=solve_meta.get("strengths"), variant=_kernel_variant(args, mm, rest, len(df)),
+        strengths=solve_meta.get("strengths"),
+        variant=_kernel_variant(args, meta, mm, rest, df["time_s"].to_numpy(float)),
     )
     with atomic_path(args.out) as tmp:
         q.table.to_csv(tmp, index=False, float_format="%.6g")
@@ -1332,6 +1339,7 @@ def cmd_synthesise(args: argparse.Namespace) -> None:
             "rigid_from": syn.head_frame.rigid_from,
             "rigid_dropped": list(syn.head_frame.dropped),
             "neutral": syn.neutral.method,
+            "kernel": args.kernel,
             "gates": syn.gates.iloc[0].to_dict(),
         },
     }

@@ -356,15 +356,20 @@ def _synthesis(results: Path) -> str:
         if len(modes):
             default = str(modes[0])
             mean["mode"] = [f"{m} (default)" if m == default else m for m in mean["mode"]]
+    variant = ""
+    if df["mode"].astype(str).str.endswith(" retarget").any():
+        variant = ("; the row named '&lt;mode&gt;, &lt;kernel&gt; retarget' is the default mode "
+                   "on the take retargeted with the other RBF kernel (cubic: eq. 1 as the paper "
+                   "writes it; thin_plate_spline: the schema's default), solved with the "
+                   "strengths chosen for the default kernel (so it leans toward the default) "
+                   "and measured against its own targets")
     out += [
         "<p>Every take solved in each regularisation mode, with the same parameters as the "
         "corpus' solve"
         + (f" (the corpus is solved in <b>{html.escape(default)}</b>, marked default)"
            if default else "")
-        + "; the row named '&lt;mode&gt;, &lt;kernel&gt; retarget' is the default mode on the "
-        "take retargeted with the other RBF kernel (cubic: eq. 1 as the paper writes it; "
-        "thin_plate_spline: the schema's default), with the same strengths, measured against "
-        "its own targets. Means over takes: coefficient RMSE against the ground truth where "
+        + variant
+        + ". Means over takes: coefficient RMSE against the ground truth where "
         "it is known (demo takes); marker residual in mm in avatar space (mean and 95th "
         "percentile of the per-frame RMS); cross-validated held-out-marker error of the "
         "strengths chosen for the default mode (– when they were fixed in the config); "

@@ -9,8 +9,8 @@ The kernel (:data:`KERNELS`): eq. 1's cubic ``r³``, or the thin-plate spline ``
 (the default), both with a linear polynomial. They agree at the neutral markers and differ
 in how a marker's motion away from them is carried over. Measured side by side (README,
 "The retarget kernel"), the thin-plate spline gives the lower held-out marker error and
-residual on Facial-Sing.c3d (3.114 against 3.215 mm, 1.550 against 1.567 mm) and a
-slightly lower coefficient error on the demo (0.0513 against 0.0515 on actor01).
+residual on Facial-Sing.c3d (3.114 against 3.215 mm, 1.550 against 1.567 mm) and about the
+same on the demo (coefficient RMSE 0.0567 against 0.0569).
 """
 
 from __future__ import annotations
@@ -134,7 +134,8 @@ def fit_retarget(
 
 
 def retarget(positions: np.ndarray, source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Fit eq. 1 on (source, target) and apply it to ``positions`` (..., 3), mm."""
+    """Fit eq. 1 (the default kernel) on (source, target) and apply it to ``positions``
+    (..., 3), mm."""
     return fit_retarget(source, target)(positions)
 
 
