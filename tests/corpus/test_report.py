@@ -201,8 +201,8 @@ def test_solve_metrics_of_every_mode_are_shown(study, built):
         assert f"<th>{col}</th>" in section, col
     quality = pd.read_csv(study / "results/quality/synthesis_quality.csv")
     modes = quality["mode"].unique()
-    # The default mode on the other kernel's retarget (eq. 1's cubic), measured on every take.
-    variant = quality[quality["mode"] == "temporal, cubic retarget"]
+    # The default mode on the other kernel's retarget (the thin-plate spline), on every take.
+    variant = quality[quality["mode"] == "temporal, thin_plate_spline retarget"]
     assert len(variant) == (quality["mode"] == "temporal").sum() > 0
     assert np.isfinite(variant["marker_residual_mm"]).all()
     main = quality[quality["mode"] == "temporal"]

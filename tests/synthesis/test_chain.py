@@ -83,12 +83,12 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
     assert ref_meta["params"] == meta["params"]
     # The chain is those stages: the same coefficients.
     assert np.allclose(ref[names].to_numpy(float), X, atol=1e-5)
-    assert read_table(rt)[1]["kernel"] == "thin_plate_spline"  # the default, recorded
-    cubic = tmp_path / "rt_cubic.parquet"
-    assert main(["retarget", str(st), "--neutral", str(neu), *rig, *mmap, "--kernel", "cubic",
-                 "--out", str(cubic)]) == 0
-    c_df, c_meta = read_table(cubic)
-    assert c_meta["kernel"] == "cubic"
+    assert read_table(rt)[1]["kernel"] == "cubic"  # the default, recorded
+    tps_rt = tmp_path / "rt_tps.parquet"
+    assert main(["retarget", str(st), "--neutral", str(neu), *rig, *mmap, "--kernel",
+                 "thin_plate_spline", "--out", str(tps_rt)]) == 0
+    c_df, c_meta = read_table(tps_rt)
+    assert c_meta["kernel"] == "thin_plate_spline"
     moved = np.abs(c_df.drop(columns=["frame", "time_s"]).to_numpy()
                    - read_table(rt)[0].drop(columns=["frame", "time_s"]).to_numpy())
     assert 1e-3 < np.nanmax(moved) < 2.0  # the same markers, carried over a little differently
@@ -96,7 +96,7 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
     # table, each one's extra row is the other's default row.
     truth_path = demo / "captures" / "actor01" / "SE_joy.truth.parquet"
     rows = {}
-    for kernel, table in (("thin_plate_spline", rt), ("cubic", cubic)):
+    for kernel, table in (("thin_plate_spline", tps_rt), ("cubic", rt)):
         qcsv = tmp_path / f"q_{kernel}.csv"
         assert main(["quality", str(table), "--gram", str(gram), *rig, *mmap, "--mode", "sparse",
                      "--tikhonov", "0.01", "--l1", "0.001", "--truth", str(truth_path),

@@ -172,8 +172,8 @@ def test_facial_sing_through_the_whole_synthesis(capture, ict):
     assert out.valid.all() and np.isfinite(out.X).all() and out.converged.all()
     # Re-measured with the up/front prior (2026-12-18): this map was already the right way
     # up (map_take's upside-down one gave ~3.4 mm medians), so the figures are unchanged.
-    # Issue 10 targets 1.5 mm; measured 1.55 mm with the thin-plate-spline retarget and 10
-    # marker folds (1.57 with eq. 1's cubic kernel; paper mode 1.83, 1.91 on the cubic).
+    # Issue 10 targets 1.5 mm; measured 1.57 mm with 10 marker folds (1.72 with 5; paper 1.91;
+    # 1.55 with a thin-plate-spline retarget, retarget.kernel).
     assert np.median(out.residual_mm) <= 1.6 < np.median(paper.residual_mm)
     # Issue 10 target; measured at the quietest frame (2491): default 0, paper 30.
     assert above["default"] <= 3 < 10 < above["paper"]

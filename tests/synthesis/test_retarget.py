@@ -80,4 +80,4 @@ def test_the_kernels_are_the_schemas():
     from lsfcorpus.config import key_schema
 
     assert tuple(key_schema("retarget.kernel")["enum"]) == KERNELS
-    assert key_schema("retarget.kernel")["default"] == KERNELS[0] == "thin_plate_spline"
+    assert key_schema("retarget.kernel")["default"] == KERNELS[0] == "cubic"  # eq. 1

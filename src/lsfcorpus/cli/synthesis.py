@@ -143,8 +143,8 @@ def _add_retarget(sub: argparse._SubParsersAction) -> None:
 def _kernel_arg(p: argparse.ArgumentParser) -> None:
     add_config_arg(p, "--kernel", "retarget.kernel",
                    choices=key_schema("retarget.kernel")["enum"],
-                   help="RBF kernel of the retarget: thin_plate_spline (r^2 log r) or cubic "
-                        "(r^3, eq. 1 as written) (default: %(default)s)")
+                   help="RBF kernel of the retarget: cubic (r^3, eq. 1 as written) or "
+                        "thin_plate_spline (r^2 log r) (default: %(default)s)")
 
 
 def _add_solve(sub: argparse._SubParsersAction) -> None:

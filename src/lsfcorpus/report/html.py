@@ -360,9 +360,9 @@ def _synthesis(results: Path) -> str:
     if df["mode"].astype(str).str.endswith(" retarget").any():
         variant = ("; the row named '&lt;mode&gt;, &lt;kernel&gt; retarget' is the default mode "
                    "on the take retargeted with the other RBF kernel (cubic: eq. 1 as the paper "
-                   "writes it; thin_plate_spline: the schema's default), solved with the "
-                   "strengths chosen for the default kernel (so it leans toward the default) "
-                   "and measured against its own targets")
+                   "writes it, the schema's default; thin_plate_spline: r² log r), solved "
+                   "with the strengths chosen for the default kernel (so it leans toward the "
+                   "default) and measured against its own targets")
     out += [
         "<p>Every take solved in each regularisation mode, with the same parameters as the "
         "corpus' solve"

@@ -81,7 +81,7 @@ properties:
     default: {}
     description: Actor-to-avatar adaptation (eq. 1), an RBF fitted on the actor's neutral markers.
     properties:
-      kernel: {type: string, enum: [thin_plate_spline, cubic], default: thin_plate_spline, description: "RBF kernel, with a linear polynomial either way. cubic: phi(r) = r^3, eq. 1 as the paper writes it; thin_plate_spline: phi(r) = r^2 log r, which measured better on Facial-Sing.c3d (held-out marker error 3.11 against 3.22 mm) and about the same on the demo (README, 'The retarget kernel')."}
+      kernel: {type: string, enum: [cubic, thin_plate_spline], default: cubic, description: "RBF kernel, with a linear polynomial either way. cubic: phi(r) = r^3, eq. 1 as the paper writes it; thin_plate_spline: phi(r) = r^2 log r, which fits Facial-Sing.c3d better (held-out marker error 3.11 against 3.22 mm) and the demo about as well, but lowers the demo's leave-one-actor-out HMM accuracy (0.9735 against 0.9763; README, 'The retarget kernel')."}
   neutral:
     type: object
     additionalProperties: false
@@ -112,8 +112,8 @@ properties:
         oneOf: [{type: number, minimum: 0}, {type: string, enum: [auto]}]
         default: auto
         description: "Roughness time constant tau of the temporal mode, s (penalty (tau*rate)^4 on second differences: a cut-off near 1/(2 pi tau) Hz). auto: chosen per actor by held-out-frame cross-validation."
-      cv_folds: {type: integer, minimum: 2, default: 10, description: "Marker (and frame) folds of the strengths cross-validation (10: close to leaving one marker out; 5 biases the choice toward stronger priors, measured on Facial-Sing with the cubic retarget: median residual 1.72 mm against 1.57 mm)."}
-      cv_rule: {type: string, enum: [min, one_se], default: min, description: "How the strengths cross-validation picks tikhonov and l1 among its candidates. min: the lowest held-out marker error; one_se: the sparsest (largest l1, then largest tikhonov) whose error exceeds the lowest by at most one standard error of its per-fold differences to it (paired over the marker folds). Measured (one_se against min): on the demo, rest-frame coefficient sum 0.93 against 1.16 (truth 0.95), shapes > 0.05 per frame 10.4 against 12.1, coefficient RMSE 0.0575 against 0.0567; on Facial-Sing.c3d, shapes > 0.05 per frame 9.4 against 16.1, median residual 1.67 against 1.55 mm. temporal_s is always the lowest held-out frame error."}
+      cv_folds: {type: integer, minimum: 2, default: 10, description: "Marker (and frame) folds of the strengths cross-validation (10: close to leaving one marker out; 5 biases the choice toward stronger priors, measured on Facial-Sing: median residual 1.72 mm against 1.57 mm)."}
+      cv_rule: {type: string, enum: [min, one_se], default: min, description: "How the strengths cross-validation picks tikhonov and l1 among its candidates. min: the lowest held-out marker error; one_se: the sparsest (largest l1, then largest tikhonov) whose error exceeds the lowest by at most one standard error of its per-fold differences to it (paired over the marker folds). Measured (one_se against min): on the demo, rest-frame coefficient sum 0.93 against 1.17 (truth 0.95), shapes > 0.05 per frame 10.4 against 12.2, coefficient RMSE 0.0577 against 0.0569; on Facial-Sing.c3d, shapes > 0.05 per frame 9.5 against 16.3, median residual 1.71 against 1.57 mm. temporal_s is always the lowest held-out frame error."}
       cv_frames: {type: integer, minimum: 50, default: 600, description: "Frames of the per-frame strengths search: a regular subsample of the actor's takes."}
       cv_temporal_frames: {type: integer, minimum: 50, default: 1000, description: "Consecutive frames (of the actor's longest take) of the temporal_s search."}
       l_inf: {type: number, default: 0.0, description: Lower coefficient bound of eq. 4.}

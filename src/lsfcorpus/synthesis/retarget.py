@@ -5,12 +5,13 @@ centres are the actor's **neutral** marker positions and it is fitted so that ev
 neutral marker lands exactly on its avatar vertex ``B0[V]``; it is then applied to every
 marker of every frame. Both sides must already be in millimetres.
 
-The kernel (:data:`KERNELS`): eq. 1's cubic ``r³``, or the thin-plate spline ``r² log r``
-(the default), both with a linear polynomial. They agree at the neutral markers and differ
+The kernel (:data:`KERNELS`): eq. 1's cubic ``r³`` (the default), or the thin-plate spline
+``r² log r``, both with a linear polynomial. They agree at the neutral markers and differ
 in how a marker's motion away from them is carried over. Measured side by side (README,
 "The retarget kernel"), the thin-plate spline gives the lower held-out marker error and
 residual on Facial-Sing.c3d (3.114 against 3.215 mm, 1.550 against 1.567 mm) and about the
-same on the demo (coefficient RMSE 0.0567 against 0.0569).
+same on the demo (coefficient RMSE 0.0567 against 0.0569), but a lower leave-one-actor-out
+HMM accuracy on the demo (0.9735 against 0.9763), so it is not the default.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from lsfcorpus.io.rig import RIG_UNITS
 __all__ = ["KERNELS", "Retargeter", "check_scale", "fit_retarget", "retarget"]
 
 #: The retarget kernels of the config (``retarget.kernel``), the default first.
-KERNELS = ("thin_plate_spline", "cubic")
+KERNELS = ("cubic", "thin_plate_spline")
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,9 +85,9 @@ def fit_retarget(
 
     ``f(x) = Σ_k w_k φ(||x − c_k||) + a·x + d`` with centres ``c_k`` the actor's neutral
     markers, solved so that ``f(c_k) = target_k`` exactly (``smoothing=0``). This is
-    ``scipy.interpolate.RBFInterpolator(kernel=kernel, degree=1)``; ``kernel="cubic"``
-    (φ(r) = r³) is eq. 1 as written, the default thin-plate spline (φ(r) = r² log r)
-    measured better (module doc).
+    ``scipy.interpolate.RBFInterpolator(kernel=kernel, degree=1)``; the default
+    ``kernel="cubic"`` (φ(r) = r³) is eq. 1 as written, ``"thin_plate_spline"`` (φ(r) = r²
+    log r) the alternative (module doc).
 
     Parameters
     ----------
@@ -134,8 +135,7 @@ def fit_retarget(
 
 
 def retarget(positions: np.ndarray, source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Fit eq. 1 (the default kernel) on (source, target) and apply it to ``positions``
-    (..., 3), mm."""
+    """Fit eq. 1 on (source, target) and apply it to ``positions`` (..., 3), mm."""
     return fit_retarget(source, target)(positions)
 
 

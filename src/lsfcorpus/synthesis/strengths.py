@@ -16,7 +16,7 @@ whose pooled held-out error exceeds the lowest by at most one standard error of 
 per-fold differences to the lowest-error candidate: the one-standard-error rule of Hastie,
 Tibshirani and Friedman (*The Elements of Statistical Learning*, §7.10), with the error of
 the *difference*, since every candidate is scored on the same folds. The held-out error is
-flat near its minimum (on the demo, actor01: 1.4878 mm at ``l1`` 0.001, 1.4931 mm at
+flat near its minimum (on the demo, actor01: 1.4912 mm at ``l1`` 0.001, 1.4965 mm at
 0.01), so ``one_se`` buys sparsity the markers cannot see; measured against the demo's
 ground truth it costs a little accuracy (the README, "The solve: modes and strengths"),
 hence not the default.
