@@ -7,6 +7,7 @@ import re
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from lsfcorpus.report.html import _synthesis
 
@@ -45,7 +46,8 @@ def _results(tmp_path, flags):
 
 
 def test_flagged_take_is_red_and_metrics_are_per_mode(tmp_path):
-    html = _synthesis(_results(tmp_path, ["", "median_residual_mm", ""])).replace("<wbr>", "")
+    html = _synthesis(_results(tmp_path, ["", "median_residual_mm", ""]), tmp_path)
+    html = html.replace("<wbr>", "")
     red = re.findall(r'<tr class="fail">(.*?)</tr>', html)
     assert len(red) == 1 and "<td>T1</td>" in red[0] and "median_residual_mm" in red[0]
     assert '<p class="fail">1 of 3 takes failed the quality gates' in html
@@ -61,18 +63,18 @@ def test_flagged_take_is_red_and_metrics_are_per_mode(tmp_path):
 
 def test_the_kernel_row_is_explained_only_when_there_is_one(tmp_path):
     results = _results(tmp_path, [""])
-    html = _synthesis(results)
+    html = _synthesis(results, tmp_path)
     assert "retarget' is the default mode" not in html
     q = results / "quality" / "synthesis_quality.csv"
     df = pd.read_csv(q)
     extra = df[df["mode"] == "sparse"].assign(mode="sparse, cubic retarget", default=False)
     pd.concat([df, extra]).to_csv(q, index=False)
-    html = _synthesis(results)
+    html = _synthesis(results, tmp_path)
     assert "retarget' is the default mode" in html and "<td>sparse, cubic retarget</td>" in html
 
 
 def test_all_pass(tmp_path):
-    html = _synthesis(_results(tmp_path, ["", ""]))
+    html = _synthesis(_results(tmp_path, ["", ""]), tmp_path)
     assert 'class="fail"' not in html and "All 2 takes pass the quality gates." in html
 
 
@@ -85,7 +87,7 @@ def test_strengths_of_each_actor_are_shown(tmp_path):
             "chosen_by": "cv", "rule": "one_se", "cv_error_mm": 1.4522, "cv_error_min_mm": 1.4349,
             "cv_error_temporal_mm": float("nan"), "n_folds": 10, "n_frames": 594,
             "candidates": [{"tikhonov": 0.01}]}))
-    html = _synthesis(results).replace("<wbr>", "")
+    html = _synthesis(results, tmp_path).replace("<wbr>", "")
     rows = re.findall(r"<tr><td>(alice|bob)</td><td>temporal</td>(.*?)</tr>", html)
     assert [a for a, _ in rows] == ["alice", "bob"]
     cells = re.findall(r"<td>(.*?)</td>", rows[0][1])
@@ -100,8 +102,31 @@ def test_strengths_from_an_older_version_and_without_a_quality_table(tmp_path):
     (results / "strengths" / "alice.json").write_text(json.dumps({
         "mode": "sparse", "tikhonov": 0.03, "l1": 0.0, "temporal_s": 0.0, "chosen_by": "cv",
         "cv_error_mm": 1.5, "n_folds": 10, "n_frames": 600}))
-    html = _synthesis(results).replace("<wbr>", "")
+    html = _synthesis(results, tmp_path).replace("<wbr>", "")
     assert "No synthesis quality table." in html
     row = re.search(r"<tr><td>alice</td>(.*?)</tr>", html).group(1)
     assert re.findall(r"<td>(.*?)</td>", row) == [
         "sparse", "0.03", "0", "0", "cv", "min", "1.5", "–", "–", "10", "600"]
+
+
+def test_marker_residuals_are_mapped_and_the_worst_listed_per_actor(tmp_path):
+    results = _results(tmp_path, [""])
+    rows = []
+    for actor, bad in (("alice", "lip_L"), ("bob", "chin")):
+        for take, scale in (("T0", 1.0), ("T1", 3.0)):
+            for k, name in enumerate(["brow_L", "brow_R", "lip_L", "lip_R", "chin", "nose", "ear"]):
+                rows.append({"actor": actor, "take": take, "marker": name, "x_mm": float(k),
+                             "y_mm": float(-k), "z_mm": 0.0,
+                             "median_mm": np.nan if name == "ear" else
+                             (9.0 if name == bad else 0.1 * (k + 1)) * scale,
+                             "p95_mm": 20.0, "visible_fraction": 0.0 if name == "ear" else 0.9})
+    pd.DataFrame(rows).to_csv(results / "quality" / "marker_residuals.csv", index=False)
+    html = _synthesis(results, tmp_path).replace("<wbr>", "")
+    assert "<h3>Marker residuals</h3>" in html and 'alt="marker residuals on the face"' in html
+    table = html[html.index("The 5 largest per actor"):]
+    listed = re.findall(r"<tr><td>(alice|bob)</td><td>(\w+)</td><td>([\d.]+)</td>", table)
+    # Five per actor, largest first; medians over the two takes (1× and 3×): (9 + 27) / 2.
+    assert [a for a, _, _ in listed] == ["alice"] * 5 + ["bob"] * 5
+    assert listed[0] == ("alice", "lip_L", "18") and listed[5] == ("bob", "chin", "18")
+    assert "ear" not in [m for _, m, _ in listed]  # never seen: in the figure, not the table
+    assert float(listed[1][2]) == pytest.approx(np.median([0.6, 1.8]), rel=1e-2)  # nose

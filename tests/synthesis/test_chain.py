@@ -15,6 +15,7 @@ import pytest
 from lsfcorpus.cli import main
 from lsfcorpus.demo.captures import generate_demo
 from lsfcorpus.io.tables import read_table
+from lsfcorpus.synthesis.quality import MARKER_COLUMNS
 
 #: A small strengths search: the test is of the chain, not of the search.
 CV = ["--folds", "3", "--frames", "120", "--temporal-frames", "150"]
@@ -98,11 +99,21 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
     rows = {}
     for kernel, table in (("thin_plate_spline", tps_rt), ("cubic", rt)):
         qcsv = tmp_path / f"q_{kernel}.csv"
+        mcsv = tmp_path / f"m_{kernel}.csv"
         assert main(["quality", str(table), "--gram", str(gram), *rig, *mmap, "--mode", "sparse",
                      "--tikhonov", "0.01", "--l1", "0.001", "--truth", str(truth_path),
                      "--stabilised", str(st), "--neutral-pose", str(neu), "--out", str(qcsv),
-                     "--peak-out", str(tmp_path / f"q_{kernel}.json")]) == 0
+                     "--peak-out", str(tmp_path / f"q_{kernel}.json"),
+                     "--markers-out", str(mcsv)]) == 0
         rows[kernel] = pd.read_csv(qcsv).set_index("mode")
+        # Per marker: the default mode's residual distances, pooled per frame they give the
+        # table's marker residual; every face marker of the map, seen in most frames.
+        per = pd.read_csv(mcsv)
+        assert list(per.columns) == ["actor", "take", *MARKER_COLUMNS]
+        assert len(per) == len(pd.read_csv(demo / "marker_map.csv").query("role == 'face'"))
+        assert (per["median_mm"] <= per["p95_mm"]).all() and per["visible_fraction"].min() > 0.5
+        assert 0.2 * rows[kernel].loc["sparse", "marker_residual_mm"] < per["median_mm"].median()
+        assert per["median_mm"].median() < 2 * rows[kernel].loc["sparse", "marker_residual_mm"]
     cols = ["marker_residual_mm", "coef_rmse", "cardinality"]
     tps, cub = rows["thin_plate_spline"], rows["cubic"]
     np.testing.assert_allclose(tps.loc["sparse, cubic retarget", cols].to_numpy(float),

@@ -8,7 +8,9 @@ import pytest
 from lsfcorpus.synthesis.quality import (
     compare_modes,
     mark_default,
+    marker_quality,
     marker_residual_mm,
+    marker_residuals,
     peak_frame,
     solve_quality,
 )
@@ -136,3 +138,35 @@ def test_a_retarget_variant_is_one_more_row_measured_on_its_own_targets(take, rn
                         variant=("cubic retarget", targets)).table.set_index("mode")
     for col in ("marker_residual_mm", "coef_rmse", "cardinality"):
         assert same.loc["sparse, cubic retarget", col] == pytest.approx(same.loc["sparse", col])
+
+
+def test_marker_quality_on_known_answers(take):
+    rest, basis, X, targets = take
+    m = rest.shape[0]
+    t = targets.copy()
+    offset = np.zeros((len(X), m, 3))
+    offset[:, 0, 2] = np.arange(len(X))  # marker 0 off by 0, 1, ... mm along z
+    offset[:, 1, 0] = 3.0  # marker 1 off by 3 mm in every frame
+    t = t + offset
+    t[:10, 2] = np.nan  # marker 2 missing in a third of the frames
+    Y = X.copy()
+    Y[-1] = np.nan  # an unsolved frame is not counted
+    d = marker_residuals(Y, t, rest, basis)
+    assert d.shape == (len(X), m) and np.isnan(d[-1]).all() and np.isnan(d[:10, 2]).all()
+    np.testing.assert_allclose(d[:-1, 0], np.arange(len(X) - 1), atol=1e-9)
+    # The per-frame RMS is the markers' distances pooled.
+    rms = marker_residual_mm(Y, t, rest, basis)
+    np.testing.assert_allclose(rms[:-1], np.sqrt(np.nanmean(d[:-1] ** 2, axis=1)))
+    names = [f"m{k}" for k in range(m)]
+    q = marker_quality(names, Y, t, rest, basis).set_index("marker")
+    n = len(X) - 1
+    assert q.loc["m0", "median_mm"] == pytest.approx(np.median(np.arange(n)))
+    assert q.loc["m0", "p95_mm"] == pytest.approx(np.percentile(np.arange(n), 95))
+    assert q.loc["m1", ["median_mm", "p95_mm"]].tolist() == pytest.approx([3.0, 3.0])
+    assert q.loc["m2", "visible_fraction"] == pytest.approx((n - 10) / n)
+    assert q.loc["m3", "median_mm"] < 1e-9 and q.loc["m3", "visible_fraction"] == 1.0
+    np.testing.assert_allclose(q[["x_mm", "y_mm", "z_mm"]].to_numpy(), rest)
+    # A marker never seen: NaN residuals, not an error.
+    t[:, 3] = np.nan
+    q = marker_quality(names, Y, t, rest, basis).set_index("marker")
+    assert np.isnan(q.loc["m3", "median_mm"]) and q.loc["m3", "visible_fraction"] == 0.0

@@ -140,6 +140,7 @@ rule quality_table:
     input:
         tables=[f"results/quality/{t.actor}/{t.take}.csv" for t in TAKES.values()],
         peaks=[f"results/quality/{t.actor}/{t.take}.peak.json" for t in TAKES.values()],
+        markers=[f"results/quality/{t.actor}/{t.take}.markers.csv" for t in TAKES.values()],
         rig=RIG_FILES,
     output:
         table=report(
@@ -150,6 +151,7 @@ rule quality_table:
         figure=report(
             "results/quality/modes.png", caption="../report/modes.rst", category="Synthesis"
         ),
+        markers="results/quality/marker_residuals.csv",
     params:
         rig=config["rig"],
         neutral=config["rig_neutral"],
@@ -164,7 +166,8 @@ rule quality_table:
     shell:
         "{LSF} --threads {threads} quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
         " --rig-neutral {params.neutral} --rig-units {params.units}"
-        " --out {output.table} --figure {output.figure} 2> {log}"
+        " --out {output.table} --figure {output.figure}"
+        " --markers {input.markers} --markers-out {output.markers} 2> {log}"
 
 
 rule report:
@@ -176,6 +179,7 @@ rule report:
         models=model_provenance()["models"][:1] if MODELS_FROM else [],
         quality="results/quality/synthesis_quality.csv",
         modes="results/quality/modes.png",
+        markers="results/quality/marker_residuals.csv",
         gates=[f"results/gates/{a}.csv" for a in ACTORS],
         strengths=[f"results/strengths/{a}.json" for a in ACTORS],
         manifest="results/corpus/MANIFEST.json",

@@ -234,6 +234,7 @@ rule quality:
     output:
         table="results/quality/{actor}/{take}.csv",
         peak="results/quality/{actor}/{take}.peak.json",
+        markers="results/quality/{actor}/{take}.markers.csv",
     params:
         rig=config["rig"],
         neutral=config["rig_neutral"],
@@ -259,7 +260,8 @@ rule quality:
         " {params.truth} --solve {input.solve} {params.annotation} --tier {params.tier}"
         " --labels {params.labels} --neutral-take {params.neutral_take}"
         " --stabilised {input.stabilised} --neutral-pose {input.neutral_pose}"
-        " {params.args} --out {output.table} --peak-out {output.peak} 2> {log}"
+        " {params.args} --out {output.table} --peak-out {output.peak}"
+        " --markers-out {output.markers} 2> {log}"
 
 
 def gate_inputs(wildcards):

@@ -221,6 +221,10 @@ def _add_quality(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--peak-out", required=True,
                    help="JSON to write with the take's most expressive frame solved in every mode "
                         "(the figure of quality-table)")
+    p.add_argument("--markers-out", default=None,
+                   help="CSV to write with each marker's residual in the default mode (median "
+                        "and p95 mm, fraction of frames seen, rest position): where the "
+                        "residual comes from")
     p.set_defaults(func=cmd_quality)
 
 
@@ -260,6 +264,10 @@ def _add_quality_table(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--figure", required=True,
                    help="solve-mode figure to write (PNG): the most expressive IE peak frame in "
                         "every mode")
+    p.add_argument("--markers", nargs="*", default=[],
+                   help="per-take marker residual tables (lsfcorpus quality --markers-out)")
+    p.add_argument("--markers-out", default=None,
+                   help="table of every take's marker residuals to write (CSV; with --markers)")
     p.set_defaults(func=cmd_quality_table)
 
 
@@ -1009,7 +1017,7 @@ def cmd_quality(args: argparse.Namespace) -> None:
     from dataclasses import replace
 
     from lsfcorpus.io.tables import read_meta, read_table
-    from lsfcorpus.synthesis.quality import production_mode, take_quality
+    from lsfcorpus.synthesis.quality import marker_quality, production_mode, take_quality
 
     t0 = time.perf_counter()
     df, meta, rig, mm, G, targets, rest, basis = _solve_inputs(args)
@@ -1037,6 +1045,13 @@ def cmd_quality(args: argparse.Namespace) -> None:
     with atomic_path(args.out) as tmp:
         q.table.to_csv(tmp, index=False, float_format="%.6g")
     atomic_write_text(args.peak_out, json.dumps(q.peak))
+    if args.markers_out:
+        res = q.results[default_mode]
+        per_marker = marker_quality(list(mm.markers), res.X, targets, rest, basis)
+        per_marker.insert(0, "take", take)
+        per_marker.insert(0, "actor", actor)
+        with atomic_path(args.markers_out) as tmp:
+            per_marker.to_csv(tmp, index=False, float_format="%.6g")
     progress(
         "quality",
         f"{args.retargeted}: {len(q.results)} modes (solve s: "
@@ -1054,9 +1069,16 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
     from lsfcorpus.report.meshrender import render_modes, vertex_errors
     from lsfcorpus.synthesis.quality import error_reference, figure_peak
 
+    if bool(args.markers) != bool(args.markers_out):
+        raise InputError(None, "--markers", "--markers and --markers-out go together",
+                         "give both (the per-take tables and the table to write), or neither")
     table = pd.concat([pd.read_csv(p) for p in args.tables], ignore_index=True)
     with atomic_path(args.out) as tmp:
         table.to_csv(tmp, index=False, float_format="%.6g")
+    if args.markers:
+        markers = pd.concat([pd.read_csv(p) for p in args.markers], ignore_index=True)
+        with atomic_path(args.markers_out) as tmp:
+            markers.to_csv(tmp, index=False, float_format="%.6g")
     best = figure_peak([json.loads(Path(p).read_text()) for p in args.peaks])
     rig = _load_rig(args)
     coeffs = {mode: np.asarray(c) for mode, c in best["coefficients"].items()}

@@ -1,5 +1,6 @@
 """Report figures drawn from what the stages wrote: label timelines (paper fig. 3), their
-small multiples (one strip per SE take) and IE segmentations (paper fig. 4). Matplotlib with
+small multiples (one strip per SE take), IE segmentations (paper fig. 4) and the markers'
+residuals on the face. Matplotlib with
 the Agg backend; PNG files; label colours from :mod:`lsfcorpus.report.palette`."""
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+import pandas as pd
 from matplotlib.patches import Patch
 
 from lsfcorpus.io.annotations import frames_to_segments
@@ -161,3 +163,47 @@ def segmentation_figure(
         colours=colours,
         manual_colours=label_colours([m for m in set(manual) - {None}]),
     )
+
+
+def marker_residual_figure(
+    markers: pd.DataFrame, path: str | Path, *, n_label: int = 5, dpi: int = 100
+) -> None:
+    """Each actor's markers on the avatar's front view (x right, y up, mm), coloured by their
+    median residual on one colour scale for all actors, the ``n_label`` largest named: where
+    the rig does not follow the capture. ``markers``: columns actor, marker, x_mm, y_mm,
+    median_mm (NaN for a marker never seen: drawn hollow)."""
+    actors = list(dict.fromkeys(markers["actor"]))
+    ncols = min(len(actors), 3)  # at most 1,260 px wide: the report shows it at its size
+    nrows = -(-len(actors) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.8 * ncols + 1.2, 4.0 * nrows), dpi=dpi,
+                             squeeze=False, layout="constrained")
+    vmax = float(np.nanmax(markers["median_mm"])) if markers["median_mm"].notna().any() else 1.0
+    norm = matplotlib.colors.Normalize(0.0, max(vmax, 1e-9))
+    for ax, actor in zip(axes.ravel(), actors, strict=False):
+        d = markers[markers["actor"] == actor]
+        seen = d["median_mm"].notna().to_numpy()
+        ax.scatter(d["x_mm"][seen], d["y_mm"][seen], c=d["median_mm"][seen], cmap="viridis",
+                   norm=norm, s=40, edgecolors="k", linewidths=0.4)
+        ax.scatter(d["x_mm"][~seen], d["y_mm"][~seen], facecolors="none", edgecolors="grey",
+                   s=40)
+        for _, row in d[seen].nlargest(n_label, "median_mm").iterrows():
+            ax.annotate(str(row["marker"]), (row["x_mm"], row["y_mm"]), fontsize=11,
+                        xytext=(4, 4), textcoords="offset points")
+        # Room for the names inside the panel.
+        x, y = d["x_mm"].to_numpy(float), d["y_mm"].to_numpy(float)
+        pad = 0.12 * max(np.ptp(x), np.ptp(y), 1.0)
+        ax.set_xlim(x.min() - pad, x.max() + 2.5 * pad)
+        ax.set_ylim(y.min() - pad, y.max() + pad)
+        ax.set_aspect("equal")
+        ax.set_title(str(actor), fontsize=12, loc="left")
+        ax.tick_params(labelsize=11)
+        ax.set_xlabel("x (mm)", fontsize=11)
+    for ax in axes.ravel()[len(actors):]:
+        ax.set_visible(False)
+    axes[0, 0].set_ylabel("y (mm)", fontsize=11)
+    bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap="viridis"),
+                       ax=axes.ravel().tolist(), shrink=0.8)
+    bar.set_label("median marker residual (mm)", fontsize=11)
+    bar.ax.tick_params(labelsize=11)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)

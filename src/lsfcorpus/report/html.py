@@ -340,11 +340,12 @@ MODE_METRICS = (
 )
 
 
-def _synthesis(results: Path) -> str:
+def _synthesis(results: Path, tmp: Path) -> str:
     q = results / "quality" / "synthesis_quality.csv"
     out = [_gates(results)]
     if not q.is_file():
-        return "\n".join([*out, "<p>No synthesis quality table.</p>", _strengths(results)])
+        return "\n".join([*out, "<p>No synthesis quality table.</p>", _strengths(results),
+                          _markers(results, tmp)])
     df = pd.read_csv(q)
     metrics = [c for c in MODE_METRICS if c in df.columns]
     mean = df.groupby("mode", sort=False)[metrics].mean().reset_index()
@@ -393,7 +394,47 @@ def _synthesis(results: Path) -> str:
         )
     out.append("<details><summary>Per take</summary>"
                + _split_table(df, ["actor", "take", "mode"]) + "</details>")
+    out.append(_markers(results, tmp))
     return "\n".join(out)
+
+
+def _markers(results: Path, tmp: Path, n_worst: int = 5) -> str:
+    """Where the residual comes from: each actor's markers on the face coloured by their
+    median residual in the corpus' mode, and the ``n_worst`` largest in a table."""
+    from lsfcorpus.report.figures import marker_residual_figure
+
+    path = results / "quality" / "marker_residuals.csv"
+    if not path.is_file():
+        return ""
+    df = pd.read_csv(path)
+    # Per actor and marker: the median over the actor's takes of each take's median (and
+    # 95th percentile), the mean fraction of frames seen.
+    per = (df.groupby(["actor", "marker"], sort=False)
+           .agg(x_mm=("x_mm", "first"), y_mm=("y_mm", "first"), median_mm=("median_mm", "median"),
+                p95_mm=("p95_mm", "median"), visible_fraction=("visible_fraction", "mean"),
+                takes=("take", "nunique"))
+           .reset_index())
+    png = tmp / "markers.png"
+    marker_residual_figure(per, png, n_label=n_worst)
+    worst = (per.dropna(subset=["median_mm"])
+             .sort_values(["actor", "median_mm"], ascending=[True, False])
+             .groupby("actor", sort=False).head(n_worst))
+    return (
+        "<h3>Marker residuals</h3><p>Where the marker residual comes from: per marker, the "
+        "distance between the retargeted capture and the avatar solved in the corpus' mode "
+        "(results/quality/marker_residuals.csv, per take: median and 95th percentile over "
+        "the frames the marker is seen in). A few markers far above the others point at the "
+        "marker map (a marker on the wrong vertex) or at motion the rig's shapes cannot "
+        "make; a whole face high at the head frame or the units.</p>"
+        "<figure>" + _img(png, "marker residuals on the face") + "<figcaption>Each actor's "
+        "markers on the avatar's front view, coloured by the median over its takes of the "
+        f"take's median residual (one scale); the {n_worst} largest named, hollow markers "
+        "never seen.</figcaption></figure>"
+        f"<p class=note>The {n_worst} largest per actor (medians over takes; visible: mean "
+        "fraction of the solved frames).</p>"
+        + _table(worst[["actor", "marker", "median_mm", "p95_mm", "visible_fraction", "takes"]],
+                 floatfmt="{:.3g}")
+    )
 
 
 #: Columns of the strengths table (results/strengths/<actor>.json), in order.
@@ -678,7 +719,7 @@ def write_report(results: str | Path, metrics_path: str | Path, out: str | Path)
         summary, facts = _summary(results)
         summary += _models_from(results, bool(metrics))
         parts = {"provenance": _provenance(provenance(results)), "summary": summary,
-                 "synthesis": _synthesis(results)}
+                 "synthesis": _synthesis(results, tmp)}
         if facts["annotation_skipped"]:
             skipped = f"<p>Not annotated: {_skipped(facts['annotation_skipped'])}</p>"
             parts |= dict.fromkeys(("segmentation", "timelines", "evaluation"), skipped)

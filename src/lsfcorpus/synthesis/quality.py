@@ -29,7 +29,9 @@ __all__ = [
     "error_reference",
     "figure_peak",
     "mark_default",
+    "marker_quality",
     "marker_residual_mm",
+    "marker_residuals",
     "peak_frame",
     "production_mode",
     "solve_quality",
@@ -37,6 +39,19 @@ __all__ = [
 ]
 
 _OUTSIDE_EPS = 1e-9  # coefficients this close to a bound count as inside
+
+
+def marker_residuals(
+    X: np.ndarray, targets: np.ndarray, rest: np.ndarray, basis: np.ndarray
+) -> np.ndarray:
+    """Per frame and marker, the 3-D residual distance ``||M_k − (B0_k + X·B_k)||``, mm.
+
+    Arguments as for :func:`marker_residual_mm`; returns shape (n_frames, m), NaN where
+    the marker is missing or the frame's coefficients are NaN.
+    """
+    b, m, _ = basis.shape
+    pred = rest[None] + (X @ basis.reshape(b, m * 3)).reshape(-1, m, 3)  # one BLAS product
+    return np.sqrt(np.sum((np.asarray(targets) - pred) ** 2, axis=-1))
 
 
 def marker_residual_mm(
@@ -57,14 +72,39 @@ def marker_residual_mm(
     ndarray, shape (n_frames,)
         mm; NaN for frames with NaN coefficients or no visible marker.
     """
-    b, m, _ = basis.shape
-    pred = rest[None] + (X @ basis.reshape(b, m * 3)).reshape(-1, m, 3)  # one BLAS product
-    d2 = np.sum((np.asarray(targets) - pred) ** 2, axis=-1)  # (f, m), NaN where missing
+    d2 = marker_residuals(X, targets, rest, basis) ** 2  # (f, m), NaN where missing
     ok = ~np.isnan(d2)
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.sqrt(np.where(ok, d2, 0.0).sum(axis=1) / ok.sum(axis=1))
     out[np.isnan(X).any(axis=1)] = np.nan
     return out
+
+
+#: Columns of :func:`marker_quality` (README "What comes out").
+MARKER_COLUMNS = ("marker", "x_mm", "y_mm", "z_mm", "median_mm", "p95_mm", "visible_fraction")
+
+
+def marker_quality(
+    names: Sequence[str], X: np.ndarray, targets: np.ndarray, rest: np.ndarray,
+    basis: np.ndarray,
+) -> pd.DataFrame:
+    """Where a take's residual comes from: per marker, over the solved frames it is seen
+    in, the median and 95th percentile of its residual distance (mm) and the fraction of
+    solved frames it is seen in; with its rest position on the avatar (x, y, z, mm) for
+    the report's face map. A marker never seen has NaN residuals."""
+    d = marker_residuals(X, targets, rest, basis)[~np.isnan(X).any(axis=1)]
+    seen = ~np.isnan(d)
+    n_seen = seen.sum(axis=0)
+    med, p95 = np.full(d.shape[1], np.nan), np.full(d.shape[1], np.nan)
+    cols = np.flatnonzero(n_seen)
+    if cols.size:
+        sub = d[:, cols]
+        med[cols] = np.nanmedian(sub, axis=0)
+        p95[cols] = np.nanpercentile(sub, 95, axis=0)
+    frac = n_seen / max(d.shape[0], 1)
+    return pd.DataFrame({"marker": list(names), "x_mm": rest[:, 0], "y_mm": rest[:, 1],
+                         "z_mm": rest[:, 2], "median_mm": med, "p95_mm": p95,
+                         "visible_fraction": frac}, columns=list(MARKER_COLUMNS))
 
 
 def solve_quality(
