@@ -7,7 +7,6 @@ import re
 
 import numpy as np
 import pandas as pd
-import pytest
 
 from lsfcorpus.report.html import _synthesis
 
@@ -111,22 +110,32 @@ def test_strengths_from_an_older_version_and_without_a_quality_table(tmp_path):
 
 def test_marker_residuals_are_mapped_and_the_worst_listed_per_actor(tmp_path):
     results = _results(tmp_path, [""])
+    names = ["brow_L", "brow_R", "lip_L", "lip_R", "chin", "nose", "cheek_L", "cheek_R", "ear"]
+    # (median, p95) at the first take, mm: lip_L bad throughout, nose followed at rest but
+    # not in part of the take, brow_L off by a constant (a marker-map error), the rest small.
+    special = {"lip_L": (9.0, 12.0), "nose": (0.6, 40.0), "brow_L": (3.0, 3.1),
+               "ear": (np.nan, np.nan)}
     rows = []
-    for actor, bad in (("alice", "lip_L"), ("bob", "chin")):
+    for actor in ("alice", "bob"):
         for take, scale in (("T0", 1.0), ("T1", 3.0)):
-            for k, name in enumerate(["brow_L", "brow_R", "lip_L", "lip_R", "chin", "nose", "ear"]):
+            for k, name in enumerate(names):
+                med, p95 = special.get(name, (0.1 * (k + 1), 4.0 + k))
                 rows.append({"actor": actor, "take": take, "marker": name, "x_mm": float(k),
-                             "y_mm": float(-k), "z_mm": 0.0,
-                             "median_mm": np.nan if name == "ear" else
-                             (9.0 if name == bad else 0.1 * (k + 1)) * scale,
-                             "p95_mm": 20.0, "visible_fraction": 0.0 if name == "ear" else 0.9})
+                             "y_mm": float(-k), "z_mm": 0.0, "median_mm": med * scale,
+                             "p95_mm": p95 * scale,
+                             "visible_fraction": 0.0 if name == "ear" else 0.9})
     pd.DataFrame(rows).to_csv(results / "quality" / "marker_residuals.csv", index=False)
     html = _synthesis(results, tmp_path).replace("<wbr>", "")
     assert "<h3>Marker residuals</h3>" in html and 'alt="marker residuals on the face"' in html
-    table = html[html.index("The 5 largest per actor"):]
-    listed = re.findall(r"<tr><td>(alice|bob)</td><td>(\w+)</td><td>([\d.]+)</td>", table)
-    # Five per actor, largest first; medians over the two takes (1× and 3×): (9 + 27) / 2.
-    assert [a for a, _, _ in listed] == ["alice"] * 5 + ["bob"] * 5
-    assert listed[0] == ("alice", "lip_L", "18") and listed[5] == ("bob", "chin", "18")
-    assert "ear" not in [m for _, m, _ in listed]  # never seen: in the figure, not the table
-    assert float(listed[1][2]) == pytest.approx(np.median([0.6, 1.8]), rel=1e-2)  # nose
+    table = html[html.index("The 5 largest of each per actor"):]
+    cells = [c for c in (re.findall(r"<td>(.*?)</td>", r)
+                         for r in re.findall(r"<tr>(.*?)</tr>", table)) if c]
+    alice = {c[1]: c[2:6] for c in cells if c[0] == "alice"}
+    # The five largest 95th percentiles by rank, then the median's own top five not among
+    # them; values are medians over the two takes (1x and 3x): e.g. nose p95 (40 + 120) / 2.
+    assert list(alice) == ["nose", "lip_L", "cheek_R", "cheek_L", "chin", "brow_L"]
+    assert alice["nose"] == ["1.2", "5", "80", "1"]  # median, its rank, p95, its rank
+    assert alice["lip_L"] == ["18", "1", "24", "2"]
+    assert alice["brow_L"] == ["6", "2", "6.2", ""]  # large median only: a constant offset
+    assert len([c for c in cells if c[0] == "bob"]) == 6
+    assert "ear" not in alice  # never seen: in the figure (hollow), not the table

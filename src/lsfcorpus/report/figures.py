@@ -169,41 +169,44 @@ def marker_residual_figure(
     markers: pd.DataFrame, path: str | Path, *, n_label: int = 5, dpi: int = 100
 ) -> None:
     """Each actor's markers on the avatar's front view (x right, y up, mm), coloured by their
-    median residual on one colour scale for all actors, the ``n_label`` largest named: where
-    the rig does not follow the capture. ``markers``: columns actor, marker, x_mm, y_mm,
-    median_mm (NaN for a marker never seen: drawn hollow)."""
+    residual: the median (left; a marker off in every frame: the marker map) and the 95th
+    percentile (right; motion the rig cannot make, in part of the take), one colour scale
+    per statistic for all actors, the ``n_label`` largest numbered by rank. ``markers``: columns
+    actor, marker, x_mm, y_mm, median_mm, p95_mm (NaN for a marker never seen: hollow)."""
     actors = list(dict.fromkeys(markers["actor"]))
-    ncols = min(len(actors), 3)  # at most 1,260 px wide: the report shows it at its size
-    nrows = -(-len(actors) // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(3.8 * ncols + 1.2, 4.0 * nrows), dpi=dpi,
+    stats = (("median_mm", "median"), ("p95_mm", "95th percentile"))
+    fig, axes = plt.subplots(len(actors), 2, figsize=(9.6, 3.9 * len(actors)), dpi=dpi,
                              squeeze=False, layout="constrained")
-    vmax = float(np.nanmax(markers["median_mm"])) if markers["median_mm"].notna().any() else 1.0
-    norm = matplotlib.colors.Normalize(0.0, max(vmax, 1e-9))
-    for ax, actor in zip(axes.ravel(), actors, strict=False):
-        d = markers[markers["actor"] == actor]
-        seen = d["median_mm"].notna().to_numpy()
-        ax.scatter(d["x_mm"][seen], d["y_mm"][seen], c=d["median_mm"][seen], cmap="viridis",
-                   norm=norm, s=40, edgecolors="k", linewidths=0.4)
-        ax.scatter(d["x_mm"][~seen], d["y_mm"][~seen], facecolors="none", edgecolors="grey",
-                   s=40)
-        for _, row in d[seen].nlargest(n_label, "median_mm").iterrows():
-            ax.annotate(str(row["marker"]), (row["x_mm"], row["y_mm"]), fontsize=11,
-                        xytext=(4, 4), textcoords="offset points")
-        # Room for the names inside the panel.
-        x, y = d["x_mm"].to_numpy(float), d["y_mm"].to_numpy(float)
-        pad = 0.12 * max(np.ptp(x), np.ptp(y), 1.0)
-        ax.set_xlim(x.min() - pad, x.max() + 2.5 * pad)
-        ax.set_ylim(y.min() - pad, y.max() + pad)
-        ax.set_aspect("equal")
-        ax.set_title(str(actor), fontsize=12, loc="left")
-        ax.tick_params(labelsize=11)
-        ax.set_xlabel("x (mm)", fontsize=11)
-    for ax in axes.ravel()[len(actors):]:
-        ax.set_visible(False)
-    axes[0, 0].set_ylabel("y (mm)", fontsize=11)
-    bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap="viridis"),
-                       ax=axes.ravel().tolist(), shrink=0.8)
-    bar.set_label("median marker residual (mm)", fontsize=11)
-    bar.ax.tick_params(labelsize=11)
+    for col, (key, what) in enumerate(stats):
+        vals = markers[key]
+        vmax = float(np.nanmax(vals)) if vals.notna().any() else 1.0
+        norm = matplotlib.colors.Normalize(0.0, max(vmax, 1e-9))
+        for row, actor in enumerate(actors):
+            ax = axes[row, col]
+            d = markers[markers["actor"] == actor]
+            seen = d[key].notna().to_numpy()
+            ax.scatter(d["x_mm"][seen], d["y_mm"][seen], c=d[key][seen], cmap="viridis",
+                       norm=norm, s=40, edgecolors="k", linewidths=0.4)
+            ax.scatter(d["x_mm"][~seen], d["y_mm"][~seen], facecolors="none",
+                       edgecolors="grey", s=40)
+            # The n_label largest numbered by rank (1 the largest; the report's table names
+            # them): short labels stay readable where neighbours crowd.
+            top = d[seen].nlargest(n_label, key)
+            for n, (_, r) in enumerate(top.iterrows(), start=1):
+                ax.annotate(str(n), (r["x_mm"], r["y_mm"]), fontsize=11, fontweight="bold",
+                            xytext=(5, 4), textcoords="offset points")
+            x, y = d["x_mm"].to_numpy(float), d["y_mm"].to_numpy(float)
+            pad = 0.12 * max(np.ptp(x), np.ptp(y), 1.0)
+            ax.set_xlim(x.min() - pad, x.max() + pad)
+            ax.set_ylim(y.min() - pad, y.max() + pad)
+            ax.set_aspect("equal")
+            ax.set_title(f"{actor}: {what}", fontsize=12, loc="left")
+            ax.tick_params(labelsize=11)
+            ax.set_xlabel("x (mm)", fontsize=11)
+            ax.set_ylabel("y (mm)", fontsize=11)
+        bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap="viridis"),
+                           ax=axes[:, col].tolist(), shrink=0.8)
+        bar.set_label(f"{what} marker residual (mm)", fontsize=11)
+        bar.ax.tick_params(labelsize=11)
     fig.savefig(path, dpi=dpi)
     plt.close(fig)

@@ -400,7 +400,8 @@ def _synthesis(results: Path, tmp: Path) -> str:
 
 def _markers(results: Path, tmp: Path, n_worst: int = 5) -> str:
     """Where the residual comes from: each actor's markers on the face coloured by their
-    median residual in the corpus' mode, and the ``n_worst`` largest in a table."""
+    median and 95th-percentile residual in the corpus' mode, and the ``n_worst`` largest of
+    each in a table with their ranks."""
     from lsfcorpus.report.figures import marker_residual_figure
 
     path = results / "quality" / "marker_residuals.csv"
@@ -416,24 +417,33 @@ def _markers(results: Path, tmp: Path, n_worst: int = 5) -> str:
            .reset_index())
     png = tmp / "markers.png"
     marker_residual_figure(per, png, n_label=n_worst)
-    worst = (per.dropna(subset=["median_mm"])
-             .sort_values(["actor", "median_mm"], ascending=[True, False])
-             .groupby("actor", sort=False).head(n_worst))
+    # The n_worst largest of each statistic per actor, with their ranks (the figure's numbers).
+    for key in ("median_mm", "p95_mm"):
+        rank = per.groupby("actor", sort=False)[key].rank(ascending=False, method="first")
+        per[key.replace("_mm", "_rank")] = rank.where(rank <= n_worst).astype("Int64")
+    worst = per[per["median_rank"].notna() | per["p95_rank"].notna()].sort_values(
+        ["actor", "p95_rank", "median_rank"], kind="stable")
+    worst = worst.assign(**{c: worst[c].astype(object).where(worst[c].notna(), "")
+                            for c in ("median_rank", "p95_rank")})
     return (
         "<h3>Marker residuals</h3><p>Where the marker residual comes from: per marker, the "
         "distance between the retargeted capture and the avatar solved in the corpus' mode "
         "(results/quality/marker_residuals.csv, per take: median and 95th percentile over "
-        "the frames the marker is seen in). A few markers far above the others point at the "
-        "marker map (a marker on the wrong vertex) or at motion the rig's shapes cannot "
-        "make; a whole face high at the head frame or the units.</p>"
+        "the frames the marker is seen in). A marker whose <b>median</b> stands out is off "
+        "in every frame: look at the marker map (a marker on the wrong vertex). One whose "
+        "<b>95th percentile</b> stands out is followed at rest but not in part of the take: "
+        "motion the rig's shapes cannot make there (or a mislabelled marker). A whole face "
+        "high points at the head frame or the units.</p>"
         "<figure>" + _img(png, "marker residuals on the face") + "<figcaption>Each actor's "
         "markers on the avatar's front view, coloured by the median over its takes of the "
-        f"take's median residual (one scale); the {n_worst} largest named, hollow markers "
-        "never seen.</figcaption></figure>"
-        f"<p class=note>The {n_worst} largest per actor (medians over takes; visible: mean "
-        "fraction of the solved frames).</p>"
-        + _table(worst[["actor", "marker", "median_mm", "p95_mm", "visible_fraction", "takes"]],
-                 floatfmt="{:.3g}")
+        "take's median residual (left) and of its 95th percentile (right), one scale per "
+        f"column; the {n_worst} largest numbered by rank, hollow markers never seen."
+        "</figcaption></figure>"
+        f"<p class=note>The {n_worst} largest of each per actor, with their ranks (the "
+        "figure's numbers; medians over takes; visible: mean fraction of the solved "
+        "frames).</p>"
+        + _table(worst[["actor", "marker", "median_mm", "median_rank", "p95_mm", "p95_rank",
+                        "visible_fraction", "takes"]], floatfmt="{:.3g}")
     )
 
 
