@@ -108,34 +108,49 @@ def test_strengths_from_an_older_version_and_without_a_quality_table(tmp_path):
         "sparse", "0.03", "0", "0", "cv", "min", "1.5", "–", "–", "10", "600"]
 
 
-def test_marker_residuals_are_mapped_and_the_worst_listed_per_actor(tmp_path):
+def test_marker_residuals_are_mapped_and_the_worst_listed_per_actor(tmp_path, monkeypatch):
+    import lsfcorpus.report.figures as figures
+
     results = _results(tmp_path, [""])
     names = ["brow_L", "brow_R", "lip_L", "lip_R", "chin", "nose", "cheek_L", "cheek_R", "ear"]
-    # (median, p95) at the first take, mm: lip_L bad throughout, nose followed at rest but
-    # not in part of the take, brow_L off by a constant (a marker-map error), the rest small.
-    special = {"lip_L": (9.0, 12.0), "nose": (0.6, 40.0), "brow_L": (3.0, 3.1),
-               "ear": (np.nan, np.nan)}
+    # (median, p95), mm: lip_L bad throughout, nose followed at rest but 40 mm off in part
+    # of one take of three (T1), brow_L off by a constant (a marker-map error), the rest
+    # small; "ear" never seen, and chin not seen in T2.
     rows = []
-    for actor in ("alice", "bob"):
-        for take, scale in (("T0", 1.0), ("T1", 3.0)):
+    for actor in ("007", "bob"):
+        for take in ("T0", "T1", "T2"):
             for k, name in enumerate(names):
-                med, p95 = special.get(name, (0.1 * (k + 1), 4.0 + k))
+                med, p95 = {"lip_L": (9.0, 12.0), "brow_L": (3.0, 3.1), "ear": (np.nan, np.nan),
+                            "nose": (0.6, 40.0 if take == "T1" else 4.0)}.get(
+                                name, (0.1 * (k + 1), 4.0 + k))
+                if name == "chin" and take == "T2":
+                    med = p95 = np.nan
                 rows.append({"actor": actor, "take": take, "marker": name, "x_mm": float(k),
-                             "y_mm": float(-k), "z_mm": 0.0, "median_mm": med * scale,
-                             "p95_mm": p95 * scale,
+                             "y_mm": float(-k), "z_mm": 0.0, "median_mm": med, "p95_mm": p95,
                              "visible_fraction": 0.0 if name == "ear" else 0.9})
     pd.DataFrame(rows).to_csv(results / "quality" / "marker_residuals.csv", index=False)
+    drawn = {}
+    real = figures.marker_residual_figure
+    monkeypatch.setattr(figures, "marker_residual_figure",
+                        lambda per, path, **kw: drawn.update(real(per, path, **kw)))
     html = _synthesis(results, tmp_path).replace("<wbr>", "")
     assert "<h3>Marker residuals</h3>" in html and 'alt="marker residuals on the face"' in html
     table = html[html.index("The 5 largest of each per actor"):]
     cells = [c for c in (re.findall(r"<td>(.*?)</td>", r)
                          for r in re.findall(r"<tr>(.*?)</tr>", table)) if c]
-    alice = {c[1]: c[2:6] for c in cells if c[0] == "alice"}
+    a007 = {c[1]: c[2:] for c in cells if c[0] == "007"}  # the actor id stays a string
     # The five largest 95th percentiles by rank, then the median's own top five not among
-    # them; values are medians over the two takes (1x and 3x): e.g. nose p95 (40 + 120) / 2.
-    assert list(alice) == ["nose", "lip_L", "cheek_R", "cheek_L", "chin", "brow_L"]
-    assert alice["nose"] == ["1.2", "5", "80", "1"]  # median, its rank, p95, its rank
-    assert alice["lip_L"] == ["18", "1", "24", "2"]
-    assert alice["brow_L"] == ["6", "2", "6.2", ""]  # large median only: a constant offset
+    # them; each the largest over the actor's takes, so one bad take is enough.
+    assert list(a007) == ["nose", "lip_L", "cheek_R", "cheek_L", "chin", "brow_L"]
+    # median, its rank, p95, its rank, worst take, visible, takes seen
+    assert a007["nose"] == ["0.6", "5", "40", "1", "T1", "0.9", "3 of 3"]
+    assert a007["lip_L"] == ["9", "1", "12", "2", "T0", "0.9", "3 of 3"]
+    assert a007["brow_L"] == ["3", "2", "3.1", "", "T0", "0.9", "3 of 3"]  # the offset
+    assert a007["chin"][-1] == "2 of 3"
     assert len([c for c in cells if c[0] == "bob"]) == 6
-    assert "ear" not in alice  # never seen: in the figure (hollow), not the table
+    assert "ear" not in a007  # never seen: in the figure (hollow), not the table
+    # The figure numbers exactly the table's ranks.
+    for key, col in (("median", 3), ("p95", 5)):
+        table_ranks = sorted((m, int(v[col - 2])) for m, v in a007.items() if v[col - 2])
+        assert sorted(drawn[("007", key)]) == table_ranks
+    assert "<details><summary>The maps" not in html  # two actors: shown, not folded

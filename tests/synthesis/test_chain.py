@@ -12,10 +12,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lsfcorpus.cli import main
+from lsfcorpus.cli import build_parser, main
+from lsfcorpus.cli.synthesis import _solve_inputs
 from lsfcorpus.demo.captures import generate_demo
 from lsfcorpus.io.tables import read_table
-from lsfcorpus.synthesis.quality import MARKER_COLUMNS
+from lsfcorpus.synthesis.quality import MARKER_COLUMNS, marker_quality
 
 #: A small strengths search: the test is of the chain, not of the search.
 CV = ["--folds", "3", "--frames", "120", "--temporal-frames", "150"]
@@ -112,8 +113,19 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
         assert list(per.columns) == ["actor", "take", *MARKER_COLUMNS]
         assert len(per) == len(pd.read_csv(demo / "marker_map.csv").query("role == 'face'"))
         assert (per["median_mm"] <= per["p95_mm"]).all() and per["visible_fraction"].min() > 0.5
-        assert 0.2 * rows[kernel].loc["sparse", "marker_residual_mm"] < per["median_mm"].median()
-        assert per["median_mm"].median() < 2 * rows[kernel].loc["sparse", "marker_residual_mm"]
+    # The cubic table's: exactly marker_quality of the default mode's own solve.
+    same = tmp_path / "same.parquet"
+    assert main(["solve", str(rt), "--gram", str(gram), *rig, *mmap, "--mode", "sparse",
+                 "--tikhonov", "0.01", "--l1", "0.001", "--out", str(same)]) == 0
+    ns = build_parser().parse_args(["quality", str(rt), "--gram", str(gram), *rig, *mmap,
+                                    "--out", "-", "--peak-out", "-"])
+    _, _, rig_obj, mm, _, targets, rest, basis = _solve_inputs(ns)  # as quality reads them
+    coef = read_table(same)[0][[f"bs_{n}" for n in rig_obj.shape_names]].to_numpy(float)
+    want = marker_quality(list(mm.markers), coef, targets, rest, basis)
+    np.testing.assert_allclose(per[["median_mm", "p95_mm", "visible_fraction"]].to_numpy(float),
+                               want[["median_mm", "p95_mm", "visible_fraction"]].to_numpy(float),
+                               rtol=1e-4, atol=1e-6)
+    assert list(per["marker"]) == list(want["marker"])
     cols = ["marker_residual_mm", "coef_rmse", "cardinality"]
     tps, cub = rows["thin_plate_spline"], rows["cubic"]
     np.testing.assert_allclose(tps.loc["sparse, cubic retarget", cols].to_numpy(float),

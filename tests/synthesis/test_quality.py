@@ -170,3 +170,19 @@ def test_marker_quality_on_known_answers(take):
     t[:, 3] = np.nan
     q = marker_quality(names, Y, t, rest, basis).set_index("marker")
     assert np.isnan(q.loc["m3", "median_mm"]) and q.loc["m3", "visible_fraction"] == 0.0
+
+
+def test_quality_table_marker_options_go_together(tmp_path, capsys):
+    from lsfcorpus.cli import main
+
+    base = ["quality-table", str(tmp_path / "t.csv"), "--peaks", str(tmp_path / "p.json"),
+            "--rig", str(tmp_path / "rig"), "--out", str(tmp_path / "q.csv"),
+            "--figure", str(tmp_path / "f.png")]
+    for extra, says, fix in (
+            (["--markers-out", str(tmp_path / "m.csv")], "lists no per-take", "pass the tables"),
+            (["--markers", str(tmp_path / "a.markers.csv")], "nowhere to write",
+             "add --markers-out")):
+        assert main(base + extra) == 2
+        err = capsys.readouterr().err
+        assert says in err and fix in err, err
+    assert not any(tmp_path.iterdir())  # refused before anything was read or written

@@ -202,6 +202,7 @@ rule manifest:
         segments="results/corpus/segments.parquet",
         metrics=scored("reports/metrics.json"),
         quality="results/quality/synthesis_quality.csv",
+        markers="results/quality/marker_residuals.csv",
         gates=[f"results/gates/{a}.csv" for a in ACTORS],
         models=model_provenance()["models"],
         borrowed=model_provenance()["borrowed"],
@@ -228,7 +229,7 @@ rule manifest:
     shell:
         "{LSF} --threads {threads} manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig} {input.borrowed}"
-        " --outputs {input.metrics} {input.quality} {input.gates} {input.elan} {input.animation} {input.previews}"
+        " --outputs {input.metrics} {input.quality} {input.markers} {input.gates} {input.elan} {input.animation} {input.previews}"
         " {input.models}"
         " --gates {input.gates} --study . --config-json {params.config_json}"
         " --out {output} 2> {log}"

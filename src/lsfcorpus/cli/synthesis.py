@@ -1042,14 +1042,16 @@ def cmd_quality(args: argparse.Namespace) -> None:
         strengths=solve_meta.get("strengths"),
         variant=_kernel_variant(args, meta, mm, rest, df["time_s"].to_numpy(float)),
     )
+    per_marker = None
+    if args.markers_out:  # computed before anything is written: all outputs or none
+        per_marker = marker_quality(list(mm.markers), q.results[default_mode].X, targets,
+                                    rest, basis)
+        per_marker.insert(0, "take", take)
+        per_marker.insert(0, "actor", actor)
     with atomic_path(args.out) as tmp:
         q.table.to_csv(tmp, index=False, float_format="%.6g")
     atomic_write_text(args.peak_out, json.dumps(q.peak))
-    if args.markers_out:
-        res = q.results[default_mode]
-        per_marker = marker_quality(list(mm.markers), res.X, targets, rest, basis)
-        per_marker.insert(0, "take", take)
-        per_marker.insert(0, "actor", actor)
+    if per_marker is not None:
         with atomic_path(args.markers_out) as tmp:
             per_marker.to_csv(tmp, index=False, float_format="%.6g")
     progress(
@@ -1069,14 +1071,19 @@ def cmd_quality_table(args: argparse.Namespace) -> None:
     from lsfcorpus.report.meshrender import render_modes, vertex_errors
     from lsfcorpus.synthesis.quality import error_reference, figure_peak
 
-    if bool(args.markers) != bool(args.markers_out):
-        raise InputError(None, "--markers", "--markers and --markers-out go together",
-                         "give both (the per-take tables and the table to write), or neither")
+    if args.markers_out and not args.markers:
+        raise InputError(None, "--markers", "lists no per-take marker tables, but --markers-out "
+                         "is given", "pass the tables of 'lsfcorpus quality --markers-out'")
+    if args.markers and not args.markers_out:
+        raise InputError(None, "--markers-out", "not given: nowhere to write the gathered "
+                         "marker tables", "add --markers-out results/quality/marker_residuals.csv")
     table = pd.concat([pd.read_csv(p) for p in args.tables], ignore_index=True)
+    ids = {"actor": str, "take": str, "marker": str}  # "007" stays "007"
+    markers = (pd.concat([pd.read_csv(p, dtype=ids) for p in args.markers], ignore_index=True)
+               if args.markers else None)  # read before anything is written
     with atomic_path(args.out) as tmp:
         table.to_csv(tmp, index=False, float_format="%.6g")
-    if args.markers:
-        markers = pd.concat([pd.read_csv(p) for p in args.markers], ignore_index=True)
+    if markers is not None:
         with atomic_path(args.markers_out) as tmp:
             markers.to_csv(tmp, index=False, float_format="%.6g")
     best = figure_peak([json.loads(Path(p).read_text()) for p in args.peaks])

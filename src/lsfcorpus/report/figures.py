@@ -166,37 +166,41 @@ def segmentation_figure(
 
 
 def marker_residual_figure(
-    markers: pd.DataFrame, path: str | Path, *, n_label: int = 5, dpi: int = 100
-) -> None:
+    markers: pd.DataFrame, path: str | Path, *, dpi: int = 100
+) -> dict[tuple[str, str], list[tuple[str, int]]]:
     """Each actor's markers on the avatar's front view (x right, y up, mm), coloured by their
     residual: the median (left; a marker off in every frame: the marker map) and the 95th
-    percentile (right; motion the rig cannot make, in part of the take), one colour scale
-    per statistic for all actors, the ``n_label`` largest numbered by rank. ``markers``: columns
-    actor, marker, x_mm, y_mm, median_mm, p95_mm (NaN for a marker never seen: hollow)."""
+    percentile (right; motion the rig cannot make, in part of a take), one colour scale per
+    panel (an actor far off does not darken the others). ``markers``: columns actor,
+    marker, x_mm, y_mm, median_mm, p95_mm (NaN for a marker never seen: hollow) and
+    median_rank, p95_rank (the markers to number, <NA> for the others). Returns the numbers
+    drawn, ``{(actor, statistic): [(marker, rank), ...]}``."""
     actors = list(dict.fromkeys(markers["actor"]))
-    stats = (("median_mm", "median"), ("p95_mm", "95th percentile"))
-    fig, axes = plt.subplots(len(actors), 2, figsize=(9.6, 3.9 * len(actors)), dpi=dpi,
+    stats = (("median", "median"), ("p95", "95th percentile"))
+    fig, axes = plt.subplots(len(actors), 2, figsize=(10.0, 3.9 * len(actors)), dpi=dpi,
                              squeeze=False, layout="constrained")
-    for col, (key, what) in enumerate(stats):
-        vals = markers[key]
-        vmax = float(np.nanmax(vals)) if vals.notna().any() else 1.0
-        norm = matplotlib.colors.Normalize(0.0, max(vmax, 1e-9))
-        for row, actor in enumerate(actors):
+    drawn: dict[tuple[str, str], list[tuple[str, int]]] = {}
+    for row, actor in enumerate(actors):
+        d = markers[markers["actor"] == actor]
+        x, y = d["x_mm"].to_numpy(float), d["y_mm"].to_numpy(float)
+        pad = 0.12 * max(np.ptp(x), np.ptp(y), 1.0)
+        for col, (key, what) in enumerate(stats):
             ax = axes[row, col]
-            d = markers[markers["actor"] == actor]
-            seen = d[key].notna().to_numpy()
-            ax.scatter(d["x_mm"][seen], d["y_mm"][seen], c=d[key][seen], cmap="viridis",
-                       norm=norm, s=40, edgecolors="k", linewidths=0.4)
-            ax.scatter(d["x_mm"][~seen], d["y_mm"][~seen], facecolors="none",
-                       edgecolors="grey", s=40)
-            # The n_label largest numbered by rank (1 the largest; the report's table names
-            # them): short labels stay readable where neighbours crowd.
-            top = d[seen].nlargest(n_label, key)
-            for n, (_, r) in enumerate(top.iterrows(), start=1):
-                ax.annotate(str(n), (r["x_mm"], r["y_mm"]), fontsize=11, fontweight="bold",
-                            xytext=(5, 4), textcoords="offset points")
-            x, y = d["x_mm"].to_numpy(float), d["y_mm"].to_numpy(float)
-            pad = 0.12 * max(np.ptp(x), np.ptp(y), 1.0)
+            vals = d[f"{key}_mm"]
+            seen = vals.notna().to_numpy()
+            vmax = float(vals.max()) if seen.any() else 1.0
+            norm = matplotlib.colors.Normalize(0.0, max(vmax, 1e-9))
+            ax.scatter(x[seen], y[seen], c=vals[seen], cmap="viridis", norm=norm, s=40,
+                       edgecolors="k", linewidths=0.4)
+            ax.scatter(x[~seen], y[~seen], facecolors="none", edgecolors="grey", s=40)
+            # The largest numbered by rank (1 the largest; the report's table names them):
+            # short labels stay readable where neighbours crowd.
+            ranked = d[d[f"{key}_rank"].notna()].sort_values(f"{key}_rank")
+            drawn[(str(actor), key)] = []
+            for _, r in ranked.iterrows():
+                ax.annotate(str(int(r[f"{key}_rank"])), (r["x_mm"], r["y_mm"]), fontsize=11,
+                            fontweight="bold", xytext=(5, 4), textcoords="offset points")
+                drawn[(str(actor), key)].append((str(r["marker"]), int(r[f"{key}_rank"])))
             ax.set_xlim(x.min() - pad, x.max() + pad)
             ax.set_ylim(y.min() - pad, y.max() + pad)
             ax.set_aspect("equal")
@@ -204,9 +208,10 @@ def marker_residual_figure(
             ax.tick_params(labelsize=11)
             ax.set_xlabel("x (mm)", fontsize=11)
             ax.set_ylabel("y (mm)", fontsize=11)
-        bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap="viridis"),
-                           ax=axes[:, col].tolist(), shrink=0.8)
-        bar.set_label(f"{what} marker residual (mm)", fontsize=11)
-        bar.ax.tick_params(labelsize=11)
+            bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap="viridis"), ax=ax,
+                               shrink=0.8)
+            bar.set_label(f"{what} residual (mm)", fontsize=11)
+            bar.ax.tick_params(labelsize=11)
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
+    return drawn

@@ -398,52 +398,68 @@ def _synthesis(results: Path, tmp: Path) -> str:
     return "\n".join(out)
 
 
-def _markers(results: Path, tmp: Path, n_worst: int = 5) -> str:
+def _markers(results: Path, tmp: Path, n_worst: int = 5, fold_over: int = 4) -> str:
     """Where the residual comes from: each actor's markers on the face coloured by their
-    median and 95th-percentile residual in the corpus' mode, and the ``n_worst`` largest of
-    each in a table with their ranks."""
+    median and 95th-percentile residual in the corpus' mode (the worst of the actor's
+    takes), and the ``n_worst`` largest of each in a table with their ranks; the figure
+    folded beyond ``fold_over`` actors."""
     from lsfcorpus.report.figures import marker_residual_figure
 
     path = results / "quality" / "marker_residuals.csv"
     if not path.is_file():
         return ""
-    df = pd.read_csv(path)
-    # Per actor and marker: the median over the actor's takes of each take's median (and
-    # 95th percentile), the mean fraction of frames seen.
+    df = pd.read_csv(path, dtype={"actor": str, "take": str, "marker": str})
+    if df.empty:
+        return ""
+    # Per actor and marker, the worst take: a marker bad in one take of many stays visible.
+    worst_take = df.loc[df["p95_mm"].fillna(-np.inf).groupby(
+        [df["actor"], df["marker"]], sort=False).idxmax(), ["actor", "marker", "take"]]
     per = (df.groupby(["actor", "marker"], sort=False)
-           .agg(x_mm=("x_mm", "first"), y_mm=("y_mm", "first"), median_mm=("median_mm", "median"),
-                p95_mm=("p95_mm", "median"), visible_fraction=("visible_fraction", "mean"),
-                takes=("take", "nunique"))
-           .reset_index())
+           .agg(x_mm=("x_mm", "first"), y_mm=("y_mm", "first"), median_mm=("median_mm", "max"),
+                p95_mm=("p95_mm", "max"), visible_fraction=("visible_fraction", "mean"),
+                takes_seen=("median_mm", "count"), takes=("take", "nunique"))
+           .reset_index()
+           .merge(worst_take.rename(columns={"take": "worst_take"}), on=["actor", "marker"]))
+    # The n_worst largest of each statistic per actor (ties in file order): the table's
+    # ranks and the figure's numbers are these.
+    for key in ("median", "p95"):
+        rank = per.groupby("actor", sort=False)[f"{key}_mm"].rank(ascending=False,
+                                                                   method="first")
+        per[f"{key}_rank"] = rank.where(rank <= n_worst).astype("Int64")
     png = tmp / "markers.png"
-    marker_residual_figure(per, png, n_label=n_worst)
-    # The n_worst largest of each statistic per actor, with their ranks (the figure's numbers).
-    for key in ("median_mm", "p95_mm"):
-        rank = per.groupby("actor", sort=False)[key].rank(ascending=False, method="first")
-        per[key.replace("_mm", "_rank")] = rank.where(rank <= n_worst).astype("Int64")
+    marker_residual_figure(per, png)
     worst = per[per["median_rank"].notna() | per["p95_rank"].notna()].sort_values(
         ["actor", "p95_rank", "median_rank"], kind="stable")
     worst = worst.assign(**{c: worst[c].astype(object).where(worst[c].notna(), "")
                             for c in ("median_rank", "p95_rank")})
+    worst = worst.assign(takes_seen=[f"{s} of {t}" for s, t in
+                                     zip(worst["takes_seen"], worst["takes"], strict=True)])
+    n_actors = per["actor"].nunique()
+    figure = (
+        "<figure>" + _img(png, "marker residuals on the face") + "<figcaption>Each actor's "
+        "markers on the avatar's front view, coloured by their median residual (left) and "
+        "95th percentile (right) in the worst of the actor's takes, one colour scale per "
+        f"panel; the {n_worst} largest numbered by rank (the table names them), hollow "
+        "markers never seen.</figcaption></figure>"
+    )
+    if n_actors > fold_over:
+        figure = f"<details><summary>The maps of the {n_actors} actors</summary>{figure}</details>"
     return (
         "<h3>Marker residuals</h3><p>Where the marker residual comes from: per marker, the "
         "distance between the retargeted capture and the avatar solved in the corpus' mode "
         "(results/quality/marker_residuals.csv, per take: median and 95th percentile over "
         "the frames the marker is seen in). A marker whose <b>median</b> stands out is off "
         "in every frame: look at the marker map (a marker on the wrong vertex). One whose "
-        "<b>95th percentile</b> stands out is followed at rest but not in part of the take: "
+        "<b>95th percentile</b> stands out is followed at rest but not in part of a take: "
         "motion the rig's shapes cannot make there (or a mislabelled marker). A whole face "
         "high points at the head frame or the units.</p>"
-        "<figure>" + _img(png, "marker residuals on the face") + "<figcaption>Each actor's "
-        "markers on the avatar's front view, coloured by the median over its takes of the "
-        "take's median residual (left) and of its 95th percentile (right), one scale per "
-        f"column; the {n_worst} largest numbered by rank, hollow markers never seen."
-        "</figcaption></figure>"
-        f"<p class=note>The {n_worst} largest of each per actor, with their ranks (the "
-        "figure's numbers; medians over takes; visible: mean fraction of the solved "
-        "frames).</p>"
+        + figure
+        + f"<p class=note>The {n_worst} largest of each per actor, with their ranks (the "
+        "figure's numbers): each the largest over the actor's takes (worst_take: the one of "
+        "the 95th percentile); visible: mean fraction of the solved frames; takes_seen: the "
+        "takes it is seen in.</p>"
         + _table(worst[["actor", "marker", "median_mm", "median_rank", "p95_mm", "p95_rank",
-                        "visible_fraction", "takes"]], floatfmt="{:.3g}")
+                        "worst_take", "visible_fraction", "takes_seen"]], floatfmt="{:.3g}")
     )
 
 
