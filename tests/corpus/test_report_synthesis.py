@@ -154,3 +154,14 @@ def test_marker_residuals_are_mapped_and_the_worst_listed_per_actor(tmp_path, mo
         table_ranks = sorted((m, int(v[col - 2])) for m, v in a007.items() if v[col - 2])
         assert sorted(drawn[("007", key)]) == table_ranks
     assert "<details><summary>The maps" not in html  # two actors: shown, not folded
+
+
+def test_marker_maps_of_many_actors_fold(tmp_path):
+    results = _results(tmp_path, [""])
+    rows = [{"actor": f"a{i}", "take": "T0", "marker": f"m{k}", "x_mm": float(k),
+             "y_mm": float(i), "z_mm": 0.0, "median_mm": 1.0 + k, "p95_mm": 2.0 + k,
+             "visible_fraction": 1.0} for i in range(5) for k in range(3)]
+    pd.DataFrame(rows).to_csv(results / "quality" / "marker_residuals.csv", index=False)
+    html = _synthesis(results, tmp_path)
+    folded = html[html.index("<details><summary>The maps of the 5 actors</summary>"):]
+    assert folded.index('alt="marker residuals on the face"') < folded.index("</details>")
