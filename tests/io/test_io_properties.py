@@ -12,7 +12,7 @@ from hypothesis.extra.numpy import arrays
 from lsfcorpus.errors import InputError
 from lsfcorpus.io import markers as markers_mod
 from lsfcorpus.io.annotations import read_annotations, validate_segments, write_eaf
-from lsfcorpus.io.c3dfallback import DEC, c3d_layout
+from lsfcorpus.io.c3dfallback import DEC
 from lsfcorpus.io.markers import (
     Markers,
     read_c3d,
@@ -89,27 +89,26 @@ def test_int_c3d_round_trip_property(tmp_path_factory, c3d_builder, m, scale, de
     np.testing.assert_allclose(back.positions, pos, atol=scale / 2 * (1 + 1e-6), equal_nan=True)
 
 
-def test_read_c3d_uses_ezc3d_for_regular_files(tmp_path, monkeypatch, rng, c3d_builder):
+def test_read_c3d_decodes_every_file_itself_and_agrees_with_ezc3d(tmp_path, monkeypatch, rng,
+                                                                   c3d_builder):
+    """ezc3d never sees a file (it crashes or hangs on some legal and corrupt ones, and is 12x
+    slower); the numpy reader gives regular files exactly what ezc3d gives."""
     calls = []
     real = markers_mod._read_c3d_ezc3d
-
-    def spy(path):
-        calls.append(path)
-        return real(path)
-
-    monkeypatch.setattr(markers_mod, "_read_c3d_ezc3d", spy)
+    monkeypatch.setattr(markers_mod, "_read_c3d_ezc3d", lambda path: calls.append(path))
     m = Markers(rng.normal(size=(5, 2, 3)), ("a", "b"), 100.0)
     write_c3d(tmp_path / "ez.c3d", m)
     (tmp_path / "dec.c3d").write_bytes(c3d_builder(m.positions, m.labels, 100.0, processor=DEC))
     (tmp_path / "vendor.c3d").write_bytes(c3d_builder(m.positions, m.labels, 100.0,
                                                     desc_bytes=False))
-    for name in ("ez.c3d", "dec.c3d"):
-        assert c3d_layout((tmp_path / name).read_bytes()).strict_ok
-        read_c3d(tmp_path / name)
-    assert len(calls) == 2
-    assert not c3d_layout((tmp_path / "vendor.c3d").read_bytes()).strict_ok
-    read_c3d(tmp_path / "vendor.c3d")
-    assert len(calls) == 2  # irregular files go straight to the tolerant reader
+    for name in ("ez.c3d", "dec.c3d", "vendor.c3d"):
+        ours = read_c3d(tmp_path / name)
+        np.testing.assert_allclose(ours.positions, m.positions, rtol=1e-6)
+        if name != "vendor.c3d":  # ezc3d refuses the vendor layout
+            theirs = real(tmp_path / name)
+            np.testing.assert_array_equal(ours.positions, theirs.positions)
+            assert (ours.labels, ours.rate) == (theirs.labels, theirs.rate)
+    assert calls == []
 
 
 # ---- fuzzing ----------------------------------------------------------------------------

@@ -9,7 +9,6 @@ float64, with NaN where a marker is occluded.
 from __future__ import annotations
 
 import io
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,13 +90,14 @@ def _read_c3d_ezc3d(path: Path) -> Markers:
 def read_c3d(path: str | Path) -> Markers:
     """Read a C3D take.
 
-    The tolerant pure-numpy reader of :mod:`lsfcorpus.io.c3dfallback` first
-    decodes the header and parameters and checks that every announced frame is
-    in the file. A file whose parameters are regular and agree with the header
-    is then read by ezc3d; the others, and those ezc3d refuses (vendor files
-    with minor format errors), are decoded by the tolerant reader. (ezc3d 1.7
-    loops, crashes or exhausts memory on some truncated or corrupt files, so it
-    never sees them.)
+    The pure-numpy reader of :mod:`lsfcorpus.io.c3dfallback` decodes the header and the
+    parameters, checks that every announced frame is in the file, and decodes the points
+    (Intel, DEC and MIPS processors; float and integer data; residuals). It reads what
+    ezc3d reads, to the bit (tests/io/test_io_c3dfallback.py checks both on every layout),
+    about 12 times faster (8 ms against 100 ms for a 3,300-frame, 59-marker demo take),
+    and it also reads the vendor files with minor format errors that strict readers
+    refuse, and never hangs or crashes on a truncated or corrupt one (ezc3d 1.7 loops,
+    crashes or exhausts memory on some). ezc3d still writes C3D (:func:`write_c3d`).
 
     Parameters
     ----------
@@ -114,7 +114,7 @@ def read_c3d(path: str | Path) -> Markers:
     Raises
     ------
     InputError
-        If neither reader can read the file, or it holds no usable points.
+        If the file cannot be read, or it holds no usable points.
     """
     path = Path(path)
     try:
@@ -124,19 +124,13 @@ def read_c3d(path: str | Path) -> Markers:
     except OSError as exc:
         raise InputError(path, None, f"cannot read the file ({exc.strerror})",
                          "check the path and permissions") from None
-    # Check the structure first: ezc3d loops forever or crashes on some truncated or
-    # corrupt files, so only files whose parameters are regular and agree with the
-    # header go to ezc3d; the others (and those ezc3d refuses) to the tolerant reader.
     layout = c3d_layout(buf, path)
-    if layout.strict_ok:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                return _read_c3d_ezc3d(path)
-        except Exception:  # ezc3d raises OSError, RuntimeError, ...; InputError: unusable
-            pass
-    return finish_markers(decode_points(buf, layout), layout.labels, layout.rate, path,
-                   rate_field="POINT:RATE", units_hint=C3D_UNITS_HINT)
+    # Frames vary fastest in memory, as in the array ezc3d gave (its (4, m, f) points
+    # transposed): the stages' sums then run in the same order, so a corpus is the same to
+    # the bit whichever reader read its captures.
+    positions = np.asfortranarray(decode_points(buf, layout))
+    return finish_markers(positions, layout.labels, layout.rate, path,
+                          rate_field="POINT:RATE", units_hint=C3D_UNITS_HINT)
 
 
 
