@@ -9,6 +9,7 @@ import stat
 import numpy as np
 import pytest
 
+import lsfcorpus.io.rig as rig_module
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.rig import Rig, default_cache_dir, load_rig, read_obj, write_obj
 
@@ -174,11 +175,13 @@ def test_rig_cache_reused_and_invalidated(tmp_path, rng):
     np.testing.assert_array_equal(cached.neutral, fresh.neutral)
     np.testing.assert_array_equal(cached.faces, fresh.faces)
     assert cached.shape_names == fresh.shape_names
-    # The cache is really used: poison it and the poisoned values come back.
+    # The cache is really used: poison it and the poisoned values come back (in a process
+    # that has not read the rig yet: this one keeps what it read, test below).
     with np.load(files[0]) as z:
         data = dict(z)
     data["neutral"] = data["neutral"] + 1.0
     np.savez(files[0], **data)
+    rig_module._MEMO.clear()
     np.testing.assert_allclose(load_rig(tmp_path / "rig", cache_dir=cache).neutral,
                                fresh.neutral + 1.0)
     # Other units -> other key; a touched file -> other key.
@@ -190,6 +193,19 @@ def test_rig_cache_reused_and_invalidated(tmp_path, rng):
     again = load_rig(tmp_path / "rig", cache_dir=cache)
     np.testing.assert_array_equal(again.neutral, fresh.neutral)
     assert len(list(cache.glob("rig-*.npz"))) == 3
+
+
+def test_a_process_reads_an_unchanged_rig_once(tmp_path, rng):
+    """A batch of stages (lsfcorpus batch) shares the rig it read; a changed file is re-read."""
+    _make_rig(tmp_path / "rig", rng)
+    first = load_rig(tmp_path / "rig")
+    assert load_rig(tmp_path / "rig") is first
+    assert load_rig(tmp_path / "rig", units="mm") is not first
+    shape = tmp_path / "rig" / "smile.obj"
+    shape.write_text(shape.read_text().replace("v ", "v 1", 1))
+    again = load_rig(tmp_path / "rig")
+    assert again is not first and not np.array_equal(again.deltas, first.deltas)
+    assert not first.deltas.flags.writeable  # shared arrays cannot be changed by a stage
 
 
 def test_the_default_cache_is_the_users_never_the_study(tmp_path, monkeypatch):

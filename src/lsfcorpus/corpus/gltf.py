@@ -231,14 +231,30 @@ def _morph_targets(blob: _Blob, v: np.ndarray, f: np.ndarray, d: np.ndarray) -> 
 
     targets = []
     n_sparse = 0
-    base = vertex_normals(v, f, outward=False, isolated="+z")
-    for j in range(d.shape[0]):
+    for j, dn in enumerate(_normal_deltas(v, f, d)):
         a_dp, sparse = target_accessor(d32[j], bounds=True)
         n_sparse += sparse
-        dn = (vertex_normals(v + d[j], f, outward=False, isolated="+z") - base).astype(np.float32)
         a_dn, _ = target_accessor(dn, bounds=False)
         targets.append(pygltflib.Attributes(POSITION=a_dp, NORMAL=a_dn))
     return targets, n_sparse
+
+
+#: The normal deltas of the last mesh exported, with the arrays they came from: a batch of
+#: exports (lsfcorpus batch) writes every take of an actor with one rig.
+_NORMALS: list = []
+
+
+def _normal_deltas(v: np.ndarray, f: np.ndarray, d: np.ndarray) -> list[np.ndarray]:
+    """Per shape, its mesh's vertex normals minus the neutral's (float32); computed once for
+    the same (read-only) rig arrays."""
+    if _NORMALS and _NORMALS[0] is v and _NORMALS[1] is f and _NORMALS[2] is d \
+            and not (v.flags.writeable or f.flags.writeable or d.flags.writeable):
+        return _NORMALS[3]
+    base = vertex_normals(v, f, outward=False, isolated="+z")
+    out = [(vertex_normals(v + d[j], f, outward=False, isolated="+z") - base).astype(np.float32)
+           for j in range(d.shape[0])]
+    _NORMALS[:] = [v, f, d, out]
+    return out
 
 
 def _animation_accessors(blob: _Blob, w: np.ndarray, rate: float) -> tuple[int, int]:

@@ -15,23 +15,25 @@ recording. Its steps, each a function here:
   (:func:`eye_rotations`);
 - **60 fps**: the frame numbers covering the take (:func:`live_link_frames`), linear
   resampling of every column onto them and the ``HH:MM:SS:FF.mmm`` timecodes;
-- **the file**: the table as text, written atomically.
-
-Invalid frames (any non-finite weight) hold the last valid frame, as in the glTF export
-(:func:`lsfcorpus.corpus.weights.hold_last_valid`).
+- **the file**: the table as text, written atomically. Invalid frames (any non-finite
+  weight) hold the last valid frame, as in the glTF export
+  (:func:`lsfcorpus.corpus.weights.hold_last_valid`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from lsfcorpus.arrays import nanmedian
 from lsfcorpus.corpus.weights import check_weights, hold_last_valid
 from lsfcorpus.io.atomic import atomic_write_text
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = [
     "ARKIT_SHAPES",
@@ -487,9 +489,12 @@ def _head_columns(head: np.ndarray | None, time_s: np.ndarray, t_out: np.ndarray
 
 def _csv_text(header: list[str], frames: np.ndarray, values: np.ndarray, decimals: int) -> str:
     """The CSV: ``Timecode`` of the 60 fps ``frames``, ``BlendShapeCount``, then ``values``
-    (rows, 61) rounded to ``decimals`` (never ``-0.0``)."""
-    values = np.round(values, decimals) + 0.0  # + 0.0: no "-0.0"
-    df = pd.DataFrame(values, columns=header[2:])
-    df.insert(0, "BlendShapeCount", np.full(frames.size, LIVE_LINK_COUNT, dtype=np.int64))
-    df.insert(0, "Timecode", _timecodes(frames, LIVE_LINK_FPS))
-    return df.to_csv(index=False, float_format=f"%.{int(decimals)}f", lineterminator="\n")
+    (rows, 61) rounded to ``decimals`` (never ``-0.0``); one %-format over a repeated row
+    template (pandas' ``to_csv`` text, 6x faster)."""
+    values = np.round(np.asarray(values, dtype=np.float64), decimals) + 0.0  # no "-0.0"
+    n, k = values.shape
+    cells = np.empty((n, k + 2), dtype=object)
+    cells[:, 0], cells[:, 1] = _timecodes(frames, LIVE_LINK_FPS), LIVE_LINK_COUNT
+    cells[:, 2:] = values
+    row = "%s,%d" + f",%.{int(decimals)}f" * k + "\n"
+    return ",".join(header) + "\n" + (row * n) % tuple(cells.ravel().tolist())

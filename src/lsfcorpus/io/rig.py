@@ -297,10 +297,29 @@ def load_rig(
     shapes.sort(key=lambda p: p.stem)
     names = tuple(p.stem for p in shapes)
     factor = RIG_UNITS[units]
+    key = _cache_key([npath, *shapes], units, neutral)
+    memo = _MEMO.get((str(folder), key))
+    if memo is not None:  # read earlier by this process (a batch of stages): unchanged files
+        return memo
+    rig = _load_rig_files(folder, npath, shapes, names, neutral, units, factor, key, cache_dir)
+    if len(_MEMO) >= 4:
+        _MEMO.pop(next(iter(_MEMO)))
+    _MEMO[(str(folder), key)] = rig
+    return rig
 
+
+#: Rigs this process has read, by folder and file key (:func:`load_rig`): a batch of stages
+#: (``lsfcorpus batch``) reads its rig once. A Rig's arrays are read-only, so sharing is safe.
+_MEMO: dict[tuple[str, str], Rig] = {}
+
+
+def _load_rig_files(folder: Path, npath: Path, shapes: list[Path], names: tuple[str, ...],
+                    neutral: str, units: str, factor: float, key: str,
+                    cache_dir: str | Path | None) -> Rig:
+    """The rig from the disk cache (``cache_dir``), else parsed from its OBJ files."""
     cache_file = None
     if cache_dir is not None:
-        cache_file = Path(cache_dir) / f"rig-{_cache_key([npath, *shapes], units, neutral)}.npz"
+        cache_file = Path(cache_dir) / f"rig-{key}.npz"
         if cache_file.is_file():
             try:
                 with np.load(cache_file, allow_pickle=False) as z:
