@@ -259,3 +259,33 @@ def test_the_manifest_records_the_numeric_platform_of_the_machine(tmp_path):
     assert "openblas" in here["blas"].lower() or here["blas"] == "unknown"
     man = _corpus(tmp_path / "corpus", [make_take("x", "IE_joy")])
     assert man["platform"] == here
+
+
+def test_the_manifest_records_what_the_build_cost_outside_the_version(tmp_path, capsys):
+    """manifest --usage: the jobs' usage records summed (issue 27 §1); the corpus version is
+    the same with and without them, and a missing record is counted, not an error."""
+    from lsfcorpus.report.html import _build_line
+
+    root = tmp_path / "corpus"
+    before = _corpus(root, [make_take("a", "IE_joy"), make_take("b", "IE_joy")])
+    usage = tmp_path / "logs" / "usage"
+    usage.mkdir(parents=True)
+    for name, start, end, cpu in (("synthesis_a", 0.0, 10.0, 8.0), ("train", 20.0, 24.0, 4.0)):
+        (usage / f"{name}.json").write_text(json.dumps({
+            "command": "batch", "started": start, "ended": end, "cpu_s": cpu,
+            "wall_s": end - start, "started_utc": f"t{start}", "ended_utc": f"t{end}",
+            "max_rss_mb": 300.0, "stages": [{"stage": "solve", "cpu_s": cpu - 1.0}]}))
+    code = main(["manifest", "--corpus", str(root), "--usage", str(usage / "synthesis_a.json"),
+                 str(usage / "train.json"), str(usage / "lost.json"),
+                 "--out", str(root / "MANIFEST.json")])
+    assert code == 0, capsys.readouterr().err
+    man = json.loads((root / "MANIFEST.json").read_text())
+    assert man["corpus_version"] == before["corpus_version"]
+    b = man["build"]
+    assert (b["n_jobs"], b["n_unrecorded"], b["cpu_s"], b["busy_wall_s"]) == (2, 1, 12.0, 14.0)
+    assert b["n_frames"] == 100 and b["frames_per_cpu_s"] == round(100 / 12.0, 1)
+    assert b["per_stage"] == {"solve": {"runs": 2, "cpu_s": 10.0}}
+    assert "built by 2 jobs in 12 CPU-s" in capsys.readouterr().err
+    line = _build_line(b)
+    assert line.startswith("2 jobs, 12 CPU-s for 100 frames (8 frames per CPU-second), 14 s")
+    assert "1 jobs without a usage record" in line and "solve 10" in line

@@ -33,6 +33,7 @@ PIPELINE_ORDER = (
     "train-discriminative",
     "model-set", "calibrate", "models-from", "annotate", "evaluate",
     "corpus", "elan", "preview", "export", "manifest", "report", "verify", "diff",
+    "batch",
 )
 
 
@@ -77,7 +78,7 @@ def cache_dir(args: argparse.Namespace) -> Path:
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser, with every stage registered by its wing."""
-    from lsfcorpus.cli import annotation, corpus, synthesis
+    from lsfcorpus.cli import annotation, batch, corpus, synthesis
 
     parser = argparse.ArgumentParser(
         prog="lsfcorpus",
@@ -89,9 +90,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="threads of the numerical libraries (numba, BLAS); the workflow passes each "
              "rule's declared threads, so jobs running side by side do not oversubscribe "
              "the cores (default: all cores)")
+    parser.add_argument(
+        "--usage-out", default=None, metavar="FILE",
+        help="write what the command cost to FILE (JSON: wall and CPU seconds of the process "
+             "and its children, peak memory, per stage for batch); the workflow writes one per "
+             "job under logs/usage/, which the manifest and the report sum")
     sub = parser.add_subparsers(dest="command", required=True, metavar="<stage>",
                                 title="stages, in pipeline order")
-    for wing in (synthesis, annotation, corpus):
+    for wing in (synthesis, annotation, corpus, batch):
         wing.register(sub)
     rank = {name: i for i, name in enumerate(PIPELINE_ORDER)}
     sub._choices_actions.sort(key=lambda a: rank.get(a.dest, len(rank)))  # the --help listing
@@ -117,23 +123,45 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``lsfcorpus`` command."""
     _limit_threads(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    if args.usage_out is None:
+        return run_command(args)
+    from lsfcorpus.io.usage import Usage
+
+    usage = Usage(args.command)
+    args._usage = usage  # batch adds one entry per stage
+    code = 1
+    try:
+        code = run_command(args)
+    except SystemExit as exc:  # batch stops with its failed stage's exit code
+        code = exc.code if isinstance(exc.code, int) else 1
+        raise
+    finally:
+        usage.write(args.usage_out, code)
+    return code
+
+
+def run_command(args: argparse.Namespace, name: str | None = None) -> int:
+    """Run one parsed command; its errors become one line on stderr naming the command
+    (``name``, default ``args.command``) and the exit code: 2 bad input, 3 training
+    failed, 4 an output the disk refused."""
+    name = name or args.command
     try:
         args.func(args)
     except InputError as exc:
-        print(f"lsfcorpus {args.command}: error: {exc}", file=sys.stderr)
+        print(f"lsfcorpus {name}: error: {exc}", file=sys.stderr)
         return 2
     except TrainingError as exc:
-        print(f"lsfcorpus {args.command}: training failed: {exc}", file=sys.stderr)
+        print(f"lsfcorpus {name}: training failed: {exc}", file=sys.stderr)
         return 3
     except OutputError as exc:
-        print(f"lsfcorpus {args.command}: error: {exc}", file=sys.stderr)
+        print(f"lsfcorpus {name}: error: {exc}", file=sys.stderr)
         return 4
     except OSError as exc:
         code = output_errno(exc)
         if code is None:
             raise
         where = exc.filename if getattr(exc, "filename", None) else "<output>"
-        print(f"lsfcorpus {args.command}: error: {OutputError(where, code, str(exc))}",
+        print(f"lsfcorpus {name}: error: {OutputError(where, code, str(exc))}",
               file=sys.stderr)
         return 4
     return 0

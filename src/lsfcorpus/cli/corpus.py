@@ -75,6 +75,9 @@ def _add_manifest(sub: argparse._SubParsersAction) -> None:
                         "it, and it relative to the corpus (default: the current folder)")
     p.add_argument("--config-json", default="{}", help="the resolved config, as JSON")
     p.add_argument("--gates", nargs="*", default=[], help="gate tables: recorded per take")
+    p.add_argument("--usage", nargs="*", default=None, metavar="JSON",
+                   help="the usage records of the jobs that built the corpus (lsfcorpus "
+                        "--usage-out): their wall and CPU seconds are recorded as 'build'")
     p.add_argument("--out", required=True, help="CORPUS/MANIFEST.json")
     p.set_defaults(func=cmd_manifest)
 
@@ -243,18 +246,22 @@ def cmd_corpus(args: argparse.Namespace) -> None:
 
 def cmd_manifest(args: argparse.Namespace) -> None:
     """Write MANIFEST.json for a corpus folder."""
+    from lsfcorpus.corpus.dataset import corpus_frames
     from lsfcorpus.corpus.manifest import (
         build_manifest,
         quality_summary,
         read_gates,
         write_manifest,
     )
+    from lsfcorpus.io.usage import build_cost
 
     config = json.loads(args.config_json)
     quality = quality_summary(read_gates(args.gates)) if args.gates else None
+    build = (build_cost(args.usage, n_frames=corpus_frames(args.corpus))
+             if args.usage is not None else None)
     man = build_manifest(
         args.corpus, args.inputs, config, extra_outputs=args.outputs, root=args.study,
-        quality=quality,
+        quality=quality, build=build,
     )
     path = write_manifest(args.corpus, man)
     if Path(args.out).resolve() != path.resolve():
@@ -264,7 +271,9 @@ def cmd_manifest(args: argparse.Namespace) -> None:
     progress(
         "manifest",
         f"corpus version {man['corpus_version']}: {len(man['inputs'])} inputs, "
-        f"{len(man['outputs'])} outputs",
+        f"{len(man['outputs'])} outputs"
+        + (f"; built by {build['n_jobs']} jobs in {build['cpu_s']:,.0f} CPU-s "
+           f"({build['frames_per_cpu_s'] or 0:,.0f} frames per CPU-second)" if build else ""),
     )
 
 

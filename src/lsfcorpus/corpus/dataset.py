@@ -296,6 +296,12 @@ def read_frames(frames_dir: str | Path, columns: list[str] | None = None) -> pd.
     return df.sort_values(sort, kind="stable").reset_index(drop=True) if sort else df
 
 
+def corpus_frames(corpus: str | Path) -> int:
+    """Frames in a corpus folder's frame tables (``frames/*.parquet``, from their footers)."""
+    return int(sum(pq.ParquetFile(p).metadata.num_rows
+                   for p in sorted((Path(corpus) / "frames").glob("*.parquet"))))
+
+
 def read_corpus_meta(path: str | Path) -> dict:
     """The metadata of a corpus Parquet file (or of the first file of a dataset folder): the
     ``lsfcorpus`` blob plus ``corpus_version`` and ``git_commit`` when the file has them."""

@@ -122,10 +122,12 @@ def build_manifest(
     extra_outputs: Iterable[str | Path] = (),
     root: str | Path = ".",
     quality: dict | None = None,
+    build: dict | None = None,
 ) -> dict:
     """A corpus folder's manifest: inputs, outputs, resolved config, package version, commit,
-    the corpus job's numeric platform (:func:`lsfcorpus.corpus.numerics.numeric_platform`),
-    and the quality gates' verdict per take (``quality``, from :func:`quality_summary`).
+    numeric platform (:func:`lsfcorpus.corpus.numerics.numeric_platform`), the gates' verdict
+    per take (``quality``, :func:`quality_summary`), what the build cost (``build``,
+    :func:`lsfcorpus.io.usage.build_cost`; not in the corpus version).
 
     ``root`` is the study folder: inputs and other outputs are recorded relative to it, and
     it relative to the corpus folder (``study_root``)."""
@@ -145,8 +147,7 @@ def build_manifest(
         "outputs": outputs,
         "other_outputs": others,
     }
-    if quality is not None:
-        out["quality"] = quality
+    out.update({k: v for k, v in (("quality", quality), ("build", build)) if v is not None})
     return out
 
 

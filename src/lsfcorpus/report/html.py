@@ -173,6 +173,7 @@ def provenance(results: Path) -> dict[str, Any]:
         "built": _build_time(),
         "python": platform.python_version(),
         "platform": _platform_line(man.get("platform")),
+        "build": man.get("build") if isinstance(man.get("build"), dict) else None,
         "libraries": libraries,
         "seeds": _seeds(config),
         "config": config,
@@ -201,6 +202,9 @@ def _provenance(prov: dict[str, Any]) -> str:
         ("numeric platform", prov["platform"]),
         *((name, v) for name, v in prov["libraries"].items()),
     ]
+    build = prov.get("build")
+    if build and build.get("n_jobs"):
+        facts.insert(3, ("build", _build_line(build)))
     items = "".join(f'<dt>{html.escape(k)}</dt><dd data-field="{html.escape(k)}">'
                     f"{html.escape(str(v))}</dd>" for k, v in facts)
     config = (yaml.safe_dump(prov["config"], sort_keys=True, allow_unicode=True)
@@ -216,6 +220,20 @@ def _provenance(prov: dict[str, Any]) -> str:
         "<details><summary>Config (defaults filled)</summary>"
         f'<pre class="config">{html.escape(config)}</pre></details>'
     )
+
+
+def _build_line(b: dict) -> str:
+    """What the jobs that built the corpus cost, from the manifest's ``build`` record."""
+    fps = b.get("frames_per_cpu_s")
+    top = ", ".join(f"{k} {v['cpu_s']:.0f}" for k, v in sorted(
+        (b.get("per_stage") or {}).items(), key=lambda kv: -kv[1]["cpu_s"])[:5])
+    return (f"{b['n_jobs']} jobs, {b['cpu_s']:,.0f} CPU-s"
+            + (f" for {b['n_frames']:,} frames ({fps:,.0f} frames per CPU-second)"
+               if fps else "")
+            + f", {b['busy_wall_s']:,.0f} s wall while they ran"
+            + (f" ({b['n_unrecorded']} jobs without a usage record)" if b.get("n_unrecorded")
+               else "")
+            + (f"; CPU-s by stage: {top}" if top else ""))
 
 
 def _split_table(df: pd.DataFrame, keys: list[str], per: int = 8) -> str:
