@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -186,3 +188,82 @@ def test_quality_table_marker_options_go_together(tmp_path, capsys):
         err = capsys.readouterr().err
         assert says in err and fix in err, err
     assert not any(tmp_path.iterdir())  # refused before anything was read or written
+
+
+def test_sample_windows_around_the_peak_and_the_quietest_frame():
+    from lsfcorpus.synthesis.sample import sample_windows
+
+    X = np.full((2000, 3), 0.2)
+    X[1500, 0], X[300, :] = 3.0, 0.0  # the peak at 1500, the quietest frame at 300
+    starts, ends = sample_windows(X, 100.0, 2.0)
+    assert starts.tolist() == [200, 1400] and ends.tolist() == [400, 1600]
+    assert sample_windows(X, 100.0, None) == (np.array([0]), np.array([2000]))
+    # Windows that would cover the take take all of it; overlapping ones merge; the ends
+    # stay inside the take.
+    assert sample_windows(X, 100.0, 10.0)[1].tolist() == [2000]
+    X[1500, 0], X[300, :], X[1520, :] = 0.2, 0.2, 0.0
+    X[1400, 0] = 3.0
+    assert [a.tolist() for a in sample_windows(X, 100.0, 2.0)] == [[1300], [1620]]
+    X[1999, 0] = 9.0
+    assert sample_windows(X, 100.0, 2.0)[1].tolist()[-1] == 2000
+    X[:] = np.nan  # nothing valid: every frame
+    assert sample_windows(X, 100.0, 2.0)[1].tolist() == [2000]
+
+
+@pytest.fixture
+def long_take(toy, rng):
+    """A 6 s take at 100 Hz of smooth coefficients in [0, 1], markers from them + noise, a few
+    samples missing."""
+    v, _, deltas, markers = toy
+    rest, basis = v[markers], deltas[:, markers]
+    t = np.arange(600) / 100.0
+    X = 0.5 + 0.45 * np.sin(2 * np.pi * (0.3 + rng.uniform(0, 0.5, basis.shape[0])) * t[:, None]
+                            + rng.uniform(0, 6, basis.shape[0]))
+    targets = rest + np.einsum("fb,bmc->fmc", X, basis) + 0.05 * rng.normal(
+        size=(600, *rest.shape))
+    targets[100:105, 0] = np.nan
+    return rest, basis, X, targets
+
+
+def test_the_sampled_comparison_measures_the_corpus_solve_and_the_per_frame_modes_exactly(
+        long_take):
+    from lsfcorpus.synthesis.quality import take_quality
+    from lsfcorpus.synthesis.sample import sample_windows
+    from lsfcorpus.synthesis.solve import solve_frames
+
+    rest, basis, X, targets = long_take
+    p = SolveParams(mode="temporal", tikhonov=0.01, l1=0.001, temporal_s=0.02)
+    corpus = solve_frames(targets, rest, basis, None, p, rate=100.0)
+    q = take_quality("a", "T", targets, rest, basis, None, p, "temporal", X_true=X,
+                     rate=100.0, solved={"temporal": corpus}, window_s=1.0,
+                     variant=("other", targets))
+    starts, ends = sample_windows(X, 100.0, 1.0)
+    idx = np.concatenate([np.arange(a, b) for a, b in zip(starts, ends, strict=True)])
+    assert 100 <= len(idx) <= 200
+    t = q.table.set_index("mode")
+    assert (t["n_frames"] == len(idx)).all() and (t["take_frames"] == 600).all()
+    # The corpus mode is the corpus solve at the sample's frames, not solved again.
+    np.testing.assert_array_equal(q.results["temporal"].X, corpus.X[idx])
+    assert q.default is corpus
+    assert t.loc["temporal", "coef_rmse"] == pytest.approx(
+        np.sqrt(np.mean((corpus.X[idx] - X[idx]) ** 2)))
+    # A per-frame mode on the sample gives what it gives on the whole take at those frames.
+    whole = solve_frames(targets, rest, basis, None, replace(p, mode="sparse"), rate=100.0)
+    np.testing.assert_allclose(q.results["sparse"].X, whole.X[idx], atol=1e-9)
+    # The temporal row on the same targets (the variant), solved in margined windows, is
+    # within the solve's tolerance of the corpus solve: its window edges do not flatter it.
+    assert t.loc["temporal, other", "coef_rmse"] == pytest.approx(
+        t.loc["temporal", "coef_rmse"], abs=2e-3)
+    # The figure's frame is the truth's peak, inside the sample.
+    assert q.peak["frame"] == int(np.argmax(np.abs(X).sum(axis=1)))
+    np.testing.assert_array_equal(q.peak["coefficients"]["temporal"],
+                                  corpus.X[q.peak["frame"]])
+
+
+def test_roughness_differences_nothing_across_the_sample_s_windows():
+    from lsfcorpus.synthesis.metrics import roughness
+
+    X = np.concatenate([np.zeros((10, 1)), np.ones((10, 1))])  # a jump between windows
+    start = np.zeros(20, dtype=bool)
+    start[[0, 10]] = True
+    assert roughness(X) > 0 and roughness(X, start) == 0.0

@@ -214,6 +214,10 @@ def _add_quality(sub: argparse._SubParsersAction) -> None:
                         "than the retargeted table's and solved in the default mode (one more "
                         "row)")
     p.add_argument("--neutral-pose", default=None, help="the actor's neutral pose JSON")
+    add_config_arg(p, "--window-s", "quality.window_s", type=_seconds_or_all,
+                   help="seconds of consecutive frames compared around the take's most "
+                        "expressive and around its quietest frame, or 'all' for every frame "
+                        "(default: %(default)s)")
     _neutral_args(p)
     _solve_args(p)
     p.add_argument("--out", required=True,
@@ -506,6 +510,19 @@ def _solve_args(p: argparse.ArgumentParser) -> None:
 
 
 _STRENGTHS = ("tikhonov", "l1", "temporal_s")
+
+
+def _seconds_or_all(text: str) -> float | None:
+    """A sample length in seconds (> 0), or 'all' / 'null' for every frame (None)."""
+    if text.strip().lower() in ("all", "null", "none"):
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number nor 'all'") from None
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a number of seconds > 0, or 'all'")
+    return value
 
 
 def _number_or_auto(text: str) -> float | None:
@@ -1041,11 +1058,11 @@ def cmd_quality(args: argparse.Namespace) -> None:
         neutral=neutral, rate=meta["rate"], solved=_solved_table(args.solve, rig, solve_meta),
         strengths=solve_meta.get("strengths"),
         variant=_kernel_variant(args, meta, mm, rest, df["time_s"].to_numpy(float)),
+        window_s=args.window_s,
     )
     per_marker = None
     if args.markers_out:  # computed before anything is written: all outputs or none
-        per_marker = marker_quality(list(mm.markers), q.results[default_mode].X, targets,
-                                    rest, basis)
+        per_marker = marker_quality(list(mm.markers), q.default.X, targets, rest, basis)
         per_marker.insert(0, "take", take)
         per_marker.insert(0, "actor", actor)
     with atomic_path(args.out) as tmp:
@@ -1054,12 +1071,12 @@ def cmd_quality(args: argparse.Namespace) -> None:
     if per_marker is not None:
         with atomic_path(args.markers_out) as tmp:
             per_marker.to_csv(tmp, index=False, float_format="%.6g")
+    n_sample = int(q.table["n_frames"].iloc[0]) if len(q.table) else 0
     progress(
         "quality",
-        f"{args.retargeted}: {len(q.results)} modes (solve s: "
-        + ", ".join(f"{m} {t:.2f}" for m, t in q.seconds.items())
-        + ")",
-        len(df) * len(q.results),
+        f"{args.retargeted}: {len(q.results)} modes on {n_sample:,} of {len(df):,} frames "
+        "(solve s: " + ", ".join(f"{m} {t:.2f}" for m, t in q.seconds.items()) + ")",
+        n_sample * len(q.seconds),
         time.perf_counter() - t0,
     )
 

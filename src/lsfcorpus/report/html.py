@@ -382,9 +382,19 @@ def _synthesis(results: Path, tmp: Path) -> str:
                    "writes it, the schema's default; thin_plate_spline: r² log r), solved "
                    "with the strengths chosen for the default kernel (so it leans toward the "
                    "default) and measured against its own targets")
+    sample = ""
+    if "take_frames" in df.columns:
+        first = df.drop_duplicates(["actor", "take"])
+        n, total = int(first["n_frames"].sum()), int(first["take_frames"].sum())
+        sample = (" on a sample of each take, "
+                  + (f"{n:,} of its {total:,} frames ({100 * n / max(total, 1):.0f} %): windows "
+                     "of consecutive frames around its most expressive and its quietest frame "
+                     "(quality.window_s), the temporal mode solved there with a margin on "
+                     "either side; the corpus mode's rows are the corpus solve on those frames"
+                     if n < total else "every frame (quality.window_s: null)"))
     out += [
-        "<p>Every take solved in each regularisation mode, with the same parameters as the "
-        "corpus' solve"
+        "<p>Every take solved in each regularisation mode" + sample + ", with the same "
+        "parameters as the corpus' solve"
         + (f" (the corpus is solved in <b>{html.escape(default)}</b>, marked default)"
            if default else "")
         + variant

@@ -137,6 +137,13 @@ properties:
       max_invalid_fraction: {type: [number, "null"], minimum: 0, maximum: 1, default: 0.5, description: "Largest fraction of a take's frames left unsolved (too few visible markers)."}
       max_neutral_coef_mean: {type: [number, "null"], minimum: 0, default: 0.5, description: "Largest mean coefficient per shape over the actor's neutral frames (manual label neutral, or its neutral take); 0.5 is the midpoint of [0, 1], where eq. 4's bounds energy alone puts every coefficient: a face at rest sits near 0."}
       on_fail: {type: string, enum: [stop, flag], default: stop, description: "stop: a failing take fails the workflow before the corpus is written. flag: keep going; the take is flagged in the corpus, MANIFEST.json and the report."}
+  quality:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: "The report's comparison of the solve modes (results/quality/, one job per actor): every mode solved on a sample of each take, beside the corpus solve on the same frames."
+    properties:
+      window_s: {type: [number, "null"], exclusiveMinimum: 0, default: 2.0, description: "Seconds of consecutive frames compared around each take's most expressive frame and as many around its quietest (the ground truth's when known, else the corpus solve's); the temporal mode is solved on each window with a margin of six roughness time constants (at least 0.25 s) on either side. null: every frame of every take in every mode (slow: a full solve per mode)."}
   segment:
     type: object
     additionalProperties: false

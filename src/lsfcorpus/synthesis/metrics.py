@@ -37,15 +37,20 @@ def cardinality(X: np.ndarray, threshold: float = ACTIVE_THRESHOLD) -> float:
     return float((np.abs(Xv) > threshold).sum(axis=1).mean()) if len(Xv) else float("nan")
 
 
-def roughness(X: np.ndarray) -> float:
+def roughness(X: np.ndarray, chain_start: np.ndarray | None = None) -> float:
     """Mean ``|x[t+1] − 2x[t] + x[t−1]|`` over shapes and over every run of three consecutive
     valid frames (a gap or an invalid frame breaks the chain; nothing is differenced across
-    it). Coefficient units per frame step squared; NaN when no three frames qualify."""
+    it, nor across a frame flagged in ``chain_start``, the first of a new run of consecutive
+    frames: a sample of several windows). Coefficient units per frame step squared; NaN when
+    no three frames qualify."""
     X = np.asarray(X, dtype=np.float64)
     if len(X) < 3:
         return float("nan")
     ok = valid_rows(X)
     triple = ok[:-2] & ok[1:-1] & ok[2:]
+    if chain_start is not None:
+        new = np.asarray(chain_start, dtype=bool)
+        triple &= ~new[1:-1] & ~new[2:]
     if not triple.any():
         return float("nan")
     d2 = X[2:][triple] - 2.0 * X[1:-1][triple] + X[:-2][triple]

@@ -8,6 +8,16 @@ mm in avatar space, fraction of coefficients outside ``[l_inf, l_sup]``, thin-sh
 cardinality (shapes active per frame) and roughness (mean |second difference|). The
 cross-validated marker error of the production solve's strengths is read from the solve
 table (:func:`mark_default`).
+
+The comparison runs on a sample of each take (issue 27 §3): windows of consecutive frames
+around its most expressive and its quietest frame
+(:func:`lsfcorpus.synthesis.sample.sample_windows`, config
+``quality.window_s``), so the report's table costs a fraction of a solve of every frame in
+every mode. The corpus mode is not solved again: its rows are the corpus solve on the
+sample's frames. Per-frame modes solve the sample's frames, which gives them the values a
+solve of the whole take gives; the ``temporal`` mode (when it is not the corpus mode, and
+the kernel row) solves each window with a margin of frames on either side, so its edges
+do not flatter it.
 """
 
 from __future__ import annotations
@@ -20,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 from lsfcorpus.synthesis.metrics import cardinality, rest_coef_sum, roughness
+from lsfcorpus.synthesis.sample import restrict, sample_windows, solve_windows
 from lsfcorpus.synthesis.solve import MODES, SolveParams, SolveResult, solve_frames
 
 __all__ = [
@@ -116,8 +127,9 @@ def solve_quality(
     G: np.ndarray | None,
     params: SolveParams,
     neutral: np.ndarray | None = None,
+    chain_start: np.ndarray | None = None,
 ) -> dict[str, float | int | str]:
-    """Quality metrics of one take solved in one mode.
+    """Quality metrics of one take (or of a sample of its frames) solved in one mode.
 
     Parameters
     ----------
@@ -133,6 +145,9 @@ def solve_quality(
         Gives the mode and the bounds.
     neutral : ndarray of bool, shape (n_frames,), optional
         The actor's neutral frames (manual label ``neutral``, or its neutral take).
+    chain_start : ndarray of bool, shape (n_frames,), optional
+        Frames that start a new run of consecutive frames (a sample of several windows):
+        the roughness differences nothing across them.
 
     Returns
     -------
@@ -182,7 +197,7 @@ def solve_quality(
                       else np.asarray(neutral, dtype=bool) & valid)
         if X_true is not None else float("nan"))
     out["cardinality"] = cardinality(X)
-    out["roughness"] = roughness(X)
+    out["roughness"] = roughness(X, chain_start)
     return out
 
 
@@ -205,6 +220,7 @@ def compare_modes(
     neutral: np.ndarray | None = None,
     rate: float | None = None,
     solved: Mapping[str, SolveResult] | None = None,
+    sample: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> pd.DataFrame | tuple[pd.DataFrame, dict[str, SolveResult]]:
     """Solve one take in every mode and tabulate :func:`solve_quality`.
 
@@ -222,21 +238,31 @@ def compare_modes(
     modes : sequence of str
         Modes to run, in table order.
     return_results : bool
-        Also return ``{mode: SolveResult}``.
+        Also return ``{mode: SolveResult}`` (at the sample's frames).
     neutral : ndarray of bool, shape (n_frames,), optional
         Neutral frames, for ``rest_coef_sum``.
     rate : float, optional
         Frame rate (Hz); without it the ``temporal`` mode is skipped.
     solved : mapping, optional
-        Results already solved with ``params`` (e.g. the corpus solve of the default
-        mode): used as they are instead of solving that mode again.
+        Results already solved with ``params`` over the whole take (e.g. the corpus solve of
+        the default mode): used as they are instead of solving that mode again.
+    sample : (starts, ends), optional
+        The windows of frames compared (:func:`lsfcorpus.synthesis.sample.sample_windows`);
+        default every frame.
 
     Returns
     -------
     DataFrame
-        One row per mode: ``take, mode`` then the metrics, ``solve_s`` (wall time) and
-        ``iterations_mean``.
+        One row per mode: ``take, mode`` then the metrics (over the sample), ``solve_s``
+        (wall time) and ``iterations_mean``.
     """
+    n = len(targets)
+    windows = sample if sample is not None else (np.array([0]), np.array([n]))
+    idx = np.concatenate([np.arange(a, b) for a, b in zip(*windows, strict=True)])
+    whole = len(idx) == n
+    first = np.zeros(len(idx), dtype=bool)
+    first[np.cumsum([0, *(b - a for a, b in zip(*windows, strict=True))])[:-1]] = True
+    sub = (lambda a: a) if whole else (lambda a: None if a is None else np.asarray(a)[idx])
     rows = []
     results: dict[str, SolveResult] = {}
     for mode in modes:
@@ -244,10 +270,17 @@ def compare_modes(
         if (p.effective_alphas[1] > 0 and G is None) or (mode == "temporal" and rate is None):
             continue
         t0 = time.perf_counter()
-        res = solved[mode] if solved and mode in solved else _solve(targets, rest, basis, G, p,
-                                                                      rate)
+        if solved and mode in solved:
+            res = solved[mode] if whole else restrict(solved[mode], idx)
+        elif whole:
+            res = _solve(targets, rest, basis, G, p, rate)
+        elif mode == "temporal":
+            res = solve_windows(targets, rest, basis, G, p, float(rate), windows)
+        else:  # frame by frame: the sample's frames solve as in the whole take
+            res = _solve(targets[idx], rest, basis, G, p, rate)
         dt = time.perf_counter() - t0
-        q = solve_quality(res.X, X_true, targets, rest, basis, G, p, neutral=neutral)
+        q = solve_quality(res.X, sub(X_true), sub(targets), rest, basis, G, p,
+                          neutral=sub(neutral), chain_start=first)
         q["solve_s"] = dt
         q["iterations_mean"] = float(res.iterations[res.valid].mean()) if res.valid.any() else 0.0
         rows.append({"take": take, **q})
@@ -329,12 +362,16 @@ class TakeQuality:
         The most expressive frame solved in every mode: actor, take, frame, activation,
         coefficients and captions per mode, and the frame's ground truth (or None).
     results : dict of str to SolveResult
+        Each mode's solve at the sample's frames.
+    default : SolveResult
+        The default mode over every frame of the take (the corpus solve when given).
     """
 
     table: pd.DataFrame
     seconds: dict[str, float]
     peak: dict
     results: dict[str, SolveResult]
+    default: SolveResult
 
 
 def take_quality(
@@ -353,6 +390,7 @@ def take_quality(
     solved: Mapping[str, SolveResult] | None = None,
     strengths: Mapping | None = None,
     variant: tuple[str, np.ndarray] | None = None,
+    window_s: float | None = None,
 ) -> TakeQuality:
     """The quality stage: one take solved in every mode, measured, and its peak frame.
 
@@ -362,34 +400,41 @@ def take_quality(
     cross-validated error goes to the default row). ``variant`` is (label, targets): the
     take retargeted another way (the other RBF kernel), solved in the default mode with
     the same parameters and measured against its own targets, one more row whose mode is
-    ``"<default mode>, <label>"`` (not in the peak figure). Other arguments as for
+    ``"<default mode>, <label>"`` (not in the peak figure). ``window_s``: the sample compared
+    (:func:`lsfcorpus.synthesis.sample.sample_windows`; None, every frame); the table's
+    ``take_frames`` is the take's length, ``n_frames`` the sample's. Other arguments as for
     :func:`compare_modes`.
     """
+    # The reference of the sample and of the fig.-2 frame: the ground truth when known, else
+    # the production mode's solve (solved here when it was not given).
+    if not (solved and default_mode in solved):
+        solved = {**(solved or {}), default_mode: _solve(
+            targets, rest, basis, G, replace(params, mode=default_mode), rate)}
+    ref = X_true if X_true is not None else solved[default_mode].X
+    sample = sample_windows(ref, float(rate or 1.0), window_s) if window_s else None
     table, results = compare_modes(
         take, targets, rest, basis, G, params, X_true=X_true, return_results=True,
-        neutral=neutral, rate=rate, solved=solved,
+        neutral=neutral, rate=rate, solved=solved, sample=sample,
     )
     if variant is not None:
         extra = compare_modes(take, variant[1], rest, basis, G, params, X_true=X_true,
-                              modes=[default_mode], neutral=neutral, rate=rate)
+                              modes=[default_mode], neutral=neutral, rate=rate, sample=sample)
         extra["mode"] = f"{default_mode}, {variant[0]}"
         table = pd.concat([table, extra], ignore_index=True)
     table = mark_default(table, default_mode, strengths)
     table.insert(0, "actor", actor)
+    table.insert(3, "take_frames", len(targets))
     seconds = dict(zip(table["mode"], table.pop("solve_s"), strict=True))
-    # The fig.-2 frame: the most expressive one (ground truth when known, else the
-    # production mode's solve).
-    if X_true is not None:
-        ref = X_true
-    else:
-        ref = results[default_mode if default_mode in results else next(iter(results))].X
-    frame = peak_frame(ref)
+    frame = peak_frame(ref)  # in the sample: a window is centred on it
+    at = frame if sample is None else int(np.flatnonzero(np.concatenate(
+        [np.arange(a, b) for a, b in zip(*sample, strict=True)]) == frame)[0])
     coeffs, captions = {}, {}
     one = slice(frame, frame + 1)
     for mode, res in results.items():
-        q = solve_quality(res.X[one], None if X_true is None else X_true[one], targets[one],
+        x = res.X[at:at + 1]
+        q = solve_quality(x, None if X_true is None else X_true[one], targets[one],
                           rest, basis, G, replace(params, mode=mode))
-        coeffs[mode] = res.X[frame].tolist()
+        coeffs[mode] = x[0].tolist()
         captions[mode] = caption(q)
     peak = {
         "actor": actor,
@@ -401,7 +446,8 @@ def take_quality(
         # The frame's ground truth (demo takes): the report's per-vertex error map.
         "truth": None if X_true is None else X_true[frame].tolist(),
     }
-    return TakeQuality(table=table, seconds=seconds, peak=peak, results=results)
+    return TakeQuality(table=table, seconds=seconds, peak=peak, results=results,
+                       default=solved[default_mode])
 
 
 def figure_peak(peaks: Sequence[Mapping]) -> Mapping:
