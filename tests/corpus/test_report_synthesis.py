@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 
 import numpy as np
 import pandas as pd
@@ -165,3 +166,22 @@ def test_marker_maps_of_many_actors_fold(tmp_path):
     html = _synthesis(results, tmp_path)
     folded = html[html.index("<details><summary>The maps of the 5 actors</summary>"):]
     assert folded.index('alt="marker residuals on the face"') < folded.index("</details>")
+
+
+def test_the_report_says_how_the_actors_were_held_out(tmp_path):
+    """One set per actor, or k folds over actors (evaluation.actor_folds), read from the
+    annotate folders: which actors each held-out set labelled."""
+    from lsfcorpus.report.html import _held_out_sets
+
+    ann = tmp_path / "annotate"
+    for folder in ("pooled/a", "pooled/b", "loao-a/a", "loao-b/b"):
+        (ann / folder).mkdir(parents=True)
+    assert _held_out_sets(tmp_path) == "one model set per actor, 2 in all"
+    for s in ("loao-a", "loao-b"):
+        shutil.rmtree(ann / s)
+    for folder in ("fold1/a", "fold1/c", "fold2/b"):
+        (ann / folder).mkdir(parents=True)
+    text = _held_out_sets(tmp_path)
+    assert text.startswith("2-fold over 3 actors (evaluation.actor_folds), each actor held out "
+                           "exactly once, so 3 model sets are trained, not 4")
+    assert text.endswith("fold1: a, c, fold2: b")

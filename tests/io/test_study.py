@@ -168,8 +168,54 @@ def test_leave_one_actor_out_set_needs_a_scored_take(study):
         p.unlink()
     result = _check(study)
     assert result.plan.model_sets == ("pooled", "loao-actor01")
-    assert "note: no leave-one-actor-out models without actor02: actor02 has no annotated SE " \
-           "take to score them on" in result.summary()
+    assert "note: actor02 is never held out: it has no annotated SE take to score the " \
+           "held-out models on" in result.summary()
+    assert result.plan.held_out == {"loao-actor01": ("actor01",)}
+
+
+def _takes(actors, emotions=("joy", "anger"), se_annotated=True):
+    """IE and SE takes of each actor, IE annotated; SE annotated unless told otherwise."""
+    from lsfcorpus.io.captures import Take
+
+    return [Take(a, f"{k}_{e}", Path(f"{a}/{k}_{e}.c3d"), k, e,
+                 Path(f"{a}/{k}_{e}.eaf") if k == "IE" or se_annotated else None)
+            for a in actors for e in emotions for k in ("IE", "SE")]
+
+
+def test_up_to_actor_folds_actors_each_get_a_leave_one_actor_out_set():
+    from lsfcorpus.io.study import held_out_sets, model_sets
+
+    actors = [f"a{i}" for i in range(5)]
+    sets, notes = held_out_sets(_takes(actors), ["joy", "anger"], folds=5)
+    assert sets == {f"loao-{a}": (a,) for a in actors} and notes == []
+    assert model_sets(_takes(actors), ["joy", "anger"])[0] == ["pooled", *sets]
+
+
+def test_more_actors_than_folds_are_dealt_into_k_folds_each_held_out_once():
+    from lsfcorpus.io.study import held_out_sets
+
+    actors = [f"a{i:02d}" for i in range(20)]
+    sets, notes = held_out_sets(_takes(actors), ["joy", "anger"], folds=5)
+    assert list(sets) == [f"fold{k}" for k in range(1, 6)]  # 6 model sets with pooled, not 21
+    held = [a for v in sets.values() for a in v]
+    assert sorted(held) == actors and len(held) == len(set(held))  # each exactly once
+    assert sets["fold1"] == ("a00", "a05", "a10", "a15") and notes == []
+    # Actors without an annotated SE take train every set and are never held out.
+    takes = _takes(actors) + _takes(["zz"], se_annotated=False)
+    sets2, notes2 = held_out_sets(takes, ["joy", "anger"], folds=5)
+    assert sets2 == sets and notes2 == ["zz is never held out: it has no annotated SE take "
+                                        "to score the held-out models on"]
+
+
+def test_a_fold_whose_training_actors_miss_an_emotion_is_left_out_with_a_note():
+    from lsfcorpus.io.study import held_out_sets
+
+    takes = _takes(["a", "b", "c"]) + _takes(["d"], emotions=("joy", "anger", "fear"))
+    sets, notes = held_out_sets(takes, ["joy", "anger", "fear"], folds=2)
+    # Only d has fear: the fold holding d out cannot train a fear model.
+    assert sets == {"fold1": ("a", "c")}
+    assert notes == ["no held-out models without b, d (fold2): the other actors have no IE "
+                     "takes of ['fear']"]
 
 
 def test_two_frame_rates_stop_an_annotated_study_only(study):

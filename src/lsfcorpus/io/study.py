@@ -33,6 +33,7 @@ __all__ = [
     "StudyPlan",
     "TakeCheck",
     "check_study",
+    "held_out_sets",
     "marker_map_for",
     "model_sets",
     "plan_models_from",
@@ -60,8 +61,9 @@ class StudyPlan:
     reason : str
         One line saying why the study is annotated, or why annotation is skipped.
     model_sets : tuple of str
-        ``pooled`` and the ``loao-<actor>`` sets that can be trained and scored (empty when
-        not annotated).
+        ``pooled`` and the held-out sets that can be trained and scored (empty when not
+        annotated): ``loao-<actor>`` with at most ``evaluation.actor_folds`` actors to score,
+        ``fold<k>`` beyond (:func:`held_out_sets`).
     notes : tuple of str
         Model sets left out, and why.
     models_from : str or None
@@ -70,6 +72,8 @@ class StudyPlan:
     scored : bool
         Whether the labels are scored (evaluate): an annotated study, or one labelled with
         ``models_from`` that has an annotated SE take.
+    held_out : dict of str to tuple of str
+        The actors each held-out set never sees (and labels), by set name.
     """
 
     takes: tuple[Take, ...]
@@ -80,6 +84,7 @@ class StudyPlan:
     notes: tuple[str, ...] = ()
     models_from: str | None = None
     scored: bool = False
+    held_out: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @property
     def actors(self) -> list[str]:
@@ -140,30 +145,59 @@ def require_scored_takes(takes: Sequence[Take], captures: str | Path) -> None:
         )
 
 
-def model_sets(takes: Sequence[Take], emotions: Sequence[str]) -> tuple[list[str], list[str]]:
-    """``pooled`` and every ``loao-<actor>`` set that can be trained and scored, and notes.
+def held_out_sets(
+    takes: Sequence[Take], emotions: Sequence[str], folds: int = 5
+) -> tuple[dict[str, tuple[str, ...]], list[str]]:
+    """The model sets that hold actors out, ``{name: held-out actors}``, and notes.
 
-    A leave-one-actor-out set needs the other actors' IE takes to cover every emotion, and
-    the held-out actor an annotated SE take to be scored on; sets without are left out.
+    Every actor with an annotated SE take (to score) is held out exactly once. With at most
+    ``folds`` such actors each has its own set, ``loao-<actor>`` (leave-one-actor-out);
+    with more, they are dealt in sorted order into ``folds`` sets ``fold1`` ... (k-fold over
+    actors), so the number of sets trained stays ``folds + 1`` however many actors the
+    corpus has. A set needs the actors it trains on to cover every emotion with IE takes;
+    sets without, and actors without an annotated SE take, are left out with a note.
+
+    Examples
+    --------
+    >>> from lsfcorpus.io.captures import Take
+    >>> takes = [Take(a, f"{k}_joy", f"{a}/{k}_joy.c3d", k, "joy", f"{a}/{k}_joy.eaf")
+    ...          for a in "abcdefg" for k in ("IE", "SE")]
+    >>> sets, _ = held_out_sets(takes, ["joy"], folds=5)
+    >>> sets["fold1"], sets["fold5"]
+    (('a', 'f'), ('e',))
     """
     actors = sorted({t.actor for t in takes})
-    sets, notes = ["pooled"], []
+    notes: list[str] = []
     if len(actors) < 2:
-        return sets, notes
-    for actor in actors:
-        others = {t.emotion for t in takes if t.take_type == "IE" and t.actor != actor}
+        return {}, notes
+    scored = [a for a in actors if any(t.actor == a and t.take_type == "SE"
+                                       and t.annotation is not None for t in takes)]
+    for a in actors:
+        if a not in scored:
+            notes.append(f"{a} is never held out: it has no annotated SE take to score the "
+                         "held-out models on")
+    if len(scored) <= folds:
+        groups = {f"loao-{a}": (a,) for a in scored}
+    else:
+        groups = {f"fold{k + 1}": tuple(scored[k::folds]) for k in range(folds)}
+    sets = {}
+    for name, held in groups.items():
+        others = {t.emotion for t in takes if t.take_type == "IE" and t.actor not in held}
         missing = [e for e in emotions if e not in others]
-        scored = any(t.actor == actor and t.take_type == "SE" and t.annotation is not None
-                     for t in takes)
         if missing:
-            notes.append(f"no leave-one-actor-out models without {actor}: only {actor} has "
-                         f"IE takes of {missing}")
-        elif not scored:
-            notes.append(f"no leave-one-actor-out models without {actor}: {actor} has no "
-                         "annotated SE take to score them on")
+            notes.append(f"no held-out models without {', '.join(held)} ({name}): the other "
+                         f"actors have no IE takes of {missing}")
         else:
-            sets.append(f"loao-{actor}")
+            sets[name] = held
     return sets, notes
+
+
+def model_sets(takes: Sequence[Take], emotions: Sequence[str], folds: int = 5
+               ) -> tuple[list[str], list[str]]:
+    """``pooled`` and every held-out set (:func:`held_out_sets`) that can be trained and
+    scored, and notes."""
+    sets, notes = held_out_sets(takes, emotions, folds)
+    return ["pooled", *sets], notes
 
 
 def plan_study(config: dict[str, Any], root: str | Path = ".") -> StudyPlan:
@@ -202,12 +236,14 @@ def plan_study(config: dict[str, Any], root: str | Path = ".") -> StudyPlan:
         )
     require_training_takes(takes, emotions, captures)
     require_scored_takes(takes, captures)
-    sets, notes = model_sets(takes, emotions)
+    held, notes = held_out_sets(takes, emotions,
+                                (config.get("evaluation") or {}).get("actor_folds", 5))
     n_se = sum(t.take_type == "SE" and t.annotation is not None for t in takes)
     counts = ", ".join(f"{e} {sum(t.emotion == e for t in annotated_ie)}" for e in emotions)
     reason = (f"annotate.enabled: {'auto' if enabled == 'auto' else 'true'}; annotated IE "
               f"takes per emotion: {counts}; {n_se} annotated SE takes to score")
-    return StudyPlan(takes, emotions, True, reason, tuple(sets), tuple(notes), scored=True)
+    return StudyPlan(takes, emotions, True, reason, ("pooled", *held), tuple(notes),
+                     scored=True, held_out=held)
 
 
 def plan_models_from(

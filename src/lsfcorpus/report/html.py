@@ -672,9 +672,10 @@ def _evaluation(results: Path, metrics: dict) -> str:
             f1[key] = {lab: v["f1"] for lab, v in r["frame"]["per_class"].items()}
     out = [
         "<p>Scored on the SE takes against their manual annotation. <b>pooled</b>: models "
-        "trained on every actor's IE takes; <b>leave-one-actor-out</b>: models trained on the "
-        "other actors' IE takes, scored on the held-out actor (tests the paper's claim that the "
-        "coefficients do not depend on the actor's morphology). <b>hmm</b> is the paper's "
+        "trained on every actor's IE takes; <b>leave-one-actor-out</b>: each actor's SE takes "
+        "labelled by models trained on other actors' IE takes only (tests the paper's claim "
+        "that the coefficients do not depend on the actor's morphology; "
+        + _held_out_sets(results) + "). <b>hmm</b> is the paper's "
         "composite GMM-HMM (eqs. 7–9); <b>discriminative</b> the second annotator "
         "(LDA on the coefficients smoothed by the same transition structure); both decode with "
         "the label durations learned from the IE takes unless composite.decoding is paper. "
@@ -708,6 +709,21 @@ def _evaluation(results: Path, metrics: dict) -> str:
                     )
         out.append("</div>")
     return "\n".join(out)
+
+
+def _held_out_sets(results: Path) -> str:
+    """How the actors were held out: one model set per actor, or k folds over actors
+    (config evaluation.actor_folds), with the actors each set labels (its annotate folder)."""
+    sets = {p.name: sorted(a.name for a in p.iterdir() if a.is_dir())
+            for p in sorted((results / "annotate").glob("*")) if p.is_dir() and p.name != "pooled"}
+    if not sets:
+        return "no held-out model set"
+    if all(k.startswith("loao-") for k in sets):
+        return f"one model set per actor, {len(sets)} in all"
+    parts = ", ".join(f"{html.escape(k)}: {html.escape(', '.join(v))}" for k, v in sets.items())
+    n = sum(map(len, sets.values()))
+    return (f"{len(sets)}-fold over {n} actors (evaluation.actor_folds), each actor held out "
+            f"exactly once, so {len(sets) + 1} model sets are trained, not {n + 1}: {parts}")
 
 
 def _per_actor(res: dict) -> str:

@@ -214,6 +214,13 @@ properties:
         description: "Label the frames with emotions (segment, train, composite, annotate, evaluate, ELAN files). auto: when at least one IE take has a manual annotation; every emotion then needs an annotated IE take and at least one SE take must be annotated (to score). false: a synthesis-only corpus (coefficients, glTF/CSV, quality, report; label columns empty)."
       review_confidence: {type: number, minimum: 0, maximum: 1, default: 0.6, description: "Spans whose confidence falls below this are marked for review in ELAN, when the models have no review calibration (annotate without --calibration)."}
       review_fraction: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.15, description: "The review tier (ELAN review spans, evaluation): frames whose review confidence (the calibrated posterior and the distance to the nearest predicted boundary, in a logistic model fitted on held-out IE takes by the calibrate stage) falls below a threshold chosen on those takes to flag at most this fraction of their frames; in every annotated take at most this fraction of its frames is flagged (the lowest review confidences)."}
+  evaluation:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: "How the annotators are scored on actors the models never saw (the held-out protocol of reports/metrics.json, key leave_one_actor_out)."
+    properties:
+      actor_folds: {type: integer, minimum: 2, default: 5, description: "Folds over actors: every actor with an annotated SE take is held out exactly once, its labels coming from models trained without it. With this many such actors or fewer, one model set per actor (leave-one-actor-out, loao-<actor>); with more, they are dealt in sorted order into this many sets (fold1, fold2, ...), so a corpus trains at most actor_folds + 1 model sets (the pooled set included) however many actors it has."}
   elan:
     type: object
     additionalProperties: false
