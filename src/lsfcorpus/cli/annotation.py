@@ -10,7 +10,6 @@ import numpy as np
 
 from lsfcorpus.cli import add_config_arg, annotation_warning, naming, progress
 from lsfcorpus.errors import InputError
-from lsfcorpus.io.annotations import manual_labels
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -390,6 +389,8 @@ def cmd_segment(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     X, meta = _coefficients(args.coefficients)
     rate = meta["rate"]
+    from lsfcorpus.io.annotations import manual_labels
+
     manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels,
                            warn=annotation_warning)
     with naming(args.coefficients):
@@ -655,6 +656,8 @@ def cmd_annotate(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     X, meta = _coefficients(args.coefficients)
     rate = meta["rate"]
+    from lsfcorpus.io.annotations import manual_labels
+
     manual = manual_labels(args.annotation, args.tier, len(X), rate, labels=args.labels,
                            warn=annotation_warning)
     comp = load_model(args.composite, inference=True)
