@@ -29,19 +29,31 @@ def _options(p: argparse.ArgumentParser) -> dict[str, argparse.Action]:
     return {s: a for a in p._actions for s in a.option_strings}
 
 
-def _rule_commands() -> list[tuple[str, str, str]]:
-    """(rule file:name, stage, rule text with the module-level option strings it names)."""
-    out = []
-    for path in RULES:
-        text = path.read_text()
-        consts = dict(re.findall(r"^([A-Z_]+) = (.*?)(?=\n\S|\Z)", text, flags=re.S | re.M))
-        for name, body in re.findall(r"^rule (\w+):\n(.*?)(?=^\S|\Z)", text, flags=re.S | re.M):
-            stage = re.search(r"\{LSF\} --threads \{threads\} ([a-z-]+)", body)
-            if not stage:
-                continue
-            used = "".join(v for k, v in consts.items() if re.search(rf"\b{k}\b", body))
-            out.append((f"{path.name}:{name}", stage.group(1), body + used))
-    return out
+@pytest.fixture(scope="module")
+def workflow_commands(tmp_path_factory) -> list[tuple[str, str, list[str]]]:
+    """(job, stage, arguments) of every stage command the workflow runs on a small study
+    with every optional job on (model choice, previews), from its dry run: the batch jobs'
+    stage commands one by one."""
+    import shlex
+
+    import studykit
+    from lsfcorpus.cli.batch import split_commands
+
+    cfg = {**studykit.TINY, "train": {**studykit.TINY["train"], "model_choice": {"mode": "cv"}},
+           "elan": {"preview": {"enabled": True}}}
+    work = studykit.make_study(tmp_path_factory.mktemp("defaults") / "s", cfg)
+    out = studykit.snakemake(work, "-n", "-p", check=True).stdout
+    commands = []
+    for line in out.splitlines():
+        if " -m lsfcorpus " not in line:
+            continue
+        words = shlex.split(line.split(" -m lsfcorpus ", 1)[1].split(" 2> ")[0])
+        while words and words[0] in ("--threads", "--usage-out"):
+            words = words[2:]
+        job = words[0]
+        for argv in split_commands(words[1:]) if job == "batch" else [words]:
+            commands.append((job, argv[0], argv[1:]))
+    return commands
 
 
 def test_every_config_option_defaults_to_the_schema():
@@ -62,18 +74,21 @@ def test_every_config_option_defaults_to_the_schema():
     assert tagged > 80
 
 
-def test_every_option_a_rule_passes_with_a_default_takes_it_from_the_schema():
+@pytest.mark.slow
+def test_every_option_a_rule_passes_with_a_default_takes_it_from_the_schema(workflow_commands):
     """A rule that passes ``--x`` fills it from the config, so the option's own default must be
     the schema's (tagged), or a by-hand run differs from the workflow's with an empty config."""
     stages = _stages()
     untagged, unknown = [], []
-    commands = _rule_commands()
-    assert len(commands) > 20
-    for where, stage, text in commands:
+    run = {stage for _, stage, _ in workflow_commands}
+    assert run >= {"head-frame", "stabilise", "neutral", "thinshell", "retarget", "strengths",
+                   "solve", "gate", "export", "quality", "segment", "actor-norm", "features",
+                   "model-choice", "train", "composite", "train-discriminative", "model-set",
+                   "calibrate", "annotate", "elan", "preview", "evaluate", "corpus",
+                   "quality-table", "manifest", "report"}, sorted(run)
+    for where, stage, argv in workflow_commands:
         options = _options(stages[stage])
-        for flag in sorted(set(re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]+)", text))):
-            if flag == "--threads":
-                continue
+        for flag in sorted({w for w in argv if re.fullmatch(r"--[a-z][a-z0-9-]+", w)}):
             a = options.get(flag)
             if a is None:
                 unknown.append(f"{where}: {stage} has no option {flag}")

@@ -66,9 +66,9 @@ def test_new_study_is_labelled_with_the_other_studys_models(study, labelled):
     work, proc = labelled
     log = proc.stdout + proc.stderr
     assert not (work / "results/models").exists()
-    for rule in ("train", "composite", "features", "discriminative", "calibrate", "evaluate"):
+    for rule in ("train_pooled", "calibrate", "evaluate"):
         assert f"rule {rule}:" not in log and f"localrule {rule}:" not in log, rule
-    assert "rule annotate:" in log and "rule actor_norm:" in log
+    assert f"rule label_{ACTOR}:" in log and f"rule segment_{ACTOR}:" in log
     frames = pd.read_parquet(work / "results/corpus/frames")
     assert set(frames["actor"].astype(str)) == {ACTOR}
     assert set(frames["take"].astype(str)) == set(KEEP)
@@ -105,8 +105,9 @@ def test_new_study_is_labelled_with_the_other_studys_models(study, labelled):
     composite = next(f for f in prov["files"] if f["file"] == "composite.npz")
     assert composite["sha256"] in {e["sha256"] for e in man["inputs"]}
     # The actor normalisation came from B's own IE take, with the models' definition.
-    norm = (work / "logs/actor_norm" / f"{ACTOR}.log").read_text()
-    assert "warning" not in norm and "neutral" in norm
+    norm = [ln for ln in (work / "logs/segment" / f"{ACTOR}.log").read_text().splitlines()
+            if ln.startswith("[actor-norm]")]
+    assert norm and not any("warning" in ln for ln in norm) and "neutral" in norm[0]
     assert "Nothing to be done" in studykit.snakemake(work, "-n", check=True).stdout
 
 
@@ -151,7 +152,7 @@ def test_an_annotated_se_take_is_scored_and_nothing_trained(study, study_b, tmp_
     shutil.copy(work / "SE_anger.eaf", work / CAPTURES / ACTOR / "SE_anger.eaf")
     proc = studykit.snakemake(work, "-n", "--quiet", "rules", check=True)
     plan = proc.stdout
-    assert "evaluate" in plan and "annotate" in plan and "models_from" in plan
-    for rule in ("train", "composite", "features", "discriminative", "calibrate"):
-        assert f"\n{rule} " not in plan, rule
+    assert "evaluate" in plan and f"label_{ACTOR}" in plan and "models_from" in plan
+    for rule in ("train_", "calibrate"):
+        assert f"\n{rule}" not in plan, rule
     assert "1 annotated SE takes to score" in proc.stderr

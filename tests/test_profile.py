@@ -31,7 +31,7 @@ def test_every_cluster_job_declares_memory_and_run_time(tmp_path):
     jobs = re.findall(r"^ *(?:local)?rule (\w+):\n(?: +\w.*\n)*? +resources: (.*)$",
                       proc.stdout, re.M)
     rules = {name for name, _ in jobs}
-    assert {"stabilise", "solve", "train", "corpus", "manifest"} <= rules
+    assert {"synthesis_actor01", "train_pooled", "label_actor02", "corpus", "manifest"} <= rules
     for name, resources in jobs:
         if name != "all":
             assert re.search(r"\bmem_mb=\d+", resources), (name, resources)
@@ -40,8 +40,8 @@ def test_every_cluster_job_declares_memory_and_run_time(tmp_path):
 
 def test_group_components_name_groups_of_the_rules():
     text = "".join(p.read_text() for p in (REPO / "workflow" / "rules").glob("*.smk"))
-    groups = set(re.findall(r'^    group: "(\w+)"$', text, re.M))
-    assert groups == set(PROFILE["group-components"])
+    groups = set(re.findall(r'^ +group: "(\w+)"$', text, re.M))
+    assert groups == set(PROFILE.get("group-components") or {})
 
 
 def test_the_executor_plugin_is_pinned_in_both_places():

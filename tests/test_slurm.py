@@ -26,7 +26,7 @@ pytestmark = [
 STUDY = {**TINY, "solve": {**TINY["solve"], "cv_folds": 3, "cv_frames": 100,
                            "cv_temporal_frames": 100}}
 PROFILE = REPO / "profiles" / "slurm"
-LOCAL_RULES = {"gate", "features", "quality_table", "evaluate", "manifest", "report"}
+LOCAL_RULES = {"calibrate", "quality_table", "evaluate", "manifest", "report"}
 
 
 @pytest.fixture(scope="module")
@@ -67,18 +67,18 @@ def test_profile_builds_the_local_corpus_version(cluster, tmp_path, capsys):
 
     assert corpus_version(remote) == corpus_version(local)
 
-    # Grouped chains went as group jobs, the tiny final rules never reached the cluster.
+    # One cluster job per workflow job (they are few and large: no group jobs); the tiny
+    # final rules never reached the cluster.
     kinds = [p.name for p in (remote / ".snakemake" / "slurm_logs").iterdir()]
-    groups = {k.split("_")[1] for k in kinds if k.startswith("group_")}
+    assert not [k for k in kinds if k.startswith("group_")]
     alone = {k.removeprefix("rule_") for k in kinds if k.startswith("rule_")}
-    assert groups == {"stabilise", "retarget", "take", "label"}
-    assert not alone & (LOCAL_RULES | {"stabilise", "retarget", "solve", "quality", "export",
-                                       "segment", "annotate", "elan"})
+    assert not alone & LOCAL_RULES
+    assert {"synthesis_actor01", "synthesis_actor02", "train_pooled"} <= alone
     submitted = re.findall(r"_slurm_rpc_submit_batch_job: JobId=(\d+)",
                            (cluster.root / "log" / "slurmctld.log").read_text())
     steps = int(re.findall(r"(\d+) of \1 steps \(100%\) done", stderr)[-1])
-    assert len(submitted) < steps / 2
+    assert len(submitted) == steps - len(LOCAL_RULES) - 1  # and 'all'
     with capsys.disabled():
-        print(f"\nslurm: {steps} jobs in {len(submitted)} cluster jobs; local build "
-              f"{t_local:.0f} s, SLURM build {t_slurm:.0f} s; "
-              f"corpus {corpus_version(remote)}")
+        print(f"\nslurm: {steps} jobs, {len(submitted)} of them cluster jobs; local build "
+              f"{t_local:.0f} s, SLURM build {t_slurm:.0f} s ({t_slurm / t_local:.2f}x the "
+              f"local); corpus {corpus_version(remote)}")

@@ -95,7 +95,8 @@ def test_new_actor_rebuilds_only_what_depends_on_it(study, tmp_path):
     for model_set in ("pooled", "loao-actor01", "loao-actor02", "loao-actor03"):
         assert f"results/models/{model_set}/composite.npz" in text, model_set
     assert "results/corpus/MANIFEST.json" in text and "reports/evaluation.html" in text
-    assert "train" in plan and "stabilise" in plan
+    assert "synthesis_actor03" in plan and "train_pooled" in plan
+    assert "synthesis_actor01" not in plan and "segment_actor02" not in plan
     snakemake(work)
     frames = pd.read_parquet(work / "results/corpus/frames", columns=["actor"])
     assert set(frames["actor"].astype(str)) == {"actor01", "actor02", "actor03"}

@@ -109,9 +109,9 @@ def test_annotate_false_plans_no_annotation_job(demo, tmp_path):
     work = _copy(demo, tmp_path / "study", annotate={"enabled": False})
     proc = studykit.snakemake(work, "-n", "--quiet", "rules", check=True)
     plan = proc.stdout
-    assert "solve" in plan and "export" in plan and "corpus" in plan and "report" in plan
-    for rule in ("segment", "train", "composite", "annotate", "evaluate", "elan"):
-        assert f"\n{rule} " not in plan, rule
+    assert "synthesis_actor01" in plan and "corpus" in plan and "report" in plan
+    for rule in ("segment_", "train_", "label_", "calibrate", "evaluate"):
+        assert f"\n{rule}" not in plan, rule
     assert "[check-study] annotation: skipped: annotate.enabled is false" in proc.stderr
 
 

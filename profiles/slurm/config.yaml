@@ -16,11 +16,6 @@ slurm-status-command: squeue
 default-resources:
   slurm_partition: ""     # your partition, or empty for the cluster's default partition
   slurm_account: ""       # your account where the cluster requires one; empty without accounting
-# Each take's chain after the per-actor solve strengths (solve -> quality, export, segment) is one
-# group job, and so is each take's labelling (annotate -> elan); a cluster job runs this many of
-# them. The tiny final rules (gate, features, quality_table, manifest, report, ...) run locally.
-group-components:
-  stabilise: 8
-  retarget: 8
-  take: 2
-  label: 8
+# The workflow's jobs are already few and large (one per actor and stage wing, one per model
+# set: issue 27), so no group components: each job is one cluster job; the tiny final ones
+# (calibrate, evaluate, quality_table, manifest, report, models_from) run locally.

@@ -111,6 +111,11 @@ def failed_outputs(text: str) -> set[str]:
     return out
 
 
+def failed_jobs(text: str) -> set[str]:
+    """The rules of the jobs Snakemake reports as failed (``Error in rule X:``)."""
+    return set(re.findall(r"^Error in rule (\S+?):", text, re.M))
+
+
 def error_lines(work: Path) -> dict[str, str]:
     """``lsfcorpus ... error|training failed`` lines of every rule log, by log path."""
     out = {}

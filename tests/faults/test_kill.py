@@ -49,9 +49,10 @@ def _remove(work: Path, rels: list[str]) -> None:
         shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
 
 
-def _running(proc, stage: str) -> bool:
-    """A job of ``stage`` runs (rules call 'python -m lsfcorpus --threads N <stage> …')."""
-    pattern = re.compile(rf"lsfcorpus (--threads \d+ )?{re.escape(stage)} ")
+def _running(proc, command: str) -> bool:
+    """A job running ``command`` is alive (rules call 'python -m lsfcorpus --threads N
+    --usage-out F <command> …'; an actor's synthesis stages run in one 'batch')."""
+    pattern = re.compile(rf"lsfcorpus (--threads \d+ )?(--usage-out \S+ )?{re.escape(command)} ")
     return any(pattern.search(cmd) for cmd in group_commands(proc.pid))
 
 
@@ -87,7 +88,8 @@ def _resume_and_check(work: Path, study: Path, corpus_version: str) -> str:
         def same(m: dict) -> dict:
             others = [e for e in m["other_outputs"] if e["path"].removeprefix("results/")
                       not in moved]
-            return {**m, "git_commit": None, "other_outputs": others}
+            # What the build cost (times of the jobs) differs from run to run.
+            return {**m, "git_commit": None, "other_outputs": others, "build": None}
 
         assert same(man) == same(old)
         changed.discard("corpus/MANIFEST.json")
@@ -96,27 +98,30 @@ def _resume_and_check(work: Path, study: Path, corpus_version: str) -> str:
 
 
 def test_sigkill_during_the_solve(study, corpus_version, tmp_path):
+    """Killed while the actor's synthesis job solves its takes: the stages it finished left
+    complete files, the one it was in none or a hidden temporary; the job's other outputs
+    were deleted by Snakemake before it started (out of date), never half-written."""
     work = copy_study(study, tmp_path / "study")
     _remove(work, SOLVE_AND_AFTER)  # this take's solve and what follows are still to do
+    log = work / "logs/synthesis/actor02.log"
+    log.unlink()  # the copy's log is the first build's: wait for the new job's
     before = snapshot(work / "results")
     proc = start_snakemake(work)
     try:
-        assert wait_for(lambda: _running(proc, "solve"), timeout=120, interval=0.01), (
-            (work / "run.log").read_text()[-3000:])
-        out_dir = (work / SOLVE).parent
-        wait_for(lambda: bool(_temporaries(out_dir)) or not _running(proc, "solve"), timeout=0.8)
-        during = _running(proc, "solve")
+        assert wait_for(lambda: log.is_file() and "[solve]" in log.read_text(), timeout=300,
+                        interval=0.01), (work / "run.log").read_text()[-3000:]
+        during = _running(proc, "batch")
     finally:
         kill_group(proc)
-    assert during, "the solve ended before the kill"
+    assert during, "the synthesis job ended before the kill"
     assert not group_commands(proc.pid)
-    # Nothing half-written: the target is absent or complete, every other file untouched.
     changed, removed, added = changes(before, snapshot(work / "results"))
-    assert not changed and not removed, (changed, removed)
-    visible_added = {a for a in added if not Path(a).name.startswith(".")}
-    assert visible_added <= {SOLVE.removeprefix("results/")}, visible_added
-    if (work / SOLVE).exists():
-        assert (work / SOLVE).read_bytes() == (study / SOLVE).read_bytes()
+    assert not changed, changed
+    assert all(r.split("/")[1] == "actor02" for r in removed), removed  # the job's own
+    for rel in added:  # rewritten before the kill: complete, as in the uninterrupted build
+        if not Path(rel).name.startswith("."):
+            assert (work / "results" / rel).read_bytes() == (study / "results" / rel
+                                                              ).read_bytes(), rel
     _resume_and_check(work, study, corpus_version)
 
 

@@ -32,19 +32,22 @@ def test_gate_stops_the_run_before_the_corpus(study, tmp_path):
     proc = snakemake(work, "--keep-going")
     assert proc.returncode != 0
     errors = error_lines(work)
-    assert set(errors) == {"logs/gate/actor01.log", "logs/gate/actor02.log"}, errors
-    for actor, line in ((a, errors[f"logs/gate/{a}.log"]) for a in ("actor01", "actor02")):
+    assert set(errors) == {"logs/quality/actor01.log", "logs/quality/actor02.log"}, errors
+    for actor, line in ((a, errors[f"logs/quality/{a}.log"]) for a in ("actor01", "actor02")):
         assert len(line.splitlines()) == 1
         assert line.startswith("lsfcorpus gate: error: results/solve/") and "quality gate" in line
         assert f"{actor}/" in line and "median marker residual" in line
         assert "> 0.5 mm (quality_gates.median_residual_mm)" in line
         assert "likely cause: every take of this actor is off" in line
         assert "on_fail: flag" in line
-        assert f"logs/gate/{actor}.log" in proc.stdout + proc.stderr  # snakemake points at it
+        assert f"logs/quality/{actor}.log" in proc.stdout + proc.stderr  # snakemake names it
     changed, removed, added = changes(before, snapshot(work / "results"))
-    # Only the gate tables (out of date with the new limits) are gone; the corpus is untouched.
+    # Only the gate job's outputs (out of date with the new limits: the gate tables, and the
+    # mode comparison it also runs) are gone; no synthesis reran, the corpus is untouched.
     assert not changed and not added, (changed, added)
-    assert removed == {"gates/actor01.csv", "gates/actor02.csv"}
+    assert {r.split("/")[0] for r in removed} == {"gates", "quality"}
+    assert {"gates/actor01.csv", "gates/actor02.csv"} <= removed
+    assert not any(r.startswith(("quality/synthesis", "quality/marker_res")) for r in removed)
 
 
 def test_flag_mode_flags_the_takes_in_corpus_manifest_and_report(study, tmp_path):
@@ -58,7 +61,8 @@ def test_flag_mode_flags_the_takes_in_corpus_manifest_and_report(study, tmp_path
     html = (work / "reports/evaluation.html").read_text()
     assert html.count('<tr class="fail">') == 8
     assert "8 of 8 takes failed the quality gates" in html
-    assert "[gate] warning: flagged actor01/IE_joy" in (work / "logs/gate/actor01.log").read_text()
+    assert "[gate] warning: flagged actor01/IE_joy" in (work / "logs/quality/actor01.log"
+                                                         ).read_text()
     # The default limits pass the same study: no flag at all.
     frames = pd.read_parquet(study / "results/corpus/frames", columns=["quality_flag"])
     assert frames["quality_flag"].isna().all()

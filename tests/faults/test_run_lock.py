@@ -110,9 +110,9 @@ def test_a_clean_build_gives_the_same_corpus_and_a_second_run_beside_it_stops_at
     shutil.copy(study / "my.yaml", work / "my.yaml")
     first = start_snakemake(work)
     try:
-        # A hang guard only: the first solve starts after the head frames, stabilisation,
-        # retargeting and strengths (~20 s on a quiet machine, 5-10x that on a busy one).
-        assert wait_for(lambda: _running(first, "solve"), timeout=900, interval=0.01), (
+        # A hang guard only: the synthesis jobs start once the study is checked (a few
+        # seconds on a quiet machine, 5-10x that on a busy one).
+        assert wait_for(lambda: _running(first, "batch"), timeout=900, interval=0.01), (
             (work / "run.log").read_text()[-3000:])
         t0 = time.monotonic()
         second = snakemake(work)

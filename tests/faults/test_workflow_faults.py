@@ -29,6 +29,7 @@ from faultkit import (
     changes,
     copy_study,
     error_lines,
+    failed_jobs,
     failed_outputs,
     snakemake,
     snapshot,
@@ -48,13 +49,13 @@ def _plant(work: Path) -> dict[str, dict]:
     good_eaf = caps / "actor01" / "SE_joy.eaf"
     cases: dict[str, dict] = {}
     for kind, (field, text) in MARKER_FILE_CASES.items():
-        # One actor per bad file: the actor's head-frame job reads all its captures and
-        # stops at the first bad one, naming it.
+        # One actor per bad file: the head-frame stage of the actor's synthesis job reads
+        # all its captures and stops at the first bad one, naming it.
         actor = f"badfile_{kind}"
         bad = write_bad_marker_file(kind, good, caps / actor)
         rel = bad.relative_to(work).as_posix()
         cases[f"marker_file-{kind}"] = {
-            "actor": actor, "log": f"logs/headframe/{actor}.log",
+            "actor": actor, "log": f"logs/synthesis/{actor}.log",
             "target": f"results/stabilise/{actor}/{bad.stem}.parquet",
             "path": rel, "field": field, "text": text,
         }
@@ -176,7 +177,8 @@ def test_broken_rig_plain_run(study, tmp_path, kind):
     assert failed and not changed and not added
     assert removed <= failed, (removed, failed)
     errors = error_lines(work)
-    assert len(errors) == len(failed)  # every failed job says why
+    jobs = failed_jobs(proc.stderr + proc.stdout)
+    assert len(errors) == len(jobs) and jobs, (errors, jobs)  # every failed job says why
     for line in errors.values():
         assert_names(line, path.relative_to(work).as_posix(), field, text)
 

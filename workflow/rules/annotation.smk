@@ -1,385 +1,276 @@
-# Annotation (paper 2.3): segment IE takes -> actor normalisation -> per-class GMM-HMMs ->
-# composite (eqs. 7-9; decoded with label durations by default) -> labels.
+# Annotation (paper 2.3): per actor, segment its IE takes and normalise it; per model set,
+# train (scaler, model choice, the per-class GMM-HMMs, composite of eqs. 7-9, discriminative)
+# and, for a set that holds actors out, calibrate on their IE takes and label their SE takes;
+# per actor, label every take with the pooled models (or models_from) and write its ELAN
+# files. Each job runs its stage commands in one process ('lsfcorpus batch').
 
-
-rule segment:
-    input:
-        coefficients="results/solve/{actor}/{take}.parquet",
-        annotation=annotation_path,
-    output:
-        "results/segment/{actor}/{take}.parquet",
-    params:
-        n_states=config["segment"]["n_states"],
-        n_mix=config["segment"]["n_mix"],
-        n_iter=config["segment"]["n_iter"],
-        seed=config["seed"],
-        tier=config["annotation_tier"],
-        emotion=emotion_of,
-        annotation=optional_input("annotation", "annotation"),
-        labels=" ".join(EMOTIONS + ["neutral"]),
-        extra=(
-            "--smooth-s {smooth_s} --min-duration-s {min_duration_s} --dwell-s {dwell_s}"
-            " --dwell-prior-s {dwell_prior_s} --boundary-tolerance-s {boundary_tolerance_s}"
-            " --peaks {peaks} --peak-fraction {peak_fraction} --peak-min-height {peak_min_height}"
-            " --peak-min-hold-s {peak_min_hold_s}"
-        ).format(**config["segment"]),
-    log:
-        "logs/segment/{actor}/{take}.log",
-    benchmark:
-        "logs/benchmarks/segment/{actor}/{take}.tsv"
-    threads: 1
-    group: "take"
-    resources:
-        mem_mb=2000,
-        runtime=30,
-    shell:
-        "{LSF} --threads {threads} segment {input.coefficients} --emotion {params.emotion} {params.annotation}"
-        " --tier {params.tier} --n-states {params.n_states} --n-mix {params.n_mix}"
-        " --n-iter {params.n_iter} --seed {params.seed} {params.extra} --labels {params.labels}"
-        " --out {output} 2> {log}"
-
-
-NORMALISATION = (
-    "--normalise {normalise} --range-quantile {range_quantile} --range-floor {range_floor}"
-).format(**config["train"])
+SEG = config["segment"]
+TRAIN = config["train"]
+MODEL_CHOICE = TRAIN["model_choice"]
+SEGMENT_ARGS = (
+    "--n-states", SEG["n_states"], "--n-mix", SEG["n_mix"], "--n-iter", SEG["n_iter"],
+    "--seed", config["seed"], "--smooth-s", SEG["smooth_s"],
+    "--min-duration-s", SEG["min_duration_s"], "--dwell-s", SEG["dwell_s"],
+    "--dwell-prior-s", SEG["dwell_prior_s"],
+    "--boundary-tolerance-s", SEG["boundary_tolerance_s"], "--peaks", SEG["peaks"],
+    "--peak-fraction", SEG["peak_fraction"], "--peak-min-height", SEG["peak_min_height"],
+    "--peak-min-hold-s", SEG["peak_min_hold_s"],
+)
+NORMALISATION = ("--normalise", TRAIN["normalise"], "--range-quantile", TRAIN["range_quantile"],
+                 "--range-floor", TRAIN["range_floor"])
 if MODELS_FROM:
     # A new study's actors are normalised as the borrowed models' features were (their stored
     # definition), from their own IE takes; the config's train block is not used.
     from lsfcorpus.io.modelset import read_model_source
 
-    NORMALISATION = read_model_source(config["models_from"]).normalisation_args()
-DECODING = "--decoding {decoding} --min-duration-fraction {min_duration_fraction}".format(
-    **config["composite"]
-)
+    NORMALISATION = tuple(shlex.split(read_model_source(config["models_from"]).normalisation_args()))
+DECODING = ("--decoding", config["composite"]["decoding"],
+            "--min-duration-fraction", config["composite"]["min_duration_fraction"])
 
 
-def train_inputs(wildcards):
-    """Coefficients, IE segmentations and actor normalisations of every take training a
-    model set, and its scaler."""
-    takes = training_takes(wildcards.model_set)
-    return {
-        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
-        "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
-        "actor_norm": [f"results/features/{t.actor}.npz" for t in takes],
-        "scaler": f"results/models/{wildcards.model_set}/scaler.npz",
-    }
+def segment_commands(actor):
+    """Segment each IE take of the actor, then its normalisation (from those takes; an actor
+    without IE takes gets one of its solve tables and no segmentation: the identity)."""
+    ies = takes_of(actor, "IE")
+    cmds = [stage("segment", take_file("solve", t), "--emotion", t.emotion,
+                  *(("--annotation", t.annotation) if t.annotation else ()),
+                  "--tier", config["annotation_tier"], *SEGMENT_ARGS, *LABELS,
+                  "--out", take_file("segment", t)) for t in ies]
+    coefficients = [take_file("solve", t) for t in (ies or takes_of(actor)[:1])]
+    cmds.append(stage("actor-norm", "--coefficients", *coefficients,
+                      "--segments", *(take_file("segment", t) for t in ies), "--actor", actor,
+                      *NORMALISATION, "--out", f"results/features/{actor}.npz"))
+    return batch(cmds)
 
 
-def actor_norm_inputs(wildcards):
-    """An actor's IE takes and their segmentations (its normalisation needs no labels); an
-    actor without IE takes gets one of its solve tables and no segmentation (identity)."""
-    takes = takes_of(wildcards.actor, "IE")
-    if not takes:
-        return {"coefficients": [f"results/solve/{t.actor}/{t.take}.parquet"
-                                 for t in takes_of(wildcards.actor)[:1]], "segments": []}
-    return {
-        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
-        "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
-    }
+def segment_outputs(actor):
+    """The IE segmentations and the normalisation of an actor."""
+    return [take_file("segment", t) for t in takes_of(actor, "IE")] + [
+        f"results/features/{actor}.npz"]
 
 
-rule actor_norm:
-    input:
-        unpack(actor_norm_inputs),
-    output:
-        "results/features/{actor}.npz",
-    params:
-        normalisation=NORMALISATION,
-    log:
-        "logs/actor_norm/{actor}.log",
-    threads: 1
-    resources:
-        mem_mb=1000,
-        runtime=10,
-    shell:
-        "{LSF} --threads {threads} actor-norm --coefficients {input.coefficients}"
-        " --segments {input.segments} --actor {wildcards.actor} {params.normalisation}"
-        " --out {output} 2> {log}"
+def annotate_command(t, model_set):
+    """Label one take with a model set (both annotators)."""
+    return stage("annotate", take_file("solve", t),
+                 "--composite", model_file(model_set, "composite.npz"),
+                 "--discriminative", model_file(model_set, "discriminative.npz"),
+                 *(("--annotation", t.annotation) if t.annotation else ()),
+                 "--tier", config["annotation_tier"], *LABELS,
+                 "--actor-norm", f"results/features/{t.actor}.npz",
+                 "--calibration", model_file(model_set, "calibration.json"),
+                 "--out", annotate_file(model_set, t))
 
 
-def scaler_inputs(wildcards):
-    """Coefficients and actor normalisations of every IE take training a model set."""
-    takes = training_takes(wildcards.model_set)
-    return {
-        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
-        "actor_norm": [f"results/features/{t.actor}.npz" for t in takes],
-    }
+def training_files(takes):
+    """--coefficients, --segments and --actor-norm of a list of IE takes."""
+    return ("--coefficients", *(take_file("solve", t) for t in takes),
+            "--segments", *(take_file("segment", t) for t in takes),
+            "--actor-norm", *(f"results/features/{t.actor}.npz" for t in takes))
 
 
-rule features:
-    input:
-        unpack(scaler_inputs),
-    output:
-        "results/models/{model_set}/scaler.npz",
-    params:
-        normalisation=NORMALISATION,
-        smooth_s=config["train"]["smooth_s"],
-    log:
-        "logs/features/{model_set}.log",
-    threads: 1
-    localrule: True
-    resources:
-        mem_mb=1000,
-        runtime=10,
-    shell:
-        "{LSF} --threads {threads} features --coefficients {input.coefficients}"
-        " --actor-norm {input.actor_norm} --smooth-s {params.smooth_s} {params.normalisation}"
-        " --out {output} 2> {log}"
-
-
-MODEL_CHOICE = config["train"]["model_choice"]
-
-
-def class_train_inputs(wildcards):
-    """Coefficients and IE segmentations of the takes of one emotion in a model set (the only
-    data its two class models see), the model set's scaler and, with model_choice cv, the
-    model size chosen for the set."""
-    takes = training_takes(wildcards.model_set, wildcards.emotion)
-    return {
-        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
-        "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
-        "actor_norm": [f"results/features/{t.actor}.npz" for t in takes],
-        "scaler": f"results/models/{wildcards.model_set}/scaler.npz",
-        "choice": ([f"results/models/{wildcards.model_set}/model_choice.json"]
-                   if MODEL_CHOICE["mode"] == "cv" else []),
-    }
-
-
-# Class model size by cross-validation over the set's IE takes (train.model_choice.mode cv):
-# candidates x folds run side by side on the job's threads.
-rule model_choice:
-    input:
-        unpack(train_inputs),
-    output:
-        choice="results/models/{model_set}/model_choice.json",
-        table="results/models/{model_set}/model_choice.csv",
-    params:
-        grid=" ".join([
-            "--states", *map(str, MODEL_CHOICE["states"]),
-            "--mixtures", *map(str, MODEL_CHOICE["mixtures"]),
+def train_commands(model_set):
+    """Train a model set: scaler, model choice, the class models, composite, discriminative;
+    then the pooled set's provenance, or a held-out set's calibration and labels."""
+    d = f"results/models/{model_set}"
+    scaler = f"{d}/scaler.npz"
+    takes = training_takes(model_set)
+    cv = MODEL_CHOICE["mode"] == "cv"
+    cmds = [stage("features", "--coefficients", *(take_file("solve", t) for t in takes),
+                  "--actor-norm", *(f"results/features/{t.actor}.npz" for t in takes),
+                  "--smooth-s", TRAIN["smooth_s"], *NORMALISATION, "--out", scaler)]
+    if cv:
+        cmds.append(stage(
+            "model-choice", "--scaler", scaler, *training_files(takes), "--mode", "cv",
+            "--states", *MODEL_CHOICE["states"], "--mixtures", *MODEL_CHOICE["mixtures"],
             "--covariances", *MODEL_CHOICE["covariance"],
-        ]),
-        cv=("--criterion {criterion} --folds {folds} --cv-frame-step {frame_step}"
-            " --cv-n-iter {n_iter}").format(**MODEL_CHOICE),
-        covar_floor=config["train"]["covar_floor"],
-        prob_out=config["composite"]["prob_out"],
-        frame_step=config["train"]["frame_step"],
-        decoding=DECODING,
-        seed=config["seed"],
-    log:
-        "logs/model_choice/{model_set}.log",
-    benchmark:
-        "logs/benchmarks/model_choice/{model_set}.tsv"
-    threads: 2
-    resources:
-        mem_mb=3000,
-        runtime=60,
-    shell:
-        "{LSF} --threads {threads} model-choice --scaler {input.scaler} --coefficients {input.coefficients}"
-        " --segments {input.segments} --actor-norm {input.actor_norm} --mode cv {params.grid}"
-        " {params.cv} --covar-floor {params.covar_floor} --prob-out {params.prob_out}"
-        " --frame-step {params.frame_step} {params.decoding} --seed {params.seed}"
-        " --out {output.choice} --table {output.table} 2> {log}"
+            "--criterion", MODEL_CHOICE["criterion"], "--folds", MODEL_CHOICE["folds"],
+            "--cv-frame-step", MODEL_CHOICE["frame_step"], "--cv-n-iter", MODEL_CHOICE["n_iter"],
+            "--covar-floor", TRAIN["covar_floor"], "--prob-out", config["composite"]["prob_out"],
+            "--frame-step", TRAIN["frame_step"], *DECODING, "--seed", config["seed"],
+            "--out", f"{d}/model_choice.json", "--table", f"{d}/model_choice.csv"))
+    for e in EMOTIONS:
+        cmds.append(stage(
+            "train", "--class", e, f"neutral_{e}", "--scaler", scaler,
+            *training_files(training_takes(model_set, e)),
+            "--n-states", TRAIN["n_states"], "--n-mix", TRAIN["n_mix"],
+            "--n-seeds", TRAIN["n_seeds"], "--n-iter", TRAIN["n_iter"],
+            "--frame-step", TRAIN["frame_step"], "--covar-floor", TRAIN["covar_floor"],
+            "--covariance", TRAIN["covariance"],
+            *(("--model-choice", f"{d}/model_choice.json") if cv else ()),
+            "--seed", config["seed"], "--out", f"{d}/{e}.npz", f"{d}/neutral_{e}.npz"))
+    segments = [take_file("segment", t) for t in takes]
+    cmds.append(stage("composite", *(f"{d}/{c}.npz" for c in CLASSES), "--scaler", scaler,
+                      "--prob-out", config["composite"]["prob_out"],
+                      "--frame-step", TRAIN["frame_step"], "--segments", *segments, *DECODING,
+                      "--out", f"{d}/composite.npz"))
+    cmds.append(stage("train-discriminative", "--scaler", scaler, *training_files(takes),
+                      "--prob-out", config["composite"]["prob_out"],
+                      "--frame-step", TRAIN["frame_step"], *DECODING, "--seed", config["seed"],
+                      "--out", f"{d}/discriminative.npz"))
+    if model_set == "pooled":
+        cmds.append(stage("model-set", "--name", model_set,
+                          "--coefficients", *(take_file("solve", t) for t in takes),
+                          "--emotions", *EMOTIONS, "--out", f"{d}/model_set.json"))
+        return batch(cmds)
+    held = [t for a in held_out_actors(model_set) for t in takes_of(a, "IE")]
+    cmds.append(stage("calibrate", "--composite", f"{d}/composite.npz",
+                      "--discriminative", f"{d}/discriminative.npz", *training_files(held),
+                      "--review-fraction", config["annotate"]["review_fraction"],
+                      "--out", f"{d}/calibration.json"))
+    cmds += [annotate_command(t, model_set) for t in scored_takes(model_set)]
+    return batch(cmds)
 
 
-# HMM[emotion] and HMM[neutral_emotion] learn from the same IE takes: one job trains both.
-rule train:
-    input:
-        unpack(class_train_inputs),
-    output:
-        peak="results/models/{model_set}/{emotion}.npz",
-        neutral="results/models/{model_set}/neutral_{emotion}.npz",
-    params:
-        n_states=config["train"]["n_states"],
-        n_mix=config["train"]["n_mix"],
-        n_seeds=config["train"]["n_seeds"],
-        n_iter=config["train"]["n_iter"],
-        frame_step=config["train"]["frame_step"],
-        covar_floor=config["train"]["covar_floor"],
-        covariance=config["train"]["covariance"],
-        choice=optional_input("model-choice", "choice"),
-        seed=config["seed"],
-    log:
-        "logs/train/{model_set}/{emotion}.log",
-    benchmark:
-        "logs/benchmarks/train/{model_set}/{emotion}.tsv"
-    resources:
-        mem_mb=3000,
-        runtime=60,
-    threads: 1
-    shell:
-        "{LSF} --threads {threads} train --class {wildcards.emotion} neutral_{wildcards.emotion}"
-        " --scaler {input.scaler} --coefficients {input.coefficients}"
-        " --segments {input.segments} --actor-norm {input.actor_norm}"
-        " --n-states {params.n_states} --n-mix {params.n_mix}"
-        " --n-seeds {params.n_seeds} --n-iter {params.n_iter} --frame-step {params.frame_step}"
-        " --covar-floor {params.covar_floor} --covariance {params.covariance} {params.choice}"
-        " --seed {params.seed} --out {output.peak} {output.neutral} 2> {log}"
+def train_outputs(model_set):
+    """The model files of a set; a held-out set's calibration and labels too."""
+    d = f"results/models/{model_set}"
+    out = [f"{d}/{f}" for f in ("scaler.npz", "composite.npz", "discriminative.npz")]
+    out += [f"{d}/{c}.npz" for c in CLASSES]
+    if MODEL_CHOICE["mode"] == "cv":
+        out += [f"{d}/model_choice.json", f"{d}/model_choice.csv"]
+    if model_set == "pooled":
+        return out + [f"{d}/model_set.json"]
+    return out + [f"{d}/calibration.json"] + [annotate_file(model_set, t)
+                                              for t in scored_takes(model_set)]
 
 
-def composite_inputs(wildcards):
-    """The class models, the scaler and the IE segmentations (label durations) of a set."""
-    return {
-        "models": expand(f"results/models/{wildcards.model_set}/{{cls}}.npz", cls=CLASSES),
-        "scaler": f"results/models/{wildcards.model_set}/scaler.npz",
-        "segments": train_inputs(wildcards)["segments"],
-    }
+def train_inputs(model_set):
+    """What a set's training reads: its training actors' IE takes (solve tables,
+    segmentations, actor normalisations); for a held-out set also its held-out actors' IE
+    takes (the calibration) and SE takes (the labels). A new actor without IE takes changes
+    no set's inputs."""
+    takes = training_takes(model_set)
+    held = [t for a in held_out_actors(model_set) for t in takes_of(a, "IE")]
+    scored = scored_takes(model_set) if model_set != "pooled" else []
+    files = {take_file("solve", t) for t in takes + held + scored}
+    files |= {take_file("segment", t) for t in takes + held}
+    files |= {f"results/features/{t.actor}.npz" for t in takes + held + scored}
+    return sorted(files)
 
 
-rule composite:
-    input:
-        unpack(composite_inputs),
-    output:
-        "results/models/{model_set}/composite.npz",
-    params:
-        prob_out=config["composite"]["prob_out"],
-        frame_step=config["train"]["frame_step"],
-        decoding=DECODING,
-    log:
-        "logs/composite/{model_set}.log",
-    benchmark:
-        "logs/benchmarks/composite/{model_set}.tsv"
-    threads: 1
-    resources:
-        mem_mb=2000,
-        runtime=20,
-    shell:
-        "{LSF} --threads {threads} composite {input.models} --scaler {input.scaler} --prob-out {params.prob_out}"
-        " --frame-step {params.frame_step} --segments {input.segments} {params.decoding}"
-        " --out {output} 2> {log}"
+def label_commands(actor):
+    """Label every take of the actor with the pooled models (or models_from), then write
+    each take's ELAN file."""
+    cmds = [annotate_command(t, "pooled") for t in takes_of(actor)]
+    for t in takes_of(actor):
+        cmds.append(stage(
+            "elan", annotate_file("pooled", t),
+            *(("--segments", take_file("segment", t)) if t.take_type == "IE" else ()),
+            "--capture", t.path, *(("--preview", preview_file(t)) if PREVIEW["enabled"] else ()),
+            "--tier", config["annotation_tier"], *LABELS,
+            "--review-below", config["annotate"]["review_confidence"],
+            "--participant", actor, "--out", f"results/elan/{actor}/{t.take}.eaf"))
+    return batch(cmds)
 
 
-rule discriminative:
-    input:
-        unpack(train_inputs),
-    output:
-        "results/models/{model_set}/discriminative.npz",
-    params:
-        prob_out=config["composite"]["prob_out"],
-        frame_step=config["train"]["frame_step"],
-        decoding=DECODING,
-        seed=config["seed"],
-    log:
-        "logs/discriminative/{model_set}.log",
-    benchmark:
-        "logs/benchmarks/discriminative/{model_set}.tsv"
-    threads: 1
-    resources:
-        mem_mb=3000,
-        runtime=60,
-    shell:
-        "{LSF} --threads {threads} train-discriminative --scaler {input.scaler} --coefficients {input.coefficients}"
-        " --segments {input.segments} --actor-norm {input.actor_norm} --prob-out {params.prob_out}"
-        " --frame-step {params.frame_step} {params.decoding} --seed {params.seed}"
-        " --out {output} 2> {log}"
+if ANNOTATE:
+    for _actor in ACTORS:
+
+        rule:
+            name:
+                f"segment_{_actor}"
+            input:
+                [take_file("solve", t) for t in takes_of(_actor)],
+                annotations=[str(t.annotation) for t in takes_of(_actor, "IE") if t.annotation],
+            output:
+                segment_outputs(_actor),
+            params:
+                commands=segment_commands(_actor),
+            log:
+                stderr=f"logs/segment/{_actor}.log",
+                usage=f"logs/usage/segment/{_actor}.json",
+            benchmark:
+                f"logs/benchmarks/segment/{_actor}.tsv"
+            resources:
+                mem_mb=2000,
+                runtime=60,
+            threads: 1
+            shell:
+                "{LSF} --threads {threads} --usage-out {log.usage} batch {params.commands}"
+                " 2> {log.stderr}"
+
+        rule:
+            name:
+                f"label_{_actor}"
+            input:
+                [take_file("solve", t) for t in takes_of(_actor)],
+                segment_outputs(_actor),
+                [model_file("pooled", f) for f in
+                 ("composite.npz", "discriminative.npz", "calibration.json")],
+                annotations=[str(t.annotation) for t in takes_of(_actor) if t.annotation],
+                captures=[str(t.path) for t in takes_of(_actor)],
+                previews=[preview_file(t) for t in takes_of(_actor)] if PREVIEW["enabled"] else [],
+            output:
+                [annotate_file("pooled", t) for t in takes_of(_actor)],
+                [f"results/elan/{_actor}/{t.take}.eaf" for t in takes_of(_actor)],
+            params:
+                commands=label_commands(_actor),
+            log:
+                stderr=f"logs/label/{_actor}.log",
+                usage=f"logs/usage/label/{_actor}.json",
+            benchmark:
+                f"logs/benchmarks/label/{_actor}.tsv"
+            resources:
+                mem_mb=2000,
+                runtime=60,
+            threads: 1
+            shell:
+                "{LSF} --threads {threads} --usage-out {log.usage} batch {params.commands}"
+                " 2> {log.stderr}"
 
 
-def calibrate_inputs(wildcards):
-    """A leave-one-actor-out set calibrates on its held-out actor's IE takes; the pooled set
-    (no held-out take) averages those calibrations."""
-    models = {
-        "composite": f"results/models/{wildcards.model_set}/composite.npz",
-        "discriminative": f"results/models/{wildcards.model_set}/discriminative.npz",
-    }
-    if wildcards.model_set == "pooled":
-        others = [f"results/models/{m}/calibration.json" for m in MODEL_SETS if m != "pooled"]
-        return {**models, "others": others}
-    takes = takes_of(wildcards.model_set.removeprefix("loao-"), "IE")
-    return {
-        **models,
-        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
-        "segments": [f"results/segment/{t.actor}/{t.take}.parquet" for t in takes],
-        "actor_norm": [f"results/features/{t.actor}.npz" for t in takes],
-    }
+if ANNOTATE and not MODELS_FROM:
+    for _set in MODEL_SETS:
 
+        rule:
+            name:
+                f"train_{_set}"
+            input:
+                train_inputs(_set),
+                annotations=[str(t.annotation) for a in held_out_actors(_set)
+                             for t in takes_of(a) if t.annotation],
+            output:
+                train_outputs(_set),
+            params:
+                commands=train_commands(_set),
+            log:
+                stderr=f"logs/train/{_set}.log",
+                usage=f"logs/usage/train/{_set}.json",
+            benchmark:
+                f"logs/benchmarks/train/{_set}.tsv"
+            resources:
+                mem_mb=4000,
+                runtime=120,
+            threads: 1
+            shell:
+                "{LSF} --threads {threads} --usage-out {log.usage} batch {params.commands}"
+                " 2> {log.stderr}"
 
-def calibrate_args(wildcards, input):
-    """The calibrate command's take arguments (held-out takes, or other sets' files)."""
-    if wildcards.model_set == "pooled":
-        return "--from " + " ".join(input.others) if input.others else ""
-    return (f"--coefficients {' '.join(input.coefficients)} --segments {' '.join(input.segments)}"
-            f" --actor-norm {' '.join(input.actor_norm)}")
-
-
-rule calibrate:
-    input:
-        unpack(calibrate_inputs),
-    output:
-        "results/models/{model_set}/calibration.json",
-    params:
-        takes=calibrate_args,
-        review=config["annotate"]["review_fraction"],
-    log:
-        "logs/calibrate/{model_set}.log",
-    threads: 1
-    resources:
-        mem_mb=2000,
-        runtime=20,
-    shell:
-        "{LSF} --threads {threads} calibrate --composite {input.composite}"
-        " --discriminative {input.discriminative} {params.takes} --review-fraction {params.review}"
-        " --out {output} 2> {log}"
-
-
-rule annotate:
-    input:
-        coefficients="results/solve/{actor}/{take}.parquet",
-        composite=model_file("composite.npz"),
-        discriminative=model_file("discriminative.npz"),
-        calibration=model_file("calibration.json"),
-        actor_norm="results/features/{actor}.npz",
-        annotation=annotation_path,
-    output:
-        "results/annotate/{model_set}/{actor}/{take}.parquet",
-    params:
-        tier=config["annotation_tier"],
-        labels=" ".join(EMOTIONS + ["neutral"]),
-        annotation=optional_input("annotation", "annotation"),
-    log:
-        "logs/annotate/{model_set}/{actor}/{take}.log",
-    benchmark:
-        "logs/benchmarks/annotate/{model_set}/{actor}/{take}.tsv"
-    threads: 1
-    group: "label"
-    resources:
-        mem_mb=2000,
-        runtime=20,
-    shell:
-        "{LSF} --threads {threads} annotate {input.coefficients} --composite {input.composite}"
-        " --discriminative {input.discriminative} {params.annotation} --tier {params.tier}"
-        " --labels {params.labels} --actor-norm {input.actor_norm}"
-        " --calibration {input.calibration} --out {output} 2> {log}"
-
-
-def model_set_inputs(wildcards):
-    """A model set's annotators and the solve tables of its training takes."""
-    return {
-        **{k: f"results/models/{wildcards.model_set}/{k}.{x}" for k, x in
-           (("composite", "npz"), ("discriminative", "npz"), ("calibration", "json"))},
-        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet"
-                         for t in training_takes(wildcards.model_set)],
-    }
-
-
-# What trained a model set, stored beside it for studies that label with it (models_from);
-# the study's MANIFEST.json lists it, which ties the models to that corpus version.
-rule model_set:
-    input:
-        unpack(model_set_inputs),
-    output:
-        "results/models/{model_set}/model_set.json",
-    params:
-        emotions=" ".join(EMOTIONS),
-    log:
-        "logs/model_set/{model_set}.log",
-    threads: 1
-    localrule: True
-    resources:
-        mem_mb=1000,
-        runtime=10,
-    shell:
-        "{LSF} --threads {threads} model-set --name {wildcards.model_set}"
-        " --coefficients {input.coefficients} --emotions {params.emotions} --out {output} 2> {log}"
+    # The pooled set has no held-out actor: its review calibration is the mean of the
+    # held-out sets' (none in a one-actor study).
+    rule calibrate:
+        input:
+            composite="results/models/pooled/composite.npz",
+            discriminative="results/models/pooled/discriminative.npz",
+            others=[f"results/models/{m}/calibration.json" for m in MODEL_SETS if m != "pooled"],
+        output:
+            "results/models/pooled/calibration.json",
+        params:
+            others=lambda wildcards, input: ("--from " + " ".join(input.others)
+                                             if input.others else ""),
+            review=config["annotate"]["review_fraction"],
+        log:
+            stderr="logs/calibrate/pooled.log",
+            usage="logs/usage/calibrate/pooled.json",
+        threads: 1
+        localrule: True
+        resources:
+            mem_mb=2000,
+            runtime=20,
+        shell:
+            "{LSF} --threads {threads} --usage-out {log.usage} calibrate --composite {input.composite}"
+            " --discriminative {input.discriminative} {params.others}"
+            " --review-fraction {params.review} --out {output} 2> {log.stderr}"
 
 
 def models_from_inputs(wildcards):
@@ -402,24 +293,23 @@ rule models_from:
     params:
         models=shlex.quote(str(config.get("models_from") or "")),
     log:
-        "logs/models_from.log",
+        stderr="logs/models_from.log",
+        usage="logs/usage/models_from.json",
     threads: 1
     localrule: True
     resources:
         mem_mb=1000,
         runtime=10,
     shell:
-        "{LSF} --threads {threads} models-from {params.models} --out {output} 2> {log}"
+        "{LSF} --threads {threads} --usage-out {log.usage} models-from {params.models}"
+        " --out {output} 2> {log.stderr}"
 
 
 def evaluate_inputs(wildcards):
-    """Annotations of every scored take, per model set, and the manual labels."""
-    files = []
-    for model_set in MODEL_SETS:
-        files += [f"results/annotate/{model_set}/{t.actor}/{t.take}.parquet"
-                  for t in scored_takes(model_set)]
-    return {"annotations": files, "segments": [
-        f"results/segment/{t.actor}/{t.take}.parquet" for t in takes_of(take_type="IE")]}
+    """Annotations of every scored take, per model set, and the IE segmentations."""
+    files = [annotate_file(m, t) for m in MODEL_SETS for t in scored_takes(m)]
+    return {"annotations": files,
+            "segments": [take_file("segment", t) for t in takes_of(take_type="IE")]}
 
 
 rule evaluate:
@@ -432,7 +322,8 @@ rule evaluate:
         emotions=" ".join(EMOTIONS),
         review=config["annotate"]["review_confidence"],
     log:
-        "logs/evaluate.log",
+        stderr="logs/evaluate.log",
+        usage="logs/usage/evaluate.json",
     benchmark:
         "logs/benchmarks/evaluate.tsv"
     threads: 1
@@ -441,6 +332,6 @@ rule evaluate:
         mem_mb=2000,
         runtime=20,
     shell:
-        "{LSF} --threads {threads} evaluate {input.annotations} --segments {input.segments}"
-        " --emotions {params.emotions} --review-below {params.review}"
-        " --out-dir {output.folder} --metrics {output.metrics} 2> {log}"
+        "{LSF} --threads {threads} --usage-out {log.usage} evaluate {input.annotations}"
+        " --segments {input.segments} --emotions {params.emotions} --review-below {params.review}"
+        " --out-dir {output.folder} --metrics {output.metrics} 2> {log.stderr}"

@@ -5,6 +5,7 @@ from pathlib import Path
 
 from snakemake.utils import validate
 
+from lsfcorpus.cli.batch import SEPARATOR as BATCH_SEPARATOR
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.study import check_study, marker_map_for, plan_study
 
@@ -80,66 +81,48 @@ def takes_of(actor=None, take_type=None, emotion=None):
     ]
 
 
-def capture_path(wildcards):
-    """Marker file of one take."""
-    return str(TAKES[(wildcards.actor, wildcards.take)].path)
+def take_file(stage, t):
+    """The per-take table a stage writes: results/<stage>/<actor>/<take>.parquet."""
+    return f"results/{stage}/{t.actor}/{t.take}.parquet"
 
 
-def actor_captures(wildcards):
-    """Marker files of every take of one actor (its head frame is built from all of them)."""
-    return [str(t.path) for t in takes_of(wildcards.actor)]
+def annotate_file(model_set, t):
+    """A take's labels by a model set."""
+    return f"results/annotate/{model_set}/{t.actor}/{t.take}.parquet"
 
 
-def annotation_path(wildcards):
-    """Manual annotation of one take, or nothing."""
-    ann = TAKES[(wildcards.actor, wildcards.take)].annotation
-    return [str(ann)] if ann else []
+def model_file(model_set, name):
+    """A file of a model set (the borrowed set's with ``models_from``)."""
+    return f"{MODELS_FROM}/{name}" if MODELS_FROM else f"results/models/{model_set}/{name}"
 
 
-def truth_path(wildcards):
-    """Ground-truth table beside a demo take, or nothing."""
-    p = TAKES[(wildcards.actor, wildcards.take)].path.with_suffix(".truth.parquet")
-    return [str(p)] if p.is_file() else []
+PREVIEW = config["elan"]["preview"]
 
 
-def marker_map_path(wildcards):
-    """An actor's own marker_map.csv if present, else the config's."""
-    return marker_map_for(config["captures"], wildcards.actor, config["marker_map"])
+def preview_file(t):
+    """The preview video of a take (elan.preview.enabled)."""
+    return f"results/preview/{t.actor}/{t.take}.mp4"
 
 
-def neutral_specs(wildcards):
-    """take:type:annotation triples telling 'lsfcorpus neutral' what each input is."""
-    return " ".join(f"{t.take}:{t.take_type}:{t.annotation or ''}" for t in takes_of(wildcards.actor))
+def stage(*words):
+    """One stage command of a batch job, quoted for the shell."""
+    return shlex.join(str(w) for w in words)
 
 
-def optional_input(flag, key):
-    """A params function giving '--flag <path>' when the optional input ``key`` exists."""
-
-    def _arg(wildcards, input):
-        files = getattr(input, key)
-        files = [files] if isinstance(files, str) else list(files)
-        return f"--{flag} {files[0]}" if files else ""
-
-    return _arg
+def batch(commands):
+    """Stage commands as the arguments of one 'lsfcorpus batch' (lsfcorpus.cli.batch)."""
+    return f" {BATCH_SEPARATOR} ".join(commands)
 
 
-def emotion_of(wildcards):
-    """Nominal emotion of a take ('' for other takes)."""
-    return TAKES[(wildcards.actor, wildcards.take)].emotion or ""
-
-
-def take_meta(wildcards):
-    """Take type and nominal emotion for the CLI."""
-    t = TAKES[(wildcards.actor, wildcards.take)]
-    return {"take_type": t.take_type, "emotion": t.emotion or ""}
+def held_out_actors(model_set):
+    """Actors a model set never sees (none for 'pooled')."""
+    return list(PLAN.held_out.get(model_set, ()))
 
 
 def training_actors(model_set):
     """Actors whose IE takes train a model set."""
-    if model_set == "pooled":
-        return ACTORS
-    held_out = model_set.removeprefix("loao-")
-    return [a for a in ACTORS if a != held_out]
+    held = set(held_out_actors(model_set))
+    return [a for a in ACTORS if a not in held]
 
 
 def training_takes(model_set, emotion=None):
@@ -148,10 +131,11 @@ def training_takes(model_set, emotion=None):
 
 
 def scored_takes(model_set):
-    """Takes a model set annotates: every take for 'pooled', the held-out actor's SE takes otherwise."""
+    """Takes a model set annotates: every take for 'pooled', its held-out actors' SE takes
+    otherwise."""
     if model_set == "pooled":
         return takes_of()
-    return takes_of(model_set.removeprefix("loao-"), "SE")
+    return [t for a in held_out_actors(model_set) for t in takes_of(a, "SE")]
 
 
 def corpus_specs(wildcards):
@@ -162,11 +146,11 @@ def corpus_specs(wildcards):
 def gate_args():
     """The quality_gates block as 'lsfcorpus gate' options (null -> off)."""
     gates = config["quality_gates"]
-    opts = [f"--on-fail {gates['on_fail']}"]
+    opts = ["--on-fail", gates["on_fail"]]
     for key, value in gates.items():
         if key != "on_fail":
-            opts.append(f"--{key.replace('_', '-')} {'off' if value is None else value}")
-    return " ".join(opts)
+            opts += [f"--{key.replace('_', '-')}", "off" if value is None else value]
+    return tuple(opts)
 
 
 GATE_ARGS = gate_args()
@@ -200,15 +184,6 @@ def scored(*paths):
     return list(paths) if SCORED else []
 
 
-def model_file(name):
-    """Input function: a file of the model set labelling the takes (``models_from`` when set)."""
-
-    def _path(wildcards):
-        return f"{MODELS_FROM}/{name}" if MODELS_FROM else f"results/models/{wildcards.model_set}/{name}"
-
-    return _path
-
-
 def model_provenance():
     """What the manifest records of the models: the pooled set with its provenance when
     trained here; the provenance of the borrowed set (its files are inputs) with models_from."""
@@ -226,3 +201,24 @@ def model_provenance():
 def annotation_skipped():
     """'--annotation-skipped <why>' for the corpus of a synthesis-only study."""
     return "" if ANNOTATE else f"--annotation-skipped {shlex.quote(PLAN.reason)}"
+
+
+def usage_files():
+    """The usage record of every job before the manifest (lsfcorpus.io.usage): what the
+    manifest and the report say the build cost."""
+    files = [f"logs/usage/{kind}/{a}.json" for a in ACTORS for kind in ("synthesis", "quality")]
+    files.append("logs/usage/quality_table.json")
+    if ANNOTATE:
+        files += [f"logs/usage/{kind}/{a}.json" for a in ACTORS for kind in ("segment", "label")]
+        if MODELS_FROM:
+            files.append("logs/usage/models_from.json")
+        else:
+            files += [f"logs/usage/train/{m}.json" for m in MODEL_SETS]
+            files.append("logs/usage/calibrate/pooled.json")
+    files += ["logs/usage/evaluate.json"] if SCORED else []
+    files += [f"logs/usage/preview/{t.actor}/{t.take}.json" for t in takes_of()
+              if PREVIEW["enabled"]]
+    return files + ["logs/usage/corpus.json"]
+
+
+USAGE_FILES = usage_files()

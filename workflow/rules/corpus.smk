@@ -5,10 +5,8 @@ def corpus_inputs(wildcards):
     """Per-take coefficients and pooled annotations, in one order."""
     takes = takes_of()
     return {
-        "coefficients": [f"results/solve/{t.actor}/{t.take}.parquet" for t in takes],
-        "annotations": annotated(
-            *(f"results/annotate/pooled/{t.actor}/{t.take}.parquet" for t in takes)
-        ),
+        "coefficients": [take_file("solve", t) for t in takes],
+        "annotations": annotated(*(annotate_file("pooled", t) for t in takes)),
         "gates": [f"results/gates/{a}.csv" for a in ACTORS],
     }
 
@@ -27,7 +25,8 @@ rule corpus:
         specs=corpus_specs,
         skipped=annotation_skipped(),
     log:
-        "logs/corpus.log",
+        stderr="logs/corpus.log",
+        usage="logs/usage/corpus.json",
     benchmark:
         "logs/benchmarks/corpus.tsv"
     resources:
@@ -35,24 +34,10 @@ rule corpus:
         runtime=30,
     threads: 1
     shell:
-        "{LSF} --threads {threads} corpus --coefficients {input.coefficients} --annotations {input.annotations}"
-        " --gates {input.gates} --specs {params.specs} --rig {params.rig} --rig-neutral {params.neutral}"
-        " --rig-units {params.units} {params.skipped} --frames {output.frames}"
-        " --segments {output.segments} 2> {log}"
-
-
-def segment_of(wildcards):
-    """The IE segmentation of a take, or nothing for other take types."""
-    t = TAKES[(wildcards.actor, wildcards.take)]
-    return [f"results/segment/{t.actor}/{t.take}.parquet"] if t.take_type == "IE" else []
-
-
-PREVIEW = config["elan"]["preview"]
-
-
-def preview_of(wildcards):
-    """The take's preview video when elan.preview.enabled, else nothing."""
-    return [f"results/preview/{wildcards.actor}/{wildcards.take}.mp4"] if PREVIEW["enabled"] else []
+        "{LSF} --threads {threads} --usage-out {log.usage} corpus --coefficients {input.coefficients}"
+        " --annotations {input.annotations} --gates {input.gates} --specs {params.specs}"
+        " --rig {params.rig} --rig-neutral {params.neutral} --rig-units {params.units}"
+        " {params.skipped} --frames {output.frames} --segments {output.segments} 2> {log.stderr}"
 
 
 rule preview:
@@ -68,72 +53,18 @@ rule preview:
         fps=PREVIEW["fps"],
         size=PREVIEW["size"],
     log:
-        "logs/preview/{actor}/{take}.log",
+        stderr="logs/preview/{actor}/{take}.log",
+        usage="logs/usage/preview/{actor}/{take}.json",
     benchmark:
         "logs/benchmarks/preview/{actor}/{take}.tsv"
     threads: 2
-    group: "take"
     resources:
         mem_mb=1500,
         runtime=10,
     shell:
-        "{LSF} --threads {threads} preview {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
-        " --rig-units {params.units} --fps {params.fps} --size {params.size} --out {output} 2> {log}"
-
-
-rule elan:
-    input:
-        annotations="results/annotate/pooled/{actor}/{take}.parquet",
-        segments=segment_of,
-        capture=capture_path,
-        preview=preview_of,
-    output:
-        "results/elan/{actor}/{take}.eaf",
-    params:
-        tier=config["annotation_tier"],
-        labels=" ".join(EMOTIONS + ["neutral"]),
-        review=config["annotate"]["review_confidence"],
-        segments=optional_input("segments", "segments"),
-        preview=optional_input("preview", "preview"),
-    log:
-        "logs/elan/{actor}/{take}.log",
-    threads: 1
-    group: "label"
-    resources:
-        mem_mb=1000,
-        runtime=10,
-    shell:
-        "{LSF} --threads {threads} elan {input.annotations} {params.segments} --capture {input.capture} {params.preview}"
-        " --tier {params.tier} --labels {params.labels} --review-below {params.review}"
-        " --participant {wildcards.actor} --out {output} 2> {log}"
-
-
-rule export:
-    input:
-        coefficients="results/solve/{actor}/{take}.parquet",
-        stabilised="results/stabilise/{actor}/{take}.parquet",
-        marker_map=marker_map_path,
-        rig=RIG_FILES,
-    output:
-        glb="results/animation/{actor}/{take}.glb",
-        csv="results/animation/{actor}/{take}.arkit.csv",
-    params:
-        rig=config["rig"],
-        neutral=config["rig_neutral"],
-        units=config["rig_units"],
-    log:
-        "logs/export/{actor}/{take}.log",
-    benchmark:
-        "logs/benchmarks/export/{actor}/{take}.tsv"
-    threads: 1
-    group: "take"
-    resources:
-        mem_mb=2000,
-        runtime=20,
-    shell:
-        "{LSF} --threads {threads} export {input.coefficients} --rig {params.rig} --rig-neutral {params.neutral}"
-        " --rig-units {params.units} --glb {output.glb} --csv {output.csv}"
-        " --stabilised {input.stabilised} --marker-map {input.marker_map} 2> {log}"
+        "{LSF} --threads {threads} --usage-out {log.usage} preview {input.coefficients}"
+        " --rig {params.rig} --rig-neutral {params.neutral} --rig-units {params.units}"
+        " --fps {params.fps} --size {params.size} --out {output} 2> {log.stderr}"
 
 
 rule quality_table:
@@ -157,17 +88,18 @@ rule quality_table:
         neutral=config["rig_neutral"],
         units=config["rig_units"],
     log:
-        "logs/quality_table.log",
+        stderr="logs/quality_table.log",
+        usage="logs/usage/quality_table.json",
     threads: 1
     localrule: True
     resources:
         mem_mb=3000,
         runtime=20,
     shell:
-        "{LSF} --threads {threads} quality-table {input.tables} --peaks {input.peaks} --rig {params.rig}"
-        " --rig-neutral {params.neutral} --rig-units {params.units}"
-        " --out {output.table} --figure {output.figure}"
-        " --markers {input.markers} --markers-out {output.markers} 2> {log}"
+        "{LSF} --threads {threads} --usage-out {log.usage} quality-table {input.tables}"
+        " --peaks {input.peaks} --rig {params.rig} --rig-neutral {params.neutral}"
+        " --rig-units {params.units} --out {output.table} --figure {output.figure}"
+        " --markers {input.markers} --markers-out {output.markers} 2> {log.stderr}"
 
 
 rule report:
@@ -186,14 +118,16 @@ rule report:
     output:
         report("reports/evaluation.html", caption="../report/evaluation.rst", category="Report"),
     log:
-        "logs/report.log",
+        stderr="logs/report.log",
+        usage="logs/usage/report.json",
     threads: 1
     localrule: True
     resources:
         mem_mb=2000,
         runtime=20,
     shell:
-        "{LSF} --threads {threads} report --results results --out {output} 2> {log}"
+        "{LSF} --threads {threads} --usage-out {log.usage} report --results results --out {output}"
+        " 2> {log.stderr}"
 
 
 rule manifest:
@@ -208,28 +142,29 @@ rule manifest:
         borrowed=model_provenance()["borrowed"],
         captures=[str(t.path) for t in TAKES.values()],
         annotations=[str(t.annotation) for t in TAKES.values() if t.annotation],
-        marker_maps=sorted({marker_map_path(t) for t in TAKES.values()}),
+        marker_maps=sorted({marker_map_for(config["captures"], a, config["marker_map"])
+                            for a in ACTORS}),
         rig=RIG_FILES,
         elan=annotated(*(f"results/elan/{t.actor}/{t.take}.eaf" for t in TAKES.values())),
         animation=[f"results/animation/{t.actor}/{t.take}.glb" for t in TAKES.values()],
-        previews=[f"results/preview/{t.actor}/{t.take}.mp4" for t in TAKES.values()]
-        if PREVIEW["enabled"]
-        else [],
+        previews=[preview_file(t) for t in TAKES.values()] if PREVIEW["enabled"] else [],
     output:
         "results/corpus/MANIFEST.json",
     params:
         config_json=config_json,
+        usage=" ".join(USAGE_FILES),
     log:
-        "logs/manifest.log",
+        stderr="logs/manifest.log",
+        usage="logs/usage/manifest.json",
     threads: 1
     localrule: True
     resources:
         mem_mb=1000,
         runtime=10,
     shell:
-        "{LSF} --threads {threads} manifest --corpus results/corpus"
+        "{LSF} --threads {threads} --usage-out {log.usage} manifest --corpus results/corpus"
         " --inputs {input.captures} {input.annotations} {input.marker_maps} {input.rig} {input.borrowed}"
         " --outputs {input.metrics} {input.quality} {input.markers} {input.gates} {input.elan} {input.animation} {input.previews}"
         " {input.models}"
         " --gates {input.gates} --study . --config-json {params.config_json}"
-        " --out {output} 2> {log}"
+        " --usage {params.usage} --out {output} 2> {log.stderr}"
