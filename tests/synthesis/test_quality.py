@@ -254,6 +254,14 @@ def test_the_sampled_comparison_measures_the_corpus_solve_and_the_per_frame_mode
     # within the solve's tolerance of the corpus solve: its window edges do not flatter it.
     assert t.loc["temporal, other", "coef_rmse"] == pytest.approx(
         t.loc["temporal", "coef_rmse"], abs=2e-3)
+    # The variant given as a function of frames is asked only for the frames compared (the
+    # windows and the temporal margins), and gives the same row as the whole array.
+    asked = []
+    lazy = take_quality("a", "T", targets, rest, basis, None, p, "temporal", X_true=X,
+                        rate=100.0, solved={"temporal": corpus}, window_s=1.0,
+                        variant=("other", lambda f: asked.append(f) or targets[f]))
+    assert 200 < len(asked[0]) < 600 and np.isin(idx, asked[0]).all()
+    assert lazy.table.equals(q.table)
     # The figure's frame is the truth's peak, inside the sample.
     assert q.peak["frame"] == int(np.argmax(np.abs(X).sum(axis=1)))
     np.testing.assert_array_equal(q.peak["coefficients"]["temporal"],

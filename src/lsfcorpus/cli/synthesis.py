@@ -892,9 +892,10 @@ def _neutral_source(neutral: dict, face_labels: list[str], path: str) -> np.ndar
 
 def _kernel_variant(args: argparse.Namespace, meta: dict, mm, rest: np.ndarray,
                     time_s: np.ndarray):
-    """(label, targets) of the take retargeted with the other kernel than the retargeted
-    table's (``quality``; a table without a recorded kernel is from before the choice, eq.
-    1's cubic), or None without ``--stabilised`` and ``--neutral-pose``."""
+    """(label, targets of frames) of the take retargeted with the other kernel than the
+    retargeted table's (``quality``; a table without a recorded kernel is from before the
+    choice, eq. 1's cubic): a function of the frames the comparison reads (the kernel's
+    evaluation is the costly part); None without ``--stabilised`` and ``--neutral-pose``."""
     from lsfcorpus.io.tables import frame_to_markers, read_table
     from lsfcorpus.synthesis.retarget import KERNELS, fit_retarget
 
@@ -914,7 +915,8 @@ def _kernel_variant(args: argparse.Namespace, meta: dict, mm, rest: np.ndarray,
                              args.neutral_pose)
     with naming(args.neutral_pose):
         rbf = fit_retarget(source, rest, kernel=other)
-    return f"{other} retarget", rbf(frame_to_markers(df, labels))
+    positions = frame_to_markers(df, labels)
+    return f"{other} retarget", lambda frames: rbf(positions[frames])
 
 
 def _rig_basis(rig, mm) -> tuple[np.ndarray, np.ndarray]:

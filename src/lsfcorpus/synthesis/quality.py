@@ -23,14 +23,14 @@ do not flatter it.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
 
 from lsfcorpus.synthesis.metrics import cardinality, rest_coef_sum, roughness
-from lsfcorpus.synthesis.sample import restrict, sample_windows, solve_windows
+from lsfcorpus.synthesis.sample import frames_read, restrict, sample_windows, solve_windows
 from lsfcorpus.synthesis.solve import MODES, SolveParams, SolveResult, solve_frames
 
 __all__ = [
@@ -389,7 +389,7 @@ def take_quality(
     rate: float | None = None,
     solved: Mapping[str, SolveResult] | None = None,
     strengths: Mapping | None = None,
-    variant: tuple[str, np.ndarray] | None = None,
+    variant: tuple[str, np.ndarray | Callable[[np.ndarray], np.ndarray]] | None = None,
     window_s: float | None = None,
 ) -> TakeQuality:
     """The quality stage: one take solved in every mode, measured, and its peak frame.
@@ -397,7 +397,9 @@ def take_quality(
     ``params`` is shared by every mode (:func:`production_mode`); ``default_mode`` is the
     production mode, marked in the table and the reference of the peak frame when there
     is no ground truth; ``strengths`` is the production solve's strengths record (its
-    cross-validated error goes to the default row). ``variant`` is (label, targets): the
+    cross-validated error goes to the default row). ``variant`` is (label, targets, or a
+    function giving the targets of the frames it is given, called for the frames the
+    comparison reads only): the
     take retargeted another way (the other RBF kernel), solved in the default mode with
     the same parameters and measured against its own targets, one more row whose mode is
     ``"<default mode>, <label>"`` (not in the peak figure). ``window_s``: the sample compared
@@ -417,7 +419,14 @@ def take_quality(
         neutral=neutral, rate=rate, solved=solved, sample=sample,
     )
     if variant is not None:
-        extra = compare_modes(take, variant[1], rest, basis, G, params, X_true=X_true,
+        other = variant[1]
+        if callable(other):  # only the frames the comparison reads are retargeted
+            n = len(targets)
+            need = (np.arange(n) if sample is None else
+                    frames_read(sample, n, replace(params, mode=default_mode), rate))
+            other = np.full_like(np.asarray(targets, dtype=np.float64), np.nan)
+            other[need] = variant[1](need)
+        extra = compare_modes(take, other, rest, basis, G, params, X_true=X_true,
                               modes=[default_mode], neutral=neutral, rate=rate, sample=sample)
         extra["mode"] = f"{default_mode}, {variant[0]}"
         table = pd.concat([table, extra], ignore_index=True)

@@ -12,7 +12,7 @@ import numpy as np
 
 from lsfcorpus.synthesis.solve import SolveParams, SolveResult, solve_frames
 
-__all__ = ["restrict", "sample_windows", "solve_windows"]
+__all__ = ["frames_read", "restrict", "sample_windows", "solve_windows"]
 
 
 def sample_windows(
@@ -55,12 +55,26 @@ def restrict(res: SolveResult, idx: np.ndarray) -> SolveResult:
                        res.iterations[idx], res.converged[idx])
 
 
+def _margin(p: SolveParams, rate: float) -> int:
+    """Frames solved on either side of a window in the ``temporal`` mode: six roughness time
+    constants, at least 0.25 s (the pull of frames beyond it is below e⁻⁶)."""
+    return int(np.ceil(max(0.25, 6.0 * p.temporal_s) * rate))
+
+
+def frames_read(windows: tuple[np.ndarray, np.ndarray], n: int, p: SolveParams,
+                rate: float | None) -> np.ndarray:
+    """The frames a mode's comparison on ``windows`` reads: the windows' frames, with the
+    margins of :func:`solve_windows` in the ``temporal`` mode; sorted, each once."""
+    pad = _margin(p, rate) if p.mode == "temporal" and rate else 0
+    return np.unique(np.concatenate([np.arange(max(0, a - pad), min(n, b + pad))
+                                     for a, b in zip(*windows, strict=True)]))
+
+
 def solve_windows(targets, rest, basis, G, p: SolveParams, rate: float,
                   windows: tuple[np.ndarray, np.ndarray]) -> SolveResult:
-    """The ``temporal`` mode on each window, solved with a margin on either side (six
-    roughness time constants, at least 0.25 s: the pull of frames beyond it is below
-    e⁻⁶), the windows' frames in order."""
-    pad = int(np.ceil(max(0.25, 6.0 * p.temporal_s) * rate))
+    """The ``temporal`` mode on each window, solved with a margin on either side
+    (:func:`frames_read`), the windows' frames in order."""
+    pad = _margin(p, rate)
     n, parts = len(targets), []
     for a, b in zip(*windows, strict=True):
         lo, hi = max(0, a - pad), min(n, b + pad)
