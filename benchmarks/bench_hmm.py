@@ -17,15 +17,36 @@ reported as PASS/FAIL but only correctness sets the exit code unless ``--strict`
 Parameters are random but shaped like blendshape coefficients: each state activates a handful
 of the 53 shapes (means in [0.2, 0.9]), the rest sit near 0; variances log-uniform in
 [1e-4, 1e-2].
+
+Stage mode (``--study``): the annotation wing's library calls on a built study, as the
+workflow makes them. ``--dry`` is a ``snakemake -n -p`` of that study (its ``Shell command:``
+lines); every ``lsfcorpus`` command of the chosen ``--stages`` (and ``--sets``) is run
+in-process, in the study (it writes its outputs there: run it in a copy), and the CPU seconds
+of the wing function the command calls (:data:`STAGE_CALLS`; this process's and its
+children's, for the model choice's process pool) are printed per stage and per call, best of
+``--repeat``. ``model-set`` is every command of one model set's training (features, model
+choice, train, composite, discriminative), summed per set. Set ``NUMBA_NUM_THREADS=1
+OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1`` before starting it, so each call runs on one core::
+
+    cp -r /tmp/base/demo /tmp/study
+    OPENBLAS_NUM_THREADS=1 NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 python benchmarks/bench_hmm.py \
+        --study /tmp/study --dry /tmp/base/dry.txt --stages annotate calibrate
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib
 import logging
+import os
+import resource
+import shlex
 import sys
 import time
 import warnings
+from collections import Counter
+from pathlib import Path
 
 import numpy as np
 from hmmlearn.hmm import GMMHMM
@@ -106,6 +127,99 @@ def line(ok: bool, what: str) -> bool:
     return ok
 
 
+#: The wing function each annotation command calls: what stage mode times.
+STAGE_CALLS = {
+    "segment": ("lsfcorpus.annotation.segment", "segment_ie_take"),
+    "features": ("lsfcorpus.annotation.features", "fit_model_features"),
+    "model-choice": ("lsfcorpus.annotation.trainset", "choose_class_size"),
+    "train": ("lsfcorpus.annotation.trainset", "train_class"),
+    "composite": ("lsfcorpus.annotation.composite", "build_composite"),
+    "train-discriminative": ("lsfcorpus.annotation.discriminative", "train_discriminative"),
+    "calibrate": ("lsfcorpus.annotation.annotators", "calibrate_annotators"),
+    "annotate": ("lsfcorpus.annotation.annotators", "annotate_take"),
+}
+#: The commands of one model set's training, in workflow order.
+MODEL_SET = ("features", "model-choice", "train", "composite", "train-discriminative")
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and its reaped children (user + system)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+        resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def dry_run_commands(dry: Path) -> list[tuple[str, str | None, list[str]]]:
+    """``(stage, model set or None, argv)`` of every ``lsfcorpus`` command of a dry run (the
+    model set is the one its first ``results/models/<set>/`` or ``results/annotate/<set>/``
+    path names)."""
+    out = []
+    for line in dry.read_text().splitlines():
+        if not line.startswith("Shell command:") or " -m lsfcorpus " not in line:
+            continue
+        argv = shlex.split(line.split(" -m lsfcorpus ", 1)[1].split(" 2> ")[0])
+        stage = argv[2] if argv[0] == "--threads" else argv[0]
+        sets = [w.split("/")[2] for w in argv
+                if w.startswith(("results/models/", "results/annotate/"))]
+        out.append((stage, sets[0] if sets else None, argv))
+    return out
+
+
+def stage_mode(args: argparse.Namespace) -> int:
+    """Time the wing calls of the dry run's commands (see the module docstring)."""
+    from lsfcorpus.cli import main as cli_main
+
+    stages = [s for st in args.stages for s in (MODEL_SET if st == "model-set" else (st,))]
+    cpu: Counter[str] = Counter()
+    calls: Counter[str] = Counter()
+    for stage, (module, name) in STAGE_CALLS.items():
+        mod = importlib.import_module(module)
+        fn = getattr(mod, name)
+
+        def timed_call(*a, _fn=fn, _stage=stage, **kw):
+            c0 = _cpu()
+            try:
+                return _fn(*a, **kw)
+            finally:
+                cpu[_stage] += _cpu() - c0
+                calls[_stage] += 1
+
+        setattr(mod, name, timed_call)
+    os.chdir(args.study)
+    jobs = [j for j in dry_run_commands(Path(args.dry)) if j[0] in stages
+            and (not args.sets or j[0] == "segment" or j[1] in args.sets)]
+    best: dict[tuple[str, str | None], tuple[float, int]] = {}
+    for _ in range(args.repeat):
+        per: dict[tuple[str, str | None], list[float]] = {}
+        for stage in stages:  # in workflow order: later stages read earlier outputs
+            for st, model_set, argv in jobs:
+                if st != stage:
+                    continue
+                before, n_before = cpu[st], calls[st]
+                with open(os.devnull, "w") as quiet, contextlib.redirect_stderr(quiet):
+                    rc = cli_main(argv)  # the commands' progress lines go to stderr
+                if rc:
+                    print(f"FAIL  {' '.join(argv[:6])} ... exited {rc}")
+                    return 1
+                acc = per.setdefault((st, model_set), [0.0, 0])
+                acc[0] += cpu[st] - before
+                acc[1] += calls[st] - n_before
+        for key, (sec, n) in per.items():
+            if key not in best or sec < best[key][0]:
+                best[key] = (sec, n)
+    print(f"stage mode: {args.study}, CPU seconds of the wing calls, best of {args.repeat}")
+    for stage in stages:
+        rows = [(k[1], v) for k, v in best.items() if k[0] == stage]
+        total, n = sum(v[0] for _, v in rows), sum(v[1] for _, v in rows)
+        if n:
+            print(f"  {stage:22s} {n:4d} calls {total:9.3f} s  {total / n:8.4f} s/call")
+    if any(s in MODEL_SET for s in stages):
+        for model_set in sorted({k[1] for k in best if k[0] in MODEL_SET and k[1]}):
+            total = sum(v[0] for k, v in best.items() if k[0] in MODEL_SET and k[1] == model_set)
+            print(f"  model set {model_set:16s} {total:9.3f} s")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=20_000)
@@ -115,7 +229,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=1,
                     help="time each side this many times and keep the best (same for both)")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a speed target is missed")
+    ap.add_argument("--study", help="stage mode: a built study (a copy: outputs are rewritten)")
+    ap.add_argument("--dry", help="stage mode: a 'snakemake -n -p' of the study")
+    ap.add_argument("--stages", nargs="+", default=["annotate", "calibrate"],
+                    choices=[*STAGE_CALLS, "model-set"], help="stage mode: stages to time")
+    ap.add_argument("--sets", nargs="*", default=[],
+                    help="stage mode: only these model sets (default all)")
     args = ap.parse_args(argv)
+    if args.study:
+        if not args.dry:
+            ap.error("--study needs --dry")
+        return stage_mode(args)
     logging.getLogger("hmmlearn").setLevel(logging.ERROR)
     warnings.simplefilter("ignore", RuntimeWarning)  # stock: log(0) of zero weights, if any
     rng = np.random.default_rng(args.seed)

@@ -82,7 +82,11 @@ def _heavy_imports_after(code: str, heavy: tuple[str, ...]) -> list[str]:
 
 def test_annotating_imports_neither_scikit_learn_nor_hmmlearn_models(rng, tmp_path):
     """The annotate stage runs once per take and model set: loading a composite and a
-    discriminative model and labelling a take must not pay for scikit-learn's import."""
+    discriminative model and labelling a take must not pay for scikit-learn's import.
+
+    numba is imported: the decoders' passes are its kernels (lsfcorpus.annotation.passes),
+    which took the annotate call from 1.1 to 0.06 CPU-s per demo take; its import and the
+    load of the cached kernels cost about 0.5 CPU-s once per process."""
     models = {"joy": trained(rng, 0.0).model, "neutral_joy": trained(rng, 3.0).model}
     save_model(tmp_path / "c.npz", build_composite(models, scaler=fit_feature_scaler(
         [rng.normal(size=(50, 3))])))
@@ -101,7 +105,7 @@ def test_annotating_imports_neither_scikit_learn_nor_hmmlearn_models(rng, tmp_pa
         "assert len(a.label) == len(b.label) == 80\n"
     )
     assert _heavy_imports_after(code, ("sklearn", "hmmlearn.hmm", "hmmlearn.base",
-                                       "scipy.ndimage", "numba")) == []
+                                       "scipy.ndimage")) == []
 
 
 def test_scaler_and_discriminative_round_trip(rng, tmp_path):

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from lsfcorpus.annotation import _hmmlearn
+from lsfcorpus.annotation import _hmmlearn, passes
 from lsfcorpus.annotation.emissions import logsumexp_axis
 from lsfcorpus.arrays import label_runs
 
@@ -84,8 +84,9 @@ def min_duration_viterbi(
 
     Notes
     -----
-    Runs hmmlearn's compiled Viterbi (:mod:`lsfcorpus.annotation._hmmlearn`) on the expanded
-    chain: time ``O(n_frames * (sum d_k)^2)``, memory ``O(n_frames * sum d_k)``.
+    Runs the sparse Viterbi of :mod:`lsfcorpus.annotation.passes` on the expanded chain (the
+    same path as hmmlearn's dense pass): time ``O(n_frames * (sum d_k + n_states**2))``,
+    memory ``O(n_frames * sum d_k)``.
 
     Examples
     --------
@@ -110,8 +111,8 @@ def min_duration_viterbi(
                                              np.asarray(transmat, float), lp)
         return float(log_prob), np.asarray(states, dtype=np.int64)
     pi, A, owner = _expanded_chain(np.asarray(startprob, float), np.asarray(transmat, float), d)
-    log_prob, path = _hmmlearn.viterbi(pi, A, np.ascontiguousarray(lp[:, owner]))
-    return float(log_prob), owner[np.asarray(path, dtype=np.int64)]
+    log_prob, path = passes.viterbi(passes.SparseTransitions.from_dense(pi, A), lp[:, owner])
+    return float(log_prob), owner[path]
 
 
 @dataclass
@@ -287,16 +288,22 @@ def duration_decode(
         Forward-backward log posterior of each label.
     log_prob : float
         Log-likelihood of the scores under the chain.
+
+    Notes
+    -----
+    The chain has ``sum(model.min_frames)`` sub-states (about 200 on the demo) but only about
+    ``sum(min_frames) + n_labels**2`` non-zero transitions: its passes are the sparse ones of
+    :mod:`lsfcorpus.annotation.passes` (hmmlearn's dense passes, term for term, over the
+    non-zero transitions only; 0.5 s of the dense passes per 900-frame take became a few
+    milliseconds).
     """
-    lp = np.ascontiguousarray(np.asarray(log_score, dtype=float))
+    lp = np.asarray(log_score, dtype=float)
     pi, A, owner = _label_chain(model, log_prior)
-    emis = np.ascontiguousarray(lp[:, owner])
-    _, path, ll, fwd, bwd = _hmmlearn.viterbi_forward_backward(pi, A, emis)
-    g = fwd + bwd
-    g = g - logsumexp_axis(g, axis=1)[:, None]
-    starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
-    log_post = np.logaddexp.reduceat(g, starts, axis=1)  # sub-states are contiguous per label
-    return owner[np.asarray(path, dtype=np.int64)], log_post, float(ll)
+    _, path, ll, fwd, bwd = passes.viterbi_forward_backward(
+        passes.SparseTransitions.from_dense(pi, A), lp[:, owner])
+    starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])  # contiguous per label
+    log_post = passes.group_log_posteriors(fwd, bwd, starts)
+    return owner[path], log_post, float(ll)
 
 
 def tempered(log_post: np.ndarray, temperature: float) -> np.ndarray:

@@ -1,0 +1,133 @@
+"""The sparse passes of lsfcorpus.annotation.passes against hmmlearn's dense passes.
+
+They must give hmmlearn's lattices to the bit and its Viterbi path, tie rules included; the
+duration decoding built on them must give what the dense expanded chain gave.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lsfcorpus.annotation import _hmmlearn, passes
+from lsfcorpus.annotation.durations import (
+    DurationModel,
+    _label_chain,
+    duration_decode,
+    min_duration_viterbi,
+)
+from lsfcorpus.annotation.emissions import logsumexp_axis
+
+
+def _random_sparse(rng, n, density):
+    A = rng.random((n, n)) * (rng.random((n, n)) < density)
+    A[np.arange(n), rng.integers(0, n, n)] += 0.1  # every row leaves somewhere
+    A /= A.sum(axis=1, keepdims=True)
+    pi = rng.random(n) * (rng.random(n) < 0.7)  # some states cannot start
+    pi[0] += 0.1
+    return pi / pi.sum(), A
+
+
+def _frameprob(rng, n_frames, n, ties):
+    lp = rng.normal(0.0, 3.0, (n_frames, n))
+    return np.round(lp) if ties else lp  # integer scores make equal path scores common
+
+
+@pytest.mark.parametrize("trial", range(40))
+def test_sparse_passes_are_hmmlearns_to_the_bit(trial):
+    rng = np.random.default_rng(trial)
+    n = int(rng.integers(1, 30))
+    pi, A = _random_sparse(rng, n, rng.uniform(0.05, 0.6))
+    lp = _frameprob(rng, int(rng.integers(1, 150)), n, ties=trial % 3 == 0)
+    ref = _hmmlearn.viterbi_forward_backward(pi, A, lp)
+    got = passes.viterbi_forward_backward(passes.SparseTransitions.from_dense(pi, A), lp)
+    assert got[0] == ref[0] and got[2] == ref[2]
+    np.testing.assert_array_equal(got[1], ref[1])
+    np.testing.assert_array_equal(got[3], ref[3])
+    np.testing.assert_array_equal(got[4], ref[4])
+
+
+def test_sparse_viterbi_ties_and_impossible_frames_as_hmmlearn():
+    """Equal path scores: the last state of the path is the first best, the backtrack keeps
+    the last predecessor among equals; a frame no reachable state can emit gives hmmlearn's
+    (arbitrary but fixed) path too."""
+    pi = np.array([0.5, 0.5, 0.0])
+    A = np.array([[0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.0, 0.0, 1.0]])
+    trans = passes.SparseTransitions.from_dense(pi, A)
+    impossible = np.zeros((4, 3))
+    impossible[2, :2] = -np.inf  # frame 2: only state 2 could emit it, and it is unreachable
+    for lp in (np.zeros((6, 3)), impossible):
+        ref = _hmmlearn.viterbi(pi, A, lp)
+        got = passes.viterbi(trans, lp)
+        assert got[0] == ref[0]
+        np.testing.assert_array_equal(got[1], ref[1])
+
+
+def test_sparse_structure_and_shape_errors():
+    pi, A = np.array([1.0, 0.0]), np.array([[0.9, 0.1], [0.0, 1.0]])
+    trans = passes.SparseTransitions.from_dense(pi, A)
+    assert trans.nnz == 3 and trans.n_states == 2
+    assert trans.pred_state[trans.pred_ptr[1]:trans.pred_ptr[2]].tolist() == [0, 1]
+    with pytest.raises(ValueError, match="shape"):
+        passes.SparseTransitions.from_dense(pi, np.eye(3))
+    with pytest.raises(ValueError, match="log_frameprob"):
+        passes.viterbi(trans, np.zeros((4, 3)))
+
+
+def _dense_duration_decode(model, log_score, log_prior=None):
+    """duration_decode as it was: hmmlearn's dense passes over the expanded chain."""
+    pi, A, owner = _label_chain(model, log_prior)
+    _, path, ll, fwd, bwd = _hmmlearn.viterbi_forward_backward(
+        pi, A, np.ascontiguousarray(log_score[:, owner]))
+    g = fwd + bwd
+    g = g - logsumexp_axis(g, axis=1)[:, None]
+    starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    return owner[np.asarray(path)], np.logaddexp.reduceat(g, starts, axis=1), float(ll)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_duration_decode_equals_the_dense_chain(seed):
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(2, 8))
+    model = DurationModel([f"l{i}" for i in range(k)], rng.integers(1, 25, k),
+                          rng.uniform(0.8, 0.99, k), 50.0)
+    truth = np.repeat(rng.integers(0, k, 12), rng.integers(5, 40, 12))
+    score = np.where(truth[:, None] == np.arange(k), 0.0, -2.0) + rng.normal(0, 1.5,
+                                                                           (truth.size, k))
+    prior = np.log(rng.dirichlet(np.ones(k))) if seed % 2 else None
+    path, post, ll = duration_decode(model, score, prior)
+    ref_path, ref_post, ref_ll = _dense_duration_decode(model, score, prior)
+    np.testing.assert_array_equal(path, ref_path)
+    assert ll == ref_ll  # the forward lattice is hmmlearn's, bit for bit
+    np.testing.assert_allclose(np.exp(post), np.exp(ref_post), rtol=0, atol=1e-12)
+    finite = np.isfinite(ref_post)
+    np.testing.assert_array_equal(np.isfinite(post), finite)
+    np.testing.assert_allclose(post[finite], ref_post[finite], rtol=1e-12, atol=1e-9)
+    again = duration_decode(model, score, prior)  # deterministic
+    np.testing.assert_array_equal(again[1], post)
+
+
+def test_min_duration_viterbi_equals_the_dense_chain(rng):
+    lp = rng.normal(0, 2, (300, 3))
+    A = np.array([[0.9, 0.05, 0.05], [0.1, 0.8, 0.1], [0.2, 0.2, 0.6]])
+    start = np.array([0.2, 0.5, 0.3])
+    from lsfcorpus.annotation.durations import _expanded_chain
+
+    d = np.array([4, 1, 7])
+    pi, big, owner = _expanded_chain(start, A, d)
+    ref_lp, ref = _hmmlearn.viterbi(pi, big, np.ascontiguousarray(lp[:, owner]))
+    got_lp, got = min_duration_viterbi(start, A, lp, d)
+    assert got_lp == ref_lp
+    np.testing.assert_array_equal(got, owner[np.asarray(ref)])
+
+
+def test_group_log_posteriors_keep_far_groups_finite(rng):
+    fwd = rng.normal(0, 300, (50, 9))
+    bwd = rng.normal(0, 300, (50, 9))
+    fwd[:, 3:5] -= 2000.0  # a group far below the rest: finite, not -inf
+    starts = np.array([0, 3, 5])
+    g = fwd + bwd
+    ref = np.logaddexp.reduceat(g - logsumexp_axis(g, axis=1)[:, None], starts, axis=1)
+    got = passes.group_log_posteriors(fwd, bwd, starts)
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-9)
