@@ -1,7 +1,10 @@
-"""The sparse passes of lsfcorpus.annotation.passes against hmmlearn's dense passes.
+"""The structured passes of lsfcorpus.annotation.passes against hmmlearn's dense passes.
 
-They must give hmmlearn's lattices to the bit and its Viterbi path, tie rules included; the
-duration decoding built on them must give what the dense expanded chain gave.
+The sparse passes (duration chains) must give hmmlearn's lattices to the bit and its Viterbi
+path, tie rules included; the block passes (the composite, eq. 8) its Viterbi path and
+lattice to the bit and its forward / backward lattices to rounding. The decoders built on
+them (duration decoding, the composite's posteriors, temperature fitting) must give what the
+dense computations they replaced gave.
 """
 
 from __future__ import annotations
@@ -9,14 +12,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lsfcorpus.annotation import _hmmlearn, passes
+from lsfcorpus.annotation import _hmmlearn, blockpasses, passes
+from lsfcorpus.annotation.composite import composite_startprob, composite_transmat
 from lsfcorpus.annotation.durations import (
     DurationModel,
     _label_chain,
     duration_decode,
     min_duration_viterbi,
 )
-from lsfcorpus.annotation.emissions import logsumexp_axis
+from lsfcorpus.annotation.emissions import MixtureChain, logsumexp_axis, viterbi_with_posteriors
 
 
 def _random_sparse(rng, n, density):
@@ -131,3 +135,69 @@ def test_group_log_posteriors_keep_far_groups_finite(rng):
     got = passes.group_log_posteriors(fwd, bwd, starts)
     assert np.isfinite(got).all()
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-9)
+
+
+def _composite(rng, n_classes, sizes, left_right=False):
+    tms, sps = [], []
+    for s in sizes[:n_classes]:
+        if left_right:  # a class entered at its first state and walked through
+            A = np.diag(np.full(s, 0.8)) + np.diag(np.full(s - 1, 0.2), 1)
+            A[-1, -1] = 1.0
+            p = np.eye(s)[0]
+        else:
+            A = rng.random((s, s)) * (rng.random((s, s)) < 0.7) + 0.5 * np.eye(s)
+            p = rng.random(s) * (rng.random(s) < 0.7)
+            p[0] += 0.1
+        tms.append(A / A.sum(axis=1, keepdims=True))
+        sps.append(p / p.sum())
+    lab = np.repeat(np.arange(n_classes), sizes[:n_classes])
+    return composite_startprob(sps), composite_transmat(tms, sps, 0.01), lab
+
+
+@pytest.mark.parametrize("trial", range(30))
+def test_block_passes_match_hmmlearn(trial):
+    rng = np.random.default_rng(100 + trial)
+    n_classes = int(rng.integers(2, 8))
+    pi, A, lab = _composite(rng, n_classes, rng.integers(1, 6, n_classes),
+                            left_right=trial % 3 == 0)
+    spread = 1000.0 if trial % 2 else 3.0  # class emissions thousands of nats apart, as on
+    lp = _frameprob(rng, int(rng.integers(1, 200)), A.shape[0], ties=trial % 5 == 0) * spread
+    trans = blockpasses.BlockTransitions.from_dense(pi, A, lab)
+    assert trans is not None
+    ref = _hmmlearn.viterbi_forward_backward(pi, A, lp)
+    got = blockpasses.block_viterbi_forward_backward(trans, lp)
+    assert got[0] == ref[0]  # the Viterbi lattice is hmmlearn's to the bit
+    np.testing.assert_array_equal(got[1], ref[1])
+    assert got[2] == pytest.approx(ref[2], rel=1e-13)
+    for a, b in ((got[3], ref[3]), (got[4], ref[4])):
+        np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b))  # nothing underflows
+        f = np.isfinite(b)
+        np.testing.assert_allclose(a[f], b[f], rtol=1e-13, atol=1e-9)
+
+
+def test_block_structure_refused_when_exits_depend_on_the_source():
+    tms = [np.array([[0.9, 0.1], [0.2, 0.8]]), np.array([[1.0]]), np.full((2, 2), 0.5)]
+    sps = [np.array([0.5, 0.5]), np.array([1.0]), np.array([0.3, 0.7])]
+    A, pi = composite_transmat(tms, sps, 0.01), composite_startprob(sps)
+    lab = np.repeat([0, 1, 2], [2, 1, 2])
+    assert blockpasses.BlockTransitions.from_dense(pi, A, lab) is not None
+    B = A.copy()
+    B[1, 3] += 0.001  # row 1 enters state 3 differently from row 2
+    B[1, 4] -= 0.001
+    assert blockpasses.BlockTransitions.from_dense(pi, B, lab) is None
+    assert blockpasses.BlockTransitions.from_dense(pi, A, np.array([0, 0, 1, 0, 2])) is None
+    assert blockpasses.BlockTransitions.from_dense(pi, A, np.zeros(5)) is None  # one block
+
+
+def test_viterbi_with_posteriors_blocks_equal_dense(rng):
+    pi, A, lab = _composite(rng, 4, [3, 2, 3, 1])
+    n = A.shape[0]
+    chain = MixtureChain(pi, A, np.full((n, 2), 0.5), rng.normal(0, 2, (n, 2, 3)),
+                         rng.uniform(0.5, 2.0, (n, 2, 3)), "diag")
+    X = rng.normal(0, 2, (120, 3))
+    dense = viterbi_with_posteriors(chain, X)
+    block = viterbi_with_posteriors(chain, X, blocks=lab)
+    assert block[0] == dense[0]
+    np.testing.assert_array_equal(block[1], dense[1])
+    np.testing.assert_allclose(block[2], dense[2], rtol=0, atol=1e-12)
+    assert block[3] == pytest.approx(dense[3], rel=1e-13)

@@ -178,7 +178,7 @@ def annotate(
     spans = runs(valid, lengths)
     for a, b in spans:  # loop over runs of valid frames, not frames
         part = decimate(F[a:b], step)
-        _, st, post, ll = viterbi_with_posteriors(model, part)
+        _, st, post, ll = viterbi_with_posteriors(model, part, blocks=composite.state_class)
         total_ll += ll
         lp = label_posteriors(post, state_label_idx, label_names.size)
         if dur is not None:

@@ -327,7 +327,7 @@ def _inverse_lower(chol: np.ndarray) -> np.ndarray:
 
 
 def viterbi_with_posteriors(
-    model: Any, X: np.ndarray
+    model: Any, X: np.ndarray, *, blocks: np.ndarray | None = None
 ) -> tuple[float, np.ndarray, np.ndarray, float]:
     """Viterbi path and forward-backward posteriors of one sequence, emissions computed once.
 
@@ -337,6 +337,12 @@ def viterbi_with_posteriors(
         A fitted model.
     X : (n_frames, n_features) float
         One sequence, no NaN.
+    blocks : (n_components,) array, optional
+        A block label per state (equal labels adjacent), e.g. the composite's
+        ``state_class``: when ``transmat_`` is dense inside the blocks and shares its exits
+        (eq. 8), the passes run block by block
+        (:func:`lsfcorpus.annotation.blockpasses.block_viterbi_forward_backward`: the same Viterbi
+        path, posteriors equal to rounding) instead of over every pair of states.
 
     Returns
     -------
@@ -352,7 +358,17 @@ def viterbi_with_posteriors(
     model._check()
     X = np.asarray(X, dtype=float)
     logp = model._compute_log_likelihood(X)
-    path_lp, states, ll, fwd, bwd = _hmmlearn.viterbi_forward_backward(
-        model.startprob_, model.transmat_, logp)
+    trans = None
+    if blocks is not None:
+        from lsfcorpus.annotation.blockpasses import BlockTransitions
+
+        trans = BlockTransitions.from_dense(model.startprob_, model.transmat_, blocks)
+    if trans is not None:
+        from lsfcorpus.annotation.blockpasses import block_viterbi_forward_backward
+
+        path_lp, states, ll, fwd, bwd = block_viterbi_forward_backward(trans, logp)
+    else:
+        path_lp, states, ll, fwd, bwd = _hmmlearn.viterbi_forward_backward(
+            model.startprob_, model.transmat_, logp)
     post = model._compute_posteriors_log(fwd, bwd)
     return float(path_lp), np.asarray(states, dtype=np.int64), post, float(ll)
