@@ -201,3 +201,40 @@ def test_viterbi_with_posteriors_blocks_equal_dense(rng):
     np.testing.assert_array_equal(block[1], dense[1])
     np.testing.assert_allclose(block[2], dense[2], rtol=0, atol=1e-12)
     assert block[3] == pytest.approx(dense[3], rel=1e-13)
+
+
+def test_mixture_chain_prepares_its_emissions_once(rng):
+    n = 3
+    chain = MixtureChain(np.full(n, 1 / n), np.full((n, n), 1 / n), np.ones((n, 1)),
+                         rng.normal(size=(n, 1, 2)), np.ones((n, 1, 2)), "diag")
+    X = rng.normal(size=(10, 2))
+    first = chain._compute_log_likelihood(X)
+    assert chain._prepare_emissions() is chain._prepare_emissions()
+    with pytest.raises(ValueError, match="read-only"):
+        chain.means_[0, 0, 0] = 5.0  # held parameters cannot change under the cache
+    chain.means_ = chain.means_ + 1.0  # a new array is prepared again
+    assert not np.allclose(chain._compute_log_likelihood(X), first)
+
+
+def test_full_covariance_emissions_equal_whitening(rng):
+    """The full-covariance densities, now an expanded quadratic form about a common centre,
+    equal the direct whitening ``|L^-1 (x - mu)|^2`` to rounding; a near-singular component
+    (precision above 1 / exact_var_below) is whitened directly."""
+    n, nm, nf = 4, 3, 6
+    a = rng.normal(size=(n, nm, nf, nf))
+    cov = a @ np.swapaxes(a, -1, -2) + 0.05 * np.eye(nf)
+    cov[1, 2] = np.diag(np.full(nf, 1e-10))  # near-singular: direct formula
+    means = rng.normal(0, 3, (n, nm, nf))
+    chain = MixtureChain(np.full(n, 1 / n), np.full((n, n), 1 / n),
+                         rng.dirichlet(np.ones(nm), n), means, cov, "full")
+    X = rng.normal(0, 3, (200, nf))
+    X[:5] = means[1, 2] + 1e-6  # right at the narrow component
+    got = chain._log_component_densities(X)
+    chol = np.linalg.cholesky(cov)
+    d = X[:, None, None, :] - means[None]
+    y = np.linalg.solve(chol[None], d[..., None])[..., 0]
+    ref = (np.log(chain.weights_)[None] - 0.5 * (y * y).sum(-1)
+           - 0.5 * (nf * np.log(2 * np.pi)
+                    + 2 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1))[None])
+    np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-8)
+    assert chain._prepare_emissions()["exact"].tolist() == [2 * n + 1]  # mixture-major index

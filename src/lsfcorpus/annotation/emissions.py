@@ -140,10 +140,23 @@ class MixtureEmissions:
             chol = _cholesky_lower(cov)
             inv = _inverse_lower(chol)  # (k, nf, nf): L^-1
             log_det = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+            const = -0.5 * (nf * _LOG_2PI + log_det) + log_w
+            # ||L^-1||_F^2 bounds the largest precision: above 1 / exact_var_below the
+            # expanded quadratic form below would cancel badly, so whiten those directly
+            exact = (inv * inv).sum(axis=(1, 2)) * self.exact_var_below > 1.0
+            centre = means[~exact].mean(axis=0) if (~exact).any() else np.zeros(nf)
+            mu = means - centre
+            prec = np.matmul(inv.transpose(0, 2, 1), inv)  # C^-1 = L^-T L^-1
+            p_mu = np.einsum("kij,kj->ki", prec, mu)
+            ia, ib = _upper_pairs(nf)
+            quad = prec[:, ia, ib] * np.where(ia == ib, 1.0, 2.0)  # x^T C^-1 x as pairs
             prep.update(
-                w=np.ascontiguousarray(inv.transpose(2, 0, 1).reshape(nf, k * nf)),
-                b=np.einsum("kij,kj->ki", inv, means),
-                const=-0.5 * (nf * _LOG_2PI + log_det) + log_w,
+                centre=centre, pairs=(ia, ib),
+                w=np.ascontiguousarray(-0.5 * np.vstack([quad.T, -2.0 * p_mu.T])),
+                const=const - 0.5 * np.einsum("ki,ki->k", mu, p_mu),
+                exact=np.flatnonzero(exact), exact_inv=inv[exact],
+                exact_b=np.einsum("kij,kj->ki", inv[exact], means[exact]),
+                exact_const=const[exact],
             )
         elif ct == "tied":
             cov = np.asarray(self.covars_, dtype=float)  # (nc, nf, nf)
@@ -177,10 +190,19 @@ class MixtureEmissions:
                     out[:, j] = -0.5 * (prep["nf"] * _LOG_2PI + np.log(prep["var"][j]).sum()
                                         + (d * d / prep["var"][j]).sum(axis=1)) + prep["log_w"][j]
         elif ct == "full":
-            nf, k = prep["nf"], prep["k"]
-            y = (x @ prep["w"]).reshape(n, k, nf)
-            y -= prep["b"]
-            out = -0.5 * np.einsum("tki,tki->tk", y, y) + prep["const"]
+            # -0.5 (x - mu)^T C^-1 (x - mu) expanded about a common centre: one product of
+            # the pairwise products x_a x_b (a <= b) and x with every component's weights,
+            # half the multiplications of whitening x with every L^-1 (which are triangular)
+            ia, ib = prep["pairs"]
+            xc = x - prep["centre"]
+            z = np.empty((n, ia.size + xc.shape[1]))
+            np.multiply(xc[:, ia], xc[:, ib], out=z[:, :ia.size])
+            z[:, ia.size:] = xc
+            out = z @ prep["w"]
+            out += prep["const"]
+            for i, j in enumerate(prep["exact"]):  # (rare) near-singular components only
+                y = x @ prep["exact_inv"][i].T - prep["exact_b"][i]
+                out[:, j] = -0.5 * np.einsum("ti,ti->t", y, y) + prep["exact_const"][i]
         else:  # tied
             nf = prep["nf"]
             y = (x @ prep["w"]).reshape(n, nc, nf)  # whitened per state
@@ -279,6 +301,20 @@ class MixtureChain(MixtureEmissions):
         self.exact_var_below = exact_var_below
         self.blas_threads = blas_threads
         self._check()
+        for name in ("startprob_", "transmat_", "weights_", "means_", "covars_"):
+            getattr(self, name).flags.writeable = False  # held, so emissions can be prepared once
+        self._prep_cache: tuple[tuple, dict[str, Any]] | None = None
+
+    def _prepare_emissions(self) -> dict[str, Any]:
+        """The emission constants (Cholesky factors, weights), computed once per set of
+        parameters: a chain decodes many sequences (every take of a calibration, every run of
+        a take) with the same, read-only, parameter arrays; assigning a new array to one of
+        them prepares again."""
+        key = (self.covariance_type, self.exact_var_below,
+               *(id(getattr(self, n)) for n in ("means_", "covars_", "weights_")))
+        if self._prep_cache is None or self._prep_cache[0] != key:
+            self._prep_cache = (key, MixtureEmissions._prepare_emissions(self))
+        return self._prep_cache[1]
 
     def _check(self) -> None:
         """Shapes and stochastic rows, as hmmlearn checks them before decoding."""
@@ -317,6 +353,11 @@ def _cholesky_lower(cov: np.ndarray) -> np.ndarray:
             except np.linalg.LinAlgError as exc:
                 raise ValueError("'covars' must be symmetric, positive-definite") from exc
     return out
+
+
+def _upper_pairs(nf: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of the upper triangle (diagonal included) of an nf x nf matrix."""
+    return np.triu_indices(nf)
 
 
 def _inverse_lower(chol: np.ndarray) -> np.ndarray:
