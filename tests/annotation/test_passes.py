@@ -18,7 +18,9 @@ from lsfcorpus.annotation.durations import (
     DurationModel,
     _label_chain,
     duration_decode,
+    fit_temperature,
     min_duration_viterbi,
+    tempered,
 )
 from lsfcorpus.annotation.emissions import MixtureChain, logsumexp_axis, viterbi_with_posteriors
 
@@ -238,3 +240,24 @@ def test_full_covariance_emissions_equal_whitening(rng):
                     + 2 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1))[None])
     np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-8)
     assert chain._prepare_emissions()["exact"].tolist() == [2 * n + 1]  # mixture-major index
+
+
+def test_fit_temperature_equals_the_tempered_posteriors(rng):
+    lp = [np.log(rng.dirichlet(np.full(5, 0.3), size=400)) for _ in range(3)]
+    lp[1][:20, 2] = -2000.0  # floored at -700 as tempered() floors it
+    truth = [rng.integers(-1, 5, 400) for _ in range(3)]
+    t, nll = fit_temperature(lp, truth)
+    z = np.concatenate(lp)
+    y = np.concatenate(truth)
+    for temp, value in nll.items():
+        p = tempered(z[y >= 0], temp)[np.arange(int((y >= 0).sum())), y[y >= 0]]
+        assert value == pytest.approx(float(-np.mean(np.log(np.maximum(p, 1e-12)))),
+                                      rel=1e-12)
+    assert t == min(nll, key=nll.get)
+
+
+def test_label_index_maps_reference_labels():
+    from lsfcorpus.annotation.annotators import _label_index
+
+    ref = np.array(["joy", None, "neutral", "other", "anger", None], dtype=object)
+    assert _label_index(ref, ["anger", "joy", "neutral"]).tolist() == [1, -1, 2, -1, 0, -1]

@@ -123,6 +123,14 @@ def calibration_reference(
                     np.where(ph == "neutral", "neutral", None)).astype(object)
 
 
+def _label_index(ref: np.ndarray, labels: Sequence[str]) -> np.ndarray:
+    """Index of each frame's reference label in ``labels``; -1 where it is None or another
+    label."""
+    idx = np.asarray(pd.Index(list(labels), dtype=object).get_indexer(
+        pd.Index(np.asarray(ref, dtype=object), dtype=object)), dtype=np.int64)
+    return np.where(idx >= 0, idx, -1)
+
+
 def calibrate_annotators(
     composite: Composite,
     discriminative: DiscriminativeModel,
@@ -156,10 +164,8 @@ def calibrate_annotators(
         rates.append(float(rate))
         for name, ann in both_annotations(composite, discriminative, X, rate, norm).items():
             anns[name].append(ann)
-            idx = {lab: i for i, lab in enumerate(ann.labels)}
             out[name][0].append(ann.log_posterior)
-            out[name][1].append(np.array([idx.get(r, -1) if r is not None else -1
-                                          for r in ref]))
+            out[name][1].append(_label_index(ref, ann.labels))
     for name, (lps, ys) in out.items():
         t, nll = fit_temperature(lps, ys)
         doc["temperature"][name] = t

@@ -347,9 +347,14 @@ def fit_temperature(
     ok = (y >= 0) & np.isfinite(lp).all(axis=1)
     if not ok.any():
         return 1.0, {}
-    lp, y = lp[ok], y[ok]
+    z = np.maximum(lp[ok], -700.0)  # as tempered()
+    top = z.max(axis=1)
+    gap = np.ascontiguousarray((z - top[:, None]).T)  # labels first: sums run across rows
+    gap_true = z[np.arange(top.size), y[ok]] - top
     nll = {}
     for t in grid:  # loop over a few temperatures, not frames
-        p = tempered(lp, t)[np.arange(y.size), y]
-        nll[float(t)] = float(-np.mean(np.log(np.maximum(p, 1e-12))))
+        # log of tempered(lp, t) at the reference label: (z_y - max) / t - log sum exp((z -
+        # max) / t), the maximum shift shared by every temperature
+        log_p = gap_true / t - np.log(np.exp(gap / t).sum(axis=0))
+        nll[float(t)] = float(-np.mean(np.maximum(log_p, np.log(1e-12))))
     return min(nll, key=nll.get), nll
