@@ -140,10 +140,23 @@ class MixtureEmissions:
             chol = _cholesky_lower(cov)
             inv = _inverse_lower(chol)  # (k, nf, nf): L^-1
             log_det = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+            const = -0.5 * (nf * _LOG_2PI + log_det) + log_w
+            # ||L^-1||_F^2 bounds the largest precision: above 1 / exact_var_below the
+            # expanded quadratic form below would cancel badly, so whiten those directly
+            exact = (inv * inv).sum(axis=(1, 2)) * self.exact_var_below > 1.0
+            centre = means[~exact].mean(axis=0) if (~exact).any() else np.zeros(nf)
+            mu = means - centre
+            prec = np.matmul(inv.transpose(0, 2, 1), inv)  # C^-1 = L^-T L^-1
+            p_mu = np.einsum("kij,kj->ki", prec, mu)
+            ia, ib = _upper_pairs(nf)
+            quad = prec[:, ia, ib] * np.where(ia == ib, 1.0, 2.0)  # x^T C^-1 x as pairs
             prep.update(
-                w=np.ascontiguousarray(inv.transpose(2, 0, 1).reshape(nf, k * nf)),
-                b=np.einsum("kij,kj->ki", inv, means),
-                const=-0.5 * (nf * _LOG_2PI + log_det) + log_w,
+                centre=centre, pairs=(ia, ib),
+                w=np.ascontiguousarray(-0.5 * np.vstack([quad.T, -2.0 * p_mu.T])),
+                const=const - 0.5 * np.einsum("ki,ki->k", mu, p_mu),
+                exact=np.flatnonzero(exact), exact_inv=inv[exact],
+                exact_b=np.einsum("kij,kj->ki", inv[exact], means[exact]),
+                exact_const=const[exact],
             )
         elif ct == "tied":
             cov = np.asarray(self.covars_, dtype=float)  # (nc, nf, nf)
@@ -177,10 +190,19 @@ class MixtureEmissions:
                     out[:, j] = -0.5 * (prep["nf"] * _LOG_2PI + np.log(prep["var"][j]).sum()
                                         + (d * d / prep["var"][j]).sum(axis=1)) + prep["log_w"][j]
         elif ct == "full":
-            nf, k = prep["nf"], prep["k"]
-            y = (x @ prep["w"]).reshape(n, k, nf)
-            y -= prep["b"]
-            out = -0.5 * np.einsum("tki,tki->tk", y, y) + prep["const"]
+            # -0.5 (x - mu)^T C^-1 (x - mu) expanded about a common centre: one product of
+            # the pairwise products x_a x_b (a <= b) and x with every component's weights,
+            # half the multiplications of whitening x with every L^-1 (which are triangular)
+            ia, ib = prep["pairs"]
+            xc = x - prep["centre"]
+            z = np.empty((n, ia.size + xc.shape[1]))
+            np.multiply(xc[:, ia], xc[:, ib], out=z[:, :ia.size])
+            z[:, ia.size:] = xc
+            out = z @ prep["w"]
+            out += prep["const"]
+            for i, j in enumerate(prep["exact"]):  # (rare) near-singular components only
+                y = x @ prep["exact_inv"][i].T - prep["exact_b"][i]
+                out[:, j] = -0.5 * np.einsum("ti,ti->t", y, y) + prep["exact_const"][i]
         else:  # tied
             nf = prep["nf"]
             y = (x @ prep["w"]).reshape(n, nc, nf)  # whitened per state
@@ -279,6 +301,20 @@ class MixtureChain(MixtureEmissions):
         self.exact_var_below = exact_var_below
         self.blas_threads = blas_threads
         self._check()
+        for name in ("startprob_", "transmat_", "weights_", "means_", "covars_"):
+            getattr(self, name).flags.writeable = False  # held, so emissions can be prepared once
+        self._prep_cache: tuple[tuple, dict[str, Any]] | None = None
+
+    def _prepare_emissions(self) -> dict[str, Any]:
+        """The emission constants (Cholesky factors, weights), computed once per set of
+        parameters: a chain decodes many sequences (every take of a calibration, every run of
+        a take) with the same, read-only, parameter arrays; assigning a new array to one of
+        them prepares again."""
+        key = (self.covariance_type, self.exact_var_below,
+               *(id(getattr(self, n)) for n in ("means_", "covars_", "weights_")))
+        if self._prep_cache is None or self._prep_cache[0] != key:
+            self._prep_cache = (key, MixtureEmissions._prepare_emissions(self))
+        return self._prep_cache[1]
 
     def _check(self) -> None:
         """Shapes and stochastic rows, as hmmlearn checks them before decoding."""
@@ -319,6 +355,11 @@ def _cholesky_lower(cov: np.ndarray) -> np.ndarray:
     return out
 
 
+def _upper_pairs(nf: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of the upper triangle (diagonal included) of an nf x nf matrix."""
+    return np.triu_indices(nf)
+
+
 def _inverse_lower(chol: np.ndarray) -> np.ndarray:
     """Batched inverse of lower-triangular matrices, shape preserved."""
     nf = chol.shape[-1]
@@ -327,7 +368,7 @@ def _inverse_lower(chol: np.ndarray) -> np.ndarray:
 
 
 def viterbi_with_posteriors(
-    model: Any, X: np.ndarray
+    model: Any, X: np.ndarray, *, blocks: np.ndarray | None = None
 ) -> tuple[float, np.ndarray, np.ndarray, float]:
     """Viterbi path and forward-backward posteriors of one sequence, emissions computed once.
 
@@ -337,6 +378,12 @@ def viterbi_with_posteriors(
         A fitted model.
     X : (n_frames, n_features) float
         One sequence, no NaN.
+    blocks : (n_components,) array, optional
+        A block label per state (equal labels adjacent), e.g. the composite's
+        ``state_class``: when ``transmat_`` is dense inside the blocks and shares its exits
+        (eq. 8), the passes run block by block
+        (:func:`lsfcorpus.annotation.blockpasses.block_viterbi_forward_backward`: the same Viterbi
+        path, posteriors equal to rounding) instead of over every pair of states.
 
     Returns
     -------
@@ -352,7 +399,17 @@ def viterbi_with_posteriors(
     model._check()
     X = np.asarray(X, dtype=float)
     logp = model._compute_log_likelihood(X)
-    path_lp, states, ll, fwd, bwd = _hmmlearn.viterbi_forward_backward(
-        model.startprob_, model.transmat_, logp)
+    trans = None
+    if blocks is not None:
+        from lsfcorpus.annotation.blockpasses import BlockTransitions
+
+        trans = BlockTransitions.from_dense(model.startprob_, model.transmat_, blocks)
+    if trans is not None:
+        from lsfcorpus.annotation.blockpasses import block_viterbi_forward_backward
+
+        path_lp, states, ll, fwd, bwd = block_viterbi_forward_backward(trans, logp)
+    else:
+        path_lp, states, ll, fwd, bwd = _hmmlearn.viterbi_forward_backward(
+            model.startprob_, model.transmat_, logp)
     post = model._compute_posteriors_log(fwd, bwd)
     return float(path_lp), np.asarray(states, dtype=np.int64), post, float(ll)
