@@ -19,6 +19,7 @@ from lsfcorpus.synthesis.strengths import (
     held_out_error_mm,
     held_out_fold_sums,
     held_out_frames_error_mm,
+    held_out_grid_sums,
     marker_folds,
 )
 
@@ -81,6 +82,37 @@ def test_frame_folds_in_one_call_are_separate_chains_with_the_same_error(take):
     ref, n_ref = _rms(parts)
     assert n == n_ref > 0
     assert err == pytest.approx(ref, rel=1e-6)
+
+
+def test_the_grid_kernel_equals_one_solve_per_candidate(take):
+    """The per-frame search solves every candidate in one kernel, each from its neighbour's
+    solution and with shared normal equations: the same held-out sums as one
+    held_out_fold_sums per candidate, with frames left invalid by a fold and both bounds
+    active."""
+    rest, basis, T = take
+    T = T.copy()
+    T[5, :-4] = np.nan  # 4 markers left: invalid once a fold takes one of them
+    folds = marker_folds(basis.shape[1], 4, seed=3)
+    grid_t, grid_l = (1e-3, 0.03, 1.0), (0.0, 1e-3, 0.1)
+    p = SolveParams(mode="sparse", min_visible=4, l_sup=0.8)
+    sq, n = held_out_grid_sums(T, rest, basis, p, folds, grid_t, grid_l)
+    assert sq.shape == (9, 4) and n.shape == (4,)
+    bound = 0
+    for k, (t, lam) in enumerate((t, lam) for t in grid_t for lam in grid_l):
+        ref_sq, ref_n = held_out_fold_sums(T, rest, basis, replace(p, tikhonov=t, l1=lam), folds)
+        np.testing.assert_array_equal(n, ref_n)
+        np.testing.assert_allclose(sq[k], ref_sq, rtol=1e-11)
+        X = solve_frames(T, rest, basis, None, replace(p, tikhonov=t, l1=lam)).X
+        bound |= (np.nanmax(X) == 0.8) << 1 | (np.nanmin(X) == 0.0)
+    assert bound == 3  # both bounds were active somewhere
+    seen = np.isfinite(T[..., 0])
+    for k, fold in enumerate(folds):
+        kept = seen.copy()
+        kept[:, fold] = False
+        ok = kept.sum(axis=1) >= 4
+        assert n[k] == seen[ok][:, fold].sum()
+    assert any(not (seen[5] & ~np.isin(np.arange(len(seen[5])), fold)).sum() >= 4
+               for fold in folds)  # frame 5 is invalid in some fold
 
 
 def test_stacked_blocks_are_cut_into_one_chain_each(take):

@@ -24,7 +24,8 @@ _CACHE_CHECKED = False
 WARMING = "LSFCORPUS_NUMBA_WARM_UP"
 #: The kernels solve_frames calls from Python (their callees are cached with them).
 KERNELS = (kernels._solve_smooth, kernels._solve_box, temporal._band_factor,
-           temporal._band_solve, temporal._frame_grad, temporal._box_step, kernels._residuals)
+           temporal._band_solve, temporal._frame_grad, temporal._box_step, kernels._residuals,
+           kernels._box_grid)
 
 
 def index_file(kernel) -> Path:
@@ -78,6 +79,7 @@ def ensure_disk_cache() -> None:
 def warm_up() -> None:
     """Compile every kernel, with the argument types of real use, on a tiny problem."""
     from lsfcorpus.synthesis.solve import SolveParams, solve_frames  # solve imports this module
+    from lsfcorpus.synthesis.strengths import held_out_grid_sums
 
     rng = np.random.default_rng(0)
     basis = rng.normal(size=(3, 4, 3))
@@ -86,3 +88,5 @@ def warm_up() -> None:
     targets = rest + (X @ basis.reshape(3, 12)).reshape(8, 4, 3)
     for mode in ("paper", "box", "temporal"):
         solve_frames(targets, rest, basis, np.eye(3), SolveParams(mode=mode), rate=100.0)
+    held_out_grid_sums(targets, rest, basis, SolveParams(mode="sparse"), [[0, 1], [2, 3]],
+                       (0.01, 0.1), (0.0, 0.01))

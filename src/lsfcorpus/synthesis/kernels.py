@@ -300,15 +300,110 @@ def _solve_smooth(Dm, Cm, vis, valid, D, QD, P, kappa, alpha_b, lo, hi, s, max_i
             conv[i] = done
 
 
+@nb.njit(cache=True, fastmath=_FM)
+def _active_set(Q, c, x, lo, hi, max_iter, H, r, y, state, free, fac):  # pragma: no cover
+    """Primal active-set method for min xᵀQx − 2cᵀx, lo <= x <= hi (Q positive definite),
+    from the feasible start x (overwritten by the minimiser); returns (iterations, converged).
+
+    Each iteration solves the subproblem on the free coefficients (Cholesky of their block of
+    Q into H), steps towards its minimiser up to the first bound met (that coefficient is
+    then bound), or, when the minimiser is feasible, frees the bound coefficient whose
+    multiplier has the wrong sign by most. ``r``, ``y`` (b,) and ``state`` (b,) int8 are
+    scratch. ``fac[0]`` says whether H holds the factor of Q's block on the free
+    coefficients listed in ``free[:fac[1]]`` (set by a previous call with the same Q): the
+    first subproblem with that free set then reuses it; this call leaves ``fac`` describing
+    the factor in H. Within one call consecutive free sets always differ, so with
+    ``fac[0] = 0`` on entry the arithmetic is that of a fresh solve."""
+    b = x.shape[0]
+    cmax = 0.0
+    for p in range(b):
+        cmax = max(cmax, abs(c[p]))
+        if x[p] <= lo:
+            x[p] = lo
+            state[p] = -1
+        elif x[p] >= hi:
+            x[p] = hi
+            state[p] = 1
+        else:
+            state[p] = 0
+    eps = 1e-13 * (1.0 + cmax)
+    it = 0
+    while it < max_iter:
+        it += 1
+        nf = 0
+        same = fac[0] != 0
+        for p in range(b):
+            if state[p] == 0:
+                if nf >= fac[1] or free[nf] != p:
+                    same = False
+                free[nf] = p
+                nf += 1
+        same = same and nf == fac[1]
+        if nf > 0:
+            for a in range(nf):
+                pa = free[a]
+                t = c[pa]
+                for q in range(b):
+                    if state[q] != 0:
+                        t -= Q[pa, q] * x[q]
+                r[a] = t
+            if not same:
+                for a in range(nf):
+                    for a2 in range(nf):
+                        H[a, a2] = Q[free[a], free[a2]]
+                fac[0] = 0
+                if not _chol(H, nf):
+                    return it, False
+                fac[0] = 1
+                fac[1] = nf
+            _chol_solve(H, nf, r, y)
+            # Step towards the subproblem minimiser, stopping at the first bound.
+            alpha = 1.0
+            block = -1
+            side = 0
+            for a in range(nf):
+                pa = free[a]
+                dx = y[a] - x[pa]
+                if y[a] < lo and dx < 0.0:
+                    ta = (lo - x[pa]) / dx
+                    if ta < alpha:
+                        alpha, block, side = ta, pa, -1
+                elif y[a] > hi and dx > 0.0:
+                    ta = (hi - x[pa]) / dx
+                    if ta < alpha:
+                        alpha, block, side = ta, pa, 1
+            for a in range(nf):
+                pa = free[a]
+                x[pa] = x[pa] + alpha * (y[a] - x[pa])
+            if block >= 0:
+                x[block] = lo if side < 0 else hi
+                state[block] = side
+                continue
+        # Subproblem optimal: check the multipliers of the bound coefficients.
+        worst = -1
+        worst_v = eps
+        for p in range(b):
+            if state[p] != 0:
+                gp = 0.0
+                for q in range(b):
+                    gp += Q[p, q] * x[q]
+                gp -= c[p]  # half the gradient
+                v = -gp if state[p] < 0 else gp
+                if v > worst_v:
+                    worst_v, worst = v, p
+        if worst < 0:
+            return it, True
+        state[worst] = 0
+    return it, False
+
+
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
 def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, shift, max_iter, n_chunks, warm, X,
                resid, iters, conv):  # pragma: no cover
-    """Primal active-set method for min xᵀQx − 2(c − shift)ᵀx, lo <= x <= hi (Q positive
-    definite); ``shift = l1 / 2`` carries the ℓ1 term of ``sparse`` (linear under x >= 0).
-
-    One parallel kernel on purpose, though long: the active-set loop updates one Cholesky
-    factor and its scratch arrays in place from step to step (see :func:`_solve_smooth`).
-    """
+    """Primal active-set method (:func:`_active_set`) for min xᵀQx − 2(c − shift)ᵀx,
+    lo <= x <= hi per frame; ``shift = l1 / 2`` carries the ℓ1 term of ``sparse`` (linear
+    under x >= 0). Started at the clipped unconstrained minimiser, or (``warm``) at the
+    previous frame's solution when that is lower."""
     f = Dm.shape[0]
     b = D.shape[1]
     for ch in nb.prange(n_chunks):
@@ -321,6 +416,7 @@ def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, shift, max_iter, n_c
         state = np.empty(b, dtype=np.int8)  # 0 free, -1 at lo, +1 at hi
         free = np.empty(b, dtype=np.int64)
         prev = np.empty(b)
+        fac = np.zeros(2, dtype=np.int64)
         have_prev = False
         for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
             if not valid[i]:
@@ -340,78 +436,8 @@ def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, shift, max_iter, n_c
                         x, Q, c, y, r, r, 0.0, lo, hi, 1.0):
                     for p in range(b):
                         x[p] = prev[p]
-            cmax = 0.0
-            for p in range(b):
-                cmax = max(cmax, abs(c[p]))
-                if x[p] <= lo:
-                    x[p] = lo
-                    state[p] = -1
-                elif x[p] >= hi:
-                    x[p] = hi
-                    state[p] = 1
-                else:
-                    state[p] = 0
-            eps = 1e-13 * (1.0 + cmax)
-            done = False
-            it = 0
-            while it < max_iter:
-                it += 1
-                nf = 0
-                for p in range(b):
-                    if state[p] == 0:
-                        free[nf] = p
-                        nf += 1
-                if nf > 0:
-                    for a in range(nf):
-                        pa = free[a]
-                        t = c[pa]
-                        for q in range(b):
-                            if state[q] != 0:
-                                t -= Q[pa, q] * x[q]
-                        r[a] = t
-                        for a2 in range(nf):
-                            H[a, a2] = Q[pa, free[a2]]
-                    if not _chol(H, nf):
-                        break
-                    _chol_solve(H, nf, r, y)
-                    # Step towards the subproblem minimiser, stopping at the first bound.
-                    alpha = 1.0
-                    block = -1
-                    side = 0
-                    for a in range(nf):
-                        pa = free[a]
-                        dx = y[a] - x[pa]
-                        if y[a] < lo and dx < 0.0:
-                            ta = (lo - x[pa]) / dx
-                            if ta < alpha:
-                                alpha, block, side = ta, pa, -1
-                        elif y[a] > hi and dx > 0.0:
-                            ta = (hi - x[pa]) / dx
-                            if ta < alpha:
-                                alpha, block, side = ta, pa, 1
-                    for a in range(nf):
-                        pa = free[a]
-                        x[pa] = x[pa] + alpha * (y[a] - x[pa])
-                    if block >= 0:
-                        x[block] = lo if side < 0 else hi
-                        state[block] = side
-                        continue
-                # Subproblem optimal: check the multipliers of the bound coefficients.
-                worst = -1
-                worst_v = eps
-                for p in range(b):
-                    if state[p] != 0:
-                        gp = 0.0
-                        for q in range(b):
-                            gp += Q[p, q] * x[q]
-                        gp -= c[p]  # half the gradient
-                        v = -gp if state[p] < 0 else gp
-                        if v > worst_v:
-                            worst_v, worst = v, p
-                if worst < 0:
-                    done = True
-                    break
-                state[worst] = 0
+            fac[0] = 0
+            it, done = _active_set(Q, c, x, lo, hi, max_iter, H, r, y, state, free, fac)
             for p in range(b):
                 X[i, p] = x[p]
                 prev[p] = x[p]
@@ -419,6 +445,76 @@ def _solve_box(Dm, Cm, vis, valid, D, QD, P, kappa, lo, hi, shift, max_iter, n_c
             resid[i] = _residual(i, Dm, vis, D, x)
             iters[i] = it
             conv[i] = done
+
+
+@nb.njit(parallel=True, cache=True, fastmath=_FM)
+def _box_grid(Cm, vis, valid, D, QD, kappa, lo, hi, ridge, shift, start, max_iter, n_chunks,
+              Dm_held, held, sq, iters):  # pragma: no cover
+    """The ``sparse`` solve of every frame for each candidate k of a grid of strengths
+    (``ridge[k]`` on the diagonal, ``shift[k] = l1 / 2``), scored on held-out markers: the
+    per-frame search of :mod:`lsfcorpus.synthesis.strengths` in one kernel.
+
+    Per frame the normal equations are built once (:func:`_normal_eq`, without the
+    ridge) and shared by the candidates, and candidate k starts from the solution of
+    candidate ``start[k]`` (a neighbour on the grid; −1: the clipped unconstrained
+    minimiser, as :func:`_solve_box`). The optimum of each strictly convex QP is unique, so
+    the start changes only the active-set iterations (the cold kernel's ~15 per frame
+    become a few), and the candidates that share a ridge reuse the Cholesky factor of a
+    free set they share (:func:`_active_set`). ``sq[k, i]`` gets frame i's sum over its
+    ``held`` markers of the squared distance (mm²) between ``Dm_held`` (the markers before
+    they were held out) and the solved face, ``iters[k, i]`` the active-set iterations (0
+    for invalid frames; −1 where the method did not converge)."""
+    f = Cm.shape[0]
+    b = D.shape[1]
+    m = vis.shape[1]
+    n_k = ridge.shape[0]
+    P0 = np.zeros((b, b))
+    for ch in nb.prange(n_chunks):
+        Q0 = np.empty((b, b))
+        Q = np.empty((b, b))
+        H = np.empty((b, b))
+        c0 = np.empty(b)
+        c = np.empty(b)
+        r = np.empty(b)
+        y = np.empty(b)
+        state = np.empty(b, dtype=np.int8)
+        free = np.empty(b, dtype=np.int64)
+        fac = np.zeros(2, dtype=np.int64)
+        xs = np.empty((n_k, b))
+        for i in range(ch * f // n_chunks, (ch + 1) * f // n_chunks):
+            if not valid[i]:
+                for k in range(n_k):
+                    sq[k, i] = 0.0
+                    iters[k, i] = 0
+                continue
+            _normal_eq(i, Cm, vis, D, QD, P0, kappa, Q0, c0)
+            for k in range(n_k):
+                if k == 0 or ridge[k] != ridge[k - 1]:  # a new Q: no factor of it yet
+                    for p in range(b):
+                        for q in range(b):
+                            Q[p, q] = Q0[p, q]
+                        Q[p, p] = Q0[p, p] + ridge[k]
+                    fac[0] = 0
+                for p in range(b):
+                    c[p] = c0[p] - shift[k]
+                x = xs[k]
+                if start[k] < 0:
+                    _start_ls(Q, c, H, x, b, lo, hi, True)
+                    fac[0] = 0
+                else:
+                    for p in range(b):
+                        x[p] = xs[start[k], p]
+                it, done = _active_set(Q, c, x, lo, hi, max_iter, H, r, y, state, free, fac)
+                iters[k, i] = it if done else -1
+                acc = 0.0
+                for mk in range(m):
+                    if held[i, mk]:
+                        for row in range(3 * mk, 3 * mk + 3):
+                            t = -Dm_held[i, row]
+                            for p in range(b):
+                                t += D[row, p] * x[p]
+                            acc += t * t
+                sq[k, i] = acc
 
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)

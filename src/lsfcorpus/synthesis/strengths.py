@@ -42,6 +42,7 @@ __all__ = [
     "held_out_error_mm",
     "held_out_fold_sums",
     "held_out_frames_error_mm",
+    "held_out_grid_sums",
     "marker_folds",
 ]
 
@@ -273,6 +274,63 @@ def _pick(table: pd.DataFrame, fold_err: np.ndarray, rule: str) -> tuple[int, pd
     return int(cand[order[-1]]), out
 
 
+def held_out_grid_sums(
+    targets: np.ndarray,
+    rest: np.ndarray,
+    basis: np.ndarray,
+    params: SolveParams,
+    folds: Sequence[np.ndarray],
+    grid_t: Sequence[float],
+    grid_l: Sequence[float],
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`held_out_fold_sums` of the ``sparse`` solve for every (tikhonov, l1) of a grid
+    at once: ``sq`` (candidates, folds), tikhonov-major (``grid_l`` varies fastest), and ``n``
+    (folds,), the same for every candidate.
+
+    One kernel call (:func:`lsfcorpus.synthesis.kernels._box_grid`): each frame's normal
+    equations with a fold held out are built once for all candidates, and each candidate
+    starts its active set from its neighbour's solution on the grid (the previous l1, or
+    the previous tikhonov's first l1). The optimum is unique, so the sums equal one
+    :func:`held_out_fold_sums` per candidate up to rounding (checked in the tests); measured
+    on the demo actors (54 candidates, 10 folds, 602 frames, one thread): 0.9–1.1 CPU-s
+    instead of 12.6–15.1."""
+    import numba as nb
+
+    from lsfcorpus.synthesis.jit import ensure_disk_cache
+    from lsfcorpus.synthesis.kernels import _box_grid
+    from lsfcorpus.synthesis.solve import _flat_basis, objective_scales
+
+    T = np.asarray(targets, dtype=np.float64)
+    B = np.asarray(basis, dtype=np.float64)
+    b, m, _ = B.shape
+    f = len(T)
+    D = _flat_basis(B)
+    kappa, _ = objective_scales(B, None)
+    Dm = (T - np.asarray(rest, dtype=np.float64)[None]).reshape(f, 3 * m)
+    seen = ~np.isnan(T).any(axis=-1)
+    in_fold = np.zeros((len(folds), m), bool)
+    for k, fold in enumerate(folds):
+        in_fold[k, fold] = True
+    vis = np.ascontiguousarray((seen[None] & ~in_fold[:, None]).reshape(-1, m))
+    held = np.ascontiguousarray((seen[None] & in_fold[:, None]).reshape(-1, m))
+    Dm_all = np.ascontiguousarray(np.broadcast_to(Dm, (len(folds), f, 3 * m)).reshape(-1, 3 * m))
+    Cm = np.where(np.repeat(vis, 3, axis=1), Dm_all, 0.0) @ D
+    valid = vis.sum(axis=1) >= params.min_markers(m)
+    tiks = np.repeat(np.asarray(grid_t, dtype=np.float64), len(grid_l))
+    l1s = np.tile(np.asarray(grid_l, dtype=np.float64), len(grid_t))
+    k = np.arange(tiks.size)
+    start = np.where(k >= len(grid_l), k - len(grid_l), k - 1).astype(np.int64)
+    sq = np.empty((tiks.size, len(vis)))
+    iters = np.empty((tiks.size, len(vis)), dtype=np.int64)
+    ensure_disk_cache()
+    _box_grid(Cm, vis, valid, D, D.T @ D, kappa, float(params.l_inf), float(params.l_sup),
+              params.ridge + tiks, 0.5 * l1s, start, int(max(params.max_iter, 4 * b)),
+              int(min(len(vis), 16 * nb.get_num_threads())), Dm_all, held, sq, iters)
+    # Rows are fold-major: fold k's frames are rows k·f … (k + 1)·f − 1.
+    n = (held & valid[:, None]).reshape(len(folds), -1).sum(axis=1).astype(np.int64)
+    return sq.reshape(tiks.size, len(folds), f).sum(axis=2), n
+
+
 def _per_frame_search(
     frames: np.ndarray,
     rest: np.ndarray,
@@ -284,22 +342,19 @@ def _per_frame_search(
 ) -> tuple[pd.DataFrame, np.ndarray]:
     """Every (tikhonov, l1) candidate's held-out marker error: the table (pooled RMS) and
     the per-fold RMS errors (candidates, folds), NaN for a fold without samples."""
-    rows, fold_err = [], []
-    for t in grid_t:
-        for lam in grid_l:
-            sq, n = held_out_fold_sums(frames, rest, basis, replace(base, tikhonov=t, l1=lam),
-                                       folds)
-            total = int(n.sum())
-            with np.errstate(invalid="ignore", divide="ignore"):
-                fold_err.append(np.where(n > 0, np.sqrt(sq / np.maximum(n, 1)), np.nan))
-            rows.append({"stage": "per-frame", "tikhonov": t, "l1": lam, "temporal_s": 0.0,
-                         "cv_error_mm": float(np.sqrt(sq.sum() / total)) if total
-                         else float("nan"), "n_samples": total})
+    sq, n = held_out_grid_sums(frames, rest, basis, base, folds, grid_t, grid_l)
+    total = int(n.sum())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fold_err = np.where(n > 0, np.sqrt(sq / np.maximum(n, 1)), np.nan)
+    rows = [{"stage": "per-frame", "tikhonov": float(t), "l1": float(lam), "temporal_s": 0.0,
+             "cv_error_mm": float(np.sqrt(sq[k].sum() / total)) if total else float("nan"),
+             "n_samples": total}
+            for k, (t, lam) in enumerate((t, lam) for t in grid_t for lam in grid_l)]
     table = pd.DataFrame(rows)
     if not np.isfinite(table["cv_error_mm"]).any():
         raise ValueError("no frame stays solvable with a fold of markers held out "
                          "(too few face markers visible)")
-    return table, np.array(fold_err)
+    return table, fold_err
 
 
 def choose_strengths(
