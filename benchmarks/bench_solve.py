@@ -51,10 +51,11 @@ Measured, all in one run on the same frames:
 Prints frames/s (wall clock, and frames per CPU-second: on a shared machine the first falls
 with the load, the second hardly does), iterations, max |ΔX| against the references, the
 ratios, and PASS/FAIL against the targets: sparse ≥ 30,000 frames/s and ≥ 100× the
-baseline (take order and shuffled), temporal ≥ 10,000 frames/s, accuracy max |ΔX| ≤ 1e-3
-per frame and ≤ 1e-2 for the temporal ADMM (its tolerance ``admm_tol`` is on the iterates,
-not on the optimum). Exit code 1 if an accuracy check fails (``--strict``: also if a
-take-order speed target fails).
+baseline (take order and shuffled), temporal ≥ 10,000 frames/s (wall clock) and ≥ 20,000
+frames per CPU-second (issue 27 §3; the CPU figure is the one a loaded machine hardly
+moves), accuracy max |ΔX| ≤ 1e-3 per frame and ≤ 1e-2 for the temporal ADMM (its
+tolerance ``admm_tol`` is on the iterates, not on the optimum). Exit code 1 if an accuracy
+check fails (``--strict``: also if a take-order speed target fails).
 
 ``--sweep`` instead measures coefficient RMSE against the truth, marker residual and the
 fraction outside [l_inf, l_sup] over a grid of (s, α_bounds, α_thinShell) for the
@@ -533,6 +534,8 @@ def run_bench(args: argparse.Namespace) -> int:
         ("speed >= 30,000 frames/s (sparse, frames shuffled)", ok["frames shuffled"][1], False),
         (f"speed >= 10,000 frames/s (temporal, take order: {fps_t:,.0f})", fps_t >= 10_000,
          False),
+        (f"speed >= 20,000 frames per CPU-second (temporal, take order: "
+         f"{CPU_FPS[id(res_t)]:,.0f})", CPU_FPS[id(res_t)] >= 20_000, False),
     ]
     failed = False
     for name, good, hard in checks:

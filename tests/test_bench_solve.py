@@ -19,10 +19,11 @@ def test_bench_solve_tiny():
     text = out.stdout
     assert "rig: built-in demo rig" in text
     verdicts = [ln for ln in text.splitlines() if ln.startswith(("PASS  ", "FAIL  "))]
-    assert len(verdicts) == 9, text
+    assert len(verdicts) == 10, text
     for line in verdicts:
         if "accuracy" in line:
             assert line.startswith("PASS"), text
+    assert any("frames per CPU-second (temporal" in line for line in verdicts), text
     for row in ("sparse, take order", "sparse, frames shuffled", "paper, take order",
                 "temporal, take order"):
         assert row in text
