@@ -271,6 +271,43 @@ def test_numba_cache_entry_is_stale_only_against_its_own_module(tmp_path):
     assert stale_entries([(a_src, a_idx), (b_src, b_idx)]) == [a_idx, b_idx]
 
 
+
+def test_numba_cache_is_filled_once_when_jobs_start_together(tmp_path, monkeypatch):
+    """Jobs of a fresh build start side by side: one fills numba's cache while the others wait
+    on its lock and then find it filled (each compiled every kernel before: 35 CPU-s per
+    synthesis job), and a waiting process is really held until the lock is released."""
+    import subprocess
+    import sys
+    import time
+
+    from lsfcorpus.synthesis import jit
+
+    # a second process blocks on the lock while this one holds it
+    script = ("import sys, time; from pathlib import Path; "
+              "from lsfcorpus.synthesis.jit import _warm_up_lock; "
+              "print('ready', flush=True)\n"
+              "with _warm_up_lock(Path(sys.argv[1])): print(time.time())")
+    with jit._warm_up_lock(tmp_path):
+        child = subprocess.Popen([sys.executable, "-c", script, str(tmp_path)],
+                                 stdout=subprocess.PIPE, text=True)
+        assert child.stdout.readline().strip() == "ready"  # about to take the lock
+        time.sleep(1.0)
+        assert child.poll() is None  # still waiting
+        released = time.time()
+    out, _ = child.communicate(timeout=60)
+    assert float(out) >= released
+    # the cache found filled under the lock: no warm-up child
+    calls = []
+    states = iter([["stale"], []])
+    monkeypatch.setattr(jit, "_CACHE_CHECKED", False)
+    monkeypatch.delenv(jit.WARMING, raising=False)
+    monkeypatch.setattr(jit, "stale_entries", lambda entries: next(states))
+    monkeypatch.setattr(jit, "index_file", lambda k: tmp_path / "cache" / f"{k.__name__}.nbi")
+    monkeypatch.setattr(jit.subprocess, "run", lambda *a, **k: calls.append(a))
+    jit.ensure_disk_cache()
+    assert calls == []
+
+
 def _projected_gradient(x, g, lo, hi, eps=1e-10):
     """The KKT residual of min J under lo <= x <= hi: the gradient with the components that
     push against an active bound removed."""

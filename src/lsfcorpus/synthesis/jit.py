@@ -8,9 +8,12 @@ process when the cache lacks them, and every process then loads the same machine
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +51,28 @@ def stale_entries(entries: list[tuple[Path, Path]]) -> list[Path]:
             if not (index.is_file() and index.stat().st_mtime >= source.stat().st_mtime)]
 
 
+@contextlib.contextmanager
+def _warm_up_lock(folder: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` in the cache folder while the cache is filled: the jobs of
+    a fresh build start side by side, and without it each compiled every kernel (35 CPU-s
+    per synthesis job on the demo) where one compile serves them all. Where the folder is
+    not writable or ``flock`` is not supported, no lock (each process compiles)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(folder / "lsfcorpus-warm-up.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        yield
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:
+            pass
+        yield
+    finally:
+        os.close(fd)  # closing drops the lock
+
+
 def ensure_disk_cache() -> None:
     """Compile the kernels in a child process when numba's disk cache lacks them.
 
@@ -63,12 +88,15 @@ def ensure_disk_cache() -> None:
         return
     _CACHE_CHECKED = True
     index = [index_file(k) for k in KERNELS]
-    if not stale_entries([(Path(k.py_func.__code__.co_filename), p)
-                          for k, p in zip(KERNELS, index, strict=True)]):
+    entries = [(Path(k.py_func.__code__.co_filename), p)
+               for k, p in zip(KERNELS, index, strict=True)]
+    if not stale_entries(entries):
         return
-    code = "from lsfcorpus.synthesis.jit import warm_up; warm_up()"
-    subprocess.run([sys.executable, "-c", code], env={**os.environ, WARMING: "1"},
-                   capture_output=True, check=False)
+    with _warm_up_lock(index[0].parent):
+        if stale_entries(entries):  # another process may have filled it while we waited
+            code = "from lsfcorpus.synthesis.jit import warm_up; warm_up()"
+            subprocess.run([sys.executable, "-c", code], env={**os.environ, WARMING: "1"},
+                           capture_output=True, check=False)
     if not all(p.is_file() for p in index):
         print(f"lsfcorpus: warning: numba could not write its cache in {index[0].parent}; "
               "the solver is compiled in every process and its results may differ in the "
