@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import shutil
 import statistics
@@ -88,6 +89,16 @@ def usage_table(work: Path) -> tuple[dict[str, list[dict]], dict[str, list[float
     return jobs, stages
 
 
+def job_env(bin_dir: Path, work: Path) -> dict[str, str]:
+    """A clean environment for the build (no shell settings such as OPENBLAS_CORETYPE, which
+    change BLAS kernels and hence bits), keeping PYTHONPATH so a worktree's code is the code
+    the jobs run (the venv's editable install points at one checkout)."""
+    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "HOME": str(work)}
+    if os.environ.get("PYTHONPATH"):
+        env["PYTHONPATH"] = os.environ["PYTHONPATH"]
+    return env
+
+
 def build(args: argparse.Namespace, actors: int | None, keep: str | None) -> dict | None:
     """Generate and build one demo study; print its tables; return its figures (None when
     the build failed)."""
@@ -111,7 +122,7 @@ def build(args: argparse.Namespace, actors: int | None, keep: str | None) -> dic
            "--directory", work, "--quiet", *args.snakemake_args, "all"]
     c0, t0 = children_cpu_s(), time.perf_counter()
     proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True,
-                          env={"PATH": f"{bin_dir}:/usr/bin:/bin", "HOME": str(work)})
+                          env=job_env(bin_dir, work))
     wall, cpu = time.perf_counter() - t0, children_cpu_s() - c0
     if proc.returncode:
         print(proc.stderr[-4000:], file=sys.stderr)
