@@ -77,8 +77,16 @@ def test_synthesise_writes_the_take_like_the_workflow(demo, tmp_path):
     fixed = ["--tikhonov", str(meta["params"]["tikhonov"]), "--l1", str(meta["params"]["l1"]),
              "--temporal-s", str(meta["params"]["temporal_s"])]
     staged = tmp_path / "solve.parquet"
-    assert main(["solve", str(rt), "--gram", str(gram), *rig, *mmap, *fixed,
-                 "--out", str(staged)]) == 0
+    solve_args = ["solve", str(rt), "--gram", str(gram), *rig, *mmap, *fixed]
+    assert main([*solve_args, "--out", str(staged)]) == 0
+    # A solve job imports what it uses: none of plotting or of the training stacks (issue 27).
+    heavy = ("matplotlib", "pandas.plotting._matplotlib", "hmmlearn", "sklearn", "scipy.stats")
+    probe = (f"import sys\nfrom lsfcorpus.cli import main\n"
+             f"rc = main({[*solve_args, '--out', str(tmp_path / 'probe.parquet')]!r})\n"
+             f"print(rc, sorted(m for m in {heavy!r} if m in sys.modules))")
+    probed = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                            timeout=600)
+    assert probed.stdout.split("\n")[-2] == "0 []", probed.stdout + probed.stderr
     ref, ref_meta = read_table(staged)
     assert list(ref.columns) == list(df.columns)
     assert dict(ref.dtypes.astype(str)) == dict(df.dtypes.astype(str))
