@@ -152,16 +152,31 @@ def _cpu() -> float:
 def dry_run_commands(dry: Path) -> list[tuple[str, str | None, list[str]]]:
     """``(stage, model set or None, argv)`` of every ``lsfcorpus`` command of a dry run (the
     model set is the one its first ``results/models/<set>/`` or ``results/annotate/<set>/``
-    path names)."""
+    path names); a ``batch`` job's stage commands one by one, each with the job's global
+    options (``--threads``; not ``--usage-out``)."""
     out = []
     for line in dry.read_text().splitlines():
         if not line.startswith("Shell command:") or " -m lsfcorpus " not in line:
             continue
         argv = shlex.split(line.split(" -m lsfcorpus ", 1)[1].split(" 2> ")[0])
-        stage = argv[2] if argv[0] == "--threads" else argv[0]
-        sets = [w.split("/")[2] for w in argv
-                if w.startswith(("results/models/", "results/annotate/"))]
-        out.append((stage, sets[0] if sets else None, argv))
+        glob: list[str] = []
+        while argv and argv[0].startswith("-"):
+            if argv[0] != "--usage-out":
+                glob += argv[:2]
+            argv = argv[2:]
+        commands = [argv]
+        if argv and argv[0] == "batch":
+            commands, cur = [], []
+            for w in [*argv[1:], "---"]:
+                if w == "---":
+                    commands += [cur] if cur else []
+                    cur = []
+                else:
+                    cur.append(w)
+        for cmd in commands:
+            sets = [w.split("/")[2] for w in cmd
+                    if w.startswith(("results/models/", "results/annotate/"))]
+            out.append((cmd[0], sets[0] if sets else None, [*glob, *cmd]))
     return out
 
 
