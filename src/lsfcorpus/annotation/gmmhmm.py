@@ -16,7 +16,9 @@ composite model (60 states x 20 components, 53 blendshape coefficients) that dom
 * full / tied: frames are whitened with every component's inverse Cholesky factor in one
   product ``X @ [L_1^-T ... L_K^-T]``;
 * the E-step reuses the per-component densities of the forward pass instead of recomputing
-  them, and accumulates ``sum gamma x``, ``sum gamma x^2`` (or ``x x^T``) as products;
+  them, and accumulates ``sum gamma x``, ``sum gamma x^2`` (or ``x x^T``) as products; for
+  "diag" and "full" it is :mod:`lsfcorpus.annotation.estep`'s: the frames' products made
+  once per fit, scaled forward-backward in numba, full precisions from the M-step's floor;
 * components are held mixture-major internally (``j = m * n_components + s``), so that the
   log-sum-exp over mixture components reduces a middle axis (fast in NumPy); arguments of
   ``exp`` more than 700 below the maximum are clipped (their terms are below 1e-304 of the
@@ -172,10 +174,34 @@ class FastGMMHMM(MixtureEmissions, GMMHMM):
         self._fix_priors_shape()
 
     def fit(self, X: np.ndarray, lengths: Any = None) -> FastGMMHMM:
-        """Estimate parameters by EM (hmmlearn's ``fit``); ``repairs_`` counts repairs."""
+        """Estimate parameters by EM (hmmlearn's ``fit``); ``repairs_`` counts repairs.
+
+        The frames' products that every E-step reuses (:mod:`lsfcorpus.annotation.estep`)
+        are made at the first E-step and dropped at the end, and BLAS is limited to
+        ``blas_threads`` once for the whole fit."""
         self.repairs_ = Counter()
         self.log_likelihood_history_ = []
-        return super().fit(X, lengths)
+        self.keep_frame_terms(True)
+        try:
+            with blas_threads_limit(self.blas_threads):
+                return super().fit(X, lengths)
+        finally:
+            self.keep_frame_terms(False)
+
+    def keep_frame_terms(self, keep: bool) -> None:
+        """Whether E-steps keep the frame products of their ``X`` for the next E-step on the
+        same array object (a fit's iterations). Either way the products kept so far are
+        dropped (they are made again, the same numbers, when needed); False also drops the
+        eigendecomposition the last M-step left for the next E-step."""
+        self._keep_terms = bool(keep)
+        self._terms = None
+        if not keep:
+            self._eig_cache = None
+
+    def __getstate__(self) -> dict:
+        state = super().__getstate__()
+        state.pop("_terms", None)  # the frames' products: made again from X when needed
+        return state
 
     def log_prior(self) -> float:
         """Log density, up to its constant, of the Dirichlet priors at the current parameters.
@@ -214,6 +240,8 @@ class FastGMMHMM(MixtureEmissions, GMMHMM):
         all sequences (as products on every frame) instead of sequence by sequence: training
         sets are many short runs, where per-sequence overhead dominated. Forward-backward and
         the start / transition statistics stay per sequence, as in hmmlearn."""
+        if self.implementation == "log" and self.covariance_type in ("diag", "full"):
+            return self._fast_estep(X, lengths)
         if self.implementation != "log":
             self._cache_estep = True
             try:
@@ -243,6 +271,22 @@ class FastGMMHMM(MixtureEmissions, GMMHMM):
                 total += logprob
             self._accumulate_mixture_statistics(stats, X, dens, lse, post)
         return stats, total
+
+    def _fast_estep(self, X: np.ndarray, lengths: Any) -> tuple[dict, float]:
+        """The E-step of :func:`lsfcorpus.annotation.estep.fast_estep`; inside a fit
+        (:meth:`keep_frame_terms`) its frame products are kept for the next E-step on the
+        same ``X`` object and ``lengths`` (held with them, so never mistaken for another)."""
+        from lsfcorpus.annotation.estep import fast_estep, frame_terms
+
+        X = np.asarray(X, dtype=float)
+        key = None if lengths is None else tuple(np.asarray(lengths, dtype=np.int64).tolist())
+        kept = getattr(self, "_terms", None)
+        if kept is not None and kept[0] is X and kept[1] == key:
+            return fast_estep(self, kept[2])
+        terms = frame_terms(X, lengths, self.covariance_type)
+        if getattr(self, "_keep_terms", False):
+            self._terms = (X, key, terms)
+        return fast_estep(self, terms)
 
     def _accumulate_sufficient_statistics(
         self, stats: dict, X: np.ndarray, lattice: np.ndarray, post_comp: np.ndarray,
@@ -370,8 +414,10 @@ class FastGMMHMM(MixtureEmissions, GMMHMM):
         if low.any():
             self.repairs_["covars_floored"] += int(low.sum())
             lam = np.maximum(lam, floor)
-            fixed = np.einsum("...ij,...j,...kj->...ik", vec, lam, vec)
+            fixed = np.matmul(vec * lam[..., None, :], np.swapaxes(vec, -1, -2))
             self.covars_ = 0.5 * (fixed + np.swapaxes(fixed, -1, -2))
+        if ct == "full":  # the next E-step's precisions without another factorisation
+            self._eig_cache = (self.covars_, lam, vec)
 
 
 def _weighted_sq_dev_diag(
@@ -403,8 +449,17 @@ def _weighted_sq_dev_diag(
     centre = X.mean(axis=0)
     xc = X - centre
     mu = means - centre
-    s1 = g.T @ xc
-    s2 = g.T @ (xc * xc)
+    return _finish_sq_dev_diag(g.T @ (xc * xc), g.T @ xc, mu, nk, g, X, means, rel_tol, floor)
+
+
+def _finish_sq_dev_diag(
+    s2: np.ndarray, s1: np.ndarray, mu: np.ndarray, nk: np.ndarray, g: np.ndarray,
+    X: np.ndarray, means: np.ndarray, rel_tol: float = 1e-6,
+    floor: np.ndarray | float | None = None,
+) -> np.ndarray:
+    """:func:`_weighted_sq_dev_diag` from ``s2 = g^T (X - c)**2``, ``s1 = g^T (X - c)`` and
+    ``mu = means - c`` about the frames' mean ``c`` (the E-step of
+    :mod:`lsfcorpus.annotation.estep` has them from one product)."""
     scale = s2 + 2.0 * np.abs(mu * s1) + mu * mu * nk[:, None]
     c_n = s2 - 2.0 * mu * s1 + mu * mu * nk[:, None]
     bad = c_n < rel_tol * scale
