@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lsfcorpus.annotation import train as train_mod
+from lsfcorpus.annotation import classfit as classfit_mod
 from lsfcorpus.annotation.train import (
     TrainingError,
     check_convergence,
@@ -97,15 +97,15 @@ def test_hopeless_class_raises_training_error_naming_class_and_fix():
 
 def test_failing_seeds_trigger_the_fallback(rng, monkeypatch):
     """Every seed 'falls' with more than one component: the ladder takes n_mix down."""
-    real = train_mod.fit_gmmhmm
+    real = classfit_mod._finished
 
-    def fake(X, lengths, **kw):
-        model, history, status, message, logs = real(X, lengths, **kw)
-        if kw["n_mix"] > 1:
+    def fake(run):
+        model, history, status, message, logs = real(run)
+        if model.n_mix > 1:
             return model, history, "falling", "log-likelihood fell (simulated)", logs
         return model, history, status, message, logs
 
-    monkeypatch.setattr(train_mod, "fit_gmmhmm", fake)
+    monkeypatch.setattr(classfit_mod, "_finished", fake)
     res = train_class_model([three_clusters(rng)], n_states=3, n_mix=4, seeds=(0, 1),
                             n_iter=20, class_name="anger")
     assert res.n_mix == 1 and res.n_states == 3

@@ -21,12 +21,18 @@ rest:
 
 The candidate with the best score (``criterion``) is chosen; ties go to the smaller model.
 Candidates x folds run side by side in ``threads`` processes (each with one BLAS thread).
+
+Clearly losing candidates stop early (``CVSettings.prune_after``, ``prune_margin``; successive
+halving): every candidate is scored after a few EM iterations, and only those within the
+margin of the best early accuracy run on to ``n_iter``, continuing the same fits
+(:mod:`lsfcorpus.annotation.cvfolds`), so a finished candidate's scores are those of an
+unpruned run. The k-means starting points are computed once per fold, class, size and seed
+and shared by the candidates.
 """
 
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -42,6 +48,14 @@ from lsfcorpus.config import default
 #: Covariance types a candidate may use (those of the class models).
 COVARIANCES = ("diag", "full", "spherical")
 CRITERIA = ("accuracy", "loglik")
+#: EM iterations after which every candidate is scored once, and the accuracy margin below
+#: the best early score beyond which a candidate stops there (CVSettings). Measured on the
+#: demo's three model sets (12 candidates, 2 folds; accuracy after 3 and after 10 iterations):
+#: the candidate chosen after 10 iterations was the best after 3 in every set; 5, 9 and 10
+#: of the 12 candidates were more than 0.005 behind after 3, and after 10 they were still
+#: 0.0051, 0.0058 and 0.0052 or more behind the chosen one.
+PRUNE_AFTER = 3
+PRUNE_MARGIN = 0.005
 
 
 @dataclass
@@ -88,6 +102,11 @@ class CVSettings:
     ``frame_step`` decimates the takes (coarser than the final training's 4: 200 Hz frames are
     redundant); ``n_iter`` EM iterations and one ``seed`` per class model; ``decoding``,
     ``prob_out`` and ``min_duration_fraction`` as the composite stage.
+
+    ``prune_after``, ``prune_margin``: every candidate is first scored after ``prune_after``
+    EM iterations; with the accuracy criterion, a candidate more than ``prune_margin`` below
+    the best of these early scores stops there (it cannot be chosen), the others run to
+    ``n_iter`` (:mod:`lsfcorpus.annotation.cvfolds`). None: every candidate to ``n_iter``.
     """
 
     folds: int = default("train.model_choice.folds")
@@ -99,6 +118,8 @@ class CVSettings:
     decoding: str = default("composite.decoding")
     min_duration_fraction: float = default("composite.min_duration_fraction")
     criterion: str = default("train.model_choice.criterion")
+    prune_after: int | None = PRUNE_AFTER
+    prune_margin: float = PRUNE_MARGIN
 
 
 @dataclass
@@ -235,66 +256,6 @@ def _decimated(takes: Sequence[CVTake], step: int) -> list[CVTake]:
                    t.emotion, t.rate / step, t.ref()[::step], t.name) for t in takes]
 
 
-# Worker state: the decimated takes and folds, set once per process (not pickled per task).
-_STATE: dict[str, Any] = {}
-
-
-def _init_worker(takes: list[CVTake], folds: list[list[np.ndarray]], settings: CVSettings,
-                 classes: list[str], durations: Any) -> None:
-    from lsfcorpus.annotation.gmmhmm import blas_threads_limit
-
-    _STATE.update(takes=takes, folds=folds, settings=settings, classes=classes,
-                  durations=durations)
-    _STATE["limit"] = blas_threads_limit(1)
-    _STATE["limit"].__enter__()
-
-
-def _score_fold(candidate: tuple[int, int, str], j: int) -> dict[str, Any]:
-    """Train every class model of one candidate on fold ``j``'s training frames, decode the
-    held-out frames; accuracy counts, held-out log-likelihood and fallbacks."""
-    from lsfcorpus.annotation.composite import build_composite
-    from lsfcorpus.annotation.decode import annotate
-    from lsfcorpus.annotation.train import train_class_model
-    from lsfcorpus.errors import TrainingError
-
-    t0 = time.perf_counter()
-    takes: list[CVTake] = _STATE["takes"]
-    held: list[np.ndarray] = _STATE["folds"][j]
-    st: CVSettings = _STATE["settings"]
-    n_states, n_mix, cov = candidate
-    train_seqs = class_sequences(takes, [~m for m in held])
-    held_seqs = class_sequences(takes, held)
-    models, fallbacks, ll, n_ll = {}, [], 0.0, 0
-    for cls in _STATE["classes"]:
-        try:
-            res = train_class_model(train_seqs.get(cls, []), n_states=n_states, n_mix=n_mix,
-                                    seeds=(st.seed,), n_iter=st.n_iter, covariance_type=cov,
-                                    covar_floor=st.covar_floor, class_name=cls)
-        except TrainingError as exc:
-            return {"failed": f"{cls}: {exc}", "seconds": time.perf_counter() - t0}
-        if res.fallback:
-            fallbacks.append(f"{cls}: {res.fallback}")
-        models[cls] = res.model
-        for seq in held_seqs.get(cls, []):
-            if len(seq):
-                ll += float(res.model.score(seq))
-                n_ll += len(seq)
-    ordered = {c: models[c] for c in _STATE["classes"]}
-    comp = build_composite(ordered, st.prob_out, decoding=st.decoding,
-                           durations=_STATE["durations"])
-    correct = scored = 0
-    for t, m in zip(takes, held, strict=True):
-        ref = t.ref()
-        for a, b in runs(m):
-            ann = annotate(comp, t.F[a:b], scaled=True, frame_step=1)
-            r = ref[a:b]
-            k = np.array([x is not None for x in r])
-            correct += int(np.sum(ann.label[k] == r[k]))
-            scored += int(k.sum())
-    return {"correct": correct, "scored": scored, "loglik": ll, "n_loglik": n_ll,
-            "fallbacks": fallbacks, "seconds": time.perf_counter() - t0}
-
-
 def n_parameters(n_states: int, n_mix: int, n_features: int, covariance: str) -> int:
     """Free parameters of one class model (tie-break: the smaller model wins)."""
     from lsfcorpus.annotation.train import n_free_parameters
@@ -352,19 +313,7 @@ def choose_model(
     tasks = [(tuple(c), j) for c in grid for j in range(len(folds))]
     args = (dec, folds, st, classes, durations)
     workers = max(1, min(int(threads), len(tasks), os.cpu_count() or 1))
-    if workers == 1:
-        _init_worker(*args)
-        try:
-            out = [_score_fold(c, j) for c, j in tasks]
-        finally:
-            _STATE["limit"].__exit__(None, None, None)
-            _STATE.clear()
-    else:
-        import multiprocessing
-
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
-                                 initializer=_init_worker, initargs=args) as pool:
-            out = list(pool.map(_score_fold, *zip(*tasks, strict=True)))
+    out = _run_stages(tasks, args, workers, st)
     nf = dec[0].F.shape[1]
     table = []
     for c in grid:
@@ -383,9 +332,11 @@ def choose_model(
             "fallbacks": "; ".join(f for o in rows for f in o.get("fallbacks", [])),
             "failed": "; ".join(failed),
             "seconds": float(sum(o["seconds"] for o in rows)),
+            "n_iter": int(max((o.get("n_iter", 0) for o in rows), default=0)),
+            "pruned": next((o["pruned"] for o in rows if o.get("pruned")), ""),
         })
     key = "accuracy" if st.criterion == "accuracy" else "loglik_per_frame"
-    ok = [r for r in table if np.isfinite(r[key])]
+    ok = [r for r in table if np.isfinite(r[key]) and not r["pruned"]]
     if not ok:
         raise ValueError("no candidate of the model grid could be trained on every fold: "
                          + "; ".join(r["failed"] for r in table if r["failed"]))
@@ -399,7 +350,60 @@ def choose_model(
 
 #: Columns of the model choice's candidate table (CSV).
 TABLE_COLUMNS = ("n_states", "n_mix", "covariance", "accuracy", "loglik_per_frame", "n_scored",
-                 "n_parameters", "chosen", "seconds", "fallbacks", "failed")
+                 "n_parameters", "chosen", "seconds", "fallbacks", "failed", "n_iter", "pruned")
+
+
+def _run_stages(tasks: list[tuple[tuple, int]], args: tuple, workers: int, st: CVSettings
+                ) -> list[dict[str, Any]]:
+    """Every task's scores: all candidates after ``prune_after`` EM iterations, then the
+    candidates within ``prune_margin`` of the best (accuracy) finished to ``n_iter``; a
+    pruned candidate's rows keep their early scores and say so (``pruned``)."""
+    from lsfcorpus.annotation import cvfolds
+
+    staged = (st.criterion == "accuracy" and st.prune_after is not None
+              and 0 < st.prune_after < st.n_iter)
+    if workers == 1:
+        cvfolds.init_worker(*args)
+        try:
+            return _stages(tasks, st, staged, map)
+        finally:
+            cvfolds.close_worker()
+    import multiprocessing
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
+                             initializer=cvfolds.init_worker, initargs=args) as pool:
+        return _stages(tasks, st, staged, pool.map)
+
+
+def _stages(tasks: list[tuple[tuple, int]], st: CVSettings, staged: bool, mapper: Any
+            ) -> list[dict[str, Any]]:
+    from lsfcorpus.annotation import cvfolds
+
+    if not staged:
+        return list(mapper(cvfolds.whole_fold, *zip(*tasks, strict=True)))
+    early = list(mapper(cvfolds.early_fold, *zip(*tasks, strict=True)))
+    acc: dict[tuple, list[int]] = {}
+    for (c, _), (score, _) in zip(tasks, early, strict=True):
+        a = acc.setdefault(c, [0, 0, 0])
+        a[0] += score.get("correct", 0)
+        a[1] += score.get("scored", 0)
+        a[2] += int("failed" in score)
+    rate = {c: (a[0] / a[1] if a[1] and not a[2] else -np.inf) for c, a in acc.items()}
+    best = max(rate.values())
+    keep = {c for c, r in rate.items() if r >= best - st.prune_margin}
+    todo = [i for i, ((c, _), (_, fits)) in enumerate(zip(tasks, early, strict=True))
+            if c in keep and fits is not None]
+    out = [score for score, _ in early]
+    for i, (c, _) in enumerate(tasks):
+        if c not in keep and "failed" not in out[i]:
+            out[i]["pruned"] = (f"after {st.prune_after} EM iterations: accuracy "
+                                f"{rate[c]:.4f} < best {best:.4f} - {st.prune_margin:g}")
+    done = mapper(cvfolds.finish_fold, *zip(*[(tasks[i][0], tasks[i][1], early[i][1])
+                                               for i in todo], strict=True)) if todo else []
+    for i, res in zip(todo, done, strict=True):
+        res["seconds"] += out[i]["seconds"]
+        out[i] = res
+    return out
 
 
 def choice_table(choice: ModelChoice) -> pd.DataFrame:

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from lsfcorpus.annotation.classfit import ClassFit
 from lsfcorpus.annotation.emfit import (  # noqa: F401  (re-exported: their old home)
     ABS_DROP_TOL,
     REL_DROP_TOL,
@@ -176,21 +177,12 @@ def _train_size(
     attempts: list[dict[str, Any]], notes: list[str], label: str,
 ) -> dict[str, Any] | None:
     """Train every seed at one size; return the best acceptable run, or None."""
-    best: dict[str, Any] | None = None
-    for seed in seeds:
-        model, history, status, message, logs = fit_gmmhmm(
-            X, lengths, n_states=n_states, n_mix=n_mix, seed=int(seed), n_iter=n_iter,
-            tol=tol, covariance_type=covariance_type, covar_floor=covar_floor)
-        ll = history[-1] if history else float("nan")
-        attempts.append({"n_states": n_states, "n_mix": n_mix, "seed": int(seed),
-                         "log_likelihood": ll, "status": status, "n_iter": len(history)})
-        if status not in ("converged", "max_iter"):
-            notes.append(f"{label}: {n_states} states x {n_mix} components, seed {seed}: "
-                         f"{message}; seed rejected")
-            continue
-        if best is None or ll > best["ll"]:
-            best = {"model": model, "history": history, "status": status, "message": message,
-                    "ll": ll, "seed": int(seed), "logs": logs}
+    fit = ClassFit(X, lengths, ladder=[(n_states, n_mix)], seeds=seeds, n_iter=n_iter, tol=tol,
+                   covariance_type=covariance_type, covar_floor=covar_floor,
+                   min_frames_per_component=0.0, label=label)
+    best, _ = fit.finish()
+    attempts += fit.attempts
+    notes += fit.notes
     return best
 
 
@@ -211,6 +203,8 @@ def train_class_model(
     select_n_mix: Sequence[int] | None = None,
     fallback: bool = True,
     class_name: str | None = None,
+    prune_after: int | None = None,
+    init_cache: dict | None = None,
 ) -> TrainResult:
     """Train one class GMM-HMM (paper section 2.3: ``HMM[expr]`` or ``HMM[neutral_expr]``).
 
@@ -246,6 +240,16 @@ def train_class_model(
         Walk :func:`size_ladder` when a size is infeasible or fails; if False, raise instead.
     class_name : str, optional
         For messages.
+    prune_after : int, optional
+        With several seeds: advance every seed this many EM iterations, then finish only the
+        one with the best objective (its iterations are the same as unpruned; a seed that
+        would have overtaken it later is lost). None (default): every seed to the end. Off in
+        the workflow: on the demo (3 seeds, 30 iterations, 36 class models) the leader after
+        3 iterations was the final winner for 20 classes only, after 10 for 26, after 15
+        for 30, so pruning would change the trained models.
+    init_cache : dict, optional
+        k-means results shared with other calls on the same sequences, frame step and
+        ``covar_floor`` (:func:`~lsfcorpus.annotation.emfit.initial_parameters`).
 
     Returns
     -------
@@ -255,6 +259,57 @@ def train_class_model(
     ------
     TrainingError
         Too few frames for even one state and one component, or every size failed.
+    """
+    fit = start_class_fit(
+        sequences, n_states=n_states, n_mix=n_mix, seeds=seeds, n_iter=n_iter, tol=tol,
+        tol_per_frame=tol_per_frame, covariance_type=covariance_type, covar_floor=covar_floor,
+        frame_step=frame_step, min_frames_per_component=min_frames_per_component,
+        min_frames=min_frames, fallback=fallback, class_name=class_name,
+        init_cache=init_cache, start=not select_n_mix)
+    selection: dict[str, Any] | None = None
+    if select_n_mix:
+        opts = {"X": fit.X, "lengths": fit.lengths, "seeds": seeds, "n_iter": n_iter,
+                "tol": fit.fit_args["tol"], "covariance_type": covariance_type,
+                "covar_floor": covar_floor, "attempts": fit.attempts, "notes": fit.notes,
+                "label": fit.label}
+        run, selection = _select_n_mix(select_n_mix, n_states, min_frames_per_component, opts)
+        if run is not None:
+            return _result(run, fit.X.shape[0], fit.notes, fit.attempts, None, class_name,
+                           selection)
+        fit.start()
+    if prune_after is not None and len(seeds) > 1:
+        fit.advance(int(prune_after))
+        fit.prune(1)
+    return finish_class_fit(fit, class_name=class_name, fallback=fallback,
+                            selection=selection)
+
+
+def start_class_fit(
+    sequences: Sequence[np.ndarray],
+    *,
+    n_states: int,
+    n_mix: int,
+    seeds: Sequence[int],
+    n_iter: int,
+    tol: float = 1e-2,
+    tol_per_frame: float | None = None,
+    covariance_type: str = "diag",
+    covar_floor: float | np.ndarray = 1e-3,
+    frame_step: int = 1,
+    min_frames_per_component: float = 5.0,
+    min_frames: int = 10,
+    fallback: bool = True,
+    class_name: str | None = None,
+    init_cache: dict | None = None,
+    start: bool = True,
+) -> ClassFit:
+    """The fits of :func:`train_class_model` started, not run (a
+    :class:`~lsfcorpus.annotation.classfit.ClassFit`; :func:`finish_class_fit` ends them).
+
+    Raises
+    ------
+    TrainingError
+        Too few frames for even one state and one component.
     """
     label = f"class {class_name!r}" if class_name else "model"
     X, lengths = _prepare_sequences(sequences, frame_step)
@@ -266,36 +321,33 @@ def train_class_model(
             f"{label}: only {n} valid training frames (need at least {max(min_frames, 2)}). "
             "Fix: annotate or capture more of this class, check that its IE segmentation "
             "found peak/neutral frames, or lower frame_step")
-    notes: list[str] = []
-    attempts: list[dict[str, Any]] = []
-    fit = {"X": X, "lengths": lengths, "seeds": seeds, "n_iter": n_iter, "tol": tol,
-           "covariance_type": covariance_type, "covar_floor": covar_floor,
-           "attempts": attempts, "notes": notes, "label": label}
-    selection: dict[str, Any] | None = None
-    if select_n_mix:
-        run, selection = _select_n_mix(select_n_mix, n_states, min_frames_per_component, fit)
-        if run is not None:
-            return _result(run, n, notes, attempts, None, class_name, selection)
-    ladder = size_ladder(n_states, n_mix) if fallback else [(n_states, n_mix)]
-    reasons: list[str] = []
-    for s, m in ladder:
-        if n < min_frames_per_component * s * m:
-            reasons.append(f"{s}x{m}: {n} frames < {min_frames_per_component:g} x {s} x {m}")
-            continue
-        run = _train_size(n_states=s, n_mix=m, **fit)
-        if run is None:
-            reasons.append(f"{s}x{m}: every seed failed")
-            continue
-        fb = None
-        if (s, m) != (n_states, n_mix):
-            fb = (f"{n_states} states x {n_mix} components -> {s} x {m} "
-                  f"({'; '.join(reasons)})")
-            notes.append(f"{label}: fallback {fb}")
-        return _result(run, n, notes, attempts, fb, class_name, selection)
+    return ClassFit(X, lengths, ladder=size_ladder(n_states, n_mix) if fallback
+                    else [(n_states, n_mix)], seeds=seeds, n_iter=n_iter, tol=tol,
+                    covariance_type=covariance_type, covar_floor=covar_floor,
+                    min_frames_per_component=min_frames_per_component, label=label,
+                    init_cache=init_cache, start=start)
+
+
+def finish_class_fit(
+    fit: ClassFit, *, class_name: str | None = None, fallback: bool = True,
+    selection: dict[str, Any] | None = None,
+) -> TrainResult:
+    """The :class:`TrainResult` of a started :class:`~lsfcorpus.annotation.classfit.ClassFit`
+    (its runs finished, the ladder walked as :func:`train_class_model` walks it).
+
+    Raises
+    ------
+    TrainingError
+        No size of the ladder could be trained.
+    """
+    run, fb = fit.finish()
+    if run is not None:
+        return _result(run, fit.X.shape[0], fit.notes, fit.attempts, fb, class_name, selection)
     raise TrainingError(
-        f"{label}: no model could be trained from {n} frames ({'; '.join(reasons)}). "
-        "Fix: provide more training frames for this class, lower n_states/n_mix, "
-        "or raise covar_floor" + ("" if fallback else ", or enable the fallback"))
+        f"{fit.label}: no model could be trained from {fit.X.shape[0]} frames "
+        f"({'; '.join(fit.reasons)}). Fix: provide more training frames for this class, lower "
+        "n_states/n_mix, or raise covar_floor" + ("" if fallback else ", or enable the "
+                                                 "fallback"))
 
 
 def _select_n_mix(

@@ -760,14 +760,17 @@ def _model_choice(results: Path) -> list[str]:
     for path in sorted((results / "models").glob("*/model_choice.csv")):
         df = pd.read_csv(path)
         df.insert(0, "model set", path.parent.name)
-        tables.append(df[["model set", "n_states", "n_mix", "covariance", "accuracy",
-                          "loglik_per_frame", "chosen"]])
+        cols = ["model set", "n_states", "n_mix", "covariance", "accuracy",
+                "loglik_per_frame", "chosen"]
+        tables.append(df[cols + [c for c in ("n_iter",) if c in df.columns]])
     if not tables:
         return []
     return ["<h3>Model choice</h3><p>Class model size (states, mixture components, covariance) "
             "chosen by cross-validation over each model set's IE takes "
             "(train.model_choice): frame accuracy of the composite on the held-out IE frames "
-            "and the class models' held-out log-likelihood per frame.</p>",
+            "and the class models' held-out log-likelihood per frame. A candidate with fewer "
+            "EM iterations (n_iter) than the others was stopped there, clearly behind the "
+            "best accuracy at that point (its scores are those of the stopped fits).</p>",
             _table(pd.concat(tables, ignore_index=True))]
 
 
