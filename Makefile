@@ -15,6 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev]'
+	$(BIN)/python -c "from lsfcorpus.synthesis.jit import ensure_disk_cache; ensure_disk_cache()"
 	rm -f $(VENV)/.installed-*
 	touch $@
 

@@ -7,6 +7,8 @@ Writes a demo study (the repository's config.yaml with the demo's actors, take d
 frame rate overridden) into a fresh temporary folder, runs the whole workflow there and
 prints:
 
+- the CPU seconds of compiling numba's solver kernels when the cache lacks them (before the
+  build and not in its figures: ``make setup`` compiles them once per installation);
 - frames, the wall time of the Snakemake run, and its CPU seconds: user + system time of
   Snakemake and of every job it ran (``getrusage(RUSAGE_CHILDREN)`` around the run), so
   nothing a job spawned is missed; **frames per CPU-second** of the whole build;
@@ -99,6 +101,28 @@ def job_env(bin_dir: Path, work: Path) -> dict[str, str]:
     return env
 
 
+def compile_kernels(bin_dir: Path, work: Path) -> float:
+    """Fill numba's cache of the solver kernels, as ``make setup`` does, and return what it
+    cost (CPU-s). Compiling is paid once per installation (35 CPU-s here), not per build: a
+    build measured with a stale cache would count it in whichever job came first."""
+    c0 = children_cpu_s()
+    out = subprocess.run([bin_dir / "python", "-c", _COMPILE], cwd=work, check=True,
+                         env=job_env(bin_dir, work), capture_output=True, text=True).stdout
+    cost = children_cpu_s() - c0
+    return cost if out.strip() == "compiled" else 0.0
+
+
+#: Fills the cache; prints "compiled" when an index file was written (else it was fresh).
+_COMPILE = """
+from lsfcorpus.synthesis import jit
+idx = [jit.index_file(k) for k in jit.KERNELS]
+before = [p.stat().st_mtime_ns if p.exists() else None for p in idx]
+jit.ensure_disk_cache()
+after = [p.stat().st_mtime_ns if p.exists() else None for p in idx]
+print("compiled" if before != after else "fresh")
+"""
+
+
 def build(args: argparse.Namespace, actors: int | None, keep: str | None) -> dict | None:
     """Generate and build one demo study; print its tables; return its figures (None when
     the build failed)."""
@@ -118,6 +142,7 @@ def build(args: argparse.Namespace, actors: int | None, keep: str | None) -> dic
                    check=True, capture_output=True)
     t_demo = time.perf_counter() - t0
     n_frames = count_frames(work / demo.get("out", "demo"))
+    compiled = compile_kernels(bin_dir, work)
     cmd = [bin_dir / "snakemake", "--cores", str(args.cores), "--snakefile", REPO / "Snakefile",
            "--directory", work, "--quiet", *args.snakemake_args, "all"]
     c0, t0 = children_cpu_s(), time.perf_counter()
@@ -135,6 +160,9 @@ def build(args: argparse.Namespace, actors: int | None, keep: str | None) -> dic
     print(f"demo: {demo or 'config.yaml defaults'}: {n_frames:,} frames "
           f"({n_frames / float(demo.get('rate_hz', 200.0)) / 60:.1f} min of capture); "
           f"generation {t_demo:.1f} s (not counted)")
+    print(f"numba kernels compiled before the build: {compiled:.1f} CPU-s (once per "
+          "installation, as `make setup` does; not counted)" if compiled else
+          "numba kernels: already in the cache")
     print(f"\n{'job kind':<16}{'jobs':>6}{'CPU s':>9}{'longest s':>11}")
     for kind, recs in sorted(jobs.items(), key=lambda kv: -sum(float(r['cpu_s']) for r in kv[1])):
         print(f"{kind:<16}{len(recs):>6}{sum(float(r['cpu_s']) for r in recs):>9.1f}"
