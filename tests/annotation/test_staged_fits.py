@@ -117,3 +117,55 @@ def test_staged_model_choice_finishes_survivors_as_an_unstaged_run():
     assert [r["accuracy"] for r in again.table] == [r["accuracy"] for r in staged.table]
     chosen = next(r for r in staged.table if r["chosen"])
     assert not chosen["pruned"] and chosen["accuracy"] == max(r["accuracy"] for r in kept)
+
+
+def test_when_every_survivor_fails_the_pruned_candidates_are_finished(monkeypatch):
+    """A survivor that fails on a fold cannot be chosen; when all of them fail, the pruned
+    candidates run to the end (as unpruned) rather than the choice giving up."""
+    from lsfcorpus.annotation import cvfolds
+
+    takes = _cv_takes()
+    grid = candidate_grid([1, 2], [1, 2], ["diag"])
+    base = {"frame_step": 2, "n_iter": 6, "decoding": "paper"}
+    whole = choose_model(takes, grid, CVSettings(**base, prune_after=None))
+    finish = cvfolds.finish_fold
+    monkeypatch.setattr(cvfolds, "finish_fold",
+                        lambda c, j, fits: {"failed": "joy: every size failed", "seconds": 0.0})
+    monkeypatch.setattr(cvfolds, "whole_fold",  # a fresh, unstaged run still succeeds
+                        lambda c, j: {**finish(c, j, cvfolds._start_fits(c, j)), "seconds": 0})
+    staged = choose_model(takes, grid, CVSettings(**base, prune_after=2, prune_margin=0.0))
+    rows = {(r["n_states"], r["n_mix"]): r for r in staged.table}
+    ref = {(r["n_states"], r["n_mix"]): r for r in whole.table}
+    survivors = [k for k, r in rows.items() if r["failed"]]
+    assert survivors and len(survivors) < len(grid)
+    finished = [k for k, r in rows.items() if not r["failed"]]
+    for k in finished:  # brought back: the unpruned run's scores, not pruned any more
+        assert not rows[k]["pruned"] and rows[k]["accuracy"] == ref[k]["accuracy"]
+    chosen = next(r for r in staged.table if r["chosen"])
+    assert (chosen["n_states"], chosen["n_mix"]) in finished
+    with pytest.raises(ValueError, match="prune_margin"):
+        choose_model(takes, grid, CVSettings(**base, prune_after=2, prune_margin=float("nan")))
+
+
+@pytest.mark.parametrize("ct", ["diag", "full"])
+def test_an_empty_sequence_changes_nothing(rng, ct, monkeypatch):
+    """An empty sequence has no frames and no start: the fit is the fit without it (it read
+    the next sequence's first frame as its start, and past the array at the end)."""
+    from lsfcorpus.annotation import estep
+
+    monkeypatch.setattr(estep, "_Z_CHUNK", 64)  # full covariances: z built in many blocks
+    from lsfcorpus.annotation.gmmhmm import FastGMMHMM
+
+    seqs = _sequences(rng)
+    X, lengths = np.concatenate(seqs), [len(s) for s in seqs]
+
+    def fit(lens):
+        m = FastGMMHMM(n_components=2, n_mix=2, covariance_type=ct, n_iter=5, tol=-np.inf,
+                       random_state=0)
+        return m.fit(X, lens)
+
+    ref, gaps = fit(lengths), fit([0, lengths[0], 0, *lengths[1:], 0])
+    np.testing.assert_array_equal(gaps.startprob_, ref.startprob_)
+    np.testing.assert_array_equal(gaps.means_, ref.means_)
+    with pytest.raises(ValueError, match="negative"):
+        estep.frame_terms(X, [-1, len(X) + 1], ct)

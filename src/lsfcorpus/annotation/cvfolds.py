@@ -92,15 +92,15 @@ def early_fold(candidate: tuple[int, int, str], j: int
     fits = _start_fits(candidate, j)
     if isinstance(fits, str):
         return {"failed": fits, "seconds": time.process_time() - t0}, None
-    for fit in fits.values():
+    models = {}
+    for cls, fit in fits.items():  # one class's frame products alive at a time
         fit.advance(STATE["settings"].prune_after)
-    models = {cls: fit.current_model() for cls, fit in fits.items()}
+        models[cls] = fit.current_model()
+        fit.release()
     fallbacks = [f"{cls}: {fit.label}: {fit.ladder[0]} -> {fit.size} (infeasible)"
                  for cls, fit in fits.items() if fit.size != fit.ladder[0]]
     out = score_fold(models, j, fallbacks)
     out["n_iter"] = max(len(r.history) for fit in fits.values() for _, r in fit.runs)
-    for fit in fits.values():  # every candidate waits for the pruning: keep it small
-        fit.release()
     out["seconds"] = time.process_time() - t0
     return out, fits
 

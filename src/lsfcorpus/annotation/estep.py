@@ -63,6 +63,11 @@ class FrameTerms:
     pairs: tuple[np.ndarray, np.ndarray] | None = None
 
 
+#: Elements of the pair products formed at a time (full covariances): z itself is
+#: n x (nf(nf+1)/2 + nf), 28x the frames for 53 features; its pieces are built in blocks.
+_Z_CHUNK = 1 << 20
+
+
 def frame_terms(X: np.ndarray, lengths: Any, covariance_type: str) -> FrameTerms:
     """:class:`FrameTerms` of ``X`` (sequences of ``lengths``) for ``covariance_type``
     ("diag" or "full").
@@ -74,7 +79,10 @@ def frame_terms(X: np.ndarray, lengths: Any, covariance_type: str) -> FrameTerms
     """
     X = np.ascontiguousarray(X, dtype=float)
     n, nf = X.shape
-    ends = np.cumsum([n] if lengths is None else np.asarray(lengths, dtype=np.int64))
+    lens = np.asarray([n] if lengths is None else lengths, dtype=np.int64).reshape(-1)
+    if (lens < 0).any():
+        raise ValueError(f"lengths array {lengths} has a negative length")
+    ends = np.cumsum(lens[lens > 0])  # an empty sequence has no frames and no start
     if ends.size == 0 or ends[-1] != n:
         raise ValueError(f"lengths array {lengths} doesn't sum to {n} samples")
     starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
@@ -86,7 +94,9 @@ def frame_terms(X: np.ndarray, lengths: Any, covariance_type: str) -> FrameTerms
     elif covariance_type == "full":
         ia, ib = np.triu_indices(nf)
         z = np.empty((n, ia.size + nf))
-        np.multiply(xc[:, ia], xc[:, ib], out=z[:, :ia.size])
+        step = max(1, _Z_CHUNK // max(ia.size, 1))  # rows at a time: no full-size temporaries
+        for a in range(0, n, step):
+            np.multiply(xc[a:a + step, ia], xc[a:a + step, ib], out=z[a:a + step, :ia.size])
         z[:, ia.size:] = xc
         pairs = (ia, ib)
     else:

@@ -360,6 +360,8 @@ def _run_stages(tasks: list[tuple[tuple, int]], args: tuple, workers: int, st: C
     pruned candidate's rows keep their early scores and say so (``pruned``)."""
     from lsfcorpus.annotation import cvfolds
 
+    if not (np.isfinite(st.prune_margin) and st.prune_margin >= 0):
+        raise ValueError(f"prune_margin must be a finite number >= 0, not {st.prune_margin!r}")
     staged = (st.criterion == "accuracy" and st.prune_after is not None
               and 0 < st.prune_after < st.n_iter)
     if workers == 1:
@@ -394,16 +396,34 @@ def _stages(tasks: list[tuple[tuple, int]], st: CVSettings, staged: bool, mapper
     todo = [i for i, ((c, _), (_, fits)) in enumerate(zip(tasks, early, strict=True))
             if c in keep and fits is not None]
     out = [score for score, _ in early]
+    fits = [f if tasks[i][0] in keep else None for i, (_, f) in enumerate(early)]
+    del early  # the pruned candidates' fits are not needed again
+    pruned = []
     for i, (c, _) in enumerate(tasks):
         if c not in keep and "failed" not in out[i]:
+            pruned.append(i)
             out[i]["pruned"] = (f"after {st.prune_after} EM iterations: accuracy "
                                 f"{rate[c]:.4f} < best {best:.4f} - {st.prune_margin:g}")
-    done = mapper(cvfolds.finish_fold, *zip(*[(tasks[i][0], tasks[i][1], early[i][1])
+    done = mapper(cvfolds.finish_fold, *zip(*[(tasks[i][0], tasks[i][1], fits[i])
                                                for i in todo], strict=True)) if todo else []
     for i, res in zip(todo, done, strict=True):
         res["seconds"] += out[i]["seconds"]
         out[i] = res
+    if pruned and not _any_complete(tasks, out, keep):
+        # every survivor failed on some fold: the pruned candidates run to the end after
+        # all (from scratch, as unpruned), so the choice is the unpruned run's
+        again = mapper(cvfolds.whole_fold, *zip(*[tasks[i] for i in pruned], strict=True))
+        for i, res in zip(pruned, again, strict=True):
+            res["seconds"] += out[i]["seconds"]
+            out[i] = res
     return out
+
+
+def _any_complete(tasks: list[tuple[tuple, int]], out: list[dict[str, Any]], among: set
+                  ) -> bool:
+    """Some candidate of ``among`` was scored on every fold without a failure."""
+    failed = {c for (c, _), o in zip(tasks, out, strict=True) if "failed" in o}
+    return any(c not in failed for c in among)
 
 
 def choice_table(choice: ModelChoice) -> pd.DataFrame:

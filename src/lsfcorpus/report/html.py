@@ -768,9 +768,11 @@ def _model_choice(results: Path) -> list[str]:
     return ["<h3>Model choice</h3><p>Class model size (states, mixture components, covariance) "
             "chosen by cross-validation over each model set's IE takes "
             "(train.model_choice): frame accuracy of the composite on the held-out IE frames "
-            "and the class models' held-out log-likelihood per frame. A candidate with fewer "
-            "EM iterations (n_iter) than the others was stopped there, clearly behind the "
-            "best accuracy at that point (its scores are those of the stopped fits).</p>",
+            "and the class models' held-out log-likelihood per frame. n_iter: the EM iterations "
+            "run (fewer where the fits converged, or where a candidate was stopped early, "
+            "clearly behind the best accuracy at that point; its scores are then those of "
+            "the stopped fits, and results/models/&lt;set&gt;/model_choice.csv's 'pruned' "
+            "column says so).</p>",
             _table(pd.concat(tables, ignore_index=True))]
 
 

@@ -289,8 +289,9 @@ def held_out_grid_sums(
 
     One kernel call (:func:`lsfcorpus.synthesis.kernels._box_grid`): each frame's normal
     equations with a fold held out are built once for all candidates, and each candidate
-    starts its active set from its neighbour's solution on the grid (the previous l1, or
-    the previous tikhonov's first l1). The optimum is unique, so the sums equal one
+    starts its active set from its neighbour's solution on the grid (the previous tikhonov
+    at the same l1; along the first tikhonov, the previous l1; the very first candidate from
+    the clipped unconstrained solution). The optimum is unique, so the sums equal one
     :func:`held_out_fold_sums` per candidate up to rounding (checked in the tests); measured
     on the demo actors (54 candidates, 10 folds, 602 frames, one thread): 0.9–1.1 CPU-s
     instead of 12.6–15.1."""
