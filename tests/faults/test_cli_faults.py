@@ -448,20 +448,22 @@ def test_class_model_not_converged_warns(cli, study, tmp_path):
 
 def test_class_model_whose_em_falls_uses_the_documented_fallback(cli, study, tmp_path,
                                                                    monkeypatch):
-    """EM whose likelihood falls at the requested size (injected after each fit with more than
-    one component): every seed is rejected and the next size of the ladder is trained."""
-    from lsfcorpus.annotation.gmmhmm import FastGMMHMM
+    """EM whose likelihood falls at the requested size (injected into every EM run with more
+    than one component, where the run's result is read): every seed is rejected and the next
+    size of the ladder is trained."""
+    from lsfcorpus.annotation.emfit import EMRun
     from lsfcorpus.annotation.persist import load_model
 
-    real_fit = FastGMMHMM.fit
+    real_result = EMRun.result
 
-    def falling_fit(self, X, lengths=None):
-        out = real_fit(self, X, lengths)
-        if self.n_mix > 1:
-            self.monitor_.history.append(self.monitor_.history[-1] - 5.0)
-        return out
+    def falling_result(self):
+        hist = self.model.monitor_.history
+        if self.model.n_mix > 1 and hist and not getattr(self, "_fell", False):
+            hist.append(hist[-1] - 5.0)
+            self._fell = True
+        return real_result(self)
 
-    monkeypatch.setattr(FastGMMHMM, "fit", falling_fit)
+    monkeypatch.setattr(EMRun, "result", falling_result)
     out = tmp_path / "results/joy.npz"
     assert sum(_valid_peak(study, a).sum() for a, _ in _both(study)) >= 5 * 5 * 3  # 5x3 feasible
     rc, err = cli(*_train_argv(study, _both(study), **{"n-seeds": 2}), "--out", out)
