@@ -82,13 +82,15 @@ def _stock(fast):
 @pytest.mark.parametrize("nf", [4, 24])
 def test_fast_estep_and_its_updates_equal_stock_hmmlearn(rng, ct, nf):
     """Six EM iterations of stock hmmlearn GMMHMM; at each, the frame-terms E-step from the
-    same parameters gives its log-likelihood, statistics and M-step updates to 1e-10."""
+    same parameters gives its log-likelihood, statistics and M-step updates to 1e-10. (Runs
+    of 20-60 frames: with 5-40, a 24-feature full covariance of stock EM, which has no floor,
+    became singular and, with OpenBLAS's Haswell kernels, failed hmmlearn's own check.)"""
     centres = rng.normal(0, 1.5, (6, nf))
     seqs = []
     for _ in range(9):  # runs of a few 'expressions', standardised-feature-like
         states = rng.integers(0, 6, int(rng.integers(3, 7)))
         seqs.append(np.concatenate([centres[s] + rng.normal(0, rng.uniform(0.2, 0.6, nf),
-                                                            (int(rng.integers(5, 40)), nf))
+                                                            (int(rng.integers(20, 60)), nf))
                                     for s in states]))
     X, lengths = np.concatenate(seqs), [len(s) for s in seqs]
     p = initial_parameters(X, np.array(lengths), 4, 3, ct, 0, 0.01)
