@@ -71,3 +71,58 @@ def test_check_config_cli_exit_code(tmp_path, capsys):
     (tmp_path / "demo/marker_map.csv").write_text("marker,vertex,role\n")
     assert main(["check-config", str(path), "--directory", str(tmp_path)]) == 0
     assert "prob_out: 0.01" in capsys.readouterr().out
+
+
+_BOMB = "a0: &a0 [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]\n" for i in range(1, 10))
+
+
+@pytest.mark.parametrize(("text", "field", "problem"), [
+    # ten levels of ten aliases, 10^9 values, referenced from a schema key (issue 30 §2)
+    ("notes:\n" + "".join(f"  {ln}\n" for ln in _BOMB.splitlines()) + "emotions: *a9\n",
+     None, "its aliases expand to more than 100,000 values"),
+    ("seed: 3\nseed: 4\n", None, "key 'seed' given twice (first on line 1)"),
+    ("solve:\n  s: .nan\n", "solve.s", "nan is not a finite number"),
+    ("composite:\n  prob_out: .nan\n", "composite.prob_out", "nan is not a finite number"),
+    ("stabilise:\n  max_gap_s: .nan\n", "stabilise.max_gap_s", "nan is not a finite number"),
+    ("solve:\n  alpha_bounds: .inf\n", "solve.alpha_bounds", "inf is not a finite number"),
+])
+def test_config_yaml_that_would_be_read_wrong_is_refused(tmp_path, text, field, problem):
+    """NaN passes every bound of the schema, YAML keeps the last of two equal keys, and an
+    alias bomb expands to 10^9 values: each is one error naming the file (and the key)."""
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    with pytest.raises(InputError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert str(path) in msg and problem in msg, msg
+    if field:
+        assert f": {field}: " in msg, msg
+
+
+def test_a_config_may_share_a_small_value_by_alias(tmp_path):
+    """yaml.safe_dump writes an anchor and an alias for a list used twice: still a config."""
+    sizes = [3, 5]
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump({"train": {"model_choice": {"states": sizes,
+                                                              "mixtures": sizes}}}))
+    assert "&id001" in path.read_text()
+    assert load_config(path)["train"]["model_choice"]["mixtures"] == [3, 5]
+
+
+def test_the_workflow_refuses_a_nan_config_in_one_line(tmp_path):
+    """The workflow reads its config through Snakemake and validates it with Snakemake's
+    validate: the same checks run there first (before the schema, which NaN passes)."""
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("solve:\n  s: .nan\n")
+    snakemake = Path(sys.executable).with_name("snakemake")
+    proc = subprocess.run([snakemake, "-n", "--snakefile", REPO / "Snakefile", "--directory",
+                           tmp_path, "--configfile", bad], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    (line,) = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower()]
+    assert line == (f"lsfcorpus check-config: error: {bad}: solve.s: nan is not a finite "
+                    "number. Fix: write a finite number (or null where the key allows none)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 from functools import cache
 from importlib import resources
 from pathlib import Path
@@ -61,10 +62,104 @@ def _fill_defaults(node: dict, sch: dict) -> None:
             _fill_defaults(node[key], sub)
 
 
+#: The most values a config may expand to, aliases followed (config.yaml has about 250).
+MAX_CONFIG_VALUES = 100_000
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """YAML for configs: aliases only while the expanded document stays small (ten levels of
+    ten aliases are 10^9 values, which the validation walks: 29 s and 2.2 GB, then a
+    MemoryError; ``yaml.safe_dump`` itself writes aliases for a list used twice) and no key
+    written twice (YAML keeps the last without a word)."""
+
+    def construct_document(self, node: Any) -> Any:
+        size: dict[int, int] = {}
+
+        def expanded(n: Any) -> int:  # memoised per node: linear in the nodes, not the values
+            if id(n) not in size:
+                size[id(n)] = 0  # a recursive alias counts once
+                kids = (n.value if isinstance(n, yaml.SequenceNode) else
+                        [c for kv in n.value for c in kv] if isinstance(n, yaml.MappingNode)
+                        else [])
+                size[id(n)] = min(1 + sum(expanded(c) for c in kids), 10 * MAX_CONFIG_VALUES)
+            return size[id(n)]
+
+        if expanded(node) > MAX_CONFIG_VALUES:
+            raise _ConfigYAMLError(
+                f"its aliases expand to more than {MAX_CONFIG_VALUES:,} values",
+                "write the values out: a config has a few hundred")
+        return super().construct_document(node)
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> dict:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if isinstance(key, (str, int, float, bool)) and key in seen:
+                raise _ConfigYAMLError(
+                    f"line {key_node.start_mark.line + 1}: key {key!r} given twice (first on "
+                    f"line {seen[key]})", "keep one of them")
+            if isinstance(key, (str, int, float, bool)):
+                seen[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep=deep)
+
+
+class _ConfigYAMLError(Exception):
+    """A config's YAML that is valid YAML but not taken: (problem, fix)."""
+
+
+def read_config_yaml(path: str | Path) -> Any:
+    """The YAML of a config file, read strictly (:class:`_StrictLoader`); the errors of
+    :func:`load_config` (missing, unreadable, invalid) as one :class:`InputError`."""
+    path = Path(path)
+    try:
+        return yaml.load(path.read_text(encoding="utf-8"), Loader=_StrictLoader)
+    except _ConfigYAMLError as exc:
+        raise InputError(path, None, *exc.args) from None
+    except FileNotFoundError:
+        raise InputError(
+            path, None, "config file not found", "give the path of a YAML config"
+        ) from None
+    except yaml.YAMLError as exc:
+        raise InputError(path, None, f"not valid YAML ({exc})", "fix the YAML syntax") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(path, None, f"not UTF-8 text (byte {exc.start})",
+                         "save the config as UTF-8 text") from None
+    except RecursionError:
+        raise InputError(path, None, "nested too deeply to read",
+                         "write the config as in config.yaml (keys, values, short lists)") from None
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read the file ({exc.strerror})",
+                         "check the path and permissions") from None
+
+
+def check_finite(node: Any, path: str | Path | None = None, key: str = "") -> None:
+    """Refuse NaN and infinite numbers anywhere in a config: NaN passes every ``minimum`` and
+    ``maximum`` of the schema (each comparison with it is false), and no key of this config
+    means infinity by a number (``null`` says "none")."""
+    if isinstance(node, float) and not math.isfinite(node):
+        raise InputError(path, key or "<top level>", f"{node} is not a finite number",
+                         "write a finite number (or null where the key allows none)")
+    if isinstance(node, dict):
+        for k, v in node.items():
+            check_finite(v, path, f"{key}.{k}" if key else str(k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            check_finite(v, path, f"{key}.{i}" if key else str(i))
+
+
+def check_config_file(config: dict[str, Any], path: str | Path | None) -> None:
+    """What the workflow checks before Snakemake's schema validation: the file read strictly
+    (no aliases, no key twice) and every number finite."""
+    if path is not None:
+        read_config_yaml(path)
+    check_finite(config, path)
+
+
 def validate_config(config: dict[str, Any], path: str | Path | None = None) -> dict[str, Any]:
     """Validate ``config``, fill defaults, and return it; errors name the offending key."""
     import jsonschema
 
+    check_finite(config, path)
     sch = schema()
     validator = jsonschema.Draft202012Validator(sch)
     errors = sorted(validator.iter_errors(config), key=lambda e: list(e.absolute_path))
@@ -87,23 +182,7 @@ def validate_config(config: dict[str, Any], path: str | Path | None = None) -> d
 def load_config(path: str | Path) -> dict[str, Any]:
     """Read a YAML config file and validate it."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-    except FileNotFoundError:
-        raise InputError(
-            path, None, "config file not found", "give the path of a YAML config"
-        ) from None
-    except yaml.YAMLError as exc:
-        raise InputError(path, None, f"not valid YAML ({exc})", "fix the YAML syntax") from None
-    except UnicodeDecodeError as exc:
-        raise InputError(path, None, f"not UTF-8 text (byte {exc.start})",
-                         "save the config as UTF-8 text") from None
-    except RecursionError:
-        raise InputError(path, None, "nested too deeply to read",
-                         "write the config as in config.yaml (keys, values, short lists)") from None
-    except OSError as exc:
-        raise InputError(path, None, f"cannot read the file ({exc.strerror})",
-                         "check the path and permissions") from None
+    data = read_config_yaml(path) or {}
     if not isinstance(data, dict):
         raise InputError(path, None, "the config must be a mapping of keys", "see config.yaml")
     return validate_config(data, path)

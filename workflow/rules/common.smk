@@ -6,10 +6,16 @@ from pathlib import Path
 from snakemake.utils import validate
 
 from lsfcorpus.cli.batch import SEPARATOR as BATCH_SEPARATOR
+from lsfcorpus.config import check_config_file
 from lsfcorpus.errors import InputError
 from lsfcorpus.io.study import check_study, marker_map_for, plan_study
 
 
+try:  # before the schema: no YAML aliases or keys given twice, no NaN (it passes any bound)
+    check_config_file(config, workflow.configfiles[-1] if workflow.configfiles else None)
+except InputError as _exc:
+    print(f"lsfcorpus check-config: error: {_exc}", file=sys.stderr)
+    sys.exit(2)
 validate(config, schema="../schemas/config.schema.yaml", set_default=True)
 
 # Every rule calls the package through the interpreter running Snakemake, so a rule never
