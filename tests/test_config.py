@@ -126,3 +126,23 @@ def test_the_workflow_refuses_a_nan_config_in_one_line(tmp_path):
     (line,) = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower()]
     assert line == (f"lsfcorpus check-config: error: {bad}: solve.s: nan is not a finite "
                     "number. Fix: write a finite number (or null where the key allows none)")
+
+
+@pytest.mark.parametrize(("text", "field", "problem"), [
+    ("seed: 3.0\n", "seed", "3.0 is not an integer. Fix: write 3"),
+    ("train:\n  n_states: 4.5\n", "train.n_states", "4.5 is not an integer"),
+    ("train:\n  model_choice:\n    states: [3, 5.0]\n", "train.model_choice.states.1",
+     "5.0 is not an integer"),
+    ("seed: 4294967296\n", "seed", "4294967296 is too large"),
+    ("emotions: [joy, neutral]\n", "emotions.1", "'neutral' should not be valid"),
+    ("annotation_tier: ''\n", "annotation_tier", "should be non-empty"),
+])
+def test_config_values_the_code_would_misread_are_refused(tmp_path, text, field, problem):
+    """Issue 30 §8: JSON Schema counts 3.0 as an integer and takes any size; 'neutral' is
+    the label between expressions, not an emotion; an empty tier name matches no tier."""
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    with pytest.raises(InputError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert f"{path}: {field}: " in msg and problem in msg, msg

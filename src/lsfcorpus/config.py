@@ -147,12 +147,40 @@ def check_finite(node: Any, path: str | Path | None = None, key: str = "") -> No
             check_finite(v, path, f"{key}.{i}" if key else str(i))
 
 
+#: Integers a config takes: below 2^31 (counts, sizes, seeds; numpy and the C kernels hold
+#: them in 32 or 64 bits, and no key needs more).
+MAX_CONFIG_INT = 2**31 - 1
+
+
+def check_integers(node: Any, sch: dict, path: str | Path | None = None, key: str = "") -> None:
+    """Refuse a float where the schema asks for an integer (JSON Schema counts 3.0 as an
+    integer; the code that reads the key does not) and integers of 2^31 or more."""
+    types = sch.get("type")
+    ints = types == "integer" or (isinstance(types, list) and "integer" in types
+                                  and "number" not in types)
+    if isinstance(node, float) and ints:
+        fix = f"write {int(node)}" if node.is_integer() else "write a whole number"
+        raise InputError(path, key or "<top level>", f"{node!r} is not an integer", fix)
+    if isinstance(node, int) and not isinstance(node, bool) and abs(node) > MAX_CONFIG_INT:
+        raise InputError(path, key or "<top level>", f"{node} is too large",
+                         f"give a value below {MAX_CONFIG_INT + 1:,}")
+    if isinstance(node, dict):
+        props = sch.get("properties", {})
+        for k, v in node.items():
+            check_integers(v, props.get(k, {}), path, f"{key}.{k}" if key else str(k))
+    elif isinstance(node, list):
+        items = sch.get("items", {}) if isinstance(sch.get("items"), dict) else {}
+        for i, v in enumerate(node):
+            check_integers(v, items, path, f"{key}.{i}" if key else str(i))
+
+
 def check_config_file(config: dict[str, Any], path: str | Path | None) -> None:
     """What the workflow checks before Snakemake's schema validation: the file read strictly
-    (no aliases, no key twice) and every number finite."""
+    (no aliases, no key twice), every number finite, integers written as integers."""
     if path is not None:
         read_config_yaml(path)
     check_finite(config, path)
+    check_integers(config, _schema(), path)
 
 
 def validate_config(config: dict[str, Any], path: str | Path | None = None) -> dict[str, Any]:
@@ -160,6 +188,7 @@ def validate_config(config: dict[str, Any], path: str | Path | None = None) -> d
     import jsonschema
 
     check_finite(config, path)
+    check_integers(config, _schema(), path)
     sch = schema()
     validator = jsonschema.Draft202012Validator(sch)
     errors = sorted(validator.iter_errors(config), key=lambda e: list(e.absolute_path))

@@ -28,13 +28,14 @@ properties:
     default: demo/marker_map.csv
   emotions:
     type: array
-    items: {type: string, pattern: "^[a-z][a-z0-9_]*$"}
+    items: {type: string, pattern: "^[a-z][a-z0-9_]*$", not: {const: neutral}, description: "An emotion name, not 'neutral' (the label of the frames between expressions, always there)."}
     minItems: 2
     uniqueItems: true
     description: Emotion names; take stems are <IE|SE>_<emotion>. Labels are these plus 'neutral'.
     default: [joy, surprise, anger, fear, sadness, disgust]
   annotation_tier:
     type: string
+    minLength: 1
     description: ELAN tier holding the manual emotion labels.
     default: emotion
   seed:
